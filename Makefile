@@ -1,0 +1,45 @@
+# scourwatch: every target installs what it needs into .venv from pinned versions.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+PYTEST_ARGS ?=
+
+.PHONY: all install demo test test-fast bench lint experiments clean
+
+all: test
+
+$(STAMP): pyproject.toml constraints.txt
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade "pip==26.3"
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev]'
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+## The main job: the blind-test demo on the embedded SQLite default.
+demo: $(STAMP)
+	$(VENV)/bin/scourwatch demo
+
+## The whole pytest suite, SQLite and PostgreSQL.
+test: $(STAMP)
+	@$(PY) -m pytest $(PYTEST_ARGS); rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests, which counts as a failure" >&2; exit 1; fi; \
+	exit $$rc
+
+## Skip the long seeded simulations (for quick local iterations only; CI runs `make test`).
+test-fast: $(STAMP)
+	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+
+## Benchmarks: writes BENCHMARKS.md with the machine, the command and median figures.
+bench: $(STAMP)
+	$(PY) -m benchmarks.run --output BENCHMARKS.md
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
+	$(VENV)/bin/lint-imports
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,1 @@
+"""Benchmarks of scourwatch; ``make bench`` runs them all and writes BENCHMARKS.md."""

@@ -1,0 +1,17 @@
+# scourwatch: one image for the monitoring service and the simulator (the external party).
+FROM python:3.11-slim AS base
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
+WORKDIR /app
+COPY pyproject.toml constraints.txt README.md ./
+COPY scourwatch ./scourwatch
+COPY service ./service
+COPY simulator ./simulator
+COPY storage ./storage
+RUN pip install -c constraints.txt . \
+ && useradd --create-home --uid 10001 scourwatch \
+ && mkdir -p /data && chown scourwatch /data
+USER scourwatch
+ENV SCOURWATCH_DATA_DIR=/data
+EXPOSE 8000
+ENTRYPOINT ["scourwatch"]
+CMD ["serve", "--host", "0.0.0.0", "--port", "8000"]

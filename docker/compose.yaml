@@ -1,0 +1,59 @@
+# docker compose -f docker/compose.yaml up
+# PostgreSQL, the monitoring service (migrations, then serve) and the simulator playing
+# the external party live against it.
+name: scourwatch
+services:
+  postgres:
+    image: postgres:15
+    environment:
+      POSTGRES_USER: scourwatch
+      POSTGRES_PASSWORD: scourwatch
+      POSTGRES_DB: scourwatch
+    volumes:
+      - pgdata:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U scourwatch -d scourwatch"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+
+  service:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+    environment:
+      SCOURWATCH_DATABASE_URL: postgresql+psycopg://scourwatch:scourwatch@postgres:5432/scourwatch
+      SCOURWATCH_BOOTSTRAP_TOKENS: ${SCOURWATCH_BOOTSTRAP_TOKENS:-}
+    entrypoint: ["sh", "-c"]
+    command: ["scourwatch db upgrade && exec scourwatch serve --host 0.0.0.0 --port 8000 --workers 2"]
+    ports:
+      - "127.0.0.1:8000:8000"
+    depends_on:
+      postgres:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz')"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+
+  simulator:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+    command:
+      - play
+      - --url
+      - http://service:8000
+      - --token
+      - ${SCOURWATCH_INGEST_TOKEN:?set SCOURWATCH_INGEST_TOKEN to an ingest token}
+      - --scenario
+      - paper-blind-test
+      - --rate
+      - "2"
+    depends_on:
+      service:
+        condition: service_healthy
+
+volumes:
+  pgdata:

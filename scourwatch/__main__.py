@@ -1,0 +1,3 @@
+from scourwatch.cli import main
+
+main()

@@ -1,0 +1,1 @@
+"""HTTP routers of the monitoring service: thin, validate, call, map errors."""

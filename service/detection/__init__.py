@@ -1,0 +1,1 @@
+"""The functional core of scour detection: numpy/scipy/PyWavelets only."""

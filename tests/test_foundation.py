@@ -1,0 +1,62 @@
+"""The project's own promises: the console script, the import boundaries, the packaging files."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import psycopg
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from scourwatch.cli import build_app
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def test_cli_help_lists_only_registered_commands() -> None:
+    app = build_app()
+    result = CliRunner().invoke(app, ["--help"])
+    assert result.exit_code == 0, result.output
+    registered = {c.name or c.callback.__name__.replace("_", "-") for c in app.registered_commands}
+    registered |= {g.name for g in app.registered_groups if g.name}
+    listed = set(re.findall(r"^│ (\w[\w-]*)\s", result.output, flags=re.MULTILINE)) - {"--help"}
+    assert listed == registered
+    planned = {"simulate", "play", "modes", "analyze", "serve", "replay", "token", "db", "demo"}
+    assert registered <= planned
+
+
+def test_import_boundaries_hold() -> None:
+    """import-linter contracts of pyproject.toml: simulator and service never meet."""
+    proc = subprocess.run(
+        [str(BIN / "lint-imports"), "--no-cache"], cwd=ROOT, capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "broken" not in proc.stdout.lower() or " 0 broken" in proc.stdout.lower()
+
+
+def test_compose_file_is_well_formed() -> None:
+    compose = yaml.safe_load((ROOT / "docker" / "compose.yaml").read_text())
+    services = compose["services"]
+    assert {"postgres", "service", "simulator"} <= set(services)
+    assert "healthcheck" in services["postgres"]
+    assert services["service"]["depends_on"]["postgres"]["condition"] == "service_healthy"
+    assert (ROOT / "docker" / "Dockerfile").is_file()
+
+
+def test_postgres_fixture_gives_an_empty_database(postgres_url: str) -> None:
+    dsn = "postgresql://" + postgres_url.split("://", 1)[1]
+    with psycopg.connect(dsn) as conn:
+        n = conn.execute(
+            "SELECT count(*) FROM information_schema.tables WHERE table_schema = 'public'"
+        ).fetchone()
+    assert n is not None and n[0] == 0
+
+
+@pytest.mark.parametrize("target", ["demo", "test", "bench", "lint"])
+def test_makefile_has_target(target: str) -> None:
+    assert re.search(rf"^{target}:", (ROOT / "Makefile").read_text(), flags=re.MULTILINE)
