@@ -43,3 +43,7 @@ lint: $(STAMP)
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
+
+## Regenerate docs/results.md and its figures from seeded simulations.
+experiments: $(STAMP)
+	$(PY) -m experiments.run --output docs/results.md
