@@ -1,0 +1,113 @@
+"""Engine and session factories.
+
+SQLite (the default, one file under the data directory) runs in WAL mode with
+``synchronous=FULL``; every *write* transaction starts with ``BEGIN IMMEDIATE`` so two writers
+never interleave, while reads use a second engine with deferred transactions (WAL lets them run
+beside a writer). PostgreSQL uses one engine for both.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import Engine, create_engine, event, make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+
+def is_sqlite(url: str) -> bool:
+    """Whether ``url`` names an SQLite database."""
+    return make_url(url).get_backend_name() == "sqlite"
+
+
+def _sqlite_engine(url: str, *, begin: str) -> Engine:
+    engine = create_engine(url, connect_args={"timeout": 60.0, "check_same_thread": False})
+
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_connection: Any, _record: Any) -> None:
+        # let SQLAlchemy's "begin" event emit BEGIN itself
+        dbapi_connection.isolation_level = None
+        cursor = dbapi_connection.cursor()
+        cursor.execute("PRAGMA journal_mode=WAL")
+        cursor.execute("PRAGMA synchronous=FULL")
+        cursor.execute("PRAGMA foreign_keys=ON")
+        cursor.execute("PRAGMA busy_timeout=60000")
+        cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn: Any) -> None:
+        conn.exec_driver_sql(begin)
+
+    return engine
+
+
+def make_engine(url: str, *, write: bool = True) -> Engine:
+    """Create an SQLAlchemy engine for ``url`` with scourwatch's connection settings.
+
+    Parameters
+    ----------
+    url : str
+        ``sqlite:///path`` or ``postgresql+psycopg://user@host/db``.
+    write : bool
+        SQLite only: ``BEGIN IMMEDIATE`` (writer) or ``BEGIN`` (reader) transactions.
+    """
+    if is_sqlite(url):
+        return _sqlite_engine(url, begin="BEGIN IMMEDIATE" if write else "BEGIN")
+    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+
+
+@dataclass
+class Database:
+    """The engines and session factories of one database URL."""
+
+    url: str
+    write_engine: Engine
+    read_engine: Engine
+    write_sessions: sessionmaker[Session]
+    read_sessions: sessionmaker[Session]
+
+    @property
+    def is_sqlite(self) -> bool:
+        """Whether this is an SQLite database."""
+        return is_sqlite(self.url)
+
+    @property
+    def is_postgresql(self) -> bool:
+        """Whether this is a PostgreSQL database."""
+        return self.write_engine.dialect.name == "postgresql"
+
+    @contextmanager
+    def write(self) -> Iterator[Session]:
+        """A write transaction (``BEGIN IMMEDIATE`` on SQLite), committed on success."""
+        with self.write_sessions.begin() as session:
+            yield session
+
+    @contextmanager
+    def read(self) -> Iterator[Session]:
+        """A read-only transaction, rolled back at the end."""
+        with self.read_sessions() as session:
+            try:
+                yield session
+            finally:
+                session.rollback()
+
+    def dispose(self) -> None:
+        """Close every pooled connection."""
+        self.write_engine.dispose()
+        if self.read_engine is not self.write_engine:
+            self.read_engine.dispose()
+
+
+def open_database(url: str) -> Database:
+    """Open ``url`` (no schema changes; see :mod:`storage.migrate`)."""
+    write_engine = make_engine(url, write=True)
+    read_engine = make_engine(url, write=False) if is_sqlite(url) else write_engine
+    return Database(
+        url=url,
+        write_engine=write_engine,
+        read_engine=read_engine,
+        write_sessions=sessionmaker(write_engine, expire_on_commit=False),
+        read_sessions=sessionmaker(read_engine, expire_on_commit=False),
+    )

@@ -1,0 +1,68 @@
+"""Alembic migrations shipped inside the package (storage/alembic.ini, storage/migrations)."""
+
+from __future__ import annotations
+
+from importlib.resources import files
+
+from alembic import command
+from alembic.config import Config
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
+
+from storage.db import make_engine
+
+
+class SchemaOutOfDateError(RuntimeError):
+    """The database schema is not at the migrations' head revision."""
+
+
+def alembic_config(url: str) -> Config:
+    """The Alembic configuration of the installed package, pointed at ``url``."""
+    config = Config(str(files("storage") / "alembic.ini"))
+    config.set_main_option("script_location", str(files("storage") / "migrations"))
+    config.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
+    return config
+
+
+def head_revision() -> str:
+    """The newest migration revision."""
+    heads = ScriptDirectory.from_config(alembic_config("sqlite://")).get_heads()
+    return str(heads[0])
+
+
+def current_revision(url: str) -> str | None:
+    """The revision the database at ``url`` is at (``None``: no schema)."""
+    engine = make_engine(url, write=False)
+    try:
+        with engine.connect() as conn:
+            rev = MigrationContext.configure(conn).get_current_revision()
+            conn.rollback()
+            return rev
+    finally:
+        engine.dispose()
+
+
+def upgrade(url: str, revision: str = "head") -> None:
+    """Migrate the database at ``url`` up to ``revision``."""
+    command.upgrade(alembic_config(url), revision)
+
+
+def downgrade(url: str, revision: str) -> None:
+    """Migrate the database at ``url`` down to ``revision``."""
+    command.downgrade(alembic_config(url), revision)
+
+
+def ensure_current(url: str, *, auto_upgrade: bool) -> None:
+    """Upgrade (``auto_upgrade``) or refuse an out-of-date schema with a clear message."""
+    current = current_revision(url)
+    head = head_revision()
+    if current == head:
+        return
+    if auto_upgrade:
+        upgrade(url)
+        return
+    raise SchemaOutOfDateError(
+        f"database schema is at revision {current or 'none (empty database)'}, "
+        f"the service needs {head}: run `scourwatch db upgrade --db URL` "
+        "or start with SCOURWATCH_AUTO_UPGRADE=true"
+    )

@@ -1,0 +1,587 @@
+"""Repository functions: every query the service runs, keyword-only, on a given session.
+
+They neither commit nor open transactions; the caller owns the transaction (see
+:class:`storage.db.Database`). Nothing here knows the detection engine: results arrive as
+plain values.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import json
+from collections.abc import Sequence
+from typing import Any
+
+from sqlalchemy import delete, func, select, update
+from sqlalchemy.orm import Session
+
+from storage.models import (
+    Alarm,
+    AlarmChange,
+    ApiToken,
+    Baseline,
+    Bridge,
+    BridgeProcessing,
+    Checkpoint,
+    Event,
+    FeedCounter,
+    IndicatorPoint,
+    LostSequence,
+    Provenance,
+)
+
+
+def utcnow() -> dt.datetime:
+    """The current time, timezone-aware UTC."""
+    return dt.datetime.now(dt.UTC)
+
+
+def as_utc(value: dt.datetime) -> dt.datetime:
+    """SQLite returns naive datetimes: read them as UTC."""
+    return value if value.tzinfo is not None else value.replace(tzinfo=dt.UTC)
+
+
+# --- tokens -------------------------------------------------------------------------------
+
+
+def hash_token(token: str) -> str:
+    """SHA-256 (hex) of a bearer token; tokens are high-entropy, so no salt is needed."""
+    return hashlib.sha256(token.encode("utf-8")).hexdigest()
+
+
+def add_token(*, session: Session, token: str, role: str, name: str) -> ApiToken:
+    """Store (the hash of) a new token."""
+    row = ApiToken(token_hash=hash_token(token), role=role, name=name, created_at=utcnow())
+    session.add(row)
+    session.flush()
+    return row
+
+
+def find_token(*, session: Session, token: str) -> ApiToken | None:
+    """The live token row for ``token``, or ``None``."""
+    return session.scalar(
+        select(ApiToken).where(
+            ApiToken.token_hash == hash_token(token), ApiToken.revoked_at.is_(None)
+        )
+    )
+
+
+def count_tokens(*, session: Session) -> int:
+    """How many live tokens exist."""
+    return int(
+        session.scalar(
+            select(func.count()).select_from(ApiToken).where(ApiToken.revoked_at.is_(None))
+        )
+        or 0
+    )
+
+
+def list_tokens(*, session: Session) -> Sequence[ApiToken]:
+    """All tokens (hashes only)."""
+    return session.scalars(select(ApiToken).order_by(ApiToken.id)).all()
+
+
+def revoke_token(*, session: Session, token_id: int) -> bool:
+    """Revoke a token by id; whether it existed."""
+    result = session.execute(
+        update(ApiToken)
+        .where(ApiToken.id == token_id, ApiToken.revoked_at.is_(None))
+        .values(revoked_at=utcnow())
+    )
+    return bool(result.rowcount)  # type: ignore[attr-defined]
+
+
+# --- bridges ------------------------------------------------------------------------------
+
+
+def get_bridge(*, session: Session, bridge_id: str) -> Bridge | None:
+    """The bridge ``bridge_id`` or ``None``."""
+    return session.get(Bridge, bridge_id)
+
+
+def list_bridges(*, session: Session) -> Sequence[Bridge]:
+    """Every bridge, by id."""
+    return session.scalars(select(Bridge).order_by(Bridge.id)).all()
+
+
+def put_bridge(
+    *,
+    session: Session,
+    bridge_id: str,
+    name: str,
+    length_m: float,
+    spans_m: list[float],
+    pier_positions_m: list[float],
+    baseline_events: int,
+    engine_config: dict[str, Any],
+) -> tuple[Bridge, bool]:
+    """Create or update a bridge; returns ``(bridge, created)``."""
+    now = utcnow()
+    bridge = session.get(Bridge, bridge_id, with_for_update=True)
+    created = bridge is None
+    if bridge is None:
+        bridge = Bridge(id=bridge_id, created_at=now)
+        session.add(bridge)
+    bridge.name = name
+    bridge.length_m = length_m
+    bridge.spans_m = list(spans_m)
+    bridge.pier_positions_m = list(pier_positions_m)
+    bridge.baseline_events = baseline_events
+    bridge.engine_config = dict(engine_config)
+    bridge.updated_at = now
+    if created:
+        session.flush()
+        session.add(
+            BridgeProcessing(bridge_id=bridge_id, processed_through_sequence=0, updated_at=now)
+        )
+    session.flush()
+    return bridge, created
+
+
+def get_processing(
+    *, session: Session, bridge_id: str, for_update: bool = False
+) -> BridgeProcessing | None:
+    """The processing row of a bridge (``for_update``: row-locked, PostgreSQL)."""
+    stmt = select(BridgeProcessing).where(BridgeProcessing.bridge_id == bridge_id)
+    if for_update:
+        stmt = stmt.with_for_update()
+    return session.scalar(stmt)
+
+
+def try_take_lease(*, session: Session, bridge_id: str, owner: str, seconds: float) -> bool:
+    """Take (or renew) the processing lease of a bridge; an optimisation, not the guarantee."""
+    now = utcnow()
+    result = session.execute(
+        update(BridgeProcessing)
+        .where(
+            BridgeProcessing.bridge_id == bridge_id,
+            (BridgeProcessing.lease_owner.is_(None))
+            | (BridgeProcessing.lease_owner == owner)
+            | (BridgeProcessing.lease_until < now),
+        )
+        .values(lease_owner=owner, lease_until=now + dt.timedelta(seconds=seconds))
+    )
+    return bool(result.rowcount)  # type: ignore[attr-defined]
+
+
+def release_lease(*, session: Session, bridge_id: str, owner: str) -> None:
+    """Give a lease back."""
+    session.execute(
+        update(BridgeProcessing)
+        .where(BridgeProcessing.bridge_id == bridge_id, BridgeProcessing.lease_owner == owner)
+        .values(lease_owner=None, lease_until=None)
+    )
+
+
+# --- events -------------------------------------------------------------------------------
+
+
+def find_event_by_event_id(*, session: Session, bridge_id: str, event_id: str) -> Event | None:
+    """The stored event with this ``event_id`` on this bridge."""
+    return session.scalar(
+        select(Event).where(Event.bridge_id == bridge_id, Event.event_id == event_id)
+    )
+
+
+def find_events_by_event_ids(
+    *, session: Session, bridge_id: str, event_ids: Sequence[str]
+) -> dict[str, tuple[int, str]]:
+    """``event_id -> (sequence, content_sha256)`` for the stored ones among ``event_ids``."""
+    out: dict[str, tuple[int, str]] = {}
+    ids = list(event_ids)
+    for i in range(0, len(ids), 500):
+        rows = session.execute(
+            select(Event.event_id, Event.sequence, Event.content_sha256).where(
+                Event.bridge_id == bridge_id, Event.event_id.in_(ids[i : i + 500])
+            )
+        )
+        for event_id, sequence, sha in rows:
+            out[event_id] = (sequence, sha)
+    return out
+
+
+def find_sequences(*, session: Session, bridge_id: str, sequences: Sequence[int]) -> dict[int, str]:
+    """``sequence -> event_id`` for the stored ones among ``sequences``."""
+    out: dict[int, str] = {}
+    seqs = list(sequences)
+    for i in range(0, len(seqs), 500):
+        rows = session.execute(
+            select(Event.sequence, Event.event_id).where(
+                Event.bridge_id == bridge_id, Event.sequence.in_(seqs[i : i + 500])
+            )
+        )
+        out.update({int(s): str(e) for s, e in rows})
+    return out
+
+
+def lost_among(*, session: Session, bridge_id: str, sequences: Sequence[int]) -> set[int]:
+    """The sequences among ``sequences`` that were declared lost."""
+    seqs = list(sequences)
+    out: set[int] = set()
+    for i in range(0, len(seqs), 500):
+        out |= set(
+            session.scalars(
+                select(LostSequence.sequence).where(
+                    LostSequence.bridge_id == bridge_id,
+                    LostSequence.sequence.in_(seqs[i : i + 500]),
+                )
+            )
+        )
+    return out
+
+
+def add_event(
+    *,
+    session: Session,
+    bridge_id: str,
+    event_id: str,
+    sequence: int,
+    recorded_at: str,
+    sample_rate_hz: float,
+    speed_m_s: float,
+    accel_f32: bytes,
+    content_sha256: str,
+) -> Event:
+    """Store one accepted event (not flushed)."""
+    row = Event(
+        bridge_id=bridge_id,
+        event_id=event_id,
+        sequence=sequence,
+        recorded_at=recorded_at,
+        sample_rate_hz=sample_rate_hz,
+        speed_m_s=speed_m_s,
+        n_samples=len(accel_f32) // 4,
+        accel_f32=accel_f32,
+        content_sha256=content_sha256,
+        received_at=utcnow(),
+    )
+    session.add(row)
+    return row
+
+
+def events_from(
+    *, session: Session, bridge_id: str, first_sequence: int, last_sequence: int
+) -> Sequence[Event]:
+    """Stored events with ``first_sequence <= sequence <= last_sequence``, in order."""
+    return session.scalars(
+        select(Event)
+        .where(
+            Event.bridge_id == bridge_id,
+            Event.sequence >= first_sequence,
+            Event.sequence <= last_sequence,
+        )
+        .order_by(Event.sequence)
+    ).all()
+
+
+def earliest_received_after(
+    *, session: Session, bridge_id: str, sequence: int
+) -> dt.datetime | None:
+    """When the first event beyond ``sequence`` arrived (``None``: none has)."""
+    value = session.scalar(
+        select(func.min(Event.received_at)).where(
+            Event.bridge_id == bridge_id, Event.sequence > sequence
+        )
+    )
+    return as_utc(value) if value is not None else None
+
+
+def count_events(*, session: Session, bridge_id: str) -> int:
+    """How many events of a bridge are stored."""
+    return int(
+        session.scalar(select(func.count()).select_from(Event).where(Event.bridge_id == bridge_id))
+        or 0
+    )
+
+
+def max_sequence(*, session: Session, bridge_id: str) -> int:
+    """The highest stored sequence (0: none)."""
+    return int(
+        session.scalar(select(func.max(Event.sequence)).where(Event.bridge_id == bridge_id)) or 0
+    )
+
+
+def add_lost_sequence(*, session: Session, bridge_id: str, sequence: int, reason: str) -> None:
+    """Record that ``sequence`` is skipped and why."""
+    session.add(
+        LostSequence(bridge_id=bridge_id, sequence=sequence, reason=reason, declared_at=utcnow())
+    )
+
+
+def lost_sequences(*, session: Session, bridge_id: str) -> Sequence[LostSequence]:
+    """Every skipped sequence of a bridge, in order."""
+    return session.scalars(
+        select(LostSequence)
+        .where(LostSequence.bridge_id == bridge_id)
+        .order_by(LostSequence.sequence)
+    ).all()
+
+
+# --- provenance, results ------------------------------------------------------------------
+
+
+def provenance_id(*, session: Session, data: dict[str, Any]) -> int:
+    """The id of the provenance row holding ``data`` (created when new)."""
+    canonical = json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)
+    sha = hashlib.sha256(canonical.encode()).hexdigest()
+    found = session.scalar(select(Provenance.id).where(Provenance.sha256 == sha))
+    if found is not None:
+        return int(found)
+    row = Provenance(sha256=sha, data=json.loads(canonical))
+    session.add(row)
+    session.flush()
+    return int(row.id)
+
+
+def get_provenance(*, session: Session, provenance_id: int) -> dict[str, Any] | None:
+    """The provenance data of an id."""
+    row = session.get(Provenance, provenance_id)
+    return None if row is None else dict(row.data)
+
+
+def put_baseline(*, session: Session, baseline: Baseline) -> None:
+    """Store the baseline of a bridge."""
+    session.add(baseline)
+
+
+def get_baseline(*, session: Session, bridge_id: str) -> Baseline | None:
+    """The baseline of a bridge, if established."""
+    return session.get(Baseline, bridge_id)
+
+
+def add_points(*, session: Session, rows: list[dict[str, Any]]) -> None:
+    """Bulk-insert indicator points (dicts of :class:`IndicatorPoint` columns)."""
+    if rows:
+        session.execute(IndicatorPoint.__table__.insert(), rows)
+
+
+def indicator_series(
+    *,
+    session: Session,
+    bridge_id: str,
+    batch_size: int,
+    indicator: str | None,
+    chart: str | None,
+    after_sequence: int,
+    limit: int,
+) -> Sequence[IndicatorPoint]:
+    """S.I. points of one batch size (optionally one indicator/chart) after a sequence."""
+    stmt = select(IndicatorPoint).where(
+        IndicatorPoint.bridge_id == bridge_id,
+        IndicatorPoint.batch_size == batch_size,
+        IndicatorPoint.sequence > after_sequence,
+    )
+    if indicator is not None:
+        stmt = stmt.where(IndicatorPoint.indicator == indicator)
+    if chart is not None:
+        stmt = stmt.where(IndicatorPoint.chart == chart)
+    stmt = stmt.order_by(
+        IndicatorPoint.sequence, IndicatorPoint.indicator, IndicatorPoint.chart
+    ).limit(limit)
+    return session.scalars(stmt).all()
+
+
+def all_points(*, session: Session, bridge_id: str) -> Sequence[IndicatorPoint]:
+    """Every S.I. point of a bridge, ordered."""
+    return session.scalars(
+        select(IndicatorPoint)
+        .where(IndicatorPoint.bridge_id == bridge_id)
+        .order_by(
+            IndicatorPoint.sequence,
+            IndicatorPoint.batch_size,
+            IndicatorPoint.indicator,
+            IndicatorPoint.chart,
+        )
+    ).all()
+
+
+def latest_points(*, session: Session, bridge_id: str) -> Sequence[IndicatorPoint]:
+    """The newest point of every (batch size, indicator, chart) series."""
+    newest = (
+        select(
+            IndicatorPoint.batch_size,
+            IndicatorPoint.indicator,
+            IndicatorPoint.chart,
+            func.max(IndicatorPoint.sequence).label("seq"),
+        )
+        .where(IndicatorPoint.bridge_id == bridge_id)
+        .group_by(IndicatorPoint.batch_size, IndicatorPoint.indicator, IndicatorPoint.chart)
+        .subquery()
+    )
+    return session.scalars(
+        select(IndicatorPoint)
+        .join(
+            newest,
+            (IndicatorPoint.batch_size == newest.c.batch_size)
+            & (IndicatorPoint.indicator == newest.c.indicator)
+            & (IndicatorPoint.chart == newest.c.chart)
+            & (IndicatorPoint.sequence == newest.c.seq),
+        )
+        .where(IndicatorPoint.bridge_id == bridge_id)
+        .order_by(IndicatorPoint.batch_size, IndicatorPoint.indicator, IndicatorPoint.chart)
+    ).all()
+
+
+def count_points(*, session: Session, bridge_id: str) -> int:
+    """How many S.I. points a bridge has."""
+    return int(
+        session.scalar(
+            select(func.count())
+            .select_from(IndicatorPoint)
+            .where(IndicatorPoint.bridge_id == bridge_id)
+        )
+        or 0
+    )
+
+
+# --- alarms and the feed ------------------------------------------------------------------
+
+
+def next_cursors(*, session: Session, n: int) -> int:
+    """Reserve ``n`` feed cursors; returns the first.
+
+    The counter row stays locked until the transaction ends, so cursors are handed out in
+    commit order and a reader that has seen cursor ``c`` never later finds a smaller one.
+    """
+    counter = session.scalar(select(FeedCounter).where(FeedCounter.id == 1).with_for_update())
+    if counter is None:
+        counter = FeedCounter(id=1, last_cursor=0)
+        session.add(counter)
+        session.flush()
+    first = int(counter.last_cursor) + 1
+    counter.last_cursor = int(counter.last_cursor) + n
+    session.flush()
+    return first
+
+
+def add_alarm_change(
+    *,
+    session: Session,
+    cursor: int,
+    alarm: Alarm,
+    kind: str,
+    sequence: int | None,
+    snapshot: dict[str, Any],
+) -> AlarmChange:
+    """Append one change to the feed."""
+    row = AlarmChange(
+        cursor=cursor,
+        alarm_id=alarm.id,
+        bridge_id=alarm.bridge_id,
+        kind=kind,
+        sequence=sequence,
+        at=utcnow(),
+        alarm=snapshot,
+    )
+    session.add(row)
+    return row
+
+
+def find_episode(
+    *,
+    session: Session,
+    bridge_id: str,
+    batch_size: int,
+    indicator: str,
+    chart: str,
+    raised_at_sequence: int,
+) -> Alarm | None:
+    """The alarm of one engine episode."""
+    return session.scalar(
+        select(Alarm).where(
+            Alarm.bridge_id == bridge_id,
+            Alarm.batch_size == batch_size,
+            Alarm.indicator == indicator,
+            Alarm.chart == chart,
+            Alarm.raised_at_sequence == raised_at_sequence,
+        )
+    )
+
+
+def get_alarm(*, session: Session, alarm_id: int, for_update: bool = False) -> Alarm | None:
+    """An alarm by id."""
+    stmt = select(Alarm).where(Alarm.id == alarm_id)
+    if for_update:
+        stmt = stmt.with_for_update()
+    return session.scalar(stmt)
+
+
+def list_alarms(
+    *, session: Session, bridge_id: str | None = None, open_only: bool = False
+) -> Sequence[Alarm]:
+    """Alarms, oldest first."""
+    stmt = select(Alarm)
+    if bridge_id is not None:
+        stmt = stmt.where(Alarm.bridge_id == bridge_id)
+    if open_only:
+        stmt = stmt.where(Alarm.status != "resolved")
+    return session.scalars(stmt.order_by(Alarm.id)).all()
+
+
+def feed(
+    *, session: Session, after: int, bridge_id: str | None, limit: int
+) -> Sequence[AlarmChange]:
+    """Feed entries with ``cursor > after`` in cursor order."""
+    stmt = select(AlarmChange).where(AlarmChange.cursor > after)
+    if bridge_id is not None:
+        stmt = stmt.where(AlarmChange.bridge_id == bridge_id)
+    return session.scalars(stmt.order_by(AlarmChange.cursor).limit(limit)).all()
+
+
+def last_cursor(*, session: Session) -> int:
+    """The highest committed cursor (0: none)."""
+    return int(session.scalar(select(func.max(AlarmChange.cursor))) or 0)
+
+
+# --- checkpoints --------------------------------------------------------------------------
+
+
+def save_checkpoint(
+    *,
+    session: Session,
+    bridge_id: str,
+    sequence: int,
+    engine_version: str,
+    data: bytes,
+    keep: int = 2,
+) -> None:
+    """Store an engine snapshot taken after ``sequence``; keep the newest ``keep``."""
+    session.add(
+        Checkpoint(
+            bridge_id=bridge_id,
+            sequence=sequence,
+            engine_version=engine_version,
+            data=data,
+            created_at=utcnow(),
+        )
+    )
+    session.flush()
+    old = session.scalars(
+        select(Checkpoint.sequence)
+        .where(Checkpoint.bridge_id == bridge_id)
+        .order_by(Checkpoint.sequence.desc())
+        .offset(keep)
+    ).all()
+    if old:
+        session.execute(
+            delete(Checkpoint).where(
+                Checkpoint.bridge_id == bridge_id, Checkpoint.sequence.in_(old)
+            )
+        )
+
+
+def latest_checkpoint(
+    *, session: Session, bridge_id: str, at_most: int, engine_version: str
+) -> Checkpoint | None:
+    """The newest snapshot of this engine version taken at or before ``at_most``."""
+    return session.scalar(
+        select(Checkpoint)
+        .where(
+            Checkpoint.bridge_id == bridge_id,
+            Checkpoint.sequence <= at_most,
+            Checkpoint.engine_version == engine_version,
+        )
+        .order_by(Checkpoint.sequence.desc())
+        .limit(1)
+    )

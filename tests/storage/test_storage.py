@@ -1,0 +1,129 @@
+"""Storage on real SQLite and real PostgreSQL: migrations, constraints, the feed order."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sqlalchemy import inspect, text
+from sqlalchemy.exc import IntegrityError
+
+from storage import migrate, repository
+from storage.db import open_database
+
+
+def _bridge(session, bridge_id: str = "b1") -> None:
+    repository.put_bridge(
+        session=session,
+        bridge_id=bridge_id,
+        name="Six-span viaduct",
+        length_m=120.0,
+        spans_m=[20.0] * 6,
+        pier_positions_m=[20.0, 40.0, 60.0, 80.0, 100.0],
+        baseline_events=10,
+        engine_config={"baseline_events": 10},
+    )
+
+
+def _event(session, *, event_id: str, sequence: int) -> None:
+    samples = np.linspace(-1.0, 1.0, 50).astype("<f4").tobytes()
+    repository.add_event(
+        session=session,
+        bridge_id="b1",
+        event_id=event_id,
+        sequence=sequence,
+        recorded_at="2026-01-01T00:00:00Z",
+        sample_rate_hz=400.0,
+        speed_m_s=30.0,
+        accel_f32=samples,
+        content_sha256="0" * 64,
+    )
+
+
+def test_migrations_up_and_down(database_url: str) -> None:
+    assert migrate.current_revision(database_url) is None
+    with pytest.raises(migrate.SchemaOutOfDateError, match="db upgrade"):
+        migrate.ensure_current(database_url, auto_upgrade=False)
+    migrate.upgrade(database_url)
+    assert migrate.current_revision(database_url) == migrate.head_revision()
+    migrate.ensure_current(database_url, auto_upgrade=False)
+    db = open_database(database_url)
+    tables = set(inspect(db.write_engine).get_table_names())
+    assert {"bridges", "events", "indicator_points", "alarms", "alarm_changes"} <= tables
+    db.dispose()
+    migrate.downgrade(database_url, "base")
+    assert migrate.current_revision(database_url) is None
+    migrate.ensure_current(database_url, auto_upgrade=True)
+    assert migrate.current_revision(database_url) == migrate.head_revision()
+
+
+def test_sqlite_connection_settings(sqlite_url: str) -> None:
+    migrate.upgrade(sqlite_url)
+    db = open_database(sqlite_url)
+    with db.write_engine.connect() as conn:
+        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert conn.exec_driver_sql("PRAGMA synchronous").scalar() == 2  # FULL
+        assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+    db.dispose()
+
+
+def test_event_uniqueness_and_raw_bytes(database_url: str) -> None:
+    migrate.upgrade(database_url)
+    db = open_database(database_url)
+    with db.write() as s:
+        _bridge(s)
+        _event(s, event_id="e1", sequence=1)
+    with pytest.raises(IntegrityError), db.write() as s:
+        _event(s, event_id="e1", sequence=2)
+    with pytest.raises(IntegrityError), db.write() as s:
+        _event(s, event_id="e2", sequence=1)
+    with db.read() as s:
+        assert repository.count_events(session=s, bridge_id="b1") == 1
+        ev = repository.find_event_by_event_id(session=s, bridge_id="b1", event_id="e1")
+        assert ev is not None and ev.n_samples == 50
+        np.testing.assert_array_equal(
+            np.frombuffer(ev.accel_f32, "<f4"), np.linspace(-1.0, 1.0, 50).astype("<f4")
+        )
+    db.dispose()
+
+
+def test_feed_cursors_are_consecutive(database_url: str) -> None:
+    migrate.upgrade(database_url)
+    db = open_database(database_url)
+    with db.write() as s:
+        assert repository.next_cursors(session=s, n=3) == 1
+    with db.write() as s:
+        assert repository.next_cursors(session=s, n=1) == 4
+    db.dispose()
+
+
+def test_checkpoints_keep_the_newest(database_url: str) -> None:
+    migrate.upgrade(database_url)
+    db = open_database(database_url)
+    with db.write() as s:
+        _bridge(s)
+    for seq in (10, 20, 30):
+        with db.write() as s:
+            repository.save_checkpoint(
+                session=s, bridge_id="b1", sequence=seq, engine_version="v", data=b"x" * seq
+            )
+    with db.read() as s:
+        cp = repository.latest_checkpoint(session=s, bridge_id="b1", at_most=25, engine_version="v")
+        assert cp is not None and cp.sequence == 20
+        assert (
+            repository.latest_checkpoint(session=s, bridge_id="b1", at_most=15, engine_version="v")
+            is None
+        )  # 10 was pruned
+        n = s.execute(text("SELECT count(*) FROM checkpoints")).scalar()
+        assert n == 2
+    db.dispose()
+
+
+def test_provenance_is_deduplicated(database_url: str) -> None:
+    migrate.upgrade(database_url)
+    db = open_database(database_url)
+    with db.write() as s:
+        a = repository.provenance_id(session=s, data={"engine": "1", "band_hz": [0.5, 15.0]})
+        b = repository.provenance_id(session=s, data={"band_hz": [0.5, 15.0], "engine": "1"})
+        c = repository.provenance_id(session=s, data={"engine": "2"})
+    assert a == b != c
+    db.dispose()
