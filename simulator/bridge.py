@@ -1,0 +1,313 @@
+"""The bridge of §2.2: simply supported Euler–Bernoulli spans, hinged over piers on foundation springs.
+
+Each span is a chain of 2-D Euler–Bernoulli beam elements (vertical deflection and rotation at
+each node, consistent mass). Adjacent spans share the vertical DOF over a pier but keep their own
+end rotations (an internal hinge). Each internal pier is one vertical DOF with mass
+``pier_mass_kg``, joined to the deck by the pier's axial stiffness ``pier_stiffness_n_m`` and to
+the ground by the foundation spring ``foundation_stiffness_n_m`` (the scour variable). The
+abutments are rigid: pinned at the start, roller at the end (zero vertical deflection).
+
+References
+----------
+Paper §2.2 (Eq. 5) and §2.3; Table 2 lists the first ten natural frequencies of the default bridge.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from simulator.assembly import Assembler, band_to_dense, finish
+from simulator.errors import ScenarioError
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class BridgeParams:
+    """Parameters of the multi-span bridge (defaults: paper §2.2).
+
+    Attributes
+    ----------
+    spans_m : span lengths in the direction of travel. [m]
+    flexural_rigidity_n_m2 : E I of the deck, 35e9 Pa x 0.33 m^4. [N m^2]
+    mass_kg_m : deck mass per unit length. [kg/m]
+    element_length_m : target beam element length (each span gets ``round(L / this)``). [m]
+    pier_mass_kg : mass of each internal pier. [kg]
+    pier_stiffness_n_m : axial stiffness of each pier. [N/m]
+    foundation_stiffness_n_m : vertical foundation spring under each pier. [N/m]
+    damping_ratio : Rayleigh damping ratio at the two reference modes. [-]
+    rayleigh_modes : 1-based mode numbers at which the damping ratio is matched.
+    """
+
+    spans_m: tuple[float, ...] = (20.0,) * 8
+    flexural_rigidity_n_m2: float = 35e9 * 0.33
+    mass_kg_m: float = 9600.0
+    element_length_m: float = 1.0
+    pier_mass_kg: float = 42e3
+    pier_stiffness_n_m: float = 12.5e9
+    foundation_stiffness_n_m: float = 344e6
+    damping_ratio: float = 0.03
+    rayleigh_modes: tuple[int, int] = (1, 8)
+
+    def __post_init__(self) -> None:
+        if len(self.spans_m) < 1:
+            raise ScenarioError("spans_m", "at least one span is needed")
+        for name in (
+            "flexural_rigidity_n_m2",
+            "mass_kg_m",
+            "element_length_m",
+            "pier_mass_kg",
+            "pier_stiffness_n_m",
+            "foundation_stiffness_n_m",
+        ):
+            if not getattr(self, name) > 0:
+                raise ScenarioError(name, "must be > 0")
+        if any(not s > 0 for s in self.spans_m):
+            raise ScenarioError("spans_m", "every span length must be > 0 m")
+        if not 0 <= self.damping_ratio < 1:
+            raise ScenarioError("damping_ratio", "must be in [0, 1)")
+
+    @property
+    def length_m(self) -> float:
+        """Total bridge length. [m]"""
+        return float(sum(self.spans_m))
+
+    @property
+    def pier_positions_m(self) -> tuple[float, ...]:
+        """Positions of the internal piers from the bridge start. [m]"""
+        return tuple(float(x) for x in np.cumsum(self.spans_m)[:-1])
+
+
+def beam_element_matrices(
+    *, length_m: float, flexural_rigidity_n_m2: float, mass_kg_m: float
+) -> tuple[FloatArray, FloatArray]:
+    """Stiffness and consistent mass of a 2-D Euler–Bernoulli beam element.
+
+    DOF order ``(w1, theta1, w2, theta2)``: deflection [m] and rotation [rad] at both nodes.
+
+    Returns
+    -------
+    stiffness : ndarray, shape (4, 4) [N/m, N, N m]
+    mass : ndarray, shape (4, 4) [kg, kg m, kg m^2]
+    """
+    l = float(length_m)
+    k = (flexural_rigidity_n_m2 / l**3) * np.array(
+        [
+            [12.0, 6 * l, -12.0, 6 * l],
+            [6 * l, 4 * l * l, -6 * l, 2 * l * l],
+            [-12.0, -6 * l, 12.0, -6 * l],
+            [6 * l, 2 * l * l, -6 * l, 4 * l * l],
+        ]
+    )
+    m = (mass_kg_m * l / 420.0) * np.array(
+        [
+            [156.0, 22 * l, 54.0, -13 * l],
+            [22 * l, 4 * l * l, 13 * l, -3 * l * l],
+            [54.0, 13 * l, 156.0, -22 * l],
+            [-13 * l, -3 * l * l, -22 * l, 4 * l * l],
+        ]
+    )
+    return k, m
+
+
+def hermite_shape(xi: float, length_m: float) -> FloatArray:
+    """Cubic Hermite shape functions of the deflection at local coordinate ``xi`` in [0, 1].
+
+    Returns
+    -------
+    ndarray, shape (4,)
+        Weights of ``(w1, theta1, w2, theta2)``.
+    """
+    l = length_m
+    return np.array(
+        [
+            1 - 3 * xi**2 + 2 * xi**3,
+            l * (xi - 2 * xi**2 + xi**3),
+            3 * xi**2 - 2 * xi**3,
+            l * (-(xi**2) + xi**3),
+        ]
+    )
+
+
+@dataclass(frozen=True)
+class DeckElements:
+    """The deck's beam elements (DOF indices in the assembler's creation order, -1 = fixed).
+
+    Attributes
+    ----------
+    x_left_m : ndarray, shape (n_elements,) [m]
+    length_m : ndarray, shape (n_elements,) [m]
+    dofs : ndarray of int, shape (n_elements, 4)
+    pier_dofs : ndarray of int, shape (n_piers,)
+    """
+
+    x_left_m: FloatArray
+    length_m: FloatArray
+    dofs: IntArray
+    pier_dofs: IntArray
+
+
+def foundation_stiffnesses(
+    params: BridgeParams, *, scour_pier_m: float | None = None, severity: float = 0.0
+) -> FloatArray:
+    """Foundation stiffness of every internal pier, one of them reduced by ``severity`` (§2.3).
+
+    Returns
+    -------
+    ndarray, shape (n_piers,) [N/m]
+    """
+    piers = np.asarray(params.pier_positions_m)
+    k = np.full(piers.size, params.foundation_stiffness_n_m)
+    if scour_pier_m is not None and severity > 0:
+        if not 0 <= severity < 1:
+            raise ScenarioError("severity", "must be in [0, 1)")
+        hit = np.flatnonzero(np.isclose(piers, scour_pier_m, atol=1e-6))
+        if hit.size != 1:
+            raise ScenarioError(
+                "scour_pier_m",
+                f"{scour_pier_m} m is not an internal pier; piers are at {list(piers)} m",
+            )
+        k[hit[0]] *= 1.0 - severity
+    return k
+
+
+def add_bridge(
+    asm: Assembler,
+    params: BridgeParams,
+    *,
+    foundation_stiffness_n_m: FloatArray,
+    rayleigh: tuple[float, float] = (0.0, 0.0),
+) -> DeckElements:
+    """Add the deck beams, hinges, piers and foundation springs to ``asm``.
+
+    The deck runs from x = 0 (bridge start) to x = ``params.length_m``. ``rayleigh`` =
+    ``(a0 [1/s], a1 [s])`` adds the damping ``a0 M + a1 K`` of every bridge block.
+    """
+    a0, a1 = rayleigh
+    if foundation_stiffness_n_m.shape != (len(params.spans_m) - 1,):
+        raise ScenarioError("foundation_stiffness_n_m", "needs one value per internal pier")
+    x_left: list[float] = []
+    lengths: list[float] = []
+    dofs: list[list[int]] = []
+    pier_dofs: list[int] = []
+    x0 = 0.0
+    w_prev = -1  # the support at x = 0 is pinned
+    for s, span in enumerate(params.spans_m):
+        n_el = max(1, round(span / params.element_length_m))
+        le = span / n_el
+        last_span = s == len(params.spans_m) - 1
+        theta = [asm.add_dof(position_m=x0 + i * le, kind="deck_rotation") for i in range(n_el + 1)]
+        w_nodes = [w_prev]
+        for i in range(1, n_el + 1):
+            if i == n_el and last_span:
+                w_nodes.append(-1)  # roller at the far abutment
+            else:
+                w_nodes.append(asm.add_dof(position_m=x0 + i * le, kind="deck_deflection"))
+        k_e, m_e = beam_element_matrices(
+            length_m=le,
+            flexural_rigidity_n_m2=params.flexural_rigidity_n_m2,
+            mass_kg_m=params.mass_kg_m,
+        )
+        for i in range(n_el):
+            d = [w_nodes[i], theta[i], w_nodes[i + 1], theta[i + 1]]
+            asm.add_block(d, stiffness=k_e, mass=m_e, damping=a0 * m_e + a1 * k_e)
+            x_left.append(x0 + i * le)
+            lengths.append(le)
+            dofs.append(d)
+        x0 += span
+        w_prev = w_nodes[-1]
+        if not last_span:
+            hinge = w_prev
+            pier = asm.add_dof(position_m=x0, kind="pier")
+            kp = params.pier_stiffness_n_m
+            k_pier = kp * np.array([[1.0, -1.0], [-1.0, 1.0]])
+            asm.add_block([hinge, pier], stiffness=k_pier, damping=a1 * k_pier)
+            k_found = np.array([[foundation_stiffness_n_m[s]]])
+            m_pier = np.array([[params.pier_mass_kg]])
+            asm.add_block(
+                [pier], stiffness=k_found, mass=m_pier, damping=a0 * m_pier + a1 * k_found
+            )
+            pier_dofs.append(pier)
+    return DeckElements(
+        x_left_m=np.asarray(x_left),
+        length_m=np.asarray(lengths),
+        dofs=np.asarray(dofs, dtype=np.int64),
+        pier_dofs=np.asarray(pier_dofs, dtype=np.int64),
+    )
+
+
+def bridge_matrices(
+    params: BridgeParams, *, foundation_stiffness_n_m: FloatArray | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """Dense stiffness and mass of the bare bridge (no track), DOFs sorted by position.
+
+    Returns
+    -------
+    stiffness : ndarray, shape (n, n)
+    mass : ndarray, shape (n, n)
+    """
+    kf = (
+        foundation_stiffnesses(params)
+        if foundation_stiffness_n_m is None
+        else (foundation_stiffness_n_m)
+    )
+    asm = Assembler()
+    add_bridge(asm, params, foundation_stiffness_n_m=np.asarray(kf, dtype=np.float64))
+    mats = finish(asm)
+    return band_to_dense(mats.stiffness), band_to_dense(mats.mass)
+
+
+def natural_frequencies_hz(
+    params: BridgeParams,
+    *,
+    n_modes: int = 10,
+    scour_pier_m: float | None = None,
+    severity: float = 0.0,
+) -> FloatArray:
+    """Natural frequencies of the bare bridge (the model of §2, without track).
+
+    Returns
+    -------
+    ndarray, shape (n_modes,) [Hz]
+    """
+    kf = foundation_stiffnesses(params, scour_pier_m=scour_pier_m, severity=severity)
+    k, m = bridge_matrices(params, foundation_stiffness_n_m=kf)
+    n_modes = min(n_modes, k.shape[0])
+    eig = scipy.linalg.eigh(k, m, eigvals_only=True, subset_by_index=[0, n_modes - 1])
+    return np.sqrt(np.maximum(eig, 0.0)) / (2 * np.pi)
+
+
+def rayleigh_coefficients(
+    *, frequencies_hz: tuple[float, float], damping_ratio: float
+) -> tuple[float, float]:
+    """Rayleigh coefficients ``(a0, a1)`` with ``C = a0 M + a1 K`` matching ``damping_ratio``
+    at both frequencies.
+
+    Returns
+    -------
+    a0 : float [1/s]
+    a1 : float [s]
+    """
+    w1, w2 = (2 * np.pi * f for f in frequencies_hz)
+    if np.isclose(w1, w2):
+        return 2 * damping_ratio * w1, 0.0
+    a0 = 2 * damping_ratio * w1 * w2 / (w1 + w2)
+    a1 = 2 * damping_ratio / (w1 + w2)
+    return float(a0), float(a1)
+
+
+def bridge_rayleigh(params: BridgeParams) -> tuple[float, float]:
+    """Rayleigh coefficients of the healthy bare bridge at ``params.rayleigh_modes``."""
+    i, j = params.rayleigh_modes
+    n = max(i, j)
+    f = natural_frequencies_hz(params, n_modes=n)
+    i = min(i, f.size)
+    j = min(j, f.size)
+    return rayleigh_coefficients(
+        frequencies_hz=(float(f[i - 1]), float(f[j - 1])), damping_ratio=params.damping_ratio
+    )

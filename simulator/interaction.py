@@ -1,0 +1,137 @@
+"""The structure the wheels run on, and the wheel–rail contact geometry.
+
+The structure is the bridge of :mod:`simulator.bridge` with (optionally) the track of
+:mod:`simulator.track` over the approach, the bridge and the exit. Its DOFs are numbered by
+position, so its matrices are narrow-banded. The wheels run on the *contact elements*: the rail
+elements with the track, the deck elements without it (§2 model: the wheel follows profile plus
+bridge deflection, Eq. 1); off the contact elements the ground is rigid.
+
+Coupling (see :mod:`simulator.integrate`): each wheel ``j`` at position ``x_j`` is held on the
+rail, ``w_j = N(x_j)^T u + r(x_j)`` (Eq. 1), by a contact force ``lambda_j`` acting on the wheel
+(+ up) and on the rail (- down, distributed by the Hermite shape functions ``N``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from simulator.assembly import Assembler, AssembledMatrices, finish
+from simulator.bridge import BridgeParams, add_bridge, bridge_rayleigh
+from simulator.errors import GeometryError
+from simulator.track import TrackParams, add_track
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class Structure:
+    """Banded matrices of the structure plus the geometry the wheels need.
+
+    Attributes
+    ----------
+    matrices : AssembledMatrices
+        Stiffness, mass and damping in lower banded storage, DOFs sorted by position.
+    contact_x_left_m, contact_length_m : ndarray, shape (n_contact,)
+        Elements the wheels run on, sorted by position. [m]
+    contact_dofs : ndarray of int, shape (n_contact, 4)
+        ``(w1, theta1, w2, theta2)`` of each contact element; -1 for a fixed DOF.
+    pier_dofs : ndarray of int, shape (n_piers,)
+    bridge_length_m : float [m]
+    with_track : bool
+    """
+
+    matrices: AssembledMatrices
+    contact_x_left_m: FloatArray
+    contact_length_m: FloatArray
+    contact_dofs: IntArray
+    pier_dofs: IntArray
+    bridge_length_m: float
+    with_track: bool
+
+    @property
+    def n_dofs(self) -> int:
+        return self.matrices.n_dofs
+
+    @property
+    def contact_dof_set(self) -> IntArray:
+        """Sorted unique DOFs of the contact elements."""
+        d = self.contact_dofs.ravel()
+        return np.unique(d[d >= 0])
+
+    def contact_x_end_m(self) -> float:
+        return float(self.contact_x_left_m[-1] + self.contact_length_m[-1])
+
+
+def build_structure(
+    *,
+    bridge: BridgeParams,
+    foundation_stiffness_n_m: FloatArray,
+    track: TrackParams | None = None,
+    x_start_m: float = 0.0,
+    x_end_m: float = 0.0,
+    rayleigh: tuple[float, float] | None = None,
+) -> Structure:
+    """Assemble bridge (+ track from ``x_start_m`` to ``x_end_m`` [m], bridge start at x = 0).
+
+    ``rayleigh`` (a0 [1/s], a1 [s]) defaults to the bridge's healthy Rayleigh coefficients, so a
+    scoured and a healthy structure share the same damping model.
+    """
+    asm = Assembler()
+    ray = bridge_rayleigh(bridge) if rayleigh is None else rayleigh
+    deck = add_bridge(
+        asm, bridge, foundation_stiffness_n_m=np.asarray(foundation_stiffness_n_m), rayleigh=ray
+    )
+    if track is not None:
+        rail = add_track(
+            asm,
+            track,
+            x_start_m=x_start_m,
+            x_end_m=x_end_m,
+            deck=deck,
+            bridge_length_m=bridge.length_m,
+        )
+        x_left, length, dofs = rail.x_left_m, rail.length_m, rail.dofs
+    else:
+        x_left, length, dofs = deck.x_left_m, deck.length_m, deck.dofs
+    mats = finish(asm)
+    remap = np.where(dofs >= 0, mats.old_to_new[np.maximum(dofs, 0)], -1)
+    return Structure(
+        matrices=mats,
+        contact_x_left_m=np.asarray(x_left, dtype=np.float64),
+        contact_length_m=np.asarray(length, dtype=np.float64),
+        contact_dofs=remap.astype(np.int64),
+        pier_dofs=mats.old_to_new[deck.pier_dofs],
+        bridge_length_m=bridge.length_m,
+        with_track=track is not None,
+    )
+
+
+def contact_vector(structure: Structure, x_m: float) -> tuple[IntArray, FloatArray]:
+    """DOFs and Hermite weights of the rail deflection under a wheel at ``x_m`` [m].
+
+    Returns ``(dofs, weights)``, both shape (4,); an empty pair off the contact elements (rigid
+    ground, only possible without track).
+    """
+    xl = structure.contact_x_left_m
+    e = int(np.searchsorted(xl, x_m, side="right")) - 1
+    if e < 0 or x_m > xl[e] + structure.contact_length_m[e]:
+        if structure.with_track:
+            raise GeometryError(f"wheel at {x_m:.3f} m is outside the modelled track")
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    le = float(structure.contact_length_m[e])
+    xi = (x_m - float(xl[e])) / le
+    n = np.array(
+        [
+            1 - 3 * xi**2 + 2 * xi**3,
+            le * (xi - 2 * xi**2 + xi**3),
+            3 * xi**2 - 2 * xi**3,
+            le * (-(xi**2) + xi**3),
+        ]
+    )
+    d = structure.contact_dofs[e]
+    keep = d >= 0
+    return d[keep], n[keep]
