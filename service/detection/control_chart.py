@@ -1,0 +1,283 @@
+"""Control charts for the S.I. (paper §5.4), calibrated on healthy data only.
+
+Two charts per batch size and indicator:
+
+``moving``
+    The S.I. of the overlapping moving batch at every event, single-point rule ``S.I. > h``.
+    Consecutive points share B-1 of B events, so textbook Shewhart limits (which assume
+    independent points) are wrong. The limit comes from an *event bootstrap*: many in-control
+    streams are simulated by drawing healthy events with replacement from the pool (baseline
+    plus the optional calibration window). Each replicate also draws its own bootstrap
+    baseline (n_baseline events with replacement) and refits M_healthy and the speed model on
+    it, so the bootstrap batches are independent of "their" baseline exactly as future batches
+    are independent of the real one (batches drawn from the very events that define the mean
+    would be biased low: for B = n the variance of M_batch - M_healthy would be halved). The
+    upcrossing rate ν(u) of each stream is counted at many levels; log ν(u) is fitted by a
+    straight line over the upper tail and extrapolated to ν = 1/ARL_chart (conservative for
+    lighter-than-exponential tails).
+``ewma``
+    An EWMA of log S.I. over *non-overlapping* batches, ``z_m = λ log y_m + (1-λ) z_{m-1}``,
+    ``z_0 = μ``, alarm when ``z > μ + L σ sqrt(λ/(2-λ))``. μ and σ are the bootstrap mean and
+    standard deviation of log S.I.; L is solved so that the Brook–Evans Markov-chain ARL of the
+    chart (normal batches) equals ARL_chart / B batches. Reported in S.I. units
+    (``exp(z)`` against ``exp(limit)``).
+
+``ARL_chart = target_arl_trains × n_alarm_charts``: the target is the in-control ARL of the
+whole alarm system of a bridge (every chart of the driving indicator), split evenly
+(Bonferroni).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.special
+from numpy.typing import NDArray
+
+from service.detection.indicator import SpeedModel, fit_speed_model
+
+
+@dataclass(frozen=True)
+class ChartCalibration:
+    """Limits and EWMA parameters.
+
+    Attributes
+    ----------
+    limits : dict
+        (batch_size, indicator, chart) -> limit in S.I. units.
+    ewma_center : dict
+        (batch_size, indicator) -> μ of log S.I.
+    details : dict
+        JSON-serialisable diagnostics (stream length, tail fits).
+    """
+
+    limits: dict[tuple[int, str, str], float]
+    ewma_center: dict[tuple[int, str], float]
+    details: dict[str, object] = field(default_factory=dict)
+
+
+def _norm_cdf(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    return 0.5 * scipy.special.erfc(-x / math.sqrt(2.0))
+
+
+def ewma_arl(h: float, *, lam: float, n_states: int = 301) -> float:
+    """In-control ARL of an upper EWMA on N(0, 1) data with limit ``h`` (Brook–Evans).
+
+    The chart ``z_m = (1-λ) z_{m-1} + λ x_m``, ``z_0 = 0``, signals when ``z_m > h``; the
+    region ``[-h_low, h]`` (``h_low = 8 sqrt(λ/(2-λ))``, the lowest cell absorbing all below) is
+    split into ``n_states`` cells.
+    """
+    sd = math.sqrt(lam / (2.0 - lam))
+    lo = -8.0 * sd
+    edges = np.linspace(lo, h, n_states + 1)
+    centers = 0.5 * (edges[:-1] + edges[1:])
+    mu = (1.0 - lam) * centers[:, None]
+    cdf = _norm_cdf((edges[None, :] - mu) / lam)
+    q = np.diff(cdf, axis=1)
+    q[:, 0] = cdf[:, 1]  # everything below the lowest edge stays in the lowest cell
+    arl = np.linalg.solve(np.eye(n_states) - q, np.ones(n_states))
+    start = int(np.searchsorted(edges, 0.0) - 1)
+    return float(arl[min(max(start, 0), n_states - 1)])
+
+
+def ewma_limit_factor(target_arl_batches: float, *, lam: float) -> float:
+    """L such that the upper EWMA (limit ``L σ sqrt(λ/(2-λ))``) has the target in-control ARL."""
+    sd = math.sqrt(lam / (2.0 - lam))
+    lo_l, hi_l = 0.5, 8.0
+    for _ in range(50):
+        mid = 0.5 * (lo_l + hi_l)
+        if ewma_arl(mid * sd, lam=lam) < target_arl_batches:
+            lo_l = mid
+        else:
+            hi_l = mid
+    return 0.5 * (lo_l + hi_l)
+
+
+def upcrossing_limit(
+    series: list[NDArray[np.float64]], *, target_rate: float, n_levels: int = 60
+) -> tuple[float, dict[str, float]]:
+    """Level whose upcrossing rate is ``target_rate`` per event, by tail extrapolation.
+
+    Parameters
+    ----------
+    series : list of ndarray
+        In-control chart statistics of independent streams, one point per event.
+    target_rate : float
+        Wanted upcrossings per event (1/ARL).
+    """
+    allv = np.concatenate(series)
+    total = float(sum(s.size for s in series))
+    levels = np.quantile(allv, np.linspace(0.5, 1.0, n_levels, endpoint=False))
+    counts = np.zeros(levels.size)
+    for s in series:
+        above = s[None, :] > levels[:, None]
+        counts += np.sum(above[:, 1:] & ~above[:, :-1], axis=1) + above[:, 0]
+    rate = counts / total
+    keep = counts >= 2
+    lv, lr = levels[keep], np.log(rate[keep])
+    if lv.size >= 3:
+        upper = lv >= np.quantile(lv, 0.4)
+        if upper.sum() >= 3:
+            lv, lr = lv[upper], lr[upper]
+        slope, intercept = np.polyfit(lv, lr, 1)
+    else:
+        slope, intercept = 0.0, 0.0
+    vmax = float(allv.max())
+    if slope >= 0:
+        limit = 1.5 * vmax
+        method = "fallback 1.5 x max"
+    else:
+        limit = float((math.log(target_rate) - intercept) / slope)
+        method = "log-linear tail"
+        limit = max(limit, vmax)
+    return limit, {
+        "slope": float(slope),
+        "intercept": float(intercept),
+        "max_seen": vmax,
+        "method_fallback": float(method != "log-linear tail"),
+    }
+
+
+def bootstrap_streams(
+    pool: NDArray[np.float32],
+    pool_speeds_m_s: NDArray[np.float64],
+    *,
+    n_baseline: int,
+    batch_sizes: tuple[int, ...],
+    speed_model: SpeedModel,
+    stream_events: int,
+    replicates: int,
+    rng: np.random.Generator,
+    chunk: int = 96,
+) -> dict[tuple[int, str], list[NDArray[np.float64]]]:
+    """In-control S.I. series of both indicators from resampled healthy events.
+
+    Parameters
+    ----------
+    pool : ndarray, shape (n_pool, n_frequencies, n_positions), float32
+        Healthy per-event matrices.
+    pool_speeds_m_s : ndarray, shape (n_pool,)
+    n_baseline : int
+        Size of each bootstrap baseline.
+    speed_model : SpeedModel
+        The real model (its centre, scale and degree are reused).
+    stream_events : int
+        Points per replicate and batch size.
+
+    Returns
+    -------
+    dict
+        (batch_size, indicator) -> list (one per replicate) of S.I. series, shape (stream_events,)
+    """
+    n_pool = pool.shape[0]
+    shape = pool.shape[1:]
+    flat = pool.reshape(n_pool, -1).astype(np.float64)
+    u = (pool_speeds_m_s - speed_model.center_m_s) / speed_model.scale_m_s
+    phi = u[:, None] ** np.arange(speed_model.degree + 1, dtype=np.float64)[None, :]
+    out: dict[tuple[int, str], list[NDArray[np.float64]]] = {}
+    b_max = max(batch_sizes)
+    for _ in range(replicates):
+        counts = np.bincount(rng.integers(0, n_pool, n_baseline), minlength=n_pool).astype(
+            np.float64
+        )
+        m_h = (counts @ flat) / counts.sum()
+        model = fit_speed_model(
+            pool.astype(np.float64),
+            pool_speeds_m_s,
+            degree=speed_model.degree,
+            weights=counts,
+            center_m_s=speed_model.center_m_s,
+            scale_m_s=speed_model.scale_m_s,
+        )
+        beta = model.beta.reshape(model.beta.shape[0], -1)
+        inv_sigma = 1.0 / model.sigma.reshape(-1)
+        idx = rng.integers(0, n_pool, stream_events + b_max)
+        for b in batch_sizes:
+            paper = np.empty(stream_events)
+            improved = np.empty(stream_events)
+            first = b_max  # stream time index of the first point
+            window = np.bincount(idx[first - b + 1 : first + 1], minlength=n_pool).astype(
+                np.float64
+            )
+            s0 = window @ flat
+            f0 = window @ phi
+            s_prev: NDArray[np.float64] = np.zeros_like(s0)
+            p_prev: NDArray[np.float64] = np.zeros_like(f0)
+            k = 0
+            while k < stream_events:
+                kk = min(chunk, stream_events - k)
+                t = first + k + np.arange(kk)
+                if k == 0:
+                    dr = np.vstack([s0[None, :], flat[idx[t[1:]]] - flat[idx[t[1:] - b]]])
+                    dp = np.vstack([f0[None, :], phi[idx[t[1:]]] - phi[idx[t[1:] - b]]])
+                else:
+                    dr = flat[idx[t]] - flat[idx[t - b]]
+                    dp = phi[idx[t]] - phi[idx[t - b]]
+                    dr[0] += s_prev
+                    dp[0] += p_prev
+                sums = np.cumsum(dr, axis=0)
+                psum = np.cumsum(dp, axis=0)
+                s_prev, p_prev = sums[-1].copy(), psum[-1].copy()
+                mean = sums / b
+                paper[k : k + kk] = (
+                    np.abs(mean - m_h[None, :]).reshape(kk, *shape).sum(axis=1).max(axis=1)
+                )
+                phi_bar = psum / b
+                resid = mean - phi_bar @ beta
+                lev = np.einsum("kp,pq,kq->k", phi_bar, model.gram_inv, phi_bar)
+                z = resid * inv_sigma[None, :] / np.sqrt(1.0 / b + lev)[:, None]
+                improved[k : k + kk] = (z * z).reshape(kk, *shape).mean(axis=1).max(axis=1)
+                k += kk
+            out.setdefault((b, "paper"), []).append(paper)
+            out.setdefault((b, "improved"), []).append(improved)
+    return out
+
+
+def calibrate(
+    pool: NDArray[np.float32],
+    pool_speeds_m_s: NDArray[np.float64],
+    *,
+    n_baseline: int,
+    batch_sizes: tuple[int, ...],
+    speed_model: SpeedModel,
+    target_arl_trains: float,
+    n_alarm_charts: int,
+    ewma_lambda: float,
+    stream_events: int,
+    replicates: int,
+    rng: np.random.Generator,
+) -> ChartCalibration:
+    """Limits of every (batch size, indicator, chart) from healthy events (module notes)."""
+    streams = bootstrap_streams(
+        pool,
+        pool_speeds_m_s,
+        n_baseline=n_baseline,
+        batch_sizes=batch_sizes,
+        speed_model=speed_model,
+        stream_events=stream_events,
+        replicates=replicates,
+        rng=rng,
+    )
+    arl_chart = target_arl_trains * n_alarm_charts
+    limits: dict[tuple[int, str, str], float] = {}
+    centers: dict[tuple[int, str], float] = {}
+    details: dict[str, object] = {
+        "stream_events": stream_events,
+        "replicates": replicates,
+        "arl_per_chart_trains": arl_chart,
+        "ewma_lambda": ewma_lambda,
+    }
+    for (b, ind), series in streams.items():
+        lim, fit = upcrossing_limit(series, target_rate=1.0 / arl_chart)
+        limits[(b, ind, "moving")] = lim
+        logs = np.log(np.maximum(np.concatenate(series), 1e-300))
+        mu, sd = float(logs.mean()), float(logs.std(ddof=1))
+        big_l = ewma_limit_factor(arl_chart / b, lam=ewma_lambda)
+        limits[(b, ind, "ewma")] = math.exp(
+            mu + big_l * sd * math.sqrt(ewma_lambda / (2 - ewma_lambda))
+        )
+        centers[(b, ind)] = mu
+        details[f"{ind}/{b}"] = {**fit, "log_mean": mu, "log_sd": sd, "ewma_L": big_l}
+    return ChartCalibration(limits=limits, ewma_center=centers, details=details)

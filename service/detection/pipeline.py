@@ -1,0 +1,662 @@
+"""The detection engine (contract 3): one event at a time, in sequence order, deterministic.
+
+``Engine`` is a thin holder of state around the pure functions of the sibling modules:
+
+1. events 1 … N_b (the baseline): CWT moduli against distance from the recording start,
+   accumulated on a fine grid (``record_step_m``); the raw records are kept;
+2. at event N_b: bridge ends (:mod:`bridge_ends`), per-event matrices on the bridge grid
+   (``position_step_m``) for every baseline event, ``M_healthy`` (Eq. 9), the speed model of
+   the improved indicator, the moving batches filled with the baseline;
+3. after the optional calibration window (``calibration_events`` more healthy events, which
+   join the bootstrap pool), the control limits (:mod:`control_chart`); the event that
+   completes this emits the :class:`BaselineResult`;
+4. then every event: its matrix enters the moving batches, every batch size gives a point of
+   each indicator on the moving chart, every B events a point on the EWMA chart; the driving
+   indicator's charts raise and clear alarms.
+
+Memory per bridge (defaults: 146 frequencies, 1 m grid over a 120 m bridge = 121 positions,
+B_max = 200): ring buffer 200 × 146 × 121 float32 = 14.1 MB, four running sums 0.57 MB, speed
+model 0.7 MB; during the baseline also the raw records (≈ 7.7 MB for 200 records of 4800
+samples), released when the baseline completes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import math
+import statistics
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from service.detection.batches import MovingBatches
+from service.detection.bridge_ends import estimate_bridge_ends
+from service.detection.control_chart import ChartCalibration, calibrate
+from service.detection.errors import DetectionInputError, DetectionStateError
+from service.detection.indicator import (
+    SpeedModel,
+    fit_speed_model,
+    improved_profile,
+    paper_profile,
+    peak,
+    speed_features,
+)
+from service.detection.positioning import position_grid_m, record_length_m
+from service.detection.wavelet import MorletFilterBank, frequency_grid_hz
+
+INDICATORS = ("paper", "improved")
+CHARTS = ("moving", "ewma")
+
+
+@dataclass(frozen=True)
+class BridgeGeometry:
+    """What the analyst knows of the bridge [m]; positions from the bridge start."""
+
+    spans_m: tuple[float, ...]
+    pier_positions_m: tuple[float, ...]
+    length_m: float | None = None  # None -> sum(spans_m)
+
+    @property
+    def total_length_m(self) -> float:
+        return float(self.length_m) if self.length_m is not None else float(sum(self.spans_m))
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    """Engine settings (all JSON-serialisable scalars or tuples)."""
+
+    baseline_events: int = 200
+    batch_sizes: tuple[int, ...] = (20, 50, 100, 200)
+    f_min_hz: float = 0.5
+    f_max_hz: float = 15.0
+    f_step_hz: float = 0.1
+    wavelet: str = "cmor1.0-1.5"
+    position_step_m: float = 1.0  # bridge grid [m]
+    indicator: str = "improved"  # or "paper"; both are computed, this one drives alarms
+    target_arl_trains: float = 10_000.0  # in-control ARL of the whole alarm system [trains]
+    calibration_events: int = 0  # declared healthy calibration window after the baseline
+    seed: int = 0  # bootstrap seed
+    record_step_m: float = 0.25  # grid for the bridge-end estimate [m]
+    speed_degree: int = 2  # polynomial degree of the speed model
+    ewma_lambda: float = 0.2
+    calibration_stream_events: int = 1000  # bootstrap stream length per replicate
+    calibration_replicates: int = 3
+    working_rate_factor: float = 2.5  # working rate >= factor x band edge (see wavelet.py)
+
+
+@dataclass(frozen=True)
+class EventInput:
+    sequence: int
+    sample_rate_hz: float
+    speed_m_s: float
+    accel_m_s2: NDArray[np.float64]  # never mutated
+
+
+@dataclass(frozen=True)
+class BaselineResult:
+    bridge_start_m: float
+    bridge_end_m: float
+    frequencies_hz: NDArray[np.float64]
+    positions_m: NDArray[np.float64]
+    mean_moduli: NDArray[np.float64]
+    limits: dict[tuple[int, str, str], float]
+    provenance: dict[str, object]
+
+
+@dataclass(frozen=True)
+class IndicatorPoint:
+    sequence: int
+    batch_size: int
+    indicator: str
+    chart: str
+    si: float
+    location_m: float
+    limit: float | None
+
+
+@dataclass(frozen=True)
+class AlarmChange:
+    kind: str
+    sequence: int
+    batch_size: int
+    indicator: str
+    chart: str
+    raised_at_sequence: int
+    si: float
+    limit: float
+    location_m: float
+    nearest_pier_m: float | None
+
+
+@dataclass(frozen=True)
+class EventResult:
+    sequence: int
+    baseline: BaselineResult | None
+    points: tuple[IndicatorPoint, ...]
+    alarm_changes: tuple[AlarmChange, ...]
+
+
+def engine_provenance(config: EngineConfig) -> dict[str, object]:
+    """What made a result: engine version, wavelet, band, grid and chart settings."""
+    return {
+        "engine_version": Engine.ENGINE_VERSION,
+        "wavelet": config.wavelet,
+        "f_min_hz": config.f_min_hz,
+        "f_max_hz": config.f_max_hz,
+        "f_step_hz": config.f_step_hz,
+        "position_step_m": config.position_step_m,
+        "batch_sizes": list(config.batch_sizes),
+        "indicator": config.indicator,
+        "target_arl_trains": config.target_arl_trains,
+        "baseline_events": config.baseline_events,
+        "calibration_events": config.calibration_events,
+        "seed": config.seed,
+        "speed_degree": config.speed_degree,
+        "ewma_lambda": config.ewma_lambda,
+    }
+
+
+def validate_config(config: EngineConfig) -> None:
+    """Raise :class:`DetectionInputError` naming the bad field."""
+    if config.baseline_events < 3:
+        raise DetectionInputError("baseline_events must be at least 3", field="baseline_events")
+    if not config.batch_sizes or any(b < 1 for b in config.batch_sizes):
+        raise DetectionInputError("batch_sizes must be positive integers", field="batch_sizes")
+    if len(set(config.batch_sizes)) != len(config.batch_sizes):
+        raise DetectionInputError("batch_sizes must be distinct", field="batch_sizes")
+    if config.indicator not in INDICATORS:
+        raise DetectionInputError(f"indicator must be one of {INDICATORS}", field="indicator")
+    if config.target_arl_trains <= 1:
+        raise DetectionInputError("target_arl_trains must exceed 1", field="target_arl_trains")
+    if config.calibration_events < 0:
+        raise DetectionInputError("calibration_events must be >= 0", field="calibration_events")
+    if config.position_step_m <= 0 or config.record_step_m <= 0:
+        raise DetectionInputError("grid steps must be positive", field="position_step_m")
+    if not 0 < config.ewma_lambda <= 1:
+        raise DetectionInputError("ewma_lambda must be in (0, 1]", field="ewma_lambda")
+
+
+@dataclass
+class _Alarm:
+    active: bool = False
+    raised_at: int = 0
+    below: int = 0
+    locations: list[float] = field(default_factory=list)
+
+
+class Engine:
+    """Incremental scour detection for one bridge (see the module notes)."""
+
+    ENGINE_VERSION = "scourwatch-detection/1.0"
+
+    def __init__(self, geometry: BridgeGeometry, config: EngineConfig) -> None:
+        validate_config(config)
+        if geometry.total_length_m <= 0:
+            raise DetectionInputError("bridge length must be positive", field="length_m")
+        self.geometry = geometry
+        self.config = config
+        self.frequencies_hz = frequency_grid_hz(
+            f_min_hz=config.f_min_hz, f_max_hz=config.f_max_hz, f_step_hz=config.f_step_hz
+        )
+        self._bank = MorletFilterBank(
+            self.frequencies_hz, config.wavelet, min_working_rate_factor=config.working_rate_factor
+        )
+        self._next = 1
+        self._ref_rate_hz: float | None = None
+        # baseline phase
+        self._raw: list[tuple[float, float, NDArray[np.float64]]] = []
+        self._fine_sum = np.zeros((self.frequencies_hz.size, 0))
+        self._fine_count = np.zeros(0)
+        # after the baseline
+        self._bridge_start_m: float | None = None
+        self._bridge_end_m: float | None = None
+        self._positions_m = position_grid_m(
+            start_m=0.0, length_m=geometry.total_length_m, step_m=config.position_step_m
+        )
+        self._mean_healthy: NDArray[np.float64] | None = None
+        self._model: SpeedModel | None = None
+        self._batches: MovingBatches | None = None
+        self._pool: list[NDArray[np.float32]] = []
+        self._pool_speeds: list[float] = []
+        self._calibration: ChartCalibration | None = None
+        self._calibrated_at: int | None = None
+        self._ewma: dict[tuple[int, str], float] = {}
+        self._alarms: dict[tuple[int, str], _Alarm] = {
+            (b, c): _Alarm() for b in config.batch_sizes for c in CHARTS
+        }
+        self._provenance_extra: dict[str, object] = {}
+        self._fine_mean: NDArray[np.float64] | None = None
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def next_sequence(self) -> int:
+        return self._next
+
+    @property
+    def bridge_ends_m(self) -> tuple[float, float] | None:
+        """Estimated bridge (start, end) from the recording start [m], once known."""
+        if self._bridge_start_m is None or self._bridge_end_m is None:
+            return None
+        return self._bridge_start_m, self._bridge_end_m
+
+    @property
+    def baseline_record_mean(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """(positions from the recording start [m], baseline mean moduli (n_f, n_x)) — Fig. 13.
+
+        Available in the engine that processed the baseline (not carried by snapshots).
+        """
+        if self._fine_mean is None:
+            return None
+        step = self.config.record_step_m
+        return step * np.arange(self._fine_mean.shape[1], dtype=np.float64), self._fine_mean
+
+    def process(self, event: EventInput) -> EventResult:
+        """Feed the next event (``sequence == next_sequence``); see the module notes."""
+        self._validate(event)
+        x = np.asarray(event.accel_m_s2, dtype=np.float64)
+        fs = float(event.sample_rate_hz)
+        v = float(event.speed_m_s)
+        self._bank.decimation(fs)  # raises if the rate is too low for f_max
+        if self._ref_rate_hz is None:
+            self._ref_rate_hz = fs
+        seq = event.sequence
+        cfg = self.config
+        baseline: BaselineResult | None = None
+        points: list[IndicatorPoint] = []
+        changes: list[AlarmChange] = []
+        if seq <= cfg.baseline_events:
+            self._accumulate_baseline(x, fs, v)
+            if seq == cfg.baseline_events:
+                self._finish_baseline()
+                if cfg.calibration_events == 0:
+                    baseline = self._calibrate(seq)
+        else:
+            matrix = self._bridge_matrix(x, fs, v)
+            assert self._batches is not None and self._model is not None
+            self._batches.push(matrix, self._features(v))
+            if self._calibration is None:
+                self._pool.append(
+                    self._batches.ring[(self._batches.count - 1) % self._batches.b_max].copy()
+                )
+                self._pool_speeds.append(v)
+                if seq == cfg.baseline_events + cfg.calibration_events:
+                    baseline = self._calibrate(seq)
+        if self._batches is not None and seq >= cfg.baseline_events:
+            points, changes = self._indicators(seq)
+        self._next = seq + 1
+        return EventResult(
+            sequence=seq, baseline=baseline, points=tuple(points), alarm_changes=tuple(changes)
+        )
+
+    # ------------------------------------------------------------------ steps
+    def _validate(self, event: EventInput) -> None:
+        if event.sequence != self._next:
+            raise DetectionInputError(
+                f"expected sequence {self._next}, got {event.sequence}", field="sequence"
+            )
+        fs = event.sample_rate_hz
+        if not (isinstance(fs, int | float) and math.isfinite(fs) and fs > 0):
+            raise DetectionInputError(
+                "sample_rate_hz must be a positive number", field="sample_rate_hz"
+            )
+        v = event.speed_m_s
+        if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            raise DetectionInputError("speed_m_s must be a positive number", field="speed_m_s")
+        x = np.asarray(event.accel_m_s2)
+        if x.ndim != 1 or x.size < 16:
+            raise DetectionInputError(
+                "accel_m_s2 must be a 1-D record of at least 16 samples", field="accel_m_s2"
+            )
+        if not np.all(np.isfinite(x)):
+            raise DetectionInputError("accel_m_s2 contains non-finite samples", field="accel_m_s2")
+        if self._bridge_end_m is not None:
+            covered = record_length_m(n_samples=x.size, sample_rate_hz=fs, speed_m_s=v)
+            if covered < self._bridge_end_m:
+                raise DetectionInputError(
+                    f"record covers {covered:.1f} m at {v:.2f} m/s but the bridge ends at "
+                    f"{self._bridge_end_m:.1f} m from the recording start",
+                    field="accel_m_s2",
+                )
+
+    def _rate_factor(self, fs: float) -> float:
+        assert self._ref_rate_hz is not None
+        return math.sqrt(self._ref_rate_hz / fs)
+
+    def _moduli(
+        self, x: NDArray[np.float64], fs: float, v: float, positions_m: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        m = self._bank.moduli_at(x, sample_rate_hz=fs, times_s=positions_m / v)
+        factor = self._rate_factor(fs)
+        return m if factor == 1.0 else m * factor
+
+    def _accumulate_baseline(self, x: NDArray[np.float64], fs: float, v: float) -> None:
+        length = record_length_m(n_samples=x.size, sample_rate_hz=fs, speed_m_s=v)
+        step = self.config.record_step_m
+        n = math.floor(length / step) + 1
+        grid = step * np.arange(n, dtype=np.float64)
+        m = self._moduli(x, fs, v, grid)
+        if n > self._fine_sum.shape[1]:
+            grow = n - self._fine_sum.shape[1]
+            self._fine_sum = np.hstack([self._fine_sum, np.zeros((self._fine_sum.shape[0], grow))])
+            self._fine_count = np.concatenate([self._fine_count, np.zeros(grow)])
+        self._fine_sum[:, :n] += m
+        self._fine_count[:n] += 1
+        self._raw.append((fs, v, x.copy()))
+
+    def _finish_baseline(self) -> None:
+        cfg = self.config
+        n_b = len(self._raw)
+        common = int(np.sum(self._fine_count >= n_b))
+        grid = cfg.record_step_m * np.arange(common, dtype=np.float64)
+        mean = self._fine_sum[:, :common] / n_b
+        f_b, f_c = self._bank.f_b, self._bank.f_c
+        speeds = np.array([v for _, v, _ in self._raw])
+        ends = estimate_bridge_ends(
+            mean,
+            positions_m=grid,
+            frequencies_hz=self.frequencies_hz,
+            length_m=self.geometry.total_length_m,
+            mean_speed_m_s=float(speeds.mean()),
+            f_b=f_b,
+            f_c=f_c,
+        )
+        self._bridge_start_m, self._bridge_end_m = ends.start_m, ends.end_m
+        self._provenance_extra["bridge_end_rows_used"] = ends.rows_used
+        mats = np.empty((n_b, self.frequencies_hz.size, self._positions_m.size), dtype=np.float32)
+        for i, (fs, v, x) in enumerate(self._raw):
+            mats[i] = self._bridge_matrix(x, fs, v)
+        self._mean_healthy = mats.astype(np.float64).mean(axis=0)
+        self._model = fit_speed_model(mats.astype(np.float64), speeds, degree=cfg.speed_degree)
+        self._batches = MovingBatches.empty(
+            batch_sizes=cfg.batch_sizes,
+            cell_shape=(self.frequencies_hz.size, self._positions_m.size),
+            n_features=cfg.speed_degree + 1,
+        )
+        for i in range(n_b):
+            self._batches.push(mats[i], self._features(float(speeds[i])))
+        self._pool = [mats[i] for i in range(n_b)]
+        self._pool_speeds = [float(s) for s in speeds]
+        self._raw = []
+        self._fine_sum = self._fine_sum[:, :0]
+        self._fine_count = self._fine_count[:0]
+        self._fine_mean = mean  # kept for the figure of the bridge ends (not in snapshots)
+
+    def _bridge_matrix(self, x: NDArray[np.float64], fs: float, v: float) -> NDArray[np.float64]:
+        assert self._bridge_start_m is not None
+        return self._moduli(x, fs, v, self._bridge_start_m + self._positions_m)
+
+    def _features(self, v: float) -> NDArray[np.float64]:
+        assert self._model is not None
+        return speed_features(
+            v,
+            center_m_s=self._model.center_m_s,
+            scale_m_s=self._model.scale_m_s,
+            degree=self._model.degree,
+        )
+
+    def _calibrate(self, seq: int) -> BaselineResult:
+        cfg = self.config
+        assert self._model is not None and self._mean_healthy is not None
+        assert self._bridge_start_m is not None and self._bridge_end_m is not None
+        pool = np.stack(self._pool)
+        rng = np.random.default_rng(cfg.seed)
+        self._calibration = calibrate(
+            pool,
+            np.array(self._pool_speeds),
+            n_baseline=cfg.baseline_events,
+            batch_sizes=cfg.batch_sizes,
+            speed_model=self._model,
+            target_arl_trains=cfg.target_arl_trains,
+            n_alarm_charts=len(cfg.batch_sizes) * len(CHARTS),
+            ewma_lambda=cfg.ewma_lambda,
+            stream_events=cfg.calibration_stream_events,
+            replicates=cfg.calibration_replicates,
+            rng=rng,
+        )
+        self._calibrated_at = seq
+        self._pool = []
+        self._pool_speeds = []
+        for b in cfg.batch_sizes:
+            for ind in INDICATORS:
+                self._ewma[(b, ind)] = self._calibration.ewma_center[(b, ind)]
+        prov = engine_provenance(cfg)
+        prov.update(self._provenance_extra)
+        prov["calibration"] = self._calibration.details
+        prov["calibrated_at_sequence"] = seq
+        return BaselineResult(
+            bridge_start_m=self._bridge_start_m,
+            bridge_end_m=self._bridge_end_m,
+            frequencies_hz=self.frequencies_hz.copy(),
+            positions_m=self._positions_m.copy(),
+            mean_moduli=self._mean_healthy.copy(),
+            limits=dict(self._calibration.limits),
+            provenance=prov,
+        )
+
+    def _indicators(self, seq: int) -> tuple[list[IndicatorPoint], list[AlarmChange]]:
+        cfg = self.config
+        batches = self._batches
+        assert batches is not None and self._mean_healthy is not None and self._model is not None
+        cal = self._calibration
+        points: list[IndicatorPoint] = []
+        changes: list[AlarmChange] = []
+        for i, b in enumerate(cfg.batch_sizes):
+            if not batches.available(i):
+                continue
+            s_paper = paper_profile(self._mean_healthy, batches.mean(i))
+            s_imp = improved_profile(
+                self._model,
+                batch_sum=batches.sums[i],
+                feature_sum=batches.feature_sums[i],
+                batch_size=b,
+            )
+            for ind, prof in (("paper", s_paper), ("improved", s_imp)):
+                si, loc = peak(prof, self._positions_m)
+                lim = cal.limits[(b, ind, "moving")] if cal is not None else None
+                pt = IndicatorPoint(seq, b, ind, "moving", si, loc, lim)
+                points.append(pt)
+                if cal is not None and ind == cfg.indicator:
+                    changes.extend(self._alarm_moving(pt))
+                if cal is not None and self._calibrated_at is not None:
+                    since = seq - self._calibrated_at
+                    if since > 0 and since % b == 0:
+                        lam = cfg.ewma_lambda
+                        z = lam * math.log(max(si, 1e-300)) + (1 - lam) * self._ewma[(b, ind)]
+                        self._ewma[(b, ind)] = z
+                        ept = IndicatorPoint(
+                            seq, b, ind, "ewma", math.exp(z), loc, cal.limits[(b, ind, "ewma")]
+                        )
+                        points.append(ept)
+                        if ind == cfg.indicator:
+                            changes.extend(self._alarm_ewma(ept))
+        return points, changes
+
+    def _nearest_pier(self, location_m: float) -> float | None:
+        piers = self.geometry.pier_positions_m
+        if not piers:
+            return None
+        return float(min(piers, key=lambda p: (abs(p - location_m), p)))
+
+    def _change(self, kind: str, pt: IndicatorPoint, state: _Alarm) -> AlarmChange:
+        loc = float(statistics.median(state.locations)) if state.locations else pt.location_m
+        assert pt.limit is not None
+        return AlarmChange(
+            kind=kind,
+            sequence=pt.sequence,
+            batch_size=pt.batch_size,
+            indicator=pt.indicator,
+            chart=pt.chart,
+            raised_at_sequence=state.raised_at,
+            si=pt.si,
+            limit=pt.limit,
+            location_m=loc,
+            nearest_pier_m=self._nearest_pier(loc),
+        )
+
+    def _alarm_moving(self, pt: IndicatorPoint) -> list[AlarmChange]:
+        assert pt.limit is not None
+        st = self._alarms[(pt.batch_size, "moving")]
+        above = pt.si > pt.limit
+        if not st.active:
+            if above:
+                st.active, st.raised_at, st.below, st.locations = (
+                    True,
+                    pt.sequence,
+                    0,
+                    [pt.location_m],
+                )
+                return [self._change("raised", pt, st)]
+            return []
+        if above:
+            st.below = 0
+            st.locations.append(pt.location_m)
+            return []
+        st.below += 1
+        if st.below >= pt.batch_size:  # a whole batch turned over in control
+            change = self._change("cleared", pt, st)
+            st.active, st.below, st.locations = False, 0, []
+            return [change]
+        return []
+
+    def _alarm_ewma(self, pt: IndicatorPoint) -> list[AlarmChange]:
+        assert pt.limit is not None
+        st = self._alarms[(pt.batch_size, "ewma")]
+        above = pt.si > pt.limit
+        if not st.active and above:
+            st.active, st.raised_at, st.locations = True, pt.sequence, [pt.location_m]
+            return [self._change("raised", pt, st)]
+        if st.active and above:
+            st.locations.append(pt.location_m)
+            return []
+        if st.active and not above:
+            change = self._change("cleared", pt, st)
+            st.active, st.locations = False, []
+            return [change]
+        return []
+
+    # ------------------------------------------------------------------ snapshots
+    def snapshot(self) -> bytes:
+        """Complete state as ``numpy.savez`` bytes (arrays + one JSON document, no pickle)."""
+        arrays: dict[str, NDArray[Any]] = {}
+        meta: dict[str, Any] = {
+            "engine_version": self.ENGINE_VERSION,
+            "geometry": dataclasses.asdict(self.geometry),
+            "config": dataclasses.asdict(self.config),
+            "next": self._next,
+            "ref_rate_hz": self._ref_rate_hz,
+            "bridge_start_m": self._bridge_start_m,
+            "bridge_end_m": self._bridge_end_m,
+            "calibrated_at": self._calibrated_at,
+            "raw": [[fs, v] for fs, v, _ in self._raw],
+            "pool_speeds": self._pool_speeds,
+            "ewma": [[b, ind, z] for (b, ind), z in self._ewma.items()],
+            "alarms": [
+                [b, c, st.active, st.raised_at, st.below, st.locations]
+                for (b, c), st in self._alarms.items()
+            ],
+            "provenance_extra": self._provenance_extra,
+        }
+        for i, (_, _, x) in enumerate(self._raw):
+            arrays[f"raw_{i}"] = x
+        arrays["fine_sum"] = self._fine_sum
+        arrays["fine_count"] = self._fine_count
+        if self._mean_healthy is not None:
+            arrays["mean_healthy"] = self._mean_healthy
+        if self._model is not None:
+            m = self._model
+            arrays["model_beta"] = m.beta
+            arrays["model_sigma"] = m.sigma
+            arrays["model_gram_inv"] = m.gram_inv
+            meta["model"] = [m.center_m_s, m.scale_m_s, m.degree]
+        if self._batches is not None:
+            bt = self._batches
+            arrays["ring"] = bt.ring
+            arrays["ring_features"] = bt.features
+            arrays["sums"] = bt.sums
+            arrays["feature_sums"] = bt.feature_sums
+            meta["batch_count"] = bt.count
+        if self._pool:
+            arrays["pool"] = np.stack(self._pool)
+        if self._calibration is not None:
+            c = self._calibration
+            meta["calibration"] = {
+                "limits": [[b, i, ch, v] for (b, i, ch), v in c.limits.items()],
+                "centers": [[b, i, v] for (b, i), v in c.ewma_center.items()],
+                "details": c.details,
+            }
+        arrays["meta"] = np.frombuffer(json.dumps(meta).encode("utf-8"), dtype=np.uint8)
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)  # type: ignore[arg-type]
+        return buf.getvalue()
+
+    @classmethod
+    def restore(cls, data: bytes) -> Engine:
+        """Rebuild an engine from :meth:`snapshot` bytes; it continues bit-identically."""
+        try:
+            z = np.load(io.BytesIO(data), allow_pickle=False)
+            meta = json.loads(bytes(z["meta"]).decode("utf-8"))
+        except Exception as exc:
+            raise DetectionStateError(f"not an engine snapshot: {exc}") from exc
+        if meta.get("engine_version") != cls.ENGINE_VERSION:
+            raise DetectionStateError(
+                f"snapshot from {meta.get('engine_version')!r}, this is {cls.ENGINE_VERSION!r}"
+            )
+        g = meta["geometry"]
+        geometry = BridgeGeometry(
+            spans_m=tuple(g["spans_m"]),
+            pier_positions_m=tuple(g["pier_positions_m"]),
+            length_m=g["length_m"],
+        )
+        c = dict(meta["config"])
+        c["batch_sizes"] = tuple(c["batch_sizes"])
+        eng = cls(geometry, EngineConfig(**c))
+        eng._next = meta["next"]
+        eng._ref_rate_hz = meta["ref_rate_hz"]
+        eng._bridge_start_m = meta["bridge_start_m"]
+        eng._bridge_end_m = meta["bridge_end_m"]
+        eng._calibrated_at = meta["calibrated_at"]
+        eng._raw = [(fs, v, np.array(z[f"raw_{i}"])) for i, (fs, v) in enumerate(meta["raw"])]
+        eng._fine_sum = np.array(z["fine_sum"])
+        eng._fine_count = np.array(z["fine_count"])
+        if "mean_healthy" in z:
+            eng._mean_healthy = np.array(z["mean_healthy"])
+        if "model" in meta:
+            center, scale, degree = meta["model"]
+            eng._model = SpeedModel(
+                beta=np.array(z["model_beta"]),
+                sigma=np.array(z["model_sigma"]),
+                gram_inv=np.array(z["model_gram_inv"]),
+                center_m_s=center,
+                scale_m_s=scale,
+                degree=degree,
+            )
+        if "ring" in z:
+            eng._batches = MovingBatches(
+                batch_sizes=eng.config.batch_sizes,
+                ring=np.array(z["ring"]),
+                features=np.array(z["ring_features"]),
+                sums=np.array(z["sums"]),
+                feature_sums=np.array(z["feature_sums"]),
+                count=meta["batch_count"],
+            )
+        if "pool" in z:
+            eng._pool = list(np.array(z["pool"]))
+        eng._pool_speeds = list(meta["pool_speeds"])
+        if "calibration" in meta:
+            cal = meta["calibration"]
+            eng._calibration = ChartCalibration(
+                limits={(int(b), i, ch): float(v) for b, i, ch, v in cal["limits"]},
+                ewma_center={(int(b), i): float(v) for b, i, v in cal["centers"]},
+                details=cal["details"],
+            )
+        eng._ewma = {(int(b), ind): float(v) for b, ind, v in meta["ewma"]}
+        for b, ch, active, raised, below, locs in meta["alarms"]:
+            eng._alarms[(int(b), ch)] = _Alarm(
+                active=active, raised_at=raised, below=below, locations=list(locs)
+            )
+        eng._provenance_extra = dict(meta["provenance_extra"])
+        return eng
