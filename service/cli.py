@@ -12,7 +12,7 @@ import typer
 
 app = typer.Typer(add_completion=False)
 
-for _module_name in ("service.cli_analyze", "service.cli_server"):
+for _module_name in ("service.cli_analyze", "service.cli_server", "service.cli_report"):
     try:
         _module = importlib.import_module(_module_name)
     except ModuleNotFoundError as _exc:
