@@ -1,0 +1,489 @@
+"""Bridge routes: registration, status, events (single and bulk), S.I. series, baseline."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import anyio.to_thread
+import numpy as np
+from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from sqlalchemy.orm import Session
+
+from service.api import ingest
+from service.api.body import JSON_TYPES, NDJSON_TYPES, read_limited, require_media_type
+from service.auth import Principal, require_admin, require_ingest, require_read
+from service.errors import (
+    ConflictError,
+    InvalidContentError,
+    NotFoundError,
+    ServiceError,
+)
+from service.processing import alarm_document, engine_config_kwargs
+from service.schemas import (
+    BRIDGE_ID_PATTERN,
+    BaselineOut,
+    BridgeEnds,
+    BridgeIn,
+    BridgeList,
+    BridgeOut,
+    BulkItem,
+    BulkResult,
+    EventStored,
+    IndicatorSample,
+    IndicatorSeries,
+    LatestIndicator,
+    WireEvent,
+)
+from storage import repository
+from storage.db import Database
+from storage.models import Bridge
+
+router = APIRouter(prefix="/v1/bridges", tags=["bridges"])
+
+BridgeId = Annotated[
+    str, Path(min_length=1, max_length=64, pattern=BRIDGE_ID_PATTERN, description="Bridge id.")
+]
+#: BridgeIn fields that are EngineConfig keyword arguments of the same name
+_ENGINE_FIELDS = (
+    "batch_sizes",
+    "f_min_hz",
+    "f_max_hz",
+    "f_step_hz",
+    "wavelet",
+    "indicator",
+    "target_arl_trains",
+    "calibration_events",
+    "seed",
+)
+
+_EVENT_SCHEMA = WireEvent.model_json_schema()
+_ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    s: {"description": d, "content": {"application/problem+json": {}}}
+    for s, d in {
+        400: "Malformed JSON",
+        401: "No or unknown token",
+        403: "Wrong role",
+        404: "Unknown bridge",
+        409: "Conflict with stored data",
+        413: "Body too large",
+        415: "Wrong Content-Type",
+        422: "Invalid content",
+    }.items()
+}
+
+
+def _db(request: Request) -> Database:
+    db: Database = request.app.state.db
+    return db
+
+
+def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
+    """The status of one bridge."""
+    proc = repository.get_processing(session=session, bridge_id=bridge.id)
+    processed = proc.processed_through_sequence if proc else 0
+    baseline = repository.get_baseline(session=session, bridge_id=bridge.id)
+    top = repository.max_sequence(session=session, bridge_id=bridge.id)
+    waiting = None
+    if top > processed:
+        stored_next = repository.find_sequences(
+            session=session, bridge_id=bridge.id, sequences=[processed + 1]
+        )
+        if not stored_next:
+            waiting = processed + 1
+    return BridgeOut(
+        id=bridge.id,
+        name=bridge.name,
+        length_m=bridge.length_m,
+        spans_m=list(bridge.spans_m),
+        pier_positions_m=list(bridge.pier_positions_m),
+        baseline_events=bridge.baseline_events,
+        engine_config=dict(bridge.engine_config),
+        events_stored=repository.count_events(session=session, bridge_id=bridge.id),
+        processed_through_sequence=processed,
+        max_sequence=top,
+        lost_sequences=[
+            {"sequence": r.sequence, "reason": r.reason}
+            for r in repository.lost_sequences(session=session, bridge_id=bridge.id)
+        ],
+        waiting_for_sequence=waiting,
+        baseline_state="established" if baseline is not None else "collecting",
+        bridge_ends=None
+        if baseline is None
+        else BridgeEnds(bridge_start_m=baseline.bridge_start_m, bridge_end_m=baseline.bridge_end_m),
+        latest=[
+            LatestIndicator(
+                batch_size=p.batch_size,
+                indicator=p.indicator,
+                chart=p.chart,
+                sequence=p.sequence,
+                si=p.si,
+                location_m=p.location_m,
+                limit=p.limit,
+            )
+            for p in repository.latest_points(session=session, bridge_id=bridge.id)
+        ],
+        open_alarms=[
+            alarm_document(a)  # type: ignore[misc]
+            for a in repository.list_alarms(session=session, bridge_id=bridge.id, open_only=True)
+        ],
+        last_error=proc.last_error if proc else None,
+    )
+
+
+def _put_bridge(db: Database, bridge_id: str, body: BridgeIn) -> tuple[BridgeOut, bool]:
+    values: dict[str, Any] = {"baseline_events": body.baseline_events}
+    for name in _ENGINE_FIELDS:
+        value = getattr(body, name)
+        if value is not None:
+            values[name] = value
+    for name, value in body.engine_options.items():
+        if name in values or name in ("baseline_events",):
+            raise InvalidContentError(
+                f"engine_options.{name} duplicates a top-level field",
+                errors=[{"field": f"engine_options.{name}", "message": "use the top-level field"}],
+            )
+        values[name] = value
+    try:
+        config = engine_config_kwargs(values)
+    except KeyError as exc:
+        field = f"engine_options.{exc.args[0]}"
+        raise InvalidContentError(
+            f"unknown engine setting {exc.args[0]!r}",
+            errors=[{"field": field, "message": "not an EngineConfig field"}],
+        ) from None
+    except (TypeError, ValueError) as exc:
+        field = getattr(exc, "field", None) or "engine_options"
+        raise InvalidContentError(
+            f"engine settings refused: {exc}", errors=[{"field": field, "message": str(exc)}]
+        ) from None
+    with db.write() as session:
+        existing = repository.get_bridge(session=session, bridge_id=bridge_id)
+        if existing is not None:
+            proc = repository.get_processing(session=session, bridge_id=bridge_id)
+            started = (proc.processed_through_sequence if proc else 0) > 0
+            same = (
+                list(existing.spans_m) == list(body.spans_m)
+                and list(existing.pier_positions_m) == list(body.pier_positions_m)
+                and existing.length_m == body.bridge_length_m()
+                and dict(existing.engine_config) == config
+            )
+            if started and not same:
+                raise ConflictError(
+                    f"bridge '{bridge_id}' has processed events; its geometry and engine "
+                    "settings can no longer change (register a new bridge id)",
+                    errors=[{"field": "body", "message": "settings differ from the stored ones"}],
+                )
+        bridge, created = repository.put_bridge(
+            session=session,
+            bridge_id=bridge_id,
+            name=body.name,
+            length_m=body.bridge_length_m(),
+            spans_m=list(body.spans_m),
+            pier_positions_m=list(body.pier_positions_m),
+            baseline_events=body.baseline_events,
+            engine_config=config,
+        )
+        doc = bridge_document(session, bridge)
+    return doc, created
+
+
+@router.put(
+    "/{bridge_id}",
+    response_model=BridgeOut,
+    status_code=200,
+    responses={201: {"model": BridgeOut, "description": "Created"}, **_ERROR_RESPONSES},
+    summary="Create or update a bridge (admin)",
+)
+async def put_bridge(
+    bridge_id: BridgeId,
+    body: BridgeIn,
+    request: Request,
+    response: Response,
+    _p: Annotated[Principal, Depends(require_admin)],
+) -> BridgeOut:
+    """Register a bridge or update it (geometry and engine settings are fixed once processing
+    has started)."""
+    doc, created = await anyio.to_thread.run_sync(_put_bridge, _db(request), bridge_id, body)
+    response.status_code = 201 if created else 200
+    request.app.state.scheduler.kick(bridge_id)
+    return doc
+
+
+def _list(db: Database) -> BridgeList:
+    with db.read() as session:
+        return BridgeList(
+            bridges=[bridge_document(session, b) for b in repository.list_bridges(session=session)]
+        )
+
+
+@router.get("", response_model=BridgeList, summary="All bridges with their status (read)")
+async def list_bridges(
+    request: Request, _p: Annotated[Principal, Depends(require_read)]
+) -> BridgeList:
+    """Every bridge with counts, baseline state, bridge ends, latest S.I. and open alarms."""
+    return await anyio.to_thread.run_sync(_list, _db(request))
+
+
+def _get(db: Database, bridge_id: str) -> BridgeOut:
+    with db.read() as session:
+        bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
+        if bridge is None:
+            raise NotFoundError(f"unknown bridge '{bridge_id}'")
+        return bridge_document(session, bridge)
+
+
+@router.get(
+    "/{bridge_id}",
+    response_model=BridgeOut,
+    responses=_ERROR_RESPONSES,
+    summary="One bridge with its status (read)",
+)
+async def get_bridge(
+    bridge_id: BridgeId, request: Request, _p: Annotated[Principal, Depends(require_read)]
+) -> BridgeOut:
+    """Counts stored and processed, baseline state, bridge ends, latest S.I., open alarms."""
+    return await anyio.to_thread.run_sync(_get, _db(request), bridge_id)
+
+
+def _ingest_one(request: Request, bridge_id: str, body: bytes) -> ingest.Outcome:
+    event = ingest.parse_event_json(body)
+    settings = request.app.state.settings
+    [outcome] = ingest.store(_db(request), bridge_id=bridge_id, items=[event], settings=settings)
+    return outcome
+
+
+@router.post(
+    "/{bridge_id}/events",
+    response_model=EventStored,
+    status_code=201,
+    responses={
+        200: {"model": EventStored, "description": "Exact duplicate of a stored event"},
+        **_ERROR_RESPONSES,
+    },
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": _EVENT_SCHEMA}},
+        }
+    },
+    summary="Post one event (ingest)",
+)
+async def post_event(
+    bridge_id: BridgeId,
+    request: Request,
+    response: Response,
+    _p: Annotated[Principal, Depends(require_ingest)],
+) -> EventStored:
+    """Store one event in the ``scour-events/1`` shape: 201 stored, 200 exact duplicate."""
+    require_media_type(request, JSON_TYPES)
+    settings = request.app.state.settings
+    body = await read_limited(request, limit_bytes=settings.max_event_bytes)
+    metrics = request.app.state.metrics
+    try:
+        outcome = await anyio.to_thread.run_sync(_ingest_one, request, bridge_id, body)
+    except ServiceError as exc:
+        metrics.events_ingested.labels(outcome=str(exc.status)).inc()
+        raise
+    metrics.events_ingested.labels(outcome=str(outcome.status)).inc()
+    if outcome.error is not None:
+        raise outcome.error
+    response.status_code = outcome.status
+    response.headers["Location"] = f"/v1/bridges/{bridge_id}/events/{outcome.event_id}"
+    if outcome.status == 201:
+        request.app.state.scheduler.kick(bridge_id)
+    return EventStored(
+        bridge_id=bridge_id,
+        event_id=str(outcome.event_id),
+        sequence=int(outcome.sequence or 0),
+        status="stored" if outcome.status == 201 else "duplicate",
+        n_samples=outcome.n_samples,
+        content_sha256=outcome.content_sha256,
+    )
+
+
+def _ingest_bulk(request: Request, bridge_id: str, body: bytes, ndjson: bool) -> BulkResult:
+    settings = request.app.state.settings
+    items = ingest.parse_bulk(body, ndjson=ndjson, max_events=settings.max_bulk_events)
+    outcomes = ingest.store(_db(request), bridge_id=bridge_id, items=items, settings=settings)
+    results = []
+    for i, (item, o) in enumerate(zip(items, outcomes, strict=True)):
+        ev = item if isinstance(item, WireEvent) else None
+        results.append(
+            BulkItem(
+                index=i,
+                event_id=o.event_id or (ev.event_id if ev else None),
+                sequence=o.sequence or (ev.sequence if ev else None),
+                status=o.status,
+                detail=o.error.detail if o.error else None,
+                errors=o.error.errors if o.error and o.error.errors else None,
+            )
+        )
+    return BulkResult(
+        results=results,
+        stored=sum(1 for o in outcomes if o.status == 201),
+        duplicates=sum(1 for o in outcomes if o.status == 200),
+        rejected=sum(1 for o in outcomes if o.status >= 300),
+    )
+
+
+@router.post(
+    "/{bridge_id}/events:bulk",
+    response_model=BulkResult,
+    responses=_ERROR_RESPONSES,
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/json": {"schema": {"type": "array", "items": _EVENT_SCHEMA}},
+                "application/x-ndjson": {"schema": {"type": "string"}},
+            },
+        }
+    },
+    summary="Post many events, JSON array or NDJSON (ingest)",
+)
+async def post_events_bulk(
+    bridge_id: BridgeId,
+    request: Request,
+    _p: Annotated[Principal, Depends(require_ingest)],
+) -> BulkResult:
+    """Store up to ``max_bulk_events`` events; a per-event result (201/200/409/422)."""
+    mt = require_media_type(request, JSON_TYPES + NDJSON_TYPES)
+    settings = request.app.state.settings
+    body = await read_limited(request, limit_bytes=settings.max_bulk_bytes)
+    result = await anyio.to_thread.run_sync(
+        _ingest_bulk, request, bridge_id, body, mt in NDJSON_TYPES
+    )
+    metrics = request.app.state.metrics
+    for item in result.results:
+        metrics.events_ingested.labels(outcome=str(item.status)).inc()
+    if result.stored:
+        request.app.state.scheduler.kick(bridge_id)
+    return result
+
+
+def _indicator(
+    db: Database,
+    bridge_id: str,
+    batch_size: int,
+    indicator: str | None,
+    chart: str | None,
+    after: int,
+    limit: int,
+) -> IndicatorSeries:
+    with db.read() as session:
+        bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
+        if bridge is None:
+            raise NotFoundError(f"unknown bridge '{bridge_id}'")
+        sizes = bridge.engine_config.get("batch_sizes")
+        if sizes is not None and batch_size not in sizes:
+            raise InvalidContentError(
+                f"batch_size {batch_size} is not computed for this bridge (one of {sizes})",
+                errors=[{"field": "batch_size", "message": f"one of {sizes}"}],
+            )
+        points = repository.indicator_series(
+            session=session,
+            bridge_id=bridge_id,
+            batch_size=batch_size,
+            indicator=indicator,
+            chart=chart,
+            after_sequence=after,
+            limit=limit,
+        )
+        provenance = (
+            repository.get_provenance(session=session, provenance_id=points[0].provenance_id)
+            if points
+            else None
+        )
+        return IndicatorSeries(
+            bridge_id=bridge_id,
+            batch_size=batch_size,
+            points=[
+                IndicatorSample(
+                    sequence=p.sequence,
+                    indicator=p.indicator,
+                    chart=p.chart,
+                    si=p.si,
+                    location_m=p.location_m,
+                    limit=p.limit,
+                )
+                for p in points
+            ],
+            next_after_sequence=points[-1].sequence if points else after,
+            provenance=provenance,
+        )
+
+
+@router.get(
+    "/{bridge_id}/indicator",
+    response_model=IndicatorSeries,
+    responses=_ERROR_RESPONSES,
+    summary="The S.I. series of one batch size (read)",
+)
+async def get_indicator(
+    bridge_id: BridgeId,
+    request: Request,
+    _p: Annotated[Principal, Depends(require_read)],
+    batch_size: Annotated[int, Query(ge=1, le=100_000, description="Batch size. [events]")] = 200,
+    after_sequence: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
+    indicator: Annotated[str | None, Query(pattern=r"^(improved|paper)$")] = None,
+    chart: Annotated[str | None, Query(pattern=r"^[a-z]{1,16}$")] = None,
+    limit: Annotated[int, Query(ge=1, le=100_000)] = 10_000,
+) -> IndicatorSeries:
+    """(sequence, S.I., location, limit) points after ``after_sequence``, for plots/clients."""
+    return await anyio.to_thread.run_sync(
+        _indicator, _db(request), bridge_id, batch_size, indicator, chart, after_sequence, limit
+    )
+
+
+def _baseline(db: Database, bridge_id: str) -> BaselineOut:
+    with db.read() as session:
+        bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
+        if bridge is None:
+            raise NotFoundError(f"unknown bridge '{bridge_id}'")
+        b = repository.get_baseline(session=session, bridge_id=bridge_id)
+        if b is None:
+            return BaselineOut(
+                bridge_id=bridge_id,
+                state="collecting",
+                baseline_events=bridge.baseline_events,
+                sequence=None,
+                bridge_ends=None,
+                n_frequencies=None,
+                n_positions=None,
+                frequency_range_hz=None,
+                position_range_m=None,
+                limits=None,
+                provenance=None,
+            )
+        f = np.frombuffer(b.frequencies_hz, "<f8")
+        x = np.frombuffer(b.positions_m, "<f8")
+        m = np.frombuffer(b.mean_moduli, "<f8")
+        return BaselineOut(
+            bridge_id=bridge_id,
+            state="established",
+            baseline_events=bridge.baseline_events,
+            sequence=b.sequence,
+            bridge_ends=BridgeEnds(bridge_start_m=b.bridge_start_m, bridge_end_m=b.bridge_end_m),
+            n_frequencies=b.n_frequencies,
+            n_positions=b.n_positions,
+            frequency_range_hz=[float(f.min()), float(f.max())] if f.size else None,
+            position_range_m=[float(x.min()), float(x.max())] if x.size else None,
+            mean_modulus={"min": float(m.min()), "mean": float(m.mean()), "max": float(m.max())}
+            if m.size
+            else None,
+            limits=list(b.limits),
+            provenance=repository.get_provenance(session=session, provenance_id=b.provenance_id),
+        )
+
+
+@router.get(
+    "/{bridge_id}/baseline",
+    response_model=BaselineOut,
+    responses=_ERROR_RESPONSES,
+    summary="Bridge ends and the baseline summary (read)",
+)
+async def get_baseline(
+    bridge_id: BridgeId, request: Request, _p: Annotated[Principal, Depends(require_read)]
+) -> BaselineOut:
+    """The estimated bridge ends and a summary of the baseline moduli matrix."""
+    return await anyio.to_thread.run_sync(_baseline, _db(request), bridge_id)

@@ -1,0 +1,325 @@
+"""Ingestion: parse, validate against the bridge, store. Blocking code (run in a thread).
+
+Accepting an event means it is committed. Samples are stored as little-endian float32 bytes;
+the SHA-256 of the canonical received content (the float64 values as received) decides between
+an exact duplicate (200) and a conflicting re-use of an ``event_id`` (409).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import struct
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pydantic_core
+from pydantic import ValidationError
+from sqlalchemy.exc import IntegrityError
+
+from service.config import Settings
+from service.errors import (
+    BadRequestError,
+    ConflictError,
+    InvalidContentError,
+    NotFoundError,
+    PayloadTooLargeError,
+    ServiceError,
+    pydantic_errors,
+)
+from service.schemas import WireEvent
+from storage import repository
+from storage.db import Database
+from storage.models import Bridge
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+#: Nyquist margin: sample_rate_hz must exceed this times the bridge's f_max_hz.
+NYQUIST_FACTOR = 2.0
+DEFAULT_F_MAX_HZ = 15.0
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """A validated event, ready to store."""
+
+    event: WireEvent
+    accel_f32: bytes
+    content_sha256: str
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What storing one event did: 201 stored, 200 duplicate, or an error."""
+
+    status: int
+    event_id: str | None
+    sequence: int | None
+    n_samples: int = 0
+    content_sha256: str = ""
+    error: ServiceError | None = None
+
+
+def canonical_sha256(event: WireEvent, accel_f64: np.ndarray) -> str:
+    """SHA-256 of the canonical content: the fields and the float64 samples as received."""
+    h = hashlib.sha256()
+    h.update(b"scour-events/1\x00")
+    h.update(event.event_id.encode() + b"\x00")
+    h.update(str(event.sequence).encode() + b"\x00")
+    h.update(event.recorded_at.encode() + b"\x00")
+    h.update(struct.pack("<dd", event.sample_rate_hz, event.speed_m_s))
+    h.update(np.ascontiguousarray(accel_f64, dtype="<f8").tobytes())
+    return h.hexdigest()
+
+
+def parse_event_json(body: bytes) -> WireEvent:
+    """Parse one event body (strict JSON types, finite numbers, no unknown fields)."""
+    try:
+        return WireEvent.model_validate_json(body)
+    except ValidationError as exc:
+        raise _as_service_error(exc) from None
+
+
+def _as_service_error(exc: ValidationError) -> ServiceError:
+    errs = exc.errors(include_input=False)
+    if any(e["type"] == "json_invalid" for e in errs):
+        return BadRequestError(
+            "the body is not valid JSON", errors=[{"field": "body", "message": "malformed JSON"}]
+        )
+    if any(e["type"] == "model_type" and not e["loc"] for e in errs):
+        return InvalidContentError(
+            "an event must be a JSON object",
+            errors=[{"field": "body", "message": "expected a JSON object"}],
+        )
+    # one error per field is plenty (a bad sample array would list every element)
+    seen: set[str] = set()
+    items = []
+    for item in pydantic_errors(errs):
+        key = item["field"].split("[", 1)[0]
+        if key in seen:
+            continue
+        seen.add(key)
+        items.append(item)
+    fields = ", ".join(i["field"] for i in items)
+    return InvalidContentError(f"invalid event: {fields}", errors=items)
+
+
+def parse_bulk(body: bytes, *, ndjson: bool, max_events: int) -> list[WireEvent | ServiceError]:
+    """Split a bulk body into events (or the error of each bad one)."""
+    items: list[Any]
+    if ndjson:
+        lines = [ln for ln in body.split(b"\n") if ln.strip()]
+        if len(lines) > max_events:
+            raise PayloadTooLargeError(
+                f"{len(lines)} events in one bulk request; at most {max_events} are accepted"
+            )
+        out: list[WireEvent | ServiceError] = []
+        for line in lines:
+            try:
+                out.append(parse_event_json(line))
+            except ServiceError as exc:
+                out.append(exc)
+        return out
+    try:
+        items = pydantic_core.from_json(body)
+    except ValueError:
+        raise BadRequestError(
+            "the body is not valid JSON", errors=[{"field": "body", "message": "malformed JSON"}]
+        ) from None
+    if not isinstance(items, list):
+        raise InvalidContentError(
+            "a bulk body is a JSON array of events (or NDJSON, one event per line)",
+            errors=[{"field": "body", "message": "expected a JSON array"}],
+        )
+    if len(items) > max_events:
+        raise PayloadTooLargeError(
+            f"{len(items)} events in one bulk request; at most {max_events} are accepted"
+        )
+    out = []
+    for item in items:
+        try:
+            out.append(WireEvent.model_validate(item, strict=True))
+        except ValidationError as exc:
+            out.append(_as_service_error(exc))
+    return out
+
+
+def _f_max_hz(bridge: Bridge) -> float:
+    return float(bridge.engine_config.get("f_max_hz", DEFAULT_F_MAX_HZ))
+
+
+def prepare(event: WireEvent, *, bridge: Bridge, settings: Settings) -> Prepared:
+    """Check an event against the bridge and the limits; compute the stored form."""
+    errors: list[dict[str, str]] = []
+    f_max = _f_max_hz(bridge)
+    fs = event.sample_rate_hz
+    if fs <= NYQUIST_FACTOR * f_max:
+        errors.append(
+            {
+                "field": "sample_rate_hz",
+                "message": f"{fs:g} Hz is too low: it must exceed {NYQUIST_FACTOR:g} × "
+                f"f_max_hz = {NYQUIST_FACTOR * f_max:g} Hz",
+            }
+        )
+    elif fs > settings.max_sample_rate_hz:
+        errors.append(
+            {
+                "field": "sample_rate_hz",
+                "message": f"{fs:g} Hz is above the limit {settings.max_sample_rate_hz:g} Hz",
+            }
+        )
+    if event.speed_m_s > settings.max_speed_m_s:
+        errors.append(
+            {
+                "field": "speed_m_s",
+                "message": f"{event.speed_m_s:g} m/s is implausible "
+                f"(limit {settings.max_speed_m_s:g} m/s)",
+            }
+        )
+    n = len(event.accel_m_s2)
+    if n > settings.max_samples:
+        errors.append(
+            {
+                "field": "accel_m_s2",
+                "message": f"{n} samples; at most {settings.max_samples} are accepted",
+            }
+        )
+    elif not errors:
+        needed = math.ceil(bridge.length_m / event.speed_m_s * fs)
+        if n < needed:
+            errors.append(
+                {
+                    "field": "accel_m_s2",
+                    "message": f"{n} samples ({n / fs:.3g} s) are shorter than the bridge "
+                    f"({bridge.length_m:g} m) at {event.speed_m_s:g} m/s: need at least "
+                    f"{needed}",
+                }
+            )
+    accel = np.asarray(event.accel_m_s2, dtype=np.float64)
+    if not errors:
+        big = np.flatnonzero(np.abs(accel) > FLOAT32_MAX)
+        if big.size:
+            errors.append(
+                {
+                    "field": f"accel_m_s2[{int(big[0])}]",
+                    "message": "sample out of the float32 range",
+                }
+            )
+    if errors:
+        fields = ", ".join(e["field"] for e in errors)
+        raise InvalidContentError(f"invalid event: {fields}", errors=errors)
+    return Prepared(
+        event=event,
+        accel_f32=accel.astype("<f4").tobytes(),
+        content_sha256=canonical_sha256(event, accel),
+    )
+
+
+def store(
+    db: Database, *, bridge_id: str, items: list[WireEvent | ServiceError], settings: Settings
+) -> list[Outcome]:
+    """Validate and store events in one transaction; one outcome per item, in order."""
+    for attempt in range(5):
+        try:
+            return _store_once(db, bridge_id=bridge_id, items=items, settings=settings)
+        except IntegrityError:
+            # a concurrent writer stored one of these first: classify again
+            if attempt == 4:
+                raise
+    raise AssertionError("unreachable")
+
+
+def _store_once(
+    db: Database, *, bridge_id: str, items: list[WireEvent | ServiceError], settings: Settings
+) -> list[Outcome]:
+    with db.write() as session:
+        bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
+        if bridge is None:
+            raise NotFoundError(f"unknown bridge '{bridge_id}' (PUT /v1/bridges/{bridge_id})")
+        prepared: list[Prepared | ServiceError] = []
+        for item in items:
+            if isinstance(item, ServiceError):
+                prepared.append(item)
+                continue
+            try:
+                prepared.append(prepare(item, bridge=bridge, settings=settings))
+            except ServiceError as exc:
+                prepared.append(exc)
+        valid = [p for p in prepared if isinstance(p, Prepared)]
+        by_id = repository.find_events_by_event_ids(
+            session=session, bridge_id=bridge_id, event_ids=[p.event.event_id for p in valid]
+        )
+        by_seq = repository.find_sequences(
+            session=session, bridge_id=bridge_id, sequences=[p.event.sequence for p in valid]
+        )
+        lost = repository.lost_among(
+            session=session, bridge_id=bridge_id, sequences=[p.event.sequence for p in valid]
+        )
+        outcomes: list[Outcome] = []
+        for p in prepared:
+            if isinstance(p, ServiceError):
+                outcomes.append(Outcome(p.status, None, None, error=p))
+                continue
+            ev = p.event
+            n = len(p.accel_f32) // 4
+            if ev.event_id in by_id:
+                seq, sha = by_id[ev.event_id]
+                if sha == p.content_sha256 and seq == ev.sequence:
+                    outcomes.append(Outcome(200, ev.event_id, ev.sequence, n, sha))
+                else:
+                    outcomes.append(
+                        Outcome(
+                            409,
+                            ev.event_id,
+                            ev.sequence,
+                            error=ConflictError(
+                                f"event_id '{ev.event_id}' is already stored with different "
+                                "content",
+                                errors=[{"field": "event_id", "message": "stored differently"}],
+                            ),
+                        )
+                    )
+                continue
+            if ev.sequence in by_seq:
+                outcomes.append(
+                    Outcome(
+                        409,
+                        ev.event_id,
+                        ev.sequence,
+                        error=ConflictError(
+                            f"sequence {ev.sequence} already holds event '{by_seq[ev.sequence]}'",
+                            errors=[{"field": "sequence", "message": "repeated sequence"}],
+                        ),
+                    )
+                )
+                continue
+            if ev.sequence in lost:
+                outcomes.append(
+                    Outcome(
+                        409,
+                        ev.event_id,
+                        ev.sequence,
+                        error=ConflictError(
+                            f"sequence {ev.sequence} was declared lost (gap timeout) and "
+                            "skipped; it can no longer be accepted",
+                            errors=[{"field": "sequence", "message": "declared lost"}],
+                        ),
+                    )
+                )
+                continue
+            repository.add_event(
+                session=session,
+                bridge_id=bridge_id,
+                event_id=ev.event_id,
+                sequence=ev.sequence,
+                recorded_at=ev.recorded_at,
+                sample_rate_hz=ev.sample_rate_hz,
+                speed_m_s=ev.speed_m_s,
+                accel_f32=p.accel_f32,
+                content_sha256=p.content_sha256,
+            )
+            by_id[ev.event_id] = (ev.sequence, p.content_sha256)
+            by_seq[ev.sequence] = ev.event_id
+            outcomes.append(Outcome(201, ev.event_id, ev.sequence, n, p.content_sha256))
+        session.flush()
+    return outcomes

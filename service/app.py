@@ -1,0 +1,250 @@
+"""The FastAPI application factory and the background processing scheduler."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
+from typing import Any
+
+import anyio.to_thread
+from fastapi import FastAPI
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service import __version__
+from service.api import alarms, bridges, health
+from service.api.alarms import FeedNotifier
+from service.config import Settings
+from service.errors import PayloadTooLargeError, error_response, install_handlers
+from service.metrics import Metrics
+from service.processing import Processor
+from storage import migrate, repository
+from storage.db import Database, open_database
+
+logger = logging.getLogger("scourwatch.service")
+
+
+class Scheduler:
+    """Runs :meth:`Processor.process_bridge` in worker threads, one task per bridge.
+
+    ``kick(bridge_id)`` after an ingest; a sweep every ``sweep_interval_s`` finds work left by
+    other workers, restarts and gap timeouts. Nothing here is needed for correctness: the
+    processor's transactions are.
+    """
+
+    def __init__(
+        self,
+        processor: Processor,
+        *,
+        notifier: FeedNotifier,
+        metrics: Metrics,
+        sweep_interval_s: float,
+        enabled: bool,
+    ) -> None:
+        self.processor = processor
+        self.notifier = notifier
+        self.metrics = metrics
+        self.sweep_interval_s = sweep_interval_s
+        self.enabled = enabled
+        self._tasks: dict[str, asyncio.Task[None]] = {}
+        self._again: set[str] = set()
+        self._sweeper: asyncio.Task[None] | None = None
+
+    def kick(self, bridge_id: str) -> None:
+        """Ask for a processing pass over ``bridge_id`` (call on the event loop)."""
+        if not self.enabled:
+            return
+        self._again.add(bridge_id)
+        if bridge_id not in self._tasks:
+            self._tasks[bridge_id] = asyncio.get_running_loop().create_task(self._work(bridge_id))
+
+    async def _work(self, bridge_id: str) -> None:
+        try:
+            while bridge_id in self._again:
+                self._again.discard(bridge_id)
+                start = time.perf_counter()
+                try:
+                    result = await anyio.to_thread.run_sync(
+                        self.processor.process_bridge, bridge_id
+                    )
+                except Exception as exc:
+                    logger.error("processing %s failed: %s", bridge_id, type(exc).__name__)
+                    await asyncio.sleep(self.sweep_interval_s)
+                    continue
+                self.metrics.process_seconds.observe(time.perf_counter() - start)
+                if result.backlog >= 0:
+                    self.metrics.backlog.labels(bridge_id=bridge_id).set(result.backlog)
+                if result.alarm_changes:
+                    self.notifier.notify()
+        finally:
+            self._tasks.pop(bridge_id, None)
+
+    def _bridges_with_work(self) -> list[str]:
+        out = []
+        with self.processor.db.read() as session:
+            for bridge in repository.list_bridges(session=session):
+                proc = repository.get_processing(session=session, bridge_id=bridge.id)
+                top = repository.max_sequence(session=session, bridge_id=bridge.id)
+                if proc is not None and top > proc.processed_through_sequence:
+                    out.append(bridge.id)
+        return out
+
+    async def _sweep(self) -> None:
+        while True:
+            try:
+                for bridge_id in await anyio.to_thread.run_sync(self._bridges_with_work):
+                    self.kick(bridge_id)
+            except Exception as exc:
+                logger.error("sweep failed: %s", type(exc).__name__)
+            await asyncio.sleep(self.sweep_interval_s)
+
+    def start(self) -> None:
+        """Start the sweeper (on the running loop)."""
+        if self.enabled and self._sweeper is None:
+            self._sweeper = asyncio.get_running_loop().create_task(self._sweep())
+
+    async def stop(self) -> None:
+        """Stop the sweeper and wait for running passes to finish their transaction."""
+        if self._sweeper is not None:
+            self._sweeper.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._sweeper
+            self._sweeper = None
+        self._again.clear()
+        tasks = list(self._tasks.values())
+        if tasks:
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+
+class BodyLimitMiddleware:
+    """413 for any body over ``limit_bytes`` (declared or streamed/chunked)."""
+
+    def __init__(self, app: ASGIApp, *, limit_bytes: int) -> None:
+        self.app = app
+        self.limit_bytes = limit_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        too_large = PayloadTooLargeError(f"body is over the limit of {self.limit_bytes} bytes")
+        for name, value in scope.get("headers", []):
+            if name == b"content-length" and value.isdigit() and int(value) > self.limit_bytes:
+                await error_response(too_large, instance=scope["path"])(scope, receive, send)
+                return
+        received = 0
+        started = False
+
+        async def limited_receive() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > self.limit_bytes:
+                    raise too_large
+            return message
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, limited_receive, tracking_send)
+        except PayloadTooLargeError as exc:
+            if started:
+                raise
+            await error_response(exc, instance=scope["path"])(scope, receive, send)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the application; the database opens (and is checked) at startup.
+
+    Parameters
+    ----------
+    settings : Settings, optional
+        Configuration; default ``Settings()`` from the environment.
+    """
+    settings = settings or Settings()
+    url = settings.resolved_database_url()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if url.startswith("sqlite:///"):
+            from pathlib import Path
+
+            Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+        await anyio.to_thread.run_sync(
+            lambda: migrate.ensure_current(url, auto_upgrade=settings.auto_upgrade)
+        )
+        db: Database = open_database(url)
+        metrics: Metrics = app.state.metrics
+        notifier = FeedNotifier()
+
+        def _count(_bridge_id: str, n_processed: int, _n_changes: int, n_lost: int) -> None:
+            metrics.events_processed.inc(n_processed)
+            metrics.events_lost.inc(n_lost)
+
+        processor = Processor(
+            db,
+            chunk_events=settings.process_chunk_events,
+            checkpoint_every_events=settings.checkpoint_every_events,
+            gap_timeout_s=settings.gap_timeout_s,
+            lease_s=settings.lease_s,
+            on_processed=_count,
+            on_rebuild=metrics.engine_rebuilds.inc,
+        )
+        scheduler = Scheduler(
+            processor,
+            notifier=notifier,
+            metrics=metrics,
+            sweep_interval_s=settings.sweep_interval_s,
+            enabled=settings.background_processing,
+        )
+        app.state.db = db
+        app.state.notifier = notifier
+        app.state.processor = processor
+        app.state.scheduler = scheduler
+        scheduler.start()
+        try:
+            yield
+        finally:
+            await scheduler.stop()
+            db.dispose()
+
+    app = FastAPI(
+        title="scourwatch",
+        version=__version__,
+        summary="Drive-by scour monitoring of railway bridges: events in, S.I. and alarms out.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.metrics = Metrics()
+    install_handlers(app)
+    app.include_router(bridges.router)
+    app.include_router(alarms.router)
+    app.include_router(health.router)
+    limit = max(settings.max_bulk_bytes, settings.max_event_bytes, settings.max_other_bytes)
+    app.add_middleware(BodyLimitMiddleware, limit_bytes=limit)
+
+    @app.middleware("http")
+    async def _observe(request: Any, call_next: Callable[[Any], Awaitable[Any]]) -> Any:
+        start = time.perf_counter()
+        response = await call_next(request)
+        route = request.scope.get("route")
+        template = getattr(route, "path", "unmatched")
+        m: Metrics = request.app.state.metrics
+        m.requests.labels(request.method, template, str(response.status_code)).inc()
+        m.request_seconds.labels(request.method, template).observe(time.perf_counter() - start)
+        return response
+
+    return app
+
+
+def create_app_from_env() -> FastAPI:
+    """Factory for ``uvicorn --factory`` (each worker reads ``SCOURWATCH_*`` itself)."""
+    return create_app(Settings())

@@ -1,0 +1,502 @@
+"""The service's operator commands: ``serve``, ``replay``, ``token`` and ``db``.
+
+``replay`` posts a ``scour-events/1`` dataset directory into a running service over HTTP:
+it creates or updates the bridge from the manifest, posts every event in bulk requests (several
+in flight), retries network errors and 5xx with exponential back-off, and is resumable (events
+the server already holds come back as 200 duplicates).
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import threading
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, NoReturn
+
+import httpx
+import typer
+from sqlalchemy import make_url
+
+from service.auth import ROLES, new_token
+from service.config import Settings
+from storage import migrate, repository
+from storage.db import open_database
+
+
+class ReplayError(RuntimeError):
+    """The replay cannot go on (bad dataset, refused token, conflicting events...)."""
+
+
+def read_manifest(dataset_dir: Path) -> dict[str, Any]:
+    """The dataset's manifest (``service.dataset`` when available)."""
+    try:
+        from service.dataset import read_manifest as _read
+    except ImportError:
+        path = dataset_dir / "manifest.json"
+        try:
+            return dict(json.loads(path.read_text(encoding="utf-8")))
+        except (OSError, ValueError) as exc:
+            raise ReplayError(f"{path}: cannot read the manifest ({exc})") from None
+    try:
+        return dict(_read(dataset_dir))
+    except Exception as exc:  # DatasetError and friends: say what is wrong, no trace
+        raise ReplayError(str(exc)) from None
+
+
+def iter_events(dataset_dir: Path) -> Iterator[dict[str, Any]]:
+    """The dataset's events in file order (``service.dataset`` when available)."""
+    try:
+        from service.dataset import iter_events as _iter
+    except ImportError:
+        gz = dataset_dir / "events.jsonl.gz"
+        path = gz if gz.exists() else dataset_dir / "events.jsonl"
+        opener = gzip.open if path.suffix == ".gz" else open
+        try:
+            with opener(path, "rt", encoding="utf-8") as fh:  # type: ignore[operator]
+                for lineno, line in enumerate(fh, 1):
+                    if line.strip():
+                        try:
+                            yield json.loads(line)
+                        except ValueError as exc:
+                            raise ReplayError(f"{path}:{lineno}: not JSON ({exc})") from None
+        except OSError as exc:
+            raise ReplayError(f"{path}: cannot read events ({exc})") from None
+        return
+    try:
+        yield from _iter(dataset_dir)
+    except Exception as exc:
+        raise ReplayError(str(exc)) from None
+
+
+def bridge_body(manifest: dict[str, Any]) -> dict[str, Any]:
+    """The ``PUT /v1/bridges/{id}`` body of a manifest."""
+    b = manifest["bridge"]
+    body: dict[str, Any] = {
+        "name": b["name"],
+        "spans_m": b["spans_m"],
+        "pier_positions_m": b["pier_positions_m"],
+        "baseline_events": manifest["baseline_events"],
+    }
+    if b.get("length_m") is not None:
+        body["length_m"] = b["length_m"]
+    return body
+
+
+@dataclass
+class ReplayStats:
+    """Counts of a replay."""
+
+    stored: int = 0
+    duplicates: int = 0
+    rejected: list[dict[str, Any]] = field(default_factory=list)
+    requests: int = 0
+    retries: int = 0
+
+    @property
+    def posted(self) -> int:
+        """Events answered (stored, duplicate or rejected)."""
+        return self.stored + self.duplicates + len(self.rejected)
+
+
+def _request(
+    client: httpx.Client,
+    method: str,
+    url: str,
+    *,
+    retry_for_s: float,
+    stats: ReplayStats,
+    lock: threading.Lock,
+    **kwargs: Any,
+) -> httpx.Response:
+    delay = 0.2
+    deadline = time.monotonic() + retry_for_s
+    while True:
+        try:
+            response = client.request(method, url, **kwargs)
+            if response.status_code < 500:
+                return response
+            reason = f"HTTP {response.status_code}"
+        except httpx.TransportError as exc:
+            reason = type(exc).__name__
+        if time.monotonic() > deadline:
+            raise ReplayError(f"{method} {url}: still failing after {retry_for_s:g} s ({reason})")
+        with lock:
+            stats.retries += 1
+        time.sleep(delay)
+        delay = min(delay * 2, 5.0)
+
+
+def replay(
+    dataset_dir: Path,
+    *,
+    url: str,
+    token: str | None,
+    bridge_id: str | None = None,
+    concurrency: int = 2,
+    batch_events: int = 50,
+    retry_for_s: float = 300.0,
+    register: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+) -> ReplayStats:
+    """Replay a dataset; see the module docstring. ``progress(done, total)`` is called often."""
+    manifest = read_manifest(dataset_dir)
+    bid = bridge_id or str(manifest["bridge"]["id"])
+    base = url.rstrip("/")
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    stats = ReplayStats()
+    lock = threading.Lock()
+    timeout = httpx.Timeout(120.0, connect=10.0)
+    with httpx.Client(headers=headers, timeout=timeout) as client:
+        if register:
+            r = _request(
+                client,
+                "PUT",
+                f"{base}/v1/bridges/{bid}",
+                json=bridge_body(manifest),
+                retry_for_s=retry_for_s,
+                stats=stats,
+                lock=lock,
+            )
+            if r.status_code == 403:
+                # an ingest token cannot register: the bridge must already exist
+                pass
+            elif r.status_code >= 400:
+                raise ReplayError(f"PUT /v1/bridges/{bid}: HTTP {r.status_code}: {_detail(r)}")
+        total = 0
+        chunks: list[list[dict[str, Any]]] = []
+        chunk: list[dict[str, Any]] = []
+        for event in iter_events(dataset_dir):
+            chunk.append(event)
+            total += 1
+            if len(chunk) >= batch_events:
+                chunks.append(chunk)
+                chunk = []
+        if chunk:
+            chunks.append(chunk)
+        if progress is not None:
+            progress(0, total)
+
+        def post(events: list[dict[str, Any]]) -> None:
+            body = json.dumps(events, separators=(",", ":")).encode()
+            r = _request(
+                client,
+                "POST",
+                f"{base}/v1/bridges/{bid}/events:bulk",
+                content=body,
+                headers={"Content-Type": "application/json"},
+                retry_for_s=retry_for_s,
+                stats=stats,
+                lock=lock,
+            )
+            if r.status_code != 200:
+                raise ReplayError(
+                    f"POST /v1/bridges/{bid}/events:bulk: HTTP {r.status_code}: {_detail(r)}"
+                )
+            with lock:
+                stats.requests += 1
+                for item in r.json()["results"]:
+                    if item["status"] == 201:
+                        stats.stored += 1
+                    elif item["status"] == 200:
+                        stats.duplicates += 1
+                    else:
+                        stats.rejected.append(item)
+                done = stats.posted
+            if progress is not None:
+                progress(done, total)
+
+        with ThreadPoolExecutor(max_workers=max(1, concurrency)) as pool:
+            pending: set[Future[None]] = set()
+            for c in chunks:
+                while len(pending) >= max(1, concurrency) * 2:
+                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for f in finished:
+                        f.result()
+                pending.add(pool.submit(post, c))
+            for f in pending:
+                f.result()
+    return stats
+
+
+def _detail(response: httpx.Response) -> str:
+    try:
+        doc = response.json()
+    except ValueError:
+        return response.text[:200]
+    if isinstance(doc, dict):
+        return str(doc.get("detail") or doc)
+    return str(doc)[:200]
+
+
+# --- the commands -------------------------------------------------------------------------
+
+_LOOPBACK = {"127.0.0.1", "::1", "localhost"}
+
+
+def _db_url(db: str | None) -> str:
+    settings = Settings()
+    return db or settings.resolved_database_url()
+
+
+def _ensure_parent(url: str) -> None:
+    if url.startswith("sqlite:///"):
+        Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+
+
+def _fail(message: str) -> NoReturn:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+DbOption = Annotated[
+    str | None,
+    typer.Option(
+        "--db",
+        help="Database URL (sqlite:///path or postgresql+psycopg://…); "
+        "default SCOURWATCH_DATABASE_URL or sqlite under SCOURWATCH_DATA_DIR.",
+    ),
+]
+
+
+def serve(
+    db: DbOption = None,
+    host: Annotated[str, typer.Option(help="Bind address.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="TCP port.")] = 8000,
+    workers: Annotated[int, typer.Option(min=1, help="uvicorn worker processes.")] = 1,
+    upgrade: Annotated[
+        bool, typer.Option("--upgrade/--no-upgrade", help="Apply pending migrations first.")
+    ] = False,
+    log_level: Annotated[str, typer.Option(help="uvicorn log level.")] = "warning",
+) -> None:
+    """Run the monitoring service (HTTP API and background processing)."""
+    import uvicorn
+
+    url = _db_url(db)
+    _ensure_parent(url)
+    try:
+        migrate.ensure_current(url, auto_upgrade=upgrade)
+    except migrate.SchemaOutOfDateError as exc:
+        _fail(str(exc))
+    database = open_database(url)
+    try:
+        with database.read() as session:
+            n_tokens = repository.count_tokens(session=session)
+    finally:
+        database.dispose()
+    if n_tokens == 0 and host not in _LOOPBACK:
+        _fail(
+            f"no token is configured, so the service only listens on loopback (not {host}); "
+            "create one with `scourwatch token create --role admin`"
+        )
+    os.environ["SCOURWATCH_DATABASE_URL"] = url
+    os.environ["SCOURWATCH_AUTO_UPGRADE"] = "false"
+    typer.echo(f"scourwatch: serving {_redact(url)} on http://{host}:{port} ({workers} worker(s))")
+    uvicorn.run(
+        "service.app:create_app_from_env",
+        factory=True,
+        host=host,
+        port=port,
+        workers=workers,
+        log_level=log_level,
+        access_log=False,
+        timeout_graceful_shutdown=10,
+    )
+
+
+def _redact(url: str) -> str:
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:
+        return "(database)"
+
+
+def replay_command(
+    dataset_dir: Annotated[Path, typer.Argument(help="scour-events/1 dataset directory.")],
+    url: Annotated[str, typer.Option(help="Service base URL.")] = "http://127.0.0.1:8000",
+    token: Annotated[
+        str | None, typer.Option(envvar="SCOURWATCH_TOKEN", help="Bearer token (admin or ingest).")
+    ] = None,
+    bridge_id: Annotated[
+        str | None, typer.Option("--bridge-id", help="Bridge id (default: the manifest's).")
+    ] = None,
+    concurrency: Annotated[int, typer.Option(min=1, help="Requests in flight.")] = 2,
+    batch: Annotated[int, typer.Option(min=1, help="Events per bulk request.")] = 50,
+    retry_for: Annotated[
+        float, typer.Option(help="Keep retrying network errors/5xx this long. [s]")
+    ] = 300.0,
+) -> None:
+    """Post a dataset to a running service (bulk, resumable, with progress)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    if not dataset_dir.is_dir():
+        _fail(f"{dataset_dir} is not a dataset directory (manifest.json + events.jsonl[.gz])")
+    with Progress(
+        "[progress.description]{task.description}",
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        transient=False,
+    ) as bar:
+        task = bar.add_task("replaying", total=None)
+
+        def progress(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        try:
+            stats = replay(
+                dataset_dir,
+                url=url,
+                token=token,
+                bridge_id=bridge_id,
+                concurrency=concurrency,
+                batch_events=batch,
+                retry_for_s=retry_for,
+                progress=progress,
+            )
+        except ReplayError as exc:
+            _fail(str(exc))
+    typer.echo(
+        f"replay: {stats.stored} stored, {stats.duplicates} already stored, "
+        f"{len(stats.rejected)} rejected, {stats.retries} retries"
+    )
+    for item in stats.rejected[:10]:
+        typer.echo(f"  rejected {item.get('event_id')}: {item.get('status')} {item.get('detail')}")
+    if stats.rejected:
+        raise typer.Exit(1)
+
+
+token_app = typer.Typer(help="Bearer tokens (stored hashed).", no_args_is_help=True)
+
+
+@token_app.command("create")
+def token_create(
+    role: Annotated[str, typer.Option(help="ingest | read | admin")],
+    name: Annotated[str, typer.Option(help="Who or what holds the token.")] = "",
+    db: DbOption = None,
+) -> None:
+    """Create a token and print it once (only its SHA-256 is stored)."""
+    if role not in ROLES:
+        _fail(f"--role must be one of {', '.join(ROLES)}, not {role!r}")
+    url = _db_url(db)
+    _ensure_parent(url)
+    try:
+        migrate.ensure_current(url, auto_upgrade=False)
+    except migrate.SchemaOutOfDateError as exc:
+        _fail(str(exc))
+    token = new_token()
+    database = open_database(url)
+    try:
+        with database.write() as session:
+            repository.add_token(session=session, token=token, role=role, name=name or role)
+    finally:
+        database.dispose()
+    typer.echo(token)
+
+
+@token_app.command("list")
+def token_list(db: DbOption = None) -> None:
+    """List tokens (id, role, name; never the token)."""
+    database = open_database(_db_url(db))
+    try:
+        with database.read() as session:
+            for t in repository.list_tokens(session=session):
+                state = "revoked" if t.revoked_at else "active"
+                typer.echo(f"{t.id}\t{t.role}\t{state}\t{t.name}")
+    finally:
+        database.dispose()
+
+
+@token_app.command("revoke")
+def token_revoke(
+    token_id: Annotated[int, typer.Argument(help="Token id (see `token list`).")],
+    db: DbOption = None,
+) -> None:
+    """Revoke a token."""
+    database = open_database(_db_url(db))
+    try:
+        with database.write() as session:
+            if not repository.revoke_token(session=session, token_id=token_id):
+                _fail(f"no active token with id {token_id}")
+    finally:
+        database.dispose()
+    typer.echo(f"revoked token {token_id}")
+
+
+db_app = typer.Typer(help="Database schema migrations and checks.", no_args_is_help=True)
+
+
+@db_app.command("upgrade")
+def db_upgrade(
+    db: DbOption = None,
+    revision: Annotated[str, typer.Option(help="Target revision.")] = "head",
+) -> None:
+    """Apply migrations (SQLite and PostgreSQL)."""
+    url = _db_url(db)
+    _ensure_parent(url)
+    migrate.upgrade(url, revision)
+    typer.echo(f"database {_redact(url)} at revision {migrate.current_revision(url)}")
+
+
+@db_app.command("downgrade")
+def db_downgrade(
+    revision: Annotated[str, typer.Argument(help="Target revision (e.g. base).")],
+    db: DbOption = None,
+) -> None:
+    """Revert migrations."""
+    url = _db_url(db)
+    migrate.downgrade(url, revision)
+    typer.echo(f"database {_redact(url)} at revision {migrate.current_revision(url)}")
+
+
+@db_app.command("current")
+def db_current(db: DbOption = None) -> None:
+    """Print the schema revision and whether it is current."""
+    url = _db_url(db)
+    current = migrate.current_revision(url)
+    head = migrate.head_revision()
+    typer.echo(
+        f"current {current or 'none'}, head {head}: {'ok' if current == head else 'OUT OF DATE'}"
+    )
+    if current != head:
+        raise typer.Exit(1)
+
+
+@db_app.command("check")
+def db_check(db: DbOption = None) -> None:
+    """Integrity check (SQLite ``PRAGMA integrity_check``) and processing consistency."""
+    url = _db_url(db)
+    database = open_database(url)
+    ok = True
+    try:
+        if database.is_sqlite:
+            with database.write_engine.connect() as conn:
+                result = conn.exec_driver_sql("PRAGMA integrity_check").scalar()
+                conn.rollback()
+            typer.echo(f"integrity_check: {result}")
+            ok = result == "ok"
+        with database.read() as session:
+            for bridge in repository.list_bridges(session=session):
+                proc = repository.get_processing(session=session, bridge_id=bridge.id)
+                n = repository.count_events(session=session, bridge_id=bridge.id)
+                typer.echo(
+                    f"bridge {bridge.id}: {n} events stored, processed through "
+                    f"{proc.processed_through_sequence if proc else 0}"
+                )
+    finally:
+        database.dispose()
+    if not ok:
+        raise typer.Exit(1)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``serve``, ``replay``, ``token`` and ``db`` to the service's CLI."""
+    app.command("serve")(serve)
+    app.command("replay")(replay_command)
+    app.add_typer(token_app, name="token")
+    app.add_typer(db_app, name="db")

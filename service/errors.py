@@ -1,0 +1,229 @@
+"""Service errors and their one mapping to RFC 9457 problem details.
+
+Every failure the API reports is a :class:`ServiceError` subclass with its HTTP status; the
+handlers installed by :func:`install_handlers` render them (and FastAPI's own validation errors)
+as ``application/problem+json`` bodies ``{"type", "title", "status", "detail", "instance",
+"errors": [{"field", "message"}]}``. Unexpected exceptions become a bare 500 without a trace.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.responses import JSONResponse
+
+PROBLEM_MEDIA_TYPE = "application/problem+json"
+PROBLEM_BASE = "https://scourwatch.example/problems/"
+
+logger = logging.getLogger("scourwatch.service")
+
+
+class ServiceError(Exception):
+    """Base of the service's error hierarchy; ``status`` is the HTTP status."""
+
+    status = 500
+    title = "Internal Server Error"
+    slug = "internal"
+
+    def __init__(
+        self,
+        detail: str,
+        *,
+        errors: Sequence[dict[str, str]] = (),
+        headers: dict[str, str] | None = None,
+    ) -> None:
+        super().__init__(detail)
+        self.detail = detail
+        self.errors = list(errors)
+        self.headers = headers or {}
+
+
+class BadRequestError(ServiceError):
+    """Malformed request (e.g. malformed JSON)."""
+
+    status, title, slug = 400, "Bad Request", "bad-request"
+
+
+class UnauthorizedError(ServiceError):
+    """No or an unknown bearer token."""
+
+    status, title, slug = 401, "Unauthorized", "unauthorized"
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail, headers={"WWW-Authenticate": 'Bearer realm="scourwatch"'})
+
+
+class ForbiddenError(ServiceError):
+    """The token's role may not use this route."""
+
+    status, title, slug = 403, "Forbidden", "forbidden"
+
+
+class NotFoundError(ServiceError):
+    """Unknown bridge, alarm or route."""
+
+    status, title, slug = 404, "Not Found", "not-found"
+
+
+class ConflictError(ServiceError):
+    """The request contradicts what is stored (same event_id, other content; taken sequence)."""
+
+    status, title, slug = 409, "Conflict", "conflict"
+
+
+class PayloadTooLargeError(ServiceError):
+    """Body over the configured size limit."""
+
+    status, title, slug = 413, "Content Too Large", "too-large"
+
+
+class UnsupportedMediaTypeError(ServiceError):
+    """Wrong ``Content-Type``."""
+
+    status, title, slug = 415, "Unsupported Media Type", "media-type"
+
+
+class InvalidContentError(ServiceError):
+    """Well-formed but unacceptable content; ``errors`` names the fields."""
+
+    status, title, slug = 422, "Unprocessable Content", "invalid"
+
+
+class NotReadyError(ServiceError):
+    """The service cannot serve yet (database unreachable or schema out of date)."""
+
+    status, title, slug = 503, "Service Unavailable", "not-ready"
+
+
+def field_path(loc: Iterable[Any]) -> str:
+    """``("body", "accel_m_s2", 17)`` -> ``"accel_m_s2[17]"``."""
+    out = ""
+    for part in loc:
+        if part in ("body", "query", "path", "header") and out == "":
+            continue
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "body"
+
+
+def pydantic_errors(errors: Iterable[dict[str, Any]], *, prefix: str = "") -> list[dict[str, str]]:
+    """Pydantic error dicts -> ``[{"field", "message"}]`` (never echoing huge inputs)."""
+    out = []
+    for err in errors:
+        field = field_path(err.get("loc", ()))
+        if prefix:
+            field = prefix if field == "body" else f"{prefix}.{field}"
+        out.append({"field": field, "message": str(err.get("msg", "invalid"))})
+    return out
+
+
+def problem(
+    *,
+    status: int,
+    title: str,
+    detail: str,
+    instance: str,
+    slug: str,
+    errors: Sequence[dict[str, str]] = (),
+    headers: dict[str, str] | None = None,
+) -> JSONResponse:
+    """A problem-details response."""
+    body: dict[str, Any] = {
+        "type": PROBLEM_BASE + slug,
+        "title": title,
+        "status": status,
+        "detail": detail,
+        "instance": instance,
+    }
+    if errors:
+        body["errors"] = list(errors)
+    return JSONResponse(body, status_code=status, media_type=PROBLEM_MEDIA_TYPE, headers=headers)
+
+
+def error_response(exc: ServiceError, *, instance: str) -> JSONResponse:
+    """The problem response of a service error."""
+    return problem(
+        status=exc.status,
+        title=exc.title,
+        detail=exc.detail,
+        instance=instance,
+        slug=exc.slug,
+        errors=exc.errors,
+        headers=exc.headers,
+    )
+
+
+_STATUS_SLUGS = {
+    400: ("Bad Request", "bad-request"),
+    401: ("Unauthorized", "unauthorized"),
+    403: ("Forbidden", "forbidden"),
+    404: ("Not Found", "not-found"),
+    405: ("Method Not Allowed", "method-not-allowed"),
+    406: ("Not Acceptable", "not-acceptable"),
+    409: ("Conflict", "conflict"),
+    413: ("Content Too Large", "too-large"),
+    415: ("Unsupported Media Type", "media-type"),
+    422: ("Unprocessable Content", "invalid"),
+}
+
+
+def install_handlers(app: FastAPI) -> None:
+    """Map every error to problem details, in one place."""
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, exc: ServiceError) -> JSONResponse:
+        return error_response(exc, instance=request.url.path)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = pydantic_errors(exc.errors())
+        json_invalid = any(e.get("type") == "json_invalid" for e in exc.errors())
+        if json_invalid:
+            return problem(
+                status=400,
+                title="Bad Request",
+                detail="the body is not valid JSON",
+                instance=request.url.path,
+                slug="bad-request",
+                errors=[{"field": "body", "message": "malformed JSON"}],
+            )
+        fields = ", ".join(sorted({e["field"] for e in errors}))
+        return problem(
+            status=422,
+            title="Unprocessable Content",
+            detail=f"invalid request: {fields}",
+            instance=request.url.path,
+            slug="invalid",
+            errors=errors,
+        )
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        title, slug = _STATUS_SLUGS.get(exc.status_code, ("Error", "error"))
+        return problem(
+            status=exc.status_code,
+            title=title,
+            detail=str(exc.detail),
+            instance=request.url.path,
+            slug=slug,
+            headers=dict(exc.headers or {}),
+        )
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        # the type only: no trace, no message that might carry data or secrets
+        logger.error("unexpected %s on %s %s", type(exc).__name__, request.method, request.url.path)
+        return problem(
+            status=500,
+            title="Internal Server Error",
+            detail="unexpected server error; it has been logged",
+            instance=request.url.path,
+            slug="internal",
+        )

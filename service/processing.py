@@ -1,0 +1,585 @@
+"""The imperative shell around the detection engine: load from storage, run, persist.
+
+Processing runs per bridge in ``sequence`` order, each event exactly once:
+
+* The guarantee lives in the database. The outputs of processed events (S.I. points, the
+  baseline, alarm changes, lost sequences, a checkpoint now and then) and the bridge's
+  ``processed_through_sequence`` are written in **one** transaction that first locks the
+  bridge's processing row (``SELECT … FOR UPDATE`` on PostgreSQL, ``BEGIN IMMEDIATE`` on SQLite)
+  and checks that ``processed_through_sequence`` is still what the computation started from.
+  A worker that lost the race discards its work.
+* A lease on the processing row keeps other workers/hosts from doing the same work twice; it is
+  an optimisation only (it expires, and nothing depends on it for correctness).
+* The in-memory :class:`Engine` is a cache, valid only while its ``next_sequence`` is
+  ``processed_through_sequence + 1`` of the database and the bridge's settings are the ones it
+  was built with; otherwise it is rebuilt from the newest stored checkpoint
+  (``Engine.restore``) and the stored events after it (from 1 if there is none).
+* The engine always sees exactly what is stored: the float32 samples widened to float64.
+* A sequence declared lost (gap timeout) or refused by the engine is skipped: the engine sees
+  the remaining events renumbered without gaps (engine sequence = wire sequence minus the
+  skipped sequences before it), and its results are mapped back to wire sequences. Without
+  gaps the two numberings coincide, which is what ``scourwatch analyze`` sees.
+* The engine's CPU work runs in the calling (worker) thread, never on the event loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import hashlib
+import json
+import threading
+import uuid
+from bisect import bisect_right
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from service.detection.errors import DetectionInputError
+from service.detection.pipeline import (
+    BridgeGeometry,
+    Engine,
+    EngineConfig,
+    EventInput,
+    EventResult,
+    engine_provenance,
+    validate_config,
+)
+from storage import repository
+from storage.db import Database
+from storage.models import Alarm, Baseline, Bridge, Event
+
+
+def samples_from_bytes(data: bytes) -> NDArray[np.float64]:
+    """Stored little-endian float32 samples -> float64 (what the engine processes). [m/s²]"""
+    return np.frombuffer(data, dtype="<f4").astype(np.float64)
+
+
+def engine_inputs(bridge: Bridge) -> tuple[BridgeGeometry, EngineConfig]:
+    """The geometry and engine configuration of a stored bridge."""
+    geometry = BridgeGeometry(
+        spans_m=tuple(float(s) for s in bridge.spans_m),
+        pier_positions_m=tuple(float(p) for p in bridge.pier_positions_m),
+        length_m=float(bridge.length_m),
+    )
+    kwargs = {
+        k: tuple(v) if isinstance(v, list) else v for k, v in dict(bridge.engine_config).items()
+    }
+    return geometry, EngineConfig(**kwargs)
+
+
+def engine_config_kwargs(values: dict[str, Any]) -> dict[str, Any]:
+    """Validate engine settings by building an ``EngineConfig``; JSON-ready kwargs back.
+
+    Raises
+    ------
+    ValueError
+        Naming the field, for an unknown field or a value the engine refuses.
+    """
+    names = {f.name for f in dataclasses.fields(EngineConfig)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise KeyError(unknown[0])
+    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    validate_config(EngineConfig(**kwargs))  # DetectionInputError (a ValueError) names the field
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in kwargs.items()}
+
+
+def _config_key(bridge: Bridge) -> str:
+    blob = json.dumps(
+        [bridge.spans_m, bridge.pier_positions_m, bridge.length_m, bridge.engine_config],
+        sort_keys=True,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def fingerprint(*, bridge_id: str, batch_size: int, indicator: str, chart: str) -> str:
+    """Alertmanager-style fingerprint (16 hex digits) of an alarm's labels."""
+    labels = f"batch_size={batch_size},bridge={bridge_id},chart={chart},indicator={indicator}"
+    return hashlib.sha256(labels.encode()).hexdigest()[:16]
+
+
+def _iso(value: dt.datetime | None) -> str | None:
+    if value is None:
+        return None
+    return repository.as_utc(value).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def alarm_document(alarm: Alarm, *, provenance: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The public JSON shape of an alarm (also the feed's snapshot)."""
+    doc: dict[str, Any] = {
+        "id": int(alarm.id),
+        "fingerprint": alarm.fingerprint,
+        "labels": {
+            "alertname": "ScourIndicatorOutOfControl",
+            "bridge": alarm.bridge_id,
+            "batch_size": str(alarm.batch_size),
+            "indicator": alarm.indicator,
+            "chart": alarm.chart,
+        },
+        "annotations": dict(alarm.annotations),
+        "starts_at": alarm.starts_at,
+        "ends_at": _iso(alarm.ends_at),
+        "status": alarm.status,
+        "engine_state": alarm.engine_state,
+        "raised_at_sequence": alarm.raised_at_sequence,
+        "cleared_at_sequence": alarm.cleared_at_sequence,
+        "location_m": alarm.location_m,
+        "nearest_pier_m": alarm.nearest_pier_m,
+        "si": alarm.si,
+        "limit": alarm.limit,
+        "acknowledged_by": alarm.acknowledged_by,
+        "resolved_by": alarm.resolved_by,
+    }
+    if provenance is not None:
+        doc["provenance"] = provenance
+    return doc
+
+
+@dataclass
+class _Cached:
+    engine: Engine
+    config_key: str
+
+
+@dataclass
+class _Outcome:
+    sequence: int
+    event: Event | None  # None: lost (gap timeout) or refused
+    result: EventResult | None
+    lost_reason: str | None
+
+
+@dataclass(frozen=True)
+class PassResult:
+    """What one call of :meth:`Processor.process_bridge` did."""
+
+    processed: int
+    lost: int
+    alarm_changes: int
+    backlog: int
+
+
+class Processor:
+    """Processes stored events of bridges; one instance per worker process.
+
+    Parameters
+    ----------
+    db : Database
+        The service database.
+    chunk_events : int
+        Most events per persisting transaction.
+    checkpoint_every_events : int
+        Engine snapshot interval. [events]
+    gap_timeout_s : float
+        How long a missing sequence may hold later events back. [s]
+    lease_s : float
+        Processing lease duration. [s]
+    on_processed : callable, optional
+        Called with ``(bridge_id, n_events, n_alarm_changes, n_lost)`` after each commit.
+    """
+
+    def __init__(
+        self,
+        db: Database,
+        *,
+        chunk_events: int = 25,
+        checkpoint_every_events: int = 100,
+        gap_timeout_s: float = 300.0,
+        lease_s: float = 30.0,
+        on_processed: Callable[[str, int, int, int], None] | None = None,
+        on_rebuild: Callable[[], None] | None = None,
+    ) -> None:
+        self.db = db
+        self.chunk_events = chunk_events
+        self.checkpoint_every_events = checkpoint_every_events
+        self.gap_timeout_s = gap_timeout_s
+        self.lease_s = lease_s
+        self.owner = f"{uuid.uuid4().hex[:12]}"
+        self._on_processed = on_processed
+        self._on_rebuild = on_rebuild
+        self._cache: dict[str, _Cached] = {}
+        self._locks: dict[str, threading.Lock] = {}
+        self._locks_guard = threading.Lock()
+
+    def _lock(self, bridge_id: str) -> threading.Lock:
+        with self._locks_guard:
+            return self._locks.setdefault(bridge_id, threading.Lock())
+
+    # --- engine state -------------------------------------------------------------------
+
+    def _engine_for(self, bridge: Bridge, processed_through: int, lost: list[int]) -> Engine:
+        """The engine whose state is 'after processed_through' (cached or rebuilt)."""
+        key = _config_key(bridge)
+        expected_next = processed_through - bisect_right(lost, processed_through) + 1
+        cached = self._cache.get(bridge.id)
+        if (
+            cached is not None
+            and cached.config_key == key
+            and cached.engine.next_sequence == expected_next
+        ):
+            return cached.engine
+        self._cache.pop(bridge.id, None)
+        engine = self.rebuild(bridge, processed_through, lost)
+        self._cache[bridge.id] = _Cached(engine=engine, config_key=key)
+        return engine
+
+    def rebuild(self, bridge: Bridge, processed_through: int, lost: list[int]) -> Engine:
+        """Rebuild the engine state after ``processed_through`` from the database.
+
+        The newest checkpoint at or before it (of this engine version), then the stored
+        events after the checkpoint, skipping the lost/refused sequences.
+        """
+        if self._on_rebuild is not None:
+            self._on_rebuild()
+        geometry, config = engine_inputs(bridge)
+        lost_set = set(lost)
+        with self.db.read() as session:
+            cp = repository.latest_checkpoint(
+                session=session,
+                bridge_id=bridge.id,
+                at_most=processed_through,
+                engine_version=Engine.ENGINE_VERSION,
+            )
+            engine = Engine.restore(cp.data) if cp is not None else Engine(geometry, config)
+        first = cp.sequence + 1 if cp is not None else 1
+        while first <= processed_through:
+            last = min(processed_through, first + 49)
+            with self.db.read() as session:
+                events = repository.events_from(
+                    session=session, bridge_id=bridge.id, first_sequence=first, last_sequence=last
+                )
+            for ev in events:
+                if ev.sequence in lost_set:
+                    continue
+                engine.process(_input(ev, to_engine(ev.sequence, lost)))
+            first = last + 1
+        return engine
+
+    # --- one pass -----------------------------------------------------------------------
+
+    def process_bridge(self, bridge_id: str, *, max_events: int | None = None) -> PassResult:
+        """Process what is ready on one bridge; returns counts. Blocking (run in a thread)."""
+        lock = self._lock(bridge_id)
+        if not lock.acquire(blocking=False):
+            return PassResult(0, 0, 0, -1)
+        try:
+            with self.db.write() as session:
+                if repository.get_processing(session=session, bridge_id=bridge_id) is None:
+                    return PassResult(0, 0, 0, 0)
+                if not repository.try_take_lease(
+                    session=session, bridge_id=bridge_id, owner=self.owner, seconds=self.lease_s
+                ):
+                    return PassResult(0, 0, 0, -1)
+            try:
+                return self._drain(bridge_id, max_events=max_events)
+            finally:
+                with self.db.write() as session:
+                    repository.release_lease(session=session, bridge_id=bridge_id, owner=self.owner)
+        finally:
+            lock.release()
+
+    def _drain(self, bridge_id: str, *, max_events: int | None) -> PassResult:
+        processed = lost_total = changes_total = 0
+        backlog = 0
+        while max_events is None or processed + lost_total < max_events:
+            with self.db.read() as session:
+                bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
+                proc = repository.get_processing(session=session, bridge_id=bridge_id)
+                if bridge is None or proc is None:
+                    break
+                start = proc.processed_through_sequence
+                n = self.chunk_events
+                if max_events is not None:
+                    n = min(n, max_events - processed - lost_total)
+                events = repository.events_from(
+                    session=session,
+                    bridge_id=bridge_id,
+                    first_sequence=start + 1,
+                    last_sequence=start + n,
+                )
+                top = repository.max_sequence(session=session, bridge_id=bridge_id)
+                lost = [
+                    r.sequence
+                    for r in repository.lost_sequences(session=session, bridge_id=bridge_id)
+                ]
+                backlog = max(0, top - start)
+                waiting_since = None
+                if not events or events[0].sequence != start + 1:
+                    waiting_since = repository.earliest_received_after(
+                        session=session, bridge_id=bridge_id, sequence=start
+                    )
+            run = _contiguous(events, start + 1)
+            outcomes: list[_Outcome] = []
+            if not run:
+                if waiting_since is None:
+                    break  # nothing beyond: all done
+                age = (repository.utcnow() - waiting_since).total_seconds()
+                if age < self.gap_timeout_s:
+                    break  # hold later events back
+                outcomes.append(
+                    _Outcome(
+                        start + 1,
+                        None,
+                        None,
+                        f"gap timeout: not received within {self.gap_timeout_s:g} s "
+                        "of a later event",
+                    )
+                )
+            engine = self._engine_for(bridge, start, lost)
+            try:
+                skipped = list(lost)
+                for ev in run:
+                    try:
+                        result = engine.process(_input(ev, to_engine(ev.sequence, skipped)))
+                    except DetectionInputError as exc:
+                        outcomes.append(
+                            _Outcome(ev.sequence, ev, None, f"refused: {exc.field}: {exc}")
+                        )
+                        skipped.append(ev.sequence)
+                    else:
+                        outcomes.append(
+                            _Outcome(ev.sequence, ev, to_wire_result(result, skipped), None)
+                        )
+                committed = self._persist(bridge, start, outcomes, engine)
+            except BaseException:
+                self._cache.pop(bridge_id, None)
+                raise
+            if not committed:
+                self._cache.pop(bridge_id, None)
+                break
+            n_proc = sum(1 for o in outcomes if o.result is not None)
+            n_lost = len(outcomes) - n_proc
+            n_changes = sum(len(o.result.alarm_changes) for o in outcomes if o.result is not None)
+            processed += n_proc
+            lost_total += n_lost
+            changes_total += n_changes
+            backlog = max(0, backlog - len(outcomes))
+            if self._on_processed is not None:
+                self._on_processed(bridge_id, n_proc, n_changes, n_lost)
+        return PassResult(processed, lost_total, changes_total, backlog)
+
+    def _persist(
+        self, bridge: Bridge, start: int, outcomes: list[_Outcome], engine: Engine
+    ) -> bool:
+        """Write the outcomes and advance ``processed_through_sequence``, atomically."""
+        last = outcomes[-1].sequence
+        with self.db.write() as session:
+            proc = repository.get_processing(session=session, bridge_id=bridge.id, for_update=True)
+            current = repository.get_bridge(session=session, bridge_id=bridge.id)
+            if (
+                proc is None
+                or current is None
+                or proc.processed_through_sequence != start
+                or _config_key(current) != _config_key(bridge)
+            ):
+                session.rollback()
+                return False
+            _, config = engine_inputs(bridge)
+            prov = dict(engine_provenance(config))
+            prov.setdefault("engine_version", Engine.ENGINE_VERSION)
+            prov_id = repository.provenance_id(session=session, data=prov)
+            points: list[dict[str, Any]] = []
+            changes: list[tuple[Any, Event]] = []
+            for o in outcomes:
+                if o.result is None:
+                    repository.add_lost_sequence(
+                        session=session,
+                        bridge_id=bridge.id,
+                        sequence=o.sequence,
+                        reason=str(o.lost_reason),
+                    )
+                    continue
+                assert o.event is not None
+                if o.result.baseline is not None:
+                    self._store_baseline(session, bridge, o.result, prov_id)
+                    proc.baseline_sequence = o.sequence
+                for p in o.result.points:
+                    points.append(
+                        {
+                            "bridge_id": bridge.id,
+                            "sequence": p.sequence,
+                            "batch_size": p.batch_size,
+                            "indicator": p.indicator,
+                            "chart": p.chart,
+                            "si": float(p.si),
+                            "location_m": float(p.location_m),
+                            "limit": None if p.limit is None else float(p.limit),
+                            "provenance_id": prov_id,
+                        }
+                    )
+                changes.extend((c, o.event) for c in o.result.alarm_changes)
+            repository.add_points(session=session, rows=points)
+            if changes:
+                cursor = repository.next_cursors(session=session, n=len(changes))
+                for i, (change, event) in enumerate(changes):
+                    self._store_change(session, bridge, change, event, prov_id, cursor + i)
+            proc.processed_through_sequence = last
+            proc.updated_at = repository.utcnow()
+            proc.lease_until = repository.utcnow() + dt.timedelta(seconds=self.lease_s)
+            if last // self.checkpoint_every_events > start // self.checkpoint_every_events:
+                repository.save_checkpoint(
+                    session=session,
+                    bridge_id=bridge.id,
+                    sequence=last,
+                    engine_version=Engine.ENGINE_VERSION,
+                    data=engine.snapshot(),
+                )
+        return True
+
+    @staticmethod
+    def _store_baseline(session: Any, bridge: Bridge, result: EventResult, prov_id: int) -> None:
+        b = result.baseline
+        assert b is not None
+        moduli = np.ascontiguousarray(b.mean_moduli, dtype="<f8")
+        existing = repository.get_baseline(session=session, bridge_id=bridge.id)
+        if existing is not None:
+            session.delete(existing)
+            session.flush()
+        repository.put_baseline(
+            session=session,
+            baseline=Baseline(
+                bridge_id=bridge.id,
+                sequence=result.sequence,
+                bridge_start_m=float(b.bridge_start_m),
+                bridge_end_m=float(b.bridge_end_m),
+                n_frequencies=int(moduli.shape[0]),
+                n_positions=int(moduli.shape[1]),
+                frequencies_hz=np.ascontiguousarray(b.frequencies_hz, dtype="<f8").tobytes(),
+                positions_m=np.ascontiguousarray(b.positions_m, dtype="<f8").tobytes(),
+                mean_moduli=moduli.tobytes(),
+                limits=[
+                    {"batch_size": k[0], "indicator": k[1], "chart": k[2], "limit": float(v)}
+                    for k, v in sorted(b.limits.items())
+                ],
+                provenance_id=prov_id,
+                created_at=repository.utcnow(),
+            ),
+        )
+
+    @staticmethod
+    def _store_change(
+        session: Any, bridge: Bridge, change: Any, event: Event, prov_id: int, cursor: int
+    ) -> None:
+        if change.kind == "raised":
+            pier = None if change.nearest_pier_m is None else float(change.nearest_pier_m)
+            where = f"{float(change.location_m):.1f} m from the bridge start"
+            if pier is not None:
+                where += f", nearest pier at {pier:g} m"
+            alarm = Alarm(
+                bridge_id=bridge.id,
+                fingerprint=fingerprint(
+                    bridge_id=bridge.id,
+                    batch_size=change.batch_size,
+                    indicator=change.indicator,
+                    chart=change.chart,
+                ),
+                batch_size=change.batch_size,
+                indicator=change.indicator,
+                chart=change.chart,
+                raised_at_sequence=change.raised_at_sequence,
+                status="firing",
+                engine_state="active",
+                cleared_at_sequence=None,
+                starts_at=event.recorded_at,
+                ends_at=None,
+                si=float(change.si),
+                limit=float(change.limit),
+                location_m=float(change.location_m),
+                nearest_pier_m=pier,
+                annotations={
+                    "summary": f"Possible scour on {bridge.name}: {where}",
+                    "description": (
+                        f"{change.indicator} scour indicator ({change.chart} chart, batches of "
+                        f"{change.batch_size} events) {float(change.si):.4g} above its control "
+                        f"limit {float(change.limit):.4g} at event {change.sequence}. "
+                        "Inspect the foundations; resolve when done."
+                    ),
+                },
+                provenance_id=prov_id,
+            )
+            session.add(alarm)
+            session.flush()
+        else:
+            found = repository.find_episode(
+                session=session,
+                bridge_id=bridge.id,
+                batch_size=change.batch_size,
+                indicator=change.indicator,
+                chart=change.chart,
+                raised_at_sequence=change.raised_at_sequence,
+            )
+            if found is None:
+                return
+            alarm = found
+            alarm.engine_state = "cleared"
+            alarm.cleared_at_sequence = change.sequence
+            session.flush()
+        repository.add_alarm_change(
+            session=session,
+            cursor=cursor,
+            alarm=alarm,
+            kind=str(change.kind),
+            sequence=change.sequence,
+            snapshot=alarm_document(alarm),
+        )
+
+
+def to_engine(sequence: int, skipped: list[int]) -> int:
+    """Wire sequence -> the engine's gap-free sequence (``skipped`` sorted ascending)."""
+    return sequence - bisect_right(skipped, sequence)
+
+
+def to_wire(engine_sequence: int, skipped: list[int]) -> int:
+    """The engine's gap-free sequence -> wire sequence (``skipped`` sorted ascending)."""
+    wire = engine_sequence
+    for s in skipped:
+        if s <= wire:
+            wire += 1
+        else:
+            break
+    return wire
+
+
+def to_wire_result(result: EventResult, skipped: list[int]) -> EventResult:
+    """An engine result with every sequence mapped back to wire sequences."""
+    if not skipped:
+        return result
+    return dataclasses.replace(
+        result,
+        sequence=to_wire(result.sequence, skipped),
+        points=tuple(
+            dataclasses.replace(p, sequence=to_wire(p.sequence, skipped)) for p in result.points
+        ),
+        alarm_changes=tuple(
+            dataclasses.replace(
+                c,
+                sequence=to_wire(c.sequence, skipped),
+                raised_at_sequence=to_wire(c.raised_at_sequence, skipped),
+            )
+            for c in result.alarm_changes
+        ),
+    )
+
+
+def _input(ev: Event, engine_sequence: int) -> EventInput:
+    return EventInput(
+        sequence=engine_sequence,
+        sample_rate_hz=float(ev.sample_rate_hz),
+        speed_m_s=float(ev.speed_m_s),
+        accel_m_s2=samples_from_bytes(ev.accel_f32),
+    )
+
+
+def _contiguous(events: Iterable[Event], first: int) -> list[Event]:
+    out = []
+    expect = first
+    for ev in events:
+        if ev.sequence != expect:
+            break
+        out.append(ev)
+        expect += 1
+    return out

@@ -1,0 +1,294 @@
+"""Pydantic models of the wire format (``scour-events/1``) and of the HTTP API.
+
+Units are in every physical name and in the Field descriptions.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+PositiveLength = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+BRIDGE_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"
+EVENT_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:-]*$"
+RECORDED_AT_PATTERN = r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?Z$"
+MAX_SEQUENCE = 2_147_483_647
+Role = Literal["ingest", "read", "admin"]
+
+
+class WireEvent(BaseModel):
+    """One train crossing in the ``scour-events/1`` shape (see docs/wire-format.md)."""
+
+    model_config = ConfigDict(strict=True, extra="forbid", frozen=True)
+
+    event_id: str = Field(
+        min_length=1,
+        max_length=128,
+        pattern=EVENT_ID_PATTERN,
+        description="Unique identifier; a retry with the same id and content is idempotent.",
+    )
+    sequence: int = Field(
+        ge=1, le=MAX_SEQUENCE, description="1-based arrival order on this bridge, no gaps."
+    )
+    recorded_at: str = Field(
+        pattern=RECORDED_AT_PATTERN,
+        max_length=40,
+        description="UTC time of the recording start, ISO-8601 with a trailing Z.",
+    )
+    sample_rate_hz: float = Field(
+        gt=0, allow_inf_nan=False, description="Sampling rate of accel_m_s2. [Hz]"
+    )
+    speed_m_s: float = Field(
+        gt=0, allow_inf_nan=False, description="Train speed, constant over the crossing. [m/s]"
+    )
+    accel_m_s2: list[FiniteFloat] = Field(
+        min_length=1,
+        description="Vertical acceleration of the leading bogie from the recording start. [m/s²]",
+    )
+
+
+class BridgeIn(BaseModel):
+    """``PUT /v1/bridges/{bridge_id}``: the bridge as the analyst knows it and engine settings."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=200, description="Human-readable name.")
+    length_m: PositiveLength | None = Field(
+        None, description="Total bridge length; default the sum of spans_m. [m]"
+    )
+    spans_m: list[PositiveLength] = Field(
+        min_length=1, max_length=200, description="Span lengths in the direction of travel. [m]"
+    )
+    pier_positions_m: list[PositiveLength] = Field(
+        max_length=200, description="Internal piers, from the bridge start. [m]"
+    )
+    baseline_events: int = Field(
+        ge=1, le=100_000, description="The first N events are known to be healthy."
+    )
+    batch_sizes: list[Annotated[int, Field(ge=1, le=100_000)]] | None = Field(
+        None, min_length=1, max_length=16, description="Moving-batch sizes. [events]"
+    )
+    f_min_hz: PositiveLength | None = Field(None, description="Lowest CWT frequency. [Hz]")
+    f_max_hz: PositiveLength | None = Field(None, description="Highest CWT frequency. [Hz]")
+    f_step_hz: PositiveLength | None = Field(None, description="CWT frequency step. [Hz]")
+    wavelet: str | None = Field(
+        None, max_length=40, description="PyWavelets name, e.g. cmor1.0-1.5."
+    )
+    indicator: Literal["improved", "paper"] | None = Field(
+        None, description="The scour indicator that drives the alarms."
+    )
+    target_arl_trains: PositiveLength | None = Field(
+        None, description="Target in-control average run length of the charts. [events]"
+    )
+    calibration_events: int | None = Field(
+        None, ge=0, le=100_000, description="Declared healthy calibration window. [events]"
+    )
+    seed: int | None = Field(None, ge=0, le=2**31 - 1, description="Bootstrap seed.")
+    engine_options: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Further EngineConfig fields (JSON scalars or lists), by name.",
+    )
+
+    @field_validator("pier_positions_m")
+    @classmethod
+    def _sorted(cls, value: list[float]) -> list[float]:
+        if any(b <= a for a, b in itertools.pairwise(value)):
+            raise ValueError("pier positions must be strictly increasing")
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> BridgeIn:
+        length = self.bridge_length_m()
+        if not math.isclose(length, sum(self.spans_m), rel_tol=1e-6) and self.length_m is not None:
+            if length < sum(self.spans_m) * (1 - 1e-6):
+                raise ValueError("length_m is shorter than the sum of spans_m")
+        if self.pier_positions_m and self.pier_positions_m[-1] >= length:
+            raise ValueError("pier_positions_m must lie inside the bridge (< length_m)")
+        if self.f_min_hz is not None and self.f_max_hz is not None:
+            if self.f_min_hz >= self.f_max_hz:
+                raise ValueError("f_min_hz must be below f_max_hz")
+        return self
+
+    def bridge_length_m(self) -> float:
+        """``length_m`` or the sum of the spans. [m]"""
+        return float(self.length_m) if self.length_m is not None else float(sum(self.spans_m))
+
+
+class BridgeEnds(BaseModel):
+    """Bridge ends estimated from the baseline, from the recording start. [m]"""
+
+    bridge_start_m: float
+    bridge_end_m: float
+
+
+class LatestIndicator(BaseModel):
+    """The newest S.I. value of one series."""
+
+    batch_size: int
+    indicator: str
+    chart: str
+    sequence: int
+    si: float
+    location_m: float = Field(description="Estimated location from the bridge start. [m]")
+    limit: float | None
+
+
+class AlarmOut(BaseModel):
+    """An alarm, in the shape operators know from Alertmanager plus scour fields."""
+
+    id: int
+    fingerprint: str
+    labels: dict[str, str]
+    annotations: dict[str, str]
+    starts_at: str = Field(description="recorded_at of the event that raised it (UTC).")
+    ends_at: str | None = Field(description="When a person resolved it (UTC), else null.")
+    status: Literal["firing", "acknowledged", "resolved"]
+    engine_state: Literal["active", "cleared"]
+    raised_at_sequence: int
+    cleared_at_sequence: int | None
+    location_m: float = Field(description="Estimated scour location from the bridge start. [m]")
+    nearest_pier_m: float | None = Field(description="Nearest pier position. [m]")
+    si: float
+    limit: float
+    acknowledged_by: str | None = None
+    resolved_by: str | None = None
+    provenance: dict[str, Any] | None = None
+
+
+class BridgeOut(BaseModel):
+    """A bridge with its processing status."""
+
+    id: str
+    name: str
+    length_m: float
+    spans_m: list[float]
+    pier_positions_m: list[float]
+    baseline_events: int
+    engine_config: dict[str, Any]
+    events_stored: int
+    processed_through_sequence: int
+    max_sequence: int
+    lost_sequences: list[dict[str, Any]]
+    waiting_for_sequence: int | None = Field(
+        description="The missing sequence holding later events back, if any."
+    )
+    baseline_state: Literal["collecting", "established"]
+    bridge_ends: BridgeEnds | None
+    latest: list[LatestIndicator]
+    open_alarms: list[AlarmOut]
+    last_error: str | None
+
+
+class BridgeList(BaseModel):
+    """``GET /v1/bridges``."""
+
+    bridges: list[BridgeOut]
+
+
+class EventStored(BaseModel):
+    """Answer to one stored (201) or duplicate (200) event."""
+
+    bridge_id: str
+    event_id: str
+    sequence: int
+    status: Literal["stored", "duplicate"]
+    n_samples: int
+    content_sha256: str
+
+
+class BulkItem(BaseModel):
+    """The result of one event of a bulk POST."""
+
+    index: int
+    event_id: str | None
+    sequence: int | None
+    status: int = Field(description="201 stored, 200 duplicate, 409 conflict, 422 invalid.")
+    detail: str | None = None
+    errors: list[dict[str, str]] | None = None
+
+
+class BulkResult(BaseModel):
+    """``POST /v1/bridges/{bridge_id}/events:bulk``."""
+
+    results: list[BulkItem]
+    stored: int
+    duplicates: int
+    rejected: int
+
+
+class IndicatorSample(BaseModel):
+    """One point of an S.I. series."""
+
+    sequence: int
+    indicator: str
+    chart: str
+    si: float
+    location_m: float = Field(description="Estimated location from the bridge start. [m]")
+    limit: float | None
+
+
+class IndicatorSeries(BaseModel):
+    """``GET /v1/bridges/{bridge_id}/indicator``."""
+
+    bridge_id: str
+    batch_size: int
+    points: list[IndicatorSample]
+    next_after_sequence: int
+    provenance: dict[str, Any] | None
+
+
+class BaselineOut(BaseModel):
+    """``GET /v1/bridges/{bridge_id}/baseline``."""
+
+    bridge_id: str
+    state: Literal["collecting", "established"]
+    baseline_events: int
+    sequence: int | None
+    bridge_ends: BridgeEnds | None
+    n_frequencies: int | None
+    n_positions: int | None
+    frequency_range_hz: list[float] | None
+    position_range_m: list[float] | None
+    mean_modulus: dict[str, float] | None = Field(
+        None, description="min, mean, max of the baseline moduli matrix. [m/s²]"
+    )
+    limits: list[dict[str, Any]] | None
+    provenance: dict[str, Any] | None
+
+
+class AlarmChangeOut(BaseModel):
+    """One entry of the alarm feed."""
+
+    cursor: int
+    change: Literal["raised", "cleared", "acknowledged", "resolved"]
+    at: str
+    sequence: int | None
+    bridge_id: str
+    alarm: dict[str, Any]
+
+
+class AlarmFeed(BaseModel):
+    """``GET /v1/alarms``."""
+
+    changes: list[AlarmChangeOut]
+    next_cursor: int
+
+
+class AlarmAction(BaseModel):
+    """Body of ack/resolve (optional)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    by: str | None = Field(None, max_length=200, description="Who acts.")
+    comment: str | None = Field(None, max_length=2000)
+
+
+class Health(BaseModel):
+    """Liveness/readiness."""
+
+    status: str
+    detail: str | None = None
