@@ -1,0 +1,330 @@
+"""The imperative shell of the simulator: simulate every event of a scenario and write the dataset.
+
+Seeding: ``SeedSequence(seed).spawn(2)`` gives a *line* seed (approach and exit lengths, then the
+rail profile, shared by every crossing) and an *events* seed whose ``spawn(n_events)`` children
+seed event 1, 2, ... (vehicle draw, trigger jitter, noise, in that order). Results therefore do not
+depend on the number of workers, and the healthy events do not depend on the scour settings.
+
+Output (``scour-events/1``, see ``docs/wire-format.md``): ``OUT_DIR/manifest.json`` and
+``OUT_DIR/events.jsonl.gz``; the answer key ``ANSWER_DIR/answer.json`` (contract 2) is written
+only to the answer directory, which may not be the dataset directory or inside it.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import gzip
+import io
+import json
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from simulator.bridge import foundation_stiffnesses
+from simulator.errors import ScenarioError
+from simulator.integrate import Integrator, prepare, simulate_crossing
+from simulator.interaction import build_structure
+from simulator.noise import add_noise
+from simulator.population import (
+    CarriagePopulation,
+    QuarterCarPopulation,
+    VehicleDraw,
+    draw_carriage,
+    draw_quarter_car,
+)
+from simulator.profile import Profile, generate_profile
+from simulator.scenario import Scenario
+from simulator.track import TrackParams
+from simulator.vehicle import CarriageParams, QuarterCarParams, VehicleModel, carriage, quarter_car
+
+FORMAT = "scour-events/1"
+ANSWER_FORMAT = "scour-events-answer/1"
+TRACK_MARGIN_M = 15.0
+MAX_SPEED_M_S = 50.0
+
+
+@dataclass(frozen=True)
+class LineSetup:
+    """Dataset-level quantities derived from the seed (the analyst knows none of them).
+
+    Attributes
+    ----------
+    approach_m, exit_m : recorded lengths before / after the bridge [m]
+    profile : the rail profile of the line
+    track_start_m, track_end_m : extent of the modelled track (bridge start at 0) [m]
+    """
+
+    approach_m: float
+    exit_m: float
+    profile: Profile
+    track_start_m: float
+    track_end_m: float
+
+
+def _seed_sequences(sc: Scenario) -> tuple[np.random.SeedSequence, np.random.SeedSequence]:
+    line, events = np.random.SeedSequence(sc.seed).spawn(2)
+    return line, events
+
+
+def _vehicle_extent(sc: Scenario) -> tuple[float, float]:
+    veh = _vehicle(sc, VehicleDraw(speed_m_s=1.0, body_mass_kg=1.0, body_inertia_kg_m2=1.0))
+    return veh.length_behind_m, veh.length_ahead_m
+
+
+def line_setup(sc: Scenario) -> LineSetup:
+    """Approach and exit lengths and the rail profile of the dataset (seeded)."""
+    line_ss, _ = _seed_sequences(sc)
+    rng = np.random.default_rng(line_ss)
+    approach = float(rng.uniform(*sc.approach_range_m))
+    exit_ = float(rng.uniform(*sc.exit_range_m))
+    profile = generate_profile(rng=rng)
+    if sc.approach_m is not None:
+        approach = float(sc.approach_m)
+    if sc.exit_m is not None:
+        exit_ = float(sc.exit_m)
+    behind, ahead = _vehicle_extent(sc)
+    start = -approach - MAX_SPEED_M_S * sc.trigger_jitter_s - behind - TRACK_MARGIN_M
+    end = sc.bridge_length_m + exit_ + ahead + TRACK_MARGIN_M
+    if start < profile.x0_m or end > profile.x_end_m:
+        raise ScenarioError("approach_m", "approach + bridge + exit exceed the generated profile")
+    return LineSetup(
+        approach_m=approach,
+        exit_m=exit_,
+        profile=profile,
+        track_start_m=start,
+        track_end_m=end,
+    )
+
+
+def _vehicle(sc: Scenario, draw: VehicleDraw) -> VehicleModel:
+    if sc.model == "carriage":
+        return carriage(
+            CarriageParams(),
+            body_mass_kg=draw.body_mass_kg,
+            body_inertia_kg_m2=draw.body_inertia_kg_m2,
+        )
+    return quarter_car(QuarterCarParams(), body_mass_kg=draw.body_mass_kg)
+
+
+def draw_vehicle(sc: Scenario, rng: np.random.Generator) -> VehicleDraw:
+    """One event's vehicle from the scenario's population (Table 5 or §4.1)."""
+    if sc.model == "carriage":
+        return draw_carriage(rng, CarriagePopulation())
+    return draw_quarter_car(rng, QuarterCarPopulation())
+
+
+class EventSimulator:
+    """Holds the prepared structures (healthy and scoured) of one scenario; simulates events.
+
+    A thin holder: it caches the factorised integrators and calls the pure functions.
+    """
+
+    def __init__(self, sc: Scenario, line: LineSetup | None = None) -> None:
+        self.scenario = sc
+        self.line = line_setup(sc) if line is None else line
+        self._integrators: dict[bool, Integrator] = {}
+        self._event_ss = _seed_sequences(sc)[1]
+
+    def integrator(self, scoured: bool) -> Integrator:
+        """The prepared structure, built on first use."""
+        if scoured not in self._integrators:
+            sc = self.scenario
+            bp = sc.bridge_params()
+            kf = foundation_stiffnesses(
+                bp,
+                scour_pier_m=sc.scour_pier_m if scoured else None,
+                severity=sc.severity if scoured else 0.0,
+            )
+            structure = build_structure(
+                bridge=bp,
+                foundation_stiffness_n_m=kf,
+                track=TrackParams() if sc.track else None,
+                x_start_m=self.line.track_start_m,
+                x_end_m=self.line.track_end_m,
+            )
+            self._integrators[scoured] = prepare(
+                structure, dt_s=1.0 / (sc.sample_rate_hz * sc.substeps), alpha=sc.hht_alpha
+            )
+        return self._integrators[scoured]
+
+    def simulate(self, sequence: int) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Simulate event ``sequence`` (1-based): ``(wire event, truth)``."""
+        sc = self.scenario
+        rng = np.random.default_rng(
+            np.random.SeedSequence(
+                entropy=self._event_ss.entropy,
+                spawn_key=(*self._event_ss.spawn_key, sequence - 1),
+                pool_size=self._event_ss.pool_size,
+            )
+        )
+        draw = draw_vehicle(sc, rng)
+        jitter = (
+            float(rng.uniform(-sc.trigger_jitter_s, sc.trigger_jitter_s))
+            if sc.trigger_jitter_s > 0
+            else 0.0
+        )
+        scoured = sc.is_scoured(sequence)
+        vehicle = _vehicle(sc, draw)
+        v = draw.speed_m_s
+        x0 = -self.line.approach_m + v * jitter
+        x_end = sc.bridge_length_m + self.line.exit_m
+        n_samples = int(np.floor((x_end - x0) / v * sc.sample_rate_hz)) + 1
+        result = simulate_crossing(
+            self.integrator(scoured),
+            vehicle,
+            self.line.profile,
+            x_lead_start_m=x0,
+            speed_m_s=v,
+            n_samples=n_samples,
+            substeps=sc.substeps,
+        )
+        accel = add_noise(result.sensor_accel_m_s2, level=sc.noise_level, rng=rng)
+        start = dt.datetime.fromisoformat(sc.start_time.replace("Z", "+00:00"))
+        when = start + dt.timedelta(seconds=sc.event_interval_s * (sequence - 1))
+        event = {
+            "event_id": f"{sc.bridge_id}-{sequence:06d}",
+            "sequence": sequence,
+            "recorded_at": when.strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "sample_rate_hz": float(sc.sample_rate_hz),
+            "speed_m_s": round(v, 6),
+            "accel_m_s2": np.round(accel, 7).tolist(),
+        }
+        truth = {
+            "sequence": sequence,
+            "speed_m_s": round(v, 6),
+            "body_mass_kg": round(draw.body_mass_kg, 3),
+            "body_inertia_kg_m2": (
+                None if draw.body_inertia_kg_m2 is None else round(draw.body_inertia_kg_m2, 1)
+            ),
+            "trigger_offset_s": round(jitter, 6),
+            "scoured": scoured,
+        }
+        return event, truth
+
+
+_WORKER: dict[str, EventSimulator] = {}
+
+
+def _init_worker(sc: Scenario, line: LineSetup) -> None:
+    _WORKER["sim"] = EventSimulator(sc, line)
+
+
+def _work(sequence: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    return _WORKER["sim"].simulate(sequence)
+
+
+def simulate_events(
+    sc: Scenario, *, workers: int | None = None
+) -> Iterator[tuple[dict[str, Any], dict[str, Any]]]:
+    """Simulate every event of ``sc``; yields ``(wire event, truth)`` in sequence order.
+
+    ``workers=None`` uses every core; ``workers=1`` runs in this process. The results are the
+    same whatever the number of workers.
+    """
+    n_workers = (os.cpu_count() or 1) if workers is None else int(workers)
+    if n_workers < 1:
+        raise ScenarioError("workers", "must be >= 1")
+    line = line_setup(sc)
+    n_workers = min(n_workers, sc.n_events)
+    sequences = range(1, sc.n_events + 1)
+    if n_workers == 1:
+        sim = EventSimulator(sc, line)
+        for s in sequences:
+            yield sim.simulate(s)
+        return
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(n_workers, initializer=_init_worker, initargs=(sc, line)) as pool:
+        yield from pool.imap(_work, sequences, chunksize=1)
+
+
+def manifest(sc: Scenario) -> dict[str, Any]:
+    """The dataset's manifest.json: the bridge as the analyst knows it, nothing more."""
+    bp = sc.bridge_params()
+    return {
+        "format": FORMAT,
+        "bridge": {
+            "id": sc.bridge_id,
+            "name": sc.bridge_name,
+            "length_m": bp.length_m,
+            "spans_m": list(bp.spans_m),
+            "pier_positions_m": list(bp.pier_positions_m),
+        },
+        "baseline_events": sc.baseline_events,
+        "description": (
+            f"{sc.n_events} simulated crossings of the leading-bogie accelerometer "
+            f"({'10-DOF carriage' if sc.model == 'carriage' else 'quarter car'}), "
+            f"{sc.sample_rate_hz:g} Hz; the first {sc.baseline_events} over the healthy bridge."
+        ),
+    }
+
+
+def answer_key(sc: Scenario, line: LineSetup, truths: list[dict[str, Any]]) -> dict[str, Any]:
+    """answer.json (contract 2): what the analyst must find, plus the per-event truth."""
+    return {
+        "format": ANSWER_FORMAT,
+        "seed": sc.seed,
+        "model": sc.model,
+        "with_track": sc.track,
+        "onset_sequence": sc.onset_sequence if sc.severity > 0 else None,
+        "pier_position_m": sc.scour_pier_m if sc.onset_sequence is not None else None,
+        "severity": sc.severity if sc.onset_sequence is not None else 0.0,
+        "bridge_start_m": round(line.approach_m, 6),
+        "bridge_length_m": sc.bridge_length_m,
+        "approach_m": round(line.approach_m, 6),
+        "exit_m": round(line.exit_m, 6),
+        "noise_level": sc.noise_level,
+        "sample_rate_hz": sc.sample_rate_hz,
+        "scenario": sc.to_dict(),
+        "events": truths,
+    }
+
+
+def _is_within(path: Path, parent: Path) -> bool:
+    try:
+        path.relative_to(parent)
+    except ValueError:
+        return False
+    return True
+
+
+def write_dataset(
+    sc: Scenario,
+    out_dir: Path | str,
+    answer_dir: Path | str,
+    *,
+    workers: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> None:
+    """Write ``out_dir/manifest.json``, ``out_dir/events.jsonl.gz`` and ``answer_dir/answer.json``.
+
+    Byte-identical for the same scenario. ``progress(done, total)`` is called after each event.
+    """
+    out = Path(out_dir).resolve()
+    ans = Path(answer_dir).resolve()
+    if _is_within(ans, out):
+        raise ScenarioError("answer_dir", "must not be the dataset directory or inside it")
+    out.mkdir(parents=True, exist_ok=True)
+    ans.mkdir(parents=True, exist_ok=True)
+    line = line_setup(sc)
+    truths: list[dict[str, Any]] = []
+    tmp = out / "events.jsonl.gz.partial"
+    with (
+        open(tmp, "wb") as raw,
+        gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0, compresslevel=6) as gz,
+    ):
+        text = io.TextIOWrapper(gz, encoding="utf-8", newline="\n")
+        for i, (event, truth) in enumerate(simulate_events(sc, workers=workers), start=1):
+            text.write(json.dumps(event, separators=(",", ":")) + "\n")
+            truths.append(truth)
+            if progress is not None:
+                progress(i, sc.n_events)
+        text.flush()
+        text.detach()
+    tmp.replace(out / "events.jsonl.gz")
+    (out / "manifest.json").write_text(json.dumps(manifest(sc), indent=2) + "\n")
+    (ans / "answer.json").write_text(json.dumps(answer_key(sc, line, truths), indent=1) + "\n")

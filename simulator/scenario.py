@@ -1,0 +1,189 @@
+"""A blind-test scenario: everything the external party decides, in one frozen dataclass.
+
+``Scenario`` is plain data (JSON-friendly scalars and tuples); :func:`paper_blind_test` is the
+§5.2 preset. Derived, seeded quantities (approach and exit lengths, the rail profile, each event's
+vehicle) are computed by :mod:`simulator.dataset` from ``seed`` through
+``numpy.random.SeedSequence(seed).spawn``, so they do not depend on the number of workers, and
+the healthy part of a dataset does not depend on the scour settings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from simulator.bridge import BridgeParams
+from simulator.errors import ScenarioError
+
+MODELS = ("carriage", "quarter-car")
+_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """What the external party simulates.
+
+    Attributes
+    ----------
+    model : "carriage" (10-DOF, Table 3) or "quarter-car" (2-DOF, Table 1)
+    n_events : number of crossings
+    seed : master seed of the dataset
+    spans_m : span lengths [m]
+    onset_sequence : first scoured event (1-based); None: the bridge stays healthy
+    scour_pier_m : position of the scoured pier from the bridge start [m]
+    severity : fractional loss of that pier's foundation stiffness [-]
+    sample_rate_hz : output sampling rate [Hz]
+    noise_level : E_p of Eq. 7 [-]
+    approach_m, exit_m : recorded track before / after the bridge [m]; None: drawn from the
+        seed in ``approach_range_m`` / ``exit_range_m`` (unknown to the analyst)
+    baseline_events : the first N events are declared healthy in the manifest
+    trigger_jitter_s : each event's recording starts ``U(-j, j)`` seconds off nominal [s]
+    with_track : model the track of Table 4; None: True for the carriage, False for the quarter
+        car (the models of §5 and §2)
+    substeps : integration steps per output sample (dt = 1 / (substeps sample_rate_hz))
+    hht_alpha : HHT-alpha parameter of the integrator (0 = Newmark average acceleration)
+    """
+
+    model: str = "carriage"
+    n_events: int = 400
+    seed: int = 1
+    spans_m: tuple[float, ...] = (20.0,) * 6
+    onset_sequence: int | None = None
+    scour_pier_m: float | None = None
+    severity: float = 0.30
+    sample_rate_hz: float = 400.0
+    noise_level: float = 0.05
+    approach_m: float | None = None
+    exit_m: float | None = None
+    approach_range_m: tuple[float, float] = (60.0, 140.0)
+    exit_range_m: tuple[float, float] = (40.0, 80.0)
+    baseline_events: int = 200
+    trigger_jitter_s: float = 0.0
+    bridge_id: str = "sim-bridge"
+    bridge_name: str = "Simulated multi-span railway bridge"
+    with_track: bool | None = None
+    substeps: int = 1
+    hht_alpha: float = -0.05
+    flexural_rigidity_n_m2: float = 35e9 * 0.33
+    deck_mass_kg_m: float = 9600.0
+    pier_mass_kg: float = 42e3
+    pier_stiffness_n_m: float = 12.5e9
+    foundation_stiffness_n_m: float = 344e6
+    damping_ratio: float = 0.03
+    start_time: str = "2026-01-01T06:00:00Z"
+    event_interval_s: float = 1800.0
+
+    def __post_init__(self) -> None:  # noqa: PLR0912 - one check per field
+        if self.model not in MODELS:
+            raise ScenarioError("model", f"must be one of {MODELS}, got {self.model!r}")
+        if not isinstance(self.n_events, int) or self.n_events < 1:
+            raise ScenarioError("n_events", "must be an integer >= 1")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ScenarioError("seed", "must be an integer >= 0")
+        object.__setattr__(self, "spans_m", tuple(float(s) for s in self.spans_m))
+        if not self.spans_m or any(not s > 0 for s in self.spans_m):
+            raise ScenarioError("spans_m", "needs at least one span, every span > 0 m")
+        if not 1 <= self.baseline_events:
+            raise ScenarioError("baseline_events", "must be >= 1")
+        if self.onset_sequence is not None:
+            if self.onset_sequence <= self.baseline_events:
+                raise ScenarioError(
+                    "onset_sequence",
+                    f"must be > baseline_events ({self.baseline_events}): the baseline is healthy",
+                )
+            if self.scour_pier_m is None:
+                raise ScenarioError("scour_pier_m", "is required when onset_sequence is given")
+            piers = self.bridge_params().pier_positions_m
+            if not any(abs(self.scour_pier_m - p) < 1e-6 for p in piers):
+                raise ScenarioError(
+                    "scour_pier_m", f"{self.scour_pier_m} m is not an internal pier {list(piers)}"
+                )
+        if not 0 <= self.severity < 1:
+            raise ScenarioError("severity", "must be in [0, 1)")
+        if not self.sample_rate_hz > 0:
+            raise ScenarioError("sample_rate_hz", "must be > 0 Hz")
+        if not self.noise_level >= 0:
+            raise ScenarioError("noise_level", "must be >= 0")
+        for name in ("approach_m", "exit_m"):
+            val = getattr(self, name)
+            if val is not None and not val >= 10.0:
+                raise ScenarioError(name, "must be >= 10 m (room for the vehicle to settle)")
+        for name in ("approach_range_m", "exit_range_m"):
+            lo, hi = getattr(self, name)
+            if not 10.0 <= lo <= hi:
+                raise ScenarioError(name, "needs 10 m <= low <= high")
+        if not self.trigger_jitter_s >= 0:
+            raise ScenarioError("trigger_jitter_s", "must be >= 0 s")
+        if not _ID_RE.match(self.bridge_id) or len(self.bridge_id) > 64:
+            raise ScenarioError("bridge_id", "use [A-Za-z0-9._-], at most 64 characters")
+        if not isinstance(self.substeps, int) or self.substeps < 1:
+            raise ScenarioError("substeps", "must be an integer >= 1")
+        if not -1.0 / 3.0 <= self.hht_alpha <= 0.0:
+            raise ScenarioError("hht_alpha", "must be in [-1/3, 0]")
+        if not self.event_interval_s > 0:
+            raise ScenarioError("event_interval_s", "must be > 0 s")
+        try:
+            np.datetime64(self.start_time.rstrip("Z"))
+        except ValueError as exc:
+            raise ScenarioError(
+                "start_time", "must be ISO-8601 UTC like 2026-01-01T06:00:00Z"
+            ) from exc
+
+    @property
+    def track(self) -> bool:
+        """Whether the track of Table 4 is modelled."""
+        return self.model == "carriage" if self.with_track is None else bool(self.with_track)
+
+    @property
+    def bridge_length_m(self) -> float:
+        return float(sum(self.spans_m))
+
+    def bridge_params(self) -> BridgeParams:
+        """The bridge model of this scenario."""
+        return BridgeParams(
+            spans_m=self.spans_m,
+            flexural_rigidity_n_m2=self.flexural_rigidity_n_m2,
+            mass_kg_m=self.deck_mass_kg_m,
+            pier_mass_kg=self.pier_mass_kg,
+            pier_stiffness_n_m=self.pier_stiffness_n_m,
+            foundation_stiffness_n_m=self.foundation_stiffness_n_m,
+            damping_ratio=self.damping_ratio,
+        )
+
+    def is_scoured(self, sequence: int) -> bool:
+        """Whether event ``sequence`` (1-based) crosses the scoured bridge."""
+        return (
+            self.onset_sequence is not None
+            and self.severity > 0
+            and sequence >= self.onset_sequence
+        )
+
+    def to_dict(self) -> dict[str, object]:
+        """JSON-friendly dict of every field."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+def paper_blind_test() -> Scenario:
+    """The §5.2 blind test: carriage with track on 6 x 20 m, 1755 events, the first 200 healthy,
+    30 % foundation stiffness loss at the 40 m pier from event 906, 5 % noise, 400 Hz."""
+    return Scenario(
+        model="carriage",
+        n_events=1755,
+        seed=2019,
+        spans_m=(20.0,) * 6,
+        onset_sequence=906,
+        scour_pier_m=40.0,
+        severity=0.30,
+        sample_rate_hz=400.0,
+        noise_level=0.05,
+        baseline_events=200,
+        bridge_id="ntnu-blind",
+        bridge_name="Six-span railway viaduct (blind test)",
+        with_track=True,
+    )
+
+
+PRESETS = {"paper-blind-test": paper_blind_test}
