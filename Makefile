@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: all install demo test test-fast bench lint experiments clean
+.PHONY: all install demo test test-fast bench lint experiments clean browser
 
 all: test
 
@@ -21,8 +21,21 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/scourwatch demo
 
+## The dashboard browser tests drive the system Chromium (Debian package, never a download).
+CHROMIUM := /usr/bin/chromium
+browser:
+	@if [ -x $(CHROMIUM) ]; then :; \
+	elif [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then \
+	  echo "make: installing chromium and chromium-driver with apt-get (dashboard browser tests)"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver; \
+	else \
+	  echo "make: $(CHROMIUM) is missing and this is not root: install it with" \
+	    "'sudo apt-get install chromium chromium-driver'; the dashboard browser tests" \
+	    "are skipped (and fail under CI=true) without it" >&2; \
+	fi
+
 ## The whole pytest suite, SQLite and PostgreSQL.
-test: $(STAMP)
+test: $(STAMP) browser
 	@$(PY) -m pytest $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests, which counts as a failure" >&2; exit 1; fi; \
 	exit $$rc
