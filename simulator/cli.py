@@ -1,0 +1,340 @@
+"""Command line of the simulator: ``modes``, ``simulate`` and ``play``.
+
+The composition root (``scourwatch/cli.py``) copies the commands of ``app`` into ``scourwatch``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from simulator.errors import DeliveryError, ScenarioError
+
+app = typer.Typer(help="The external party of a blind test: simulated train crossings.")
+
+Model = Annotated[
+    str | None, typer.Option("--model", help="carriage (10-DOF, Table 3) or quarter-car (Table 1).")
+]
+Events = Annotated[int | None, typer.Option("--events", help="Number of crossings.")]
+Seed = Annotated[int | None, typer.Option("--seed", help="Master seed of the dataset.")]
+Onset = Annotated[
+    int | None, typer.Option("--onset", help="First scoured event (1-based); omit for none.")
+]
+PierM = Annotated[
+    float | None, typer.Option("--pier-m", help="Scoured pier, metres from the bridge start. [m]")
+]
+Severity = Annotated[
+    float | None, typer.Option("--severity", help="Foundation stiffness loss, 0.3 = 30 %. [-]")
+]
+SampleRate = Annotated[
+    float | None, typer.Option("--sample-rate-hz", help="Output sampling rate. [Hz]")
+]
+Spans = Annotated[int | None, typer.Option("--spans", help="Number of equal spans.")]
+SpanLength = Annotated[float | None, typer.Option("--span-length-m", help="Span length. [m]")]
+Noise = Annotated[float | None, typer.Option("--noise", help="Noise level E_p of Eq. 7. [-]")]
+Approach = Annotated[
+    float | None,
+    typer.Option("--approach-m", help="Recorded approach before the bridge; default: seeded. [m]"),
+]
+Exit = Annotated[
+    float | None,
+    typer.Option("--exit-m", help="Recorded exit after the bridge; default: seeded. [m]"),
+]
+Baseline = Annotated[
+    int | None, typer.Option("--baseline-events", help="Events declared healthy in the manifest.")
+]
+Jitter = Annotated[
+    float | None,
+    typer.Option("--jitter-s", help="Per-event trigger jitter of the recording start, ±. [s]"),
+]
+BridgeId = Annotated[str | None, typer.Option("--bridge-id", help="Bridge identifier.")]
+Track = Annotated[
+    bool | None,
+    typer.Option("--track/--no-track", help="Model the track (default: with the carriage only)."),
+]
+Preset = Annotated[
+    str | None,
+    typer.Option("--scenario", help="Preset: paper-blind-test (§5.2); options override it."),
+]
+Workers = Annotated[
+    int | None, typer.Option("--workers", help="Worker processes (default: every core).")
+]
+Quiet = Annotated[bool, typer.Option("--quiet", help="No progress bar.")]
+
+
+def _fail(exc: Exception) -> typer.Exit:
+    typer.echo(f"error: {exc}", err=True)
+    return typer.Exit(code=2)
+
+
+def build_scenario(
+    *,
+    preset: str | None = None,
+    model: str | None = None,
+    events: int | None = None,
+    seed: int | None = None,
+    onset: int | None = None,
+    pier_m: float | None = None,
+    severity: float | None = None,
+    sample_rate_hz: float | None = None,
+    spans: int | None = None,
+    span_length_m: float | None = None,
+    noise: float | None = None,
+    approach_m: float | None = None,
+    exit_m: float | None = None,
+    baseline_events: int | None = None,
+    jitter_s: float | None = None,
+    bridge_id: str | None = None,
+    track: bool | None = None,
+) -> Any:
+    """A :class:`~simulator.scenario.Scenario` from a preset plus explicit overrides."""
+    from simulator.scenario import PRESETS, Scenario
+
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ScenarioError("scenario", f"unknown preset {preset!r}; choose {sorted(PRESETS)}")
+        base = PRESETS[preset]()
+    else:
+        base = Scenario()
+    changes: dict[str, Any] = {}
+    pairs = {
+        "model": model,
+        "n_events": events,
+        "seed": seed,
+        "scour_pier_m": pier_m,
+        "severity": severity,
+        "sample_rate_hz": sample_rate_hz,
+        "noise_level": noise,
+        "approach_m": approach_m,
+        "exit_m": exit_m,
+        "baseline_events": baseline_events,
+        "trigger_jitter_s": jitter_s,
+        "bridge_id": bridge_id,
+        "with_track": track,
+    }
+    changes.update({k: v for k, v in pairs.items() if v is not None})
+    if onset is not None:
+        changes["onset_sequence"] = onset
+    if spans is not None or span_length_m is not None:
+        n = spans if spans is not None else len(base.spans_m)
+        length = span_length_m if span_length_m is not None else base.spans_m[0]
+        changes["spans_m"] = (float(length),) * int(n)
+        if onset is None and base.onset_sequence is not None and pier_m is None:
+            changes["onset_sequence"] = None
+    return dataclasses.replace(base, **changes)
+
+
+@app.command()
+def modes(
+    spans: Annotated[int, typer.Option("--spans", help="Number of equal spans.")] = 8,
+    span_length_m: Annotated[float, typer.Option("--span-length-m", help="[m]")] = 20.0,
+    n_modes: Annotated[int, typer.Option("--n-modes", help="How many modes.")] = 10,
+    pier_mass_kg: Annotated[float, typer.Option("--pier-mass-kg", help="[kg]")] = 42e3,
+    pier_stiffness_n_m: Annotated[float, typer.Option("--pier-stiffness-n-m", help="[N/m]")] = 12.5e9,
+    foundation_stiffness_n_m: Annotated[
+        float, typer.Option("--foundation-stiffness-n-m", help="[N/m]")
+    ] = 344e6,
+    scour_pier_m: Annotated[
+        float | None, typer.Option("--pier-m", help="Scoured pier position. [m]")
+    ] = None,
+    severity: Annotated[float, typer.Option("--severity", help="Stiffness loss. [-]")] = 0.0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+) -> None:
+    """Natural frequencies of the bare bridge (the §2 model, no track), in Hz."""
+    from simulator.bridge import BridgeParams, natural_frequencies_hz
+
+    try:
+        params = BridgeParams(
+            spans_m=(span_length_m,) * spans,
+            pier_mass_kg=pier_mass_kg,
+            pier_stiffness_n_m=pier_stiffness_n_m,
+            foundation_stiffness_n_m=foundation_stiffness_n_m,
+        )
+        freqs = natural_frequencies_hz(
+            params, n_modes=n_modes, scour_pier_m=scour_pier_m, severity=severity
+        )
+    except ScenarioError as exc:
+        raise _fail(exc) from exc
+    if as_json:
+        typer.echo(
+            json.dumps(
+                {
+                    "spans_m": list(params.spans_m),
+                    "scour_pier_m": scour_pier_m,
+                    "severity": severity,
+                    "frequencies_hz": [round(float(f), 4) for f in freqs],
+                }
+            )
+        )
+        return
+    for i, f in enumerate(freqs, start=1):
+        typer.echo(f"mode {i:2d}: {f:8.3f} Hz")
+
+
+def _progress_runner(quiet: bool, total: int, label: str) -> Any:
+    if quiet:
+        return None
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    return Progress(
+        "[progress.description]{task.description}",
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        transient=False,
+    )
+
+
+@app.command()
+def simulate(
+    out_dir: Annotated[Path, typer.Argument(help="Dataset directory (manifest + events).")],
+    answer_dir: Annotated[Path, typer.Option("--answer-dir", help="Where answer.json goes.")],
+    preset: Preset = None,
+    model: Model = None,
+    events: Events = None,
+    seed: Seed = None,
+    onset: Onset = None,
+    pier_m: PierM = None,
+    severity: Severity = None,
+    sample_rate_hz: SampleRate = None,
+    spans: Spans = None,
+    span_length_m: SpanLength = None,
+    noise: Noise = None,
+    approach_m: Approach = None,
+    exit_m: Exit = None,
+    baseline_events: Baseline = None,
+    jitter_s: Jitter = None,
+    bridge_id: BridgeId = None,
+    track: Track = None,
+    workers: Workers = None,
+    quiet: Quiet = False,
+) -> None:
+    """Write a scour-events/1 dataset to OUT_DIR and its answer key to --answer-dir."""
+    from simulator.dataset import write_dataset
+
+    try:
+        sc = build_scenario(
+            preset=preset,
+            model=model,
+            events=events,
+            seed=seed,
+            onset=onset,
+            pier_m=pier_m,
+            severity=severity,
+            sample_rate_hz=sample_rate_hz,
+            spans=spans,
+            span_length_m=span_length_m,
+            noise=noise,
+            approach_m=approach_m,
+            exit_m=exit_m,
+            baseline_events=baseline_events,
+            jitter_s=jitter_s,
+            bridge_id=bridge_id,
+            track=track,
+        )
+        progress = _progress_runner(quiet, sc.n_events, "simulating")
+        if progress is None:
+            write_dataset(sc, out_dir, answer_dir, workers=workers)
+        else:
+            with progress:
+                task = progress.add_task("simulating", total=sc.n_events)
+                write_dataset(
+                    sc,
+                    out_dir,
+                    answer_dir,
+                    workers=workers,
+                    progress=lambda done, total: progress.update(task, completed=done),
+                )
+    except ScenarioError as exc:
+        raise _fail(exc) from exc
+    if not quiet:
+        typer.echo(f"wrote {sc.n_events} events to {out_dir} (answer key in {answer_dir})")
+
+
+@app.command()
+def play(
+    url: Annotated[str, typer.Option("--url", help="Base URL of the monitoring service.")],
+    token: Annotated[str, typer.Option("--token", help="Ingest token (Bearer).")],
+    rate: Annotated[
+        float | None, typer.Option("--rate", help="At most this many events per second. [1/s]")
+    ] = None,
+    admin_token: Annotated[
+        str | None,
+        typer.Option("--admin-token", help="If given, register the bridge first (PUT)."),
+    ] = None,
+    preset: Preset = None,
+    model: Model = None,
+    events: Events = None,
+    seed: Seed = None,
+    onset: Onset = None,
+    pier_m: PierM = None,
+    severity: Severity = None,
+    sample_rate_hz: SampleRate = None,
+    spans: Spans = None,
+    span_length_m: SpanLength = None,
+    noise: Noise = None,
+    approach_m: Approach = None,
+    exit_m: Exit = None,
+    baseline_events: Baseline = None,
+    jitter_s: Jitter = None,
+    bridge_id: BridgeId = None,
+    track: Track = None,
+    workers: Workers = None,
+    quiet: Quiet = False,
+) -> None:
+    """Simulate crossings and post each one to the service as it is recorded."""
+    from simulator.player import play as run_play
+
+    try:
+        sc = build_scenario(
+            preset=preset,
+            model=model,
+            events=events,
+            seed=seed,
+            onset=onset,
+            pier_m=pier_m,
+            severity=severity,
+            sample_rate_hz=sample_rate_hz,
+            spans=spans,
+            span_length_m=span_length_m,
+            noise=noise,
+            approach_m=approach_m,
+            exit_m=exit_m,
+            baseline_events=baseline_events,
+            jitter_s=jitter_s,
+            bridge_id=bridge_id,
+            track=track,
+        )
+        progress = _progress_runner(quiet, sc.n_events, "posting")
+        if progress is None:
+            report = run_play(
+                sc,
+                url=url,
+                token=token,
+                rate_events_per_s=rate,
+                workers=workers,
+                admin_token=admin_token,
+            )
+        else:
+            with progress:
+                task = progress.add_task("posting", total=sc.n_events)
+                report = run_play(
+                    sc,
+                    url=url,
+                    token=token,
+                    rate_events_per_s=rate,
+                    workers=workers,
+                    admin_token=admin_token,
+                    on_event=lambda event, status: progress.advance(task),
+                )
+    except (ScenarioError, DeliveryError) as exc:
+        raise _fail(exc) from exc
+    if not quiet:
+        typer.echo(
+            f"posted {report.sent} events ({report.created} new, {report.duplicates} duplicates, "
+            f"{report.retries} retries)"
+        )

@@ -1,0 +1,160 @@
+"""The external party as a live process: post each event to the service as it is "recorded".
+
+``POST {url}/v1/bridges/{bridge_id}/events`` with ``Authorization: Bearer TOKEN`` and the wire
+event as JSON (contract 4). 201 (stored) and 200 (exact duplicate) are success; network errors
+and 5xx are retried with exponential back-off, always with the same body, so a retry is
+idempotent (the ``event_id`` identifies the event) and nothing is ever counted twice. Any other
+status stops the player with :class:`~simulator.errors.DeliveryError`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import httpx
+
+from simulator.dataset import manifest, simulate_events
+from simulator.errors import DeliveryError
+from simulator.scenario import Scenario
+
+RETRYABLE_STATUS = frozenset({500, 502, 503, 504})
+
+
+@dataclass
+class PlayReport:
+    """What happened while playing (mutable counters, filled as events go out)."""
+
+    sent: int = 0
+    created: int = 0
+    duplicates: int = 0
+    retries: int = 0
+    statuses: dict[int, int] = field(default_factory=dict)
+
+
+def _post_with_retry(
+    client: httpx.Client,
+    path: str,
+    body: dict[str, Any],
+    *,
+    report: PlayReport,
+    backoff_s: float,
+    max_backoff_s: float,
+    max_attempts: int,
+    sleep: Callable[[float], None],
+) -> int:
+    delay = backoff_s
+    last: str = ""
+    for attempt in range(1, max_attempts + 1):
+        try:
+            resp = client.post(path, json=body)
+        except httpx.TransportError as exc:
+            last = f"{type(exc).__name__}: {exc}"
+        else:
+            report.statuses[resp.status_code] = report.statuses.get(resp.status_code, 0) + 1
+            if resp.status_code in (200, 201):
+                return resp.status_code
+            if resp.status_code not in RETRYABLE_STATUS:
+                raise DeliveryError(
+                    f"event {body.get('event_id')}: HTTP {resp.status_code}: {resp.text[:500]}",
+                    status_code=resp.status_code,
+                )
+            last = f"HTTP {resp.status_code}"
+        if attempt < max_attempts:
+            report.retries += 1
+            sleep(delay)
+            delay = min(max_backoff_s, delay * 2)
+    raise DeliveryError(f"event {body.get('event_id')}: gave up after {max_attempts} tries ({last})")
+
+
+def post_events(
+    events: Iterable[dict[str, Any]],
+    *,
+    client: httpx.Client,
+    bridge_id: str,
+    rate_events_per_s: float | None = None,
+    backoff_s: float = 0.2,
+    max_backoff_s: float = 10.0,
+    max_attempts: int = 12,
+    on_event: Callable[[dict[str, Any], int], None] | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+) -> PlayReport:
+    """Post events one by one, at most ``rate_events_per_s`` per second. [1/s]"""
+    report = PlayReport()
+    path = f"/v1/bridges/{bridge_id}/events"
+    interval = None if not rate_events_per_s else 1.0 / rate_events_per_s
+    next_at = time.monotonic()
+    for event in events:
+        if interval is not None:
+            wait = next_at - time.monotonic()
+            if wait > 0:
+                sleep(wait)
+            next_at = max(next_at, time.monotonic()) + interval
+        status = _post_with_retry(
+            client,
+            path,
+            event,
+            report=report,
+            backoff_s=backoff_s,
+            max_backoff_s=max_backoff_s,
+            max_attempts=max_attempts,
+            sleep=sleep,
+        )
+        report.sent += 1
+        if status == 201:
+            report.created += 1
+        else:
+            report.duplicates += 1
+        if on_event is not None:
+            on_event(event, status)
+    return report
+
+
+def register_bridge(client: httpx.Client, sc: Scenario, *, admin_token: str) -> int:
+    """``PUT /v1/bridges/{id}`` with the manifest's bridge plus ``baseline_events``."""
+    man = manifest(sc)
+    body = {**man["bridge"], "baseline_events": man["baseline_events"]}
+    body.pop("id")
+    resp = client.put(
+        f"/v1/bridges/{sc.bridge_id}",
+        json=body,
+        headers={"Authorization": f"Bearer {admin_token}"},
+    )
+    if resp.status_code >= 400:
+        raise DeliveryError(
+            f"registering bridge {sc.bridge_id}: HTTP {resp.status_code}: {resp.text[:500]}",
+            status_code=resp.status_code,
+        )
+    return resp.status_code
+
+
+def play(
+    sc: Scenario,
+    *,
+    url: str,
+    token: str,
+    rate_events_per_s: float | None = None,
+    workers: int | None = None,
+    admin_token: str | None = None,
+    timeout_s: float = 30.0,
+    backoff_s: float = 0.2,
+    max_attempts: int = 12,
+    on_event: Callable[[dict[str, Any], int], None] | None = None,
+) -> PlayReport:
+    """Simulate the scenario and post every event to the service at ``url`` as it is made."""
+    headers = {"Authorization": f"Bearer {token}"}
+    with httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s) as client:
+        if admin_token:
+            register_bridge(client, sc, admin_token=admin_token)
+        events = (event for event, _ in simulate_events(sc, workers=workers))
+        return post_events(
+            events,
+            client=client,
+            bridge_id=sc.bridge_id,
+            rate_events_per_s=rate_events_per_s,
+            backoff_s=backoff_s,
+            max_attempts=max_attempts,
+            on_event=on_event,
+        )
