@@ -1,4 +1,4 @@
-"""The bridge of §2.2: simply supported Euler–Bernoulli spans, hinged over piers on foundation springs.
+"""The bridge of §2.2: simply supported Euler–Bernoulli spans, hinged over piers on foundations.
 
 Each span is a chain of 2-D Euler–Bernoulli beam elements (vertical deflection and rotation at
 each node, consistent mass). Adjacent spans share the vertical DOF over a pier but keep their own
@@ -95,21 +95,21 @@ def beam_element_matrices(
     stiffness : ndarray, shape (4, 4) [N/m, N, N m]
     mass : ndarray, shape (4, 4) [kg, kg m, kg m^2]
     """
-    l = float(length_m)
-    k = (flexural_rigidity_n_m2 / l**3) * np.array(
+    le = float(length_m)
+    k = (flexural_rigidity_n_m2 / le**3) * np.array(
         [
-            [12.0, 6 * l, -12.0, 6 * l],
-            [6 * l, 4 * l * l, -6 * l, 2 * l * l],
-            [-12.0, -6 * l, 12.0, -6 * l],
-            [6 * l, 2 * l * l, -6 * l, 4 * l * l],
+            [12.0, 6 * le, -12.0, 6 * le],
+            [6 * le, 4 * le * le, -6 * le, 2 * le * le],
+            [-12.0, -6 * le, 12.0, -6 * le],
+            [6 * le, 2 * le * le, -6 * le, 4 * le * le],
         ]
     )
-    m = (mass_kg_m * l / 420.0) * np.array(
+    m = (mass_kg_m * le / 420.0) * np.array(
         [
-            [156.0, 22 * l, 54.0, -13 * l],
-            [22 * l, 4 * l * l, 13 * l, -3 * l * l],
-            [54.0, 13 * l, 156.0, -22 * l],
-            [-13 * l, -3 * l * l, -22 * l, 4 * l * l],
+            [156.0, 22 * le, 54.0, -13 * le],
+            [22 * le, 4 * le * le, 13 * le, -3 * le * le],
+            [54.0, 13 * le, 156.0, -22 * le],
+            [-13 * le, -3 * le * le, -22 * le, 4 * le * le],
         ]
     )
     return k, m
@@ -123,13 +123,13 @@ def hermite_shape(xi: float, length_m: float) -> FloatArray:
     ndarray, shape (4,)
         Weights of ``(w1, theta1, w2, theta2)``.
     """
-    l = length_m
+    le = length_m
     return np.array(
         [
             1 - 3 * xi**2 + 2 * xi**3,
-            l * (xi - 2 * xi**2 + xi**3),
+            le * (xi - 2 * xi**2 + xi**3),
             3 * xi**2 - 2 * xi**3,
-            l * (-(xi**2) + xi**3),
+            le * (-(xi**2) + xi**3),
         ]
     )
 

@@ -134,7 +134,9 @@ def modes(
     span_length_m: Annotated[float, typer.Option("--span-length-m", help="[m]")] = 20.0,
     n_modes: Annotated[int, typer.Option("--n-modes", help="How many modes.")] = 10,
     pier_mass_kg: Annotated[float, typer.Option("--pier-mass-kg", help="[kg]")] = 42e3,
-    pier_stiffness_n_m: Annotated[float, typer.Option("--pier-stiffness-n-m", help="[N/m]")] = 12.5e9,
+    pier_stiffness_n_m: Annotated[
+        float, typer.Option("--pier-stiffness-n-m", help="[N/m]")
+    ] = 12.5e9,
     foundation_stiffness_n_m: Annotated[
         float, typer.Option("--foundation-stiffness-n-m", help="[N/m]")
     ] = 344e6,

@@ -1,4 +1,4 @@
-"""Coupled vehicle–structure time integration (HHT-alpha; alpha = 0 is Newmark average acceleration).
+"""Coupled vehicle–structure time integration (HHT-alpha; alpha = 0: Newmark average acceleration).
 
 Method
 ------
@@ -120,14 +120,14 @@ def _locate(
         dvec[i] = -1
     if e < 0:
         return 1
-    l = le[e]
-    if x > xl[e] + l:
+    ln = le[e]
+    if x > xl[e] + ln:
         return 2
-    xi = (x - xl[e]) / l
+    xi = (x - xl[e]) / ln
     nvec[0] = 1.0 - 3.0 * xi * xi + 2.0 * xi * xi * xi
-    nvec[1] = l * (xi - 2.0 * xi * xi + xi * xi * xi)
+    nvec[1] = ln * (xi - 2.0 * xi * xi + xi * xi * xi)
     nvec[2] = 3.0 * xi * xi - 2.0 * xi * xi * xi
-    nvec[3] = l * (-xi * xi + xi * xi * xi)
+    nvec[3] = ln * (-xi * xi + xi * xi * xi)
     for i in range(4):
         dvec[i] = edofs[e, i]
     return 0
@@ -146,7 +146,7 @@ def _profile_at(x: float, x0: float, dx: float, z: FloatArray) -> float:  # prag
 
 
 @numba.njit(cache=True)
-def _crossing_loop(  # noqa: PLR0913, PLR0915 - one flat kernel on purpose
+def _crossing_loop(
     kb: FloatArray,
     cb: FloatArray,
     mb: FloatArray,
@@ -321,7 +321,7 @@ class Integrator:
 
 
 def prepare(structure: Structure, *, dt_s: float, alpha: float = -0.05) -> Integrator:
-    """Factorise the structure's effective stiffness for time step ``dt_s`` [s] and HHT ``alpha``."""
+    """Factorise the effective stiffness for time step ``dt_s`` [s] and HHT ``alpha``."""
     if not dt_s > 0:
         raise ScenarioError("dt_s", "must be > 0")
     if not -1.0 / 3.0 <= alpha <= 0.0:
@@ -464,7 +464,7 @@ def simulate_crossing(
     sv = vehicle.mass + (1.0 + integ.alpha) * (
         gamma * dt * vehicle.damping + beta * dt**2 * vehicle.stiffness
     )
-    sv_inv = np.linalg.inv(sv)
+    sv_inv = np.asarray(np.linalg.inv(sv), dtype=np.float64)
     rec = np.zeros(0, dtype=np.int64) if record_dofs is None else np.asarray(record_dofs, np.int64)
     out_acc = np.zeros(n_samples)
     out_rec = np.zeros((n_samples, rec.size))
@@ -509,7 +509,7 @@ def simulate_crossing(
         raise GeometryError(
             f"a wheel left the modelled track at sample {code - 1}; extend the track"
         )
-    time = np.arange(n_samples) * substeps * dt
+    time = np.asarray(np.arange(n_samples) * substeps * dt, dtype=np.float64)
     return CrossingResult(
         time_s=time,
         sensor_accel_m_s2=out_acc,

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from simulator.assembly import Assembler, AssembledMatrices, finish
+from simulator.assembly import AssembledMatrices, Assembler, finish
 from simulator.bridge import BridgeParams, add_bridge, bridge_rayleigh
 from simulator.errors import GeometryError
 from simulator.track import TrackParams, add_track

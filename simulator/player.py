@@ -66,7 +66,9 @@ def _post_with_retry(
             report.retries += 1
             sleep(delay)
             delay = min(max_backoff_s, delay * 2)
-    raise DeliveryError(f"event {body.get('event_id')}: gave up after {max_attempts} tries ({last})")
+    raise DeliveryError(
+        f"event {body.get('event_id')}: gave up after {max_attempts} tries ({last})"
+    )
 
 
 def post_events(

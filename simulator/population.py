@@ -50,12 +50,6 @@ class CarriagePopulation:
     speed_kmh: TruncatedNormal = TruncatedNormal(105.0, 3.9, 50.0, 120.0)
 
 
-def _normal_pm(mean: float, rel_std: float, n_std: float = 4.0) -> TruncatedNormal:
-    return TruncatedNormal(
-        mean, rel_std * mean, mean * (1 - n_std * rel_std), mean * (1 + n_std * rel_std)
-    )
-
-
 @dataclass(frozen=True)
 class QuarterCarPopulation:
     """§4.1: carriage (half-body) mass and speed, normal with 10 % standard deviation.
@@ -63,8 +57,8 @@ class QuarterCarPopulation:
     The normals are cut at 4 standard deviations only to keep every draw physical.
     """
 
-    body_mass_kg: TruncatedNormal = _normal_pm(18.4e3, 0.10)
-    speed_kmh: TruncatedNormal = _normal_pm(80.0, 0.10)
+    body_mass_kg: TruncatedNormal = TruncatedNormal(18.4e3, 1.84e3, 18.4e3 * 0.6, 18.4e3 * 1.4)
+    speed_kmh: TruncatedNormal = TruncatedNormal(80.0, 8.0, 80.0 * 0.6, 80.0 * 1.4)
 
 
 @dataclass(frozen=True)

@@ -120,7 +120,9 @@ def generate_profile(
     omega = k * d_omega
     band = (omega >= 2 * np.pi / fra.max_wavelength_m) & (omega <= 2 * np.pi / fra.min_wavelength_m)
     amp = np.zeros(omega.size)
-    amp[band] = np.sqrt(2.0 * fra_psd_m2_per_rad_m(omega[band], fra=fra) * d_omega)
+    amp[band] = np.sqrt(
+        2.0 * fra_psd_m2_per_rad_m(np.asarray(omega[band], dtype=np.float64), fra=fra) * d_omega
+    )
     phase = rng.uniform(0.0, 2 * np.pi, size=omega.size)
     coeff = amp * np.exp(1j * phase)
     # sum_k amp_k cos(omega_k x_j + phi_k) = Re(sum_k coeff_k exp(i 2 pi k j / N))

@@ -76,7 +76,7 @@ class Scenario:
     start_time: str = "2026-01-01T06:00:00Z"
     event_interval_s: float = 1800.0
 
-    def __post_init__(self) -> None:  # noqa: PLR0912 - one check per field
+    def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise ScenarioError("model", f"must be one of {MODELS}, got {self.model!r}")
         if not isinstance(self.n_events, int) or self.n_events < 1:

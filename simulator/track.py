@@ -92,7 +92,7 @@ def sleeper_positions_m(params: TrackParams, *, x_start_m: float, x_end_m: float
     s = params.sleeper_spacing_m
     k0 = int(np.floor((x_start_m - params.first_sleeper_offset_m) / s)) - 1
     k1 = int(np.ceil((x_end_m - params.first_sleeper_offset_m) / s)) + 1
-    return params.first_sleeper_offset_m + s * np.arange(k0, k1 + 1)
+    return np.asarray(params.first_sleeper_offset_m + s * np.arange(k0, k1 + 1), dtype=np.float64)
 
 
 def add_track(

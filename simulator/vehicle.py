@@ -1,4 +1,4 @@
-"""Vehicle models: the 2-DOF quarter car of §2.1 (Table 1) and the 10-DOF carriage of §5.1 (Table 3).
+"""Vehicle models: the 2-DOF quarter car of §2.1 (Table 1) and the 10-DOF carriage (Table 3).
 
 Both are linear multi-body models with vertical DOFs positive upwards. The wheel masses are DOFs
 too; the interaction (:mod:`simulator.interaction`) constrains each wheel to follow the rail
