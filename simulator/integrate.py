@@ -9,15 +9,28 @@ Both subsystems use the HHT-alpha scheme in acceleration form with the same step
     beta = (1 - alpha)^2 / 4,   gamma = 1/2 - alpha,
 
 so that ``S a_{n+1} = R`` with the constant ``S = M + (1 + alpha)(gamma dt C + beta dt^2 K)``.
-The structure's ``S`` (banded, DOFs ordered by position) is Cholesky-factorised **once**; its
-inverse columns at the contact DOFs (rail, or deck without track) are precomputed. The wheels are
-held on the rail at displacement level at every step, ``w_j = N_j^T u + r(x_j)`` (Eq. 1): with
+The structure's ``S`` (banded, DOFs ordered by position) is Cholesky-factorised once; its
+inverse columns at the contact DOFs are precomputed. The wheels are held on the rail at
+displacement level at every step, ``w_j = N_j^T u + r(x_j)`` (Eq. 1): with
 ``a = a0 - S^-1 L Lambda`` (structure) and ``a_v = a_v0 + S_v^-1 G Lambda`` (vehicle) the
-constraint becomes a small ``n_w x n_w`` Schur-complement system for the effective contact forces
-``Lambda`` (4 x 4 for the carriage), solved exactly at every step. So the moving contact is
-coupled exactly without refactorising anything. Numerical damping (``alpha < 0``) removes the
-period-2 oscillation that a displacement-level constraint excites in the undamped trapezoidal
-rule; it vanishes as ``dt -> 0``.
+constraint is a small ``n_w x n_w`` Schur-complement system for the effective contact forces
+``Lambda`` (4 x 4 for the carriage), solved exactly at every step: the moving contact is coupled
+exactly without refactorising anything. Numerical damping (``alpha < 0``) removes the period-2
+oscillation that a displacement-level constraint excites in the undamped trapezoidal rule.
+
+Active window (track models)
+----------------------------
+Track on rigid subgrade far from the wheels is at rest (the rail's deflection decays like
+``exp(-x / 1 m)``), and the bridge is at rest before the vehicle comes near it and no longer
+influences the vehicle once it is far behind. So only a window of DOFs is integrated: the track
+from ``window_margin_m`` behind the last wheel to ``window_margin_m`` ahead of the first, plus the
+whole bridge with its track (and ``bridge_margin_m`` either side) whenever that window reaches
+it. Since the DOFs are numbered by position the window is one contiguous index range, and its
+matrices are slices of the global bands. The window advances in steps of ``window_step_m``; each
+window's factorisation and contact columns are computed once and cached (they depend on position
+only, not on speed or vehicle), so a dataset pays for them once per worker. DOFs that enter the
+window are at rest; DOFs that leave never return. With ``windowed=False`` the whole structure is
+integrated (the reference against which the window is tested).
 
 Gravity acts on the vehicle masses only; the structure's own weight is in its reference state.
 The integration starts from the coupled static equilibrium at the initial position, so a vehicle
@@ -26,11 +39,13 @@ at rest on a smooth rail stays at rest.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
 import scipy.linalg
+import scipy.sparse
+import scipy.sparse.linalg
 from numpy.typing import NDArray
 
 from simulator.errors import GeometryError, ScenarioError
@@ -42,34 +57,45 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 
+def hht_coefficients(alpha: float) -> tuple[float, float]:
+    """``(beta, gamma)`` of the HHT-alpha scheme."""
+    return (1.0 - alpha) ** 2 / 4.0, 0.5 - alpha
+
+
 # --------------------------------------------------------------------------- numba kernels
 
 
 @numba.njit(cache=True)
-def _chol_solve(lb: FloatArray, rhs: FloatArray) -> None:  # pragma: no cover - jit
-    """Solve ``L L^T x = rhs`` in place; ``lb`` lower banded Cholesky factor (b+1, n)."""
-    b1, n = lb.shape
+def _solve(
+    lt: FloatArray, lr: FloatArray, inv: FloatArray, rhs: FloatArray
+) -> None:  # pragma: no cover
+    """Solve ``L L^T x = rhs`` in place.
+
+    ``lt[j, k] = L[j + k, j]`` (columns), ``lr[j, k] = L[j, j - k]`` (rows), ``inv = 1 / diag L``.
+    """
+    n, b1 = lt.shape
     b = b1 - 1
     for j in range(n):
-        yj = rhs[j] / lb[0, j]
+        yj = rhs[j] * inv[j]
         rhs[j] = yj
         top = min(b, n - 1 - j)
         for k in range(1, top + 1):
-            rhs[j + k] -= lb[k, j] * yj
+            rhs[j + k] -= lt[j, k] * yj
     for j in range(n - 1, -1, -1):
-        s = rhs[j]
-        top = min(b, n - 1 - j)
+        xj = rhs[j] * inv[j]
+        rhs[j] = xj
+        top = min(b, j)
         for k in range(1, top + 1):
-            s -= lb[k, j] * rhs[j + k]
-        rhs[j] = s / lb[0, j]
+            rhs[j - k] -= lr[j, k] * xj
 
 
 @numba.njit(cache=True)
 def _pair_matvec(
     ab: FloatArray, x: FloatArray, bb: FloatArray, y: FloatArray, out: FloatArray
 ) -> None:  # pragma: no cover - jit
-    """``out = A x + B y`` for symmetric lower-banded A, B of the same shape (b+1, n)."""
-    b1, n = ab.shape
+    """``out = A x + B y`` for symmetric lower-banded A, B (b+1, n); entries beyond n ignored."""
+    b1 = ab.shape[0]
+    n = x.size
     for i in range(n):
         out[i] = ab[0, i] * x[i] + bb[0, i] * y[i]
     for k in range(1, b1):
@@ -82,8 +108,9 @@ def _pair_matvec(
 
 @numba.njit(cache=True)
 def _matvec(ab: FloatArray, x: FloatArray, out: FloatArray) -> None:  # pragma: no cover - jit
-    """``out = A x`` for a symmetric lower-banded A (b+1, n)."""
-    b1, n = ab.shape
+    """``out = A x`` for a symmetric lower-banded A (b+1, n); entries beyond n ignored."""
+    b1 = ab.shape[0]
+    n = x.size
     for i in range(n):
         out[i] = ab[0, i] * x[i]
     for k in range(1, b1):
@@ -94,14 +121,16 @@ def _matvec(ab: FloatArray, x: FloatArray, out: FloatArray) -> None:  # pragma: 
 
 
 @numba.njit(cache=True)
-def _inverse_columns(lb: FloatArray, dofs: IntArray) -> FloatArray:  # pragma: no cover - jit
+def _inverse_columns(
+    lt: FloatArray, lr: FloatArray, inv: FloatArray, dofs: IntArray
+) -> FloatArray:  # pragma: no cover - jit
     """Columns of ``S^-1`` for the given DOFs, shape (len(dofs), n)."""
-    n = lb.shape[1]
+    n = lt.shape[0]
     out = np.zeros((dofs.size, n))
     for i in range(dofs.size):
         col = np.zeros(n)
         col[dofs[i]] = 1.0
-        _chol_solve(lb, col)
+        _solve(lt, lr, inv, col)
         out[i, :] = col
     return out
 
@@ -112,7 +141,7 @@ def _locate(
 ) -> int:  # pragma: no cover - jit
     """Fill Hermite weights ``nvec`` and DOFs ``dvec`` (-1 = none) of the rail under ``x``.
 
-    Returns 0 on a contact element, 1 on rigid ground before the first element, 2 after the last.
+    Returns 0 on a contact element, 1 before the first element, 2 after the last.
     """
     e = np.searchsorted(xl, x, side="right") - 1
     for i in range(4):
@@ -146,17 +175,20 @@ def _profile_at(x: float, x0: float, dx: float, z: FloatArray) -> float:  # prag
 
 
 @numba.njit(cache=True)
-def _crossing_loop(
+def _segment(  # noqa: PLR0913, PLR0915 - one flat kernel on purpose
     kb: FloatArray,
     cb: FloatArray,
     mb: FloatArray,
-    sfac: FloatArray,
+    lt: FloatArray,
+    lr: FloatArray,
+    inv: FloatArray,
     cols: FloatArray,
     cmap: IntArray,
+    lo: int,
     xl: FloatArray,
     le: FloatArray,
     edofs: IntArray,
-    with_track: bool,
+    rigid_ground: bool,
     kv: FloatArray,
     cv: FloatArray,
     sv_inv: FloatArray,
@@ -170,31 +202,33 @@ def _crossing_loop(
     x_lead0: float,
     speed: float,
     dt: float,
-    n_out: int,
     sub: int,
     alpha: float,
+    step0: int,
+    step1: int,
     u: FloatArray,
     v: FloatArray,
+    a: FloatArray,
     q: FloatArray,
     qd: FloatArray,
-    rec_dofs: IntArray,
+    qdd: FloatArray,
+    rec_local: IntArray,
     out_acc: FloatArray,
     out_rec: FloatArray,
     out_force: FloatArray,
 ) -> int:  # pragma: no cover - jit
-    """Integrate ``(n_out - 1) * sub`` steps; fill the outputs at every ``sub``-th step.
+    """Integrate steps ``step0 + 1 .. step1`` on one window (state arrays updated in place).
 
-    Returns 0, or 1 + the output index at which a wheel left the modelled track.
+    ``u, v, a`` are the window's slices of the global structure state; contact DOFs are global
+    indices, ``lo`` the window's first global DOF. Outputs are written at every ``sub``-th step.
+    Returns 0, or 1 + the step at which a wheel left the window's contact DOFs.
     """
-    n = kb.shape[1]
-    nv = kv.shape[0]
+    n = u.size
+    nv = q.size
     nw = wheel_dofs.size
     beta = (1.0 - alpha) ** 2 / 4.0
     gamma = 0.5 - alpha
     bdt2 = beta * dt * dt
-    a = np.zeros(n)
-    qdd = np.zeros(nv)
-    # Q = C v + K u (structure, vehicle) for the alpha-terms
     qs_struct = np.zeros(n)
     _pair_matvec(cb, v, kb, u, qs_struct)
     qv = cv @ qd + kv @ q
@@ -203,44 +237,52 @@ def _crossing_loop(
     p = np.empty(n)
     rs = np.empty(n)
     tmp = np.empty(n)
+    qsv = np.empty(nv)
+    qdsv = np.empty(nv)
+    rv = np.empty(nv)
     nmat = np.zeros((nw, 4))
     dmat = np.zeros((nw, 4), dtype=np.int64)
     nvec = np.zeros(4)
     dvec = np.zeros(4, dtype=np.int64)
     h = np.zeros((nw, nw))
     rhs = np.zeros(nw)
-    # initial outputs
-    out_acc[0] = qdd[sensor]
-    for r in range(rec_dofs.size):
-        out_rec[0, r] = u[rec_dofs[r]]
-    step = 0
-    n_steps = (n_out - 1) * sub
-    for step in range(1, n_steps + 1):
+    c2 = (0.5 - beta) * dt * dt
+    c1 = (1.0 - gamma) * dt
+    for step in range(step0 + 1, step1 + 1):
         t = step * dt
         # --- structure predictor and free acceleration
         for i in range(n):
-            us[i] = u[i] + dt * v[i] + (0.5 - beta) * dt * dt * a[i]
-            vs[i] = v[i] + (1.0 - gamma) * dt * a[i]
+            us[i] = u[i] + dt * v[i] + c2 * a[i]
+            vs[i] = v[i] + c1 * a[i]
         _pair_matvec(cb, vs, kb, us, p)
         for i in range(n):
             rs[i] = -(1.0 + alpha) * p[i] + alpha * qs_struct[i]
             tmp[i] = rs[i]
-        _chol_solve(sfac, tmp)  # tmp = a0
+        _solve(lt, lr, inv, tmp)  # tmp = a0
         # --- vehicle predictor and free acceleration
-        qsv = q + dt * qd + (0.5 - beta) * dt * dt * qdd
-        qdsv = qd + (1.0 - gamma) * dt * qdd
-        pv = cv @ qdsv + kv @ qsv
-        rv = fg - (1.0 + alpha) * pv + alpha * qv
+        for i in range(nv):
+            qsv[i] = q[i] + dt * qd[i] + c2 * qdd[i]
+            qdsv[i] = qd[i] + c1 * qdd[i]
+        for i in range(nv):
+            s = fg[i] + alpha * qv[i]
+            for k in range(nv):
+                s -= (1.0 + alpha) * (cv[i, k] * qdsv[k] + kv[i, k] * qsv[k])
+            rv[i] = s
         aq0 = sv_inv @ rv
         # --- contact geometry at t_{n+1}
         for j in range(nw):
             xj = x_lead0 + speed * t + wheel_off[j]
             where = _locate(xj, xl, le, edofs, nvec, dvec)
-            if where != 0 and with_track:
-                return 1 + step // sub
+            if where != 0 and not rigid_ground:
+                return 1 + step
             for i in range(4):
                 nmat[j, i] = nvec[i]
-                dmat[j, i] = dvec[i]
+                d = dvec[i]
+                if d >= 0:
+                    d -= lo
+                    if d < 0 or d >= n or cmap[d] < 0:
+                        return 1 + step
+                dmat[j, i] = d
         # --- Schur complement of the constraints
         for j in range(nw):
             wj = wheel_dofs[j]
@@ -252,8 +294,7 @@ def _crossing_loop(
                     s += nmat[j, i] * (us[d] + bdt2 * tmp[d])
             rhs[j] = s
             for k in range(nw):
-                wk = wheel_dofs[k]
-                hv = sv_inv[wj, wk]
+                hv = sv_inv[wj, wheel_dofs[k]]
                 for i in range(4):
                     d = dmat[j, i]
                     if d < 0:
@@ -265,7 +306,7 @@ def _crossing_loop(
                         hv += nmat[j, i] * nmat[k, m] * cols[cmap[e], d]
                 h[j, k] = bdt2 * hv
         lam = np.linalg.solve(h, rhs)
-        # --- accelerations
+        # --- accelerations and update
         for j in range(nw):
             for i in range(4):
                 d = dmat[j, i]
@@ -278,24 +319,29 @@ def _crossing_loop(
                 rs[d] -= c
         for i in range(n):
             a[i] = tmp[i]
-            u[i] = us[i] + bdt2 * a[i]
-            v[i] = vs[i] + gamma * dt * a[i]
-        qdd = aq0.copy()
-        for j in range(nw):
-            for i in range(nv):
-                qdd[i] += sv_inv[i, wheel_dofs[j]] * lam[j]
-        q = qsv + bdt2 * qdd
-        qd = qdsv + gamma * dt * qdd
+            u[i] = us[i] + bdt2 * tmp[i]
+            v[i] = vs[i] + gamma * dt * tmp[i]
+        for i in range(nv):
+            s = aq0[i]
+            for j in range(nw):
+                s += sv_inv[i, wheel_dofs[j]] * lam[j]
+            qdd[i] = s
+            q[i] = qsv[i] + bdt2 * s
+            qd[i] = qdsv[i] + gamma * dt * s
         if alpha != 0.0:
             _matvec(mb, a, tmp)
             for i in range(n):
                 qs_struct[i] = p[i] + (rs[i] - tmp[i]) / (1.0 + alpha)
-            qv = cv @ qd + kv @ q
+            for i in range(nv):
+                s = 0.0
+                for k in range(nv):
+                    s += cv[i, k] * qd[k] + kv[i, k] * q[k]
+                qv[i] = s
         if step % sub == 0:
             o = step // sub
             out_acc[o] = qdd[sensor]
-            for r in range(rec_dofs.size):
-                out_rec[o, r] = u[rec_dofs[r]]
+            for r in range(rec_local.size):
+                out_rec[o, r] = u[rec_local[r]] if rec_local[r] >= 0 else 0.0
             for j in range(nw):
                 out_force[o, j] = lam[j]
     return 0
@@ -305,48 +351,147 @@ def _crossing_loop(
 
 
 @dataclass(frozen=True)
-class Integrator:
-    """A structure prepared for a fixed time step: factorised ``S`` and its contact columns.
+class WindowFactor:
+    """Factorisation and contact columns of one window ``[lo, hi)`` of the structure's DOFs."""
 
-    Build with :func:`prepare`; reuse for every crossing with the same structure and ``dt``.
+    lo: int
+    hi: int
+    lt: FloatArray
+    lr: FloatArray
+    inv: FloatArray
+    cols: FloatArray
+    cmap: IntArray
+    k_factor: FloatArray
+
+
+def _factor_parts(band: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    fac = scipy.linalg.cholesky_banded(band, lower=True)
+    lt = np.ascontiguousarray(fac.T)
+    n, b1 = lt.shape
+    lr = np.zeros_like(lt)
+    for k in range(b1):
+        lr[k:, k] = lt[: n - k, k]
+    return lt, lr, 1.0 / lt[:, 0]
+
+
+@dataclass(frozen=True)
+class Integrator:
+    """A structure prepared for a fixed time step (build with :func:`prepare`).
+
+    Holds the effective matrix ``S`` and a cache of window factorisations, reused by every
+    crossing with the same structure and ``dt``.
     """
 
     structure: Structure
     dt_s: float
     alpha: float
-    s_factor: FloatArray
-    k_factor: FloatArray
-    contact_columns: FloatArray
-    contact_map: IntArray
+    s_band: FloatArray
+    windowed: bool
+    window_margin_m: float
+    bridge_margin_m: float
+    window_step_m: float
+    _cache: dict[tuple[int, int, int, int], WindowFactor] = field(default_factory=dict)
+
+    def window(self, lo: int, hi: int, c_lo: int, c_hi: int) -> WindowFactor:
+        """Factorised window ``[lo, hi)`` with contact elements ``[c_lo, c_hi)`` (cached)."""
+        key = (lo, hi, c_lo, c_hi)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        st = self.structure
+        lt, lr, inv = _factor_parts(np.ascontiguousarray(self.s_band[:, lo:hi]))
+        d = st.contact_dofs[c_lo:c_hi].ravel()
+        cdofs = np.unique(d[d >= 0]) - lo
+        if cdofs.size and (cdofs[0] < 0 or cdofs[-1] >= hi - lo):
+            raise GeometryError("contact elements outside the active window")
+        cmap = np.full(hi - lo, -1, dtype=np.int64)
+        cmap[cdofs] = np.arange(cdofs.size)
+        cols = _inverse_columns(lt, lr, inv, cdofs.astype(np.int64))
+        k_fac = scipy.linalg.cholesky_banded(
+            np.ascontiguousarray(st.matrices.stiffness[:, lo:hi]), lower=True
+        )
+        wf = WindowFactor(lo=lo, hi=hi, lt=lt, lr=lr, inv=inv, cols=cols, cmap=cmap, k_factor=k_fac)
+        self._cache[key] = wf
+        return wf
+
+    @property
+    def cached_windows(self) -> int:
+        return len(self._cache)
 
 
-def prepare(structure: Structure, *, dt_s: float, alpha: float = -0.05) -> Integrator:
-    """Factorise the effective stiffness for time step ``dt_s`` [s] and HHT ``alpha``."""
+def prepare(
+    structure: Structure,
+    *,
+    dt_s: float,
+    alpha: float = -0.05,
+    windowed: bool = True,
+    window_margin_m: float = 15.0,
+    bridge_margin_m: float = 15.0,
+    window_step_m: float = 3.0,
+) -> Integrator:
+    """Prepare the structure for time step ``dt_s`` [s] and HHT ``alpha`` (see module notes)."""
     if not dt_s > 0:
         raise ScenarioError("dt_s", "must be > 0")
     if not -1.0 / 3.0 <= alpha <= 0.0:
         raise ScenarioError("alpha", "HHT alpha must be in [-1/3, 0]")
+    for name, val in (
+        ("window_margin_m", window_margin_m),
+        ("bridge_margin_m", bridge_margin_m),
+        ("window_step_m", window_step_m),
+    ):
+        if not val > 0:
+            raise ScenarioError(name, "must be > 0 m")
     mats = structure.matrices
-    beta = (1.0 - alpha) ** 2 / 4.0
-    gamma = 0.5 - alpha
+    beta, gamma = hht_coefficients(alpha)
     s_band = mats.mass + (1.0 + alpha) * (
         gamma * dt_s * mats.damping + beta * dt_s**2 * mats.stiffness
     )
-    s_fac = scipy.linalg.cholesky_banded(s_band, lower=True)
-    k_fac = scipy.linalg.cholesky_banded(mats.stiffness, lower=True)
-    cdofs = structure.contact_dof_set
-    cmap = np.full(structure.n_dofs, -1, dtype=np.int64)
-    cmap[cdofs] = np.arange(cdofs.size)
-    cols = _inverse_columns(s_fac, cdofs.astype(np.int64))
     return Integrator(
         structure=structure,
         dt_s=float(dt_s),
         alpha=float(alpha),
-        s_factor=s_fac,
-        k_factor=k_fac,
-        contact_columns=cols,
-        contact_map=cmap,
+        s_band=s_band,
+        windowed=bool(windowed and structure.with_track),
+        window_margin_m=float(window_margin_m),
+        bridge_margin_m=float(bridge_margin_m),
+        window_step_m=float(window_step_m),
     )
+
+
+def window_plan(
+    integ: Integrator, vehicle: VehicleModel, x_lead_m: FloatArray
+) -> tuple[IntArray, IntArray, IntArray, IntArray]:
+    """Active window of every sensor position: DOF range ``[lo, hi)`` and contact elements.
+
+    Returns four int arrays, shape like ``x_lead_m``: ``lo, hi, c_lo, c_hi``.
+    """
+    st = integ.structure
+    x = np.asarray(x_lead_m, dtype=np.float64)
+    n_el = st.contact_x_left_m.size
+    if not integ.windowed:
+        full = np.ones(x.shape, dtype=np.int64)
+        return 0 * full, st.n_dofs * full, 0 * full, n_el * full
+    pos = st.matrices.positions_m
+    x_first = float(st.contact_x_left_m[0])
+    x_last = st.contact_x_end_m()
+    step = integ.window_step_m
+    margin = integ.window_margin_m
+    rear = x - vehicle.length_behind_m - margin
+    xa = x_first + np.floor((rear - x_first) / step) * step
+    xb = xa + vehicle.length_behind_m + vehicle.length_ahead_m + 2 * margin + step
+    xa = np.maximum(xa, x_first)
+    xb = np.minimum(xb, x_last)
+    z0 = -integ.bridge_margin_m
+    z1 = st.bridge_length_m + integ.bridge_margin_m
+    touch = (xb >= z0) & (xa <= z1)
+    ra = np.where(touch, np.minimum(xa, z0), xa)
+    rb = np.where(touch, np.maximum(xb, z1), xb)
+    lo = np.searchsorted(pos, ra, side="left").astype(np.int64)
+    hi = np.searchsorted(pos, rb, side="right").astype(np.int64)
+    xl = st.contact_x_left_m
+    c_lo = np.searchsorted(xl, xa, side="left").astype(np.int64)
+    c_hi = np.searchsorted(xl + st.contact_length_m, xb, side="right").astype(np.int64)
+    return lo, hi, c_lo, c_hi
 
 
 @dataclass(frozen=True)
@@ -359,7 +504,7 @@ class CrossingResult:
     sensor_accel_m_s2 : ndarray, shape (n_out,)
         Vertical acceleration of the sensor DOF (leading bogie bounce). [m/s²]
     recorded_displacement_m : ndarray, shape (n_out, n_rec)
-        Displacements of the requested structure DOFs. [m]
+        Displacements of the requested structure DOFs (0 while outside the window). [m]
     contact_force_n : ndarray, shape (n_out, n_w)
         Effective wheel–rail contact forces (+ compression). [N]
     static_displacement_m : ndarray, shape (n,)
@@ -374,9 +519,8 @@ class CrossingResult:
 
 
 def _wheel_vectors(
-    integ: Integrator, x_m: FloatArray
+    structure: Structure, x_m: FloatArray
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    st = integ.structure
     nw = x_m.size
     nmat = np.zeros((nw, 4))
     dmat = np.full((nw, 4), -1, dtype=np.int64)
@@ -384,9 +528,14 @@ def _wheel_vectors(
     dvec = np.zeros(4, dtype=np.int64)
     for j in range(nw):
         where = _locate(
-            float(x_m[j]), st.contact_x_left_m, st.contact_length_m, st.contact_dofs, nvec, dvec
+            float(x_m[j]),
+            structure.contact_x_left_m,
+            structure.contact_length_m,
+            structure.contact_dofs,
+            nvec,
+            dvec,
         )
-        if where != 0 and st.with_track:
+        if where != 0 and structure.with_track:
             raise GeometryError(f"wheel at {x_m[j]:.3f} m is outside the modelled track")
         nmat[j] = nvec
         dmat[j] = dvec
@@ -394,26 +543,32 @@ def _wheel_vectors(
 
 
 def static_equilibrium(
-    integ: Integrator, vehicle: VehicleModel, profile: Profile, *, x_lead_m: float
+    structure: Structure,
+    k_factor: FloatArray,
+    lo: int,
+    vehicle: VehicleModel,
+    profile: Profile,
+    *,
+    x_lead_m: float,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Coupled static equilibrium with the sensor at ``x_lead_m`` [m].
+    """Coupled static equilibrium with the sensor at ``x_lead_m`` [m] on the window from ``lo``.
 
     Returns
     -------
-    u : ndarray, shape (n,)  structure displacement [m]
+    u : ndarray, shape (n_window,)  structure displacement [m]
     q : ndarray, shape (n_v,)  vehicle displacement [m, rad]
     lam : ndarray, shape (n_w,)  contact forces [N]
     """
     x = x_lead_m + vehicle.wheel_offsets_m
-    nmat, dmat = _wheel_vectors(integ, x)
-    n = integ.structure.n_dofs
+    nmat, dmat = _wheel_vectors(structure, x)
+    n = k_factor.shape[1]
     nw = x.size
     lmat = np.zeros((n, nw))
     for j in range(nw):
         for i in range(4):
             if dmat[j, i] >= 0:
-                lmat[dmat[j, i], j] += nmat[j, i]
-    kinv_l = scipy.linalg.cho_solve_banded((integ.k_factor, True), lmat)
+                lmat[dmat[j, i] - lo, j] += nmat[j, i]
+    kinv_l = scipy.linalg.cho_solve_banded((k_factor, True), lmat)
     hs = lmat.T @ kinv_l
     nv = vehicle.n_dofs
     g = np.zeros((nv, nw))
@@ -428,6 +583,24 @@ def static_equilibrium(
     q, lam = sol[:nv], sol[nv:]
     u = -kinv_l @ lam
     return u, q, lam
+
+
+def _vehicle_s_inverse(vehicle: VehicleModel, *, dt: float, alpha: float) -> FloatArray:
+    beta, gamma = hht_coefficients(alpha)
+    sv = vehicle.mass + (1.0 + alpha) * (
+        gamma * dt * vehicle.damping + beta * dt**2 * vehicle.stiffness
+    )
+    return np.asarray(np.linalg.inv(sv), dtype=np.float64)
+
+
+def _initial_wheel_velocity(
+    vehicle: VehicleModel, profile: Profile, *, x_lead_m: float, speed_m_s: float
+) -> FloatArray:
+    qd = np.zeros(vehicle.n_dofs)
+    x = x_lead_m + vehicle.wheel_offsets_m
+    h = 1e-3
+    qd[vehicle.wheel_dofs] = speed_m_s * (profile.at(x + h) - profile.at(x - h)) / (2 * h)
+    return qd
 
 
 def simulate_crossing(
@@ -449,71 +622,176 @@ def simulate_crossing(
         raise ScenarioError("speed_m_s", "must be >= 0")
     if n_samples < 1:
         raise ScenarioError("n_samples", "must be >= 1")
-    u, q, _ = static_equilibrium(integ, vehicle, profile, x_lead_m=x_lead_start_m)
     st = integ.structure
     mats = st.matrices
-    v = np.zeros(st.n_dofs)
-    qd = np.zeros(vehicle.n_dofs)
-    # wheels already move along the profile slope
-    x = x_lead_start_m + vehicle.wheel_offsets_m
-    h = 1e-3
-    qd[vehicle.wheel_dofs] = speed_m_s * (profile.at(x + h) - profile.at(x - h)) / (2 * h)
-    beta = (1.0 - integ.alpha) ** 2 / 4.0
-    gamma = 0.5 - integ.alpha
     dt = integ.dt_s
-    sv = vehicle.mass + (1.0 + integ.alpha) * (
-        gamma * dt * vehicle.damping + beta * dt**2 * vehicle.stiffness
+    n_steps = (n_samples - 1) * substeps
+    x_steps = x_lead_start_m + speed_m_s * dt * np.arange(n_steps + 1)
+    lo, hi, c_lo, c_hi = window_plan(integ, vehicle, x_steps)
+    wf0 = integ.window(int(lo[0]), int(hi[0]), int(c_lo[0]), int(c_hi[0]))
+    u0, q0, lam0 = static_equilibrium(
+        st, wf0.k_factor, wf0.lo, vehicle, profile, x_lead_m=x_lead_start_m
     )
-    sv_inv = np.asarray(np.linalg.inv(sv), dtype=np.float64)
+    u = np.zeros(st.n_dofs)
+    u[wf0.lo : wf0.hi] = u0
+    v = np.zeros(st.n_dofs)
+    a = np.zeros(st.n_dofs)
+    q = q0.copy()
+    qd = _initial_wheel_velocity(vehicle, profile, x_lead_m=x_lead_start_m, speed_m_s=speed_m_s)
+    qdd = np.zeros(vehicle.n_dofs)
+    sv_inv = _vehicle_s_inverse(vehicle, dt=dt, alpha=integ.alpha)
     rec = np.zeros(0, dtype=np.int64) if record_dofs is None else np.asarray(record_dofs, np.int64)
     out_acc = np.zeros(n_samples)
     out_rec = np.zeros((n_samples, rec.size))
     out_force = np.zeros((n_samples, vehicle.wheel_dofs.size))
-    code = _crossing_loop(
-        mats.stiffness,
-        mats.damping,
-        mats.mass,
-        integ.s_factor,
-        integ.contact_columns,
-        integ.contact_map,
-        st.contact_x_left_m,
-        st.contact_length_m,
-        st.contact_dofs,
-        st.with_track,
-        vehicle.stiffness,
-        vehicle.damping,
-        sv_inv,
-        vehicle.gravity_n,
-        vehicle.wheel_dofs,
-        vehicle.wheel_offsets_m,
-        vehicle.sensor_dof,
-        profile.x0_m,
-        profile.dx_m,
-        profile.elevation_m,
-        float(x_lead_start_m),
-        float(speed_m_s),
-        dt,
-        int(n_samples),
-        int(substeps),
-        integ.alpha,
-        u.copy(),
-        v,
-        q.copy(),
-        qd,
-        rec,
-        out_acc,
-        out_rec,
-        out_force,
-    )
-    if code != 0:
-        raise GeometryError(
-            f"a wheel left the modelled track at sample {code - 1}; extend the track"
+    out_rec[0] = u[rec]
+    out_force[0] = lam0
+    # segments of constant window over steps 1..n_steps
+    key = np.stack([lo, hi, c_lo, c_hi])[:, 1:]
+    if n_steps > 0:
+        change = np.flatnonzero(np.any(key[:, 1:] != key[:, :-1], axis=0)) + 1
+        starts = np.concatenate(([0], change))
+        ends = np.concatenate((change, [n_steps]))
+    else:
+        starts = ends = np.zeros(0, dtype=np.int64)
+    for s0, s1 in zip(starts, ends, strict=True):
+        wlo, whi, wclo, wchi = (int(k) for k in key[:, s0])
+        wf = integ.window(wlo, whi, wclo, wchi)
+        # DOFs leaving the window are dropped for good; entering ones are at rest
+        u[:wlo] = 0.0
+        v[:wlo] = 0.0
+        a[:wlo] = 0.0
+        code = _segment(
+            mats.stiffness[:, wlo:whi],
+            mats.damping[:, wlo:whi],
+            mats.mass[:, wlo:whi],
+            wf.lt,
+            wf.lr,
+            wf.inv,
+            wf.cols,
+            wf.cmap,
+            wlo,
+            st.contact_x_left_m,
+            st.contact_length_m,
+            st.contact_dofs,
+            not st.with_track,
+            vehicle.stiffness,
+            vehicle.damping,
+            sv_inv,
+            vehicle.gravity_n,
+            vehicle.wheel_dofs,
+            vehicle.wheel_offsets_m,
+            vehicle.sensor_dof,
+            profile.x0_m,
+            profile.dx_m,
+            profile.elevation_m,
+            float(x_lead_start_m),
+            float(speed_m_s),
+            dt,
+            int(substeps),
+            integ.alpha,
+            int(s0),
+            int(s1),
+            u[wlo:whi],
+            v[wlo:whi],
+            a[wlo:whi],
+            q,
+            qd,
+            qdd,
+            np.where((rec >= wlo) & (rec < whi), rec - wlo, -1).astype(np.int64),
+            out_acc,
+            out_rec,
+            out_force,
         )
+        if code != 0:
+            raise GeometryError(
+                f"a wheel left the modelled track at step {code - 1}; extend the track"
+            )
     time = np.asarray(np.arange(n_samples) * substeps * dt, dtype=np.float64)
+    u_static = np.zeros(st.n_dofs)
+    u_static[wf0.lo : wf0.hi] = u0
     return CrossingResult(
         time_s=time,
         sensor_accel_m_s2=out_acc,
         recorded_displacement_m=out_rec,
         contact_force_n=out_force,
-        static_displacement_m=u,
+        static_displacement_m=u_static,
     )
+
+
+# --------------------------------------------------------------------------- slow reference
+
+
+def simulate_crossing_reference(
+    structure: Structure,
+    vehicle: VehicleModel,
+    profile: Profile,
+    *,
+    dt_s: float,
+    alpha: float,
+    x_lead_start_m: float,
+    speed_m_s: float,
+    n_samples: int,
+) -> FloatArray:
+    """The same scheme, written plainly: sparse ``S`` refactorised by ``splu`` at every step.
+
+    No numba, no window, no precomputed columns: the slow, obvious reference for tests and the
+    benchmark baseline. Returns the sensor acceleration, shape (n_samples,). [m/s²]
+    """
+    from simulator.assembly import band_to_dense
+
+    mats = structure.matrices
+    k = scipy.sparse.csc_matrix(band_to_dense(mats.stiffness))
+    c = scipy.sparse.csc_matrix(band_to_dense(mats.damping))
+    m = scipy.sparse.csc_matrix(band_to_dense(mats.mass))
+    beta, gamma = hht_coefficients(alpha)
+    dt = dt_s
+    s_mat = (m + (1 + alpha) * (gamma * dt * c + beta * dt**2 * k)).tocsc()
+    k_fac = scipy.linalg.cholesky_banded(mats.stiffness, lower=True)
+    u, q, _ = static_equilibrium(structure, k_fac, 0, vehicle, profile, x_lead_m=x_lead_start_m)
+    n = structure.n_dofs
+    v = np.zeros(n)
+    a = np.zeros(n)
+    qd = _initial_wheel_velocity(vehicle, profile, x_lead_m=x_lead_start_m, speed_m_s=speed_m_s)
+    qdd = np.zeros(vehicle.n_dofs)
+    sv_inv = _vehicle_s_inverse(vehicle, dt=dt, alpha=alpha)
+    nw = vehicle.wheel_dofs.size
+    g = np.zeros((vehicle.n_dofs, nw))
+    g[vehicle.wheel_dofs, np.arange(nw)] = 1.0
+    out = np.zeros(n_samples)
+    for step in range(1, n_samples):
+        t = step * dt
+        us = u + dt * v + (0.5 - beta) * dt**2 * a
+        vs = v + (1 - gamma) * dt * a
+        qs_ = q + dt * qd + (0.5 - beta) * dt**2 * qdd
+        qds = qd + (1 - gamma) * dt * qdd
+        rs = -(1 + alpha) * (c @ vs + k @ us) + alpha * (c @ v + k @ u)
+        rv = (
+            vehicle.gravity_n
+            - (1 + alpha) * (vehicle.damping @ qds + vehicle.stiffness @ qs_)
+            + alpha * (vehicle.damping @ qd + vehicle.stiffness @ q)
+        )
+        lu = scipy.sparse.linalg.splu(s_mat)  # the naive part: refactorise every step
+        x = x_lead_start_m + speed_m_s * t + vehicle.wheel_offsets_m
+        nmat, dmat = _wheel_vectors(structure, x)
+        lmat = np.zeros((n, nw))
+        for j in range(nw):
+            for i in range(4):
+                if dmat[j, i] >= 0:
+                    lmat[dmat[j, i], j] += nmat[j, i]
+        a0 = lu.solve(rs)
+        phi = lu.solve(lmat)
+        aq0 = sv_inv @ rv
+        psi = sv_inv @ g
+        bdt2 = beta * dt**2
+        hmat = bdt2 * (g.T @ psi + lmat.T @ phi)
+        rhs = lmat.T @ (us + bdt2 * a0) + profile.at(x) - g.T @ (qs_ + bdt2 * aq0)
+        lam = np.linalg.solve(hmat, rhs)
+        a = a0 - phi @ lam
+        qdd = aq0 + psi @ lam
+        u = us + bdt2 * a
+        v = vs + gamma * dt * a
+        q = qs_ + bdt2 * qdd
+        qd = qds + gamma * dt * qdd
+        out[step] = qdd[vehicle.sensor_dof]
+    return out

@@ -9,7 +9,7 @@ from numpy.testing import assert_allclose
 
 from simulator.assembly import band_to_dense
 from simulator.bridge import BridgeParams, foundation_stiffnesses
-from simulator.integrate import _chol_solve, prepare, simulate_crossing
+from simulator.integrate import _factor_parts, _solve, prepare, simulate_crossing
 from simulator.interaction import build_structure
 from simulator.profile import Profile, zero_profile
 from simulator.track import TrackParams
@@ -32,6 +32,7 @@ def test_banded_solver_matches_dense() -> None:
     p = BridgeParams(spans_m=(20.0, 20.0))
     st = build_structure(bridge=p, foundation_stiffness_n_m=foundation_stiffnesses(p))
     integ = prepare(st, dt_s=1e-3)
+    lt, lr, inv = _factor_parts(integ.s_band)
     mats = st.matrices
     s_dense = band_to_dense(
         mats.mass
@@ -39,7 +40,7 @@ def test_banded_solver_matches_dense() -> None:
     )
     b = rng.standard_normal(st.n_dofs)
     x = b.copy()
-    _chol_solve(integ.s_factor, x)
+    _solve(lt, lr, inv, x)
     assert_allclose(x, scipy.linalg.solve(s_dense, b), rtol=1e-9, atol=1e-14)
 
 
