@@ -66,71 +66,86 @@ def hht_coefficients(alpha: float) -> tuple[float, float]:
 
 
 @numba.njit(cache=True)
-def _solve(
-    lt: FloatArray, lr: FloatArray, inv: FloatArray, rhs: FloatArray
-) -> None:  # pragma: no cover
-    """Solve ``L L^T x = rhs`` in place.
-
-    ``lt[j, k] = L[j + k, j]`` (columns), ``lr[j, k] = L[j, j - k]`` (rows), ``inv = 1 / diag L``.
-    """
-    n, b1 = lt.shape
-    b = b1 - 1
-    for j in range(n):
-        yj = rhs[j] * inv[j]
-        rhs[j] = yj
-        top = min(b, n - 1 - j)
-        for k in range(1, top + 1):
-            rhs[j + k] -= lt[j, k] * yj
-    for j in range(n - 1, -1, -1):
-        xj = rhs[j] * inv[j]
-        rhs[j] = xj
-        top = min(b, j)
-        for k in range(1, top + 1):
-            rhs[j - k] -= lr[j, k] * xj
-
-
-@numba.njit(cache=True)
-def _pair_matvec(
-    ab: FloatArray, x: FloatArray, bb: FloatArray, y: FloatArray, out: FloatArray
+def _env_solve(
+    ptr: IntArray, first: IntArray, lv: FloatArray, inv: FloatArray, rhs: FloatArray
 ) -> None:  # pragma: no cover - jit
-    """``out = A x + B y`` for symmetric lower-banded A, B (b+1, n); entries beyond n ignored."""
-    b1 = ab.shape[0]
-    n = x.size
+    """Solve ``L L^T x = rhs`` in place, ``L`` in row-envelope storage.
+
+    Row ``i`` of ``L`` holds columns ``first[i] .. i`` at ``lv[ptr[i] : ptr[i + 1]]``;
+    ``inv = 1 / diag L``.
+    """
+    n = rhs.size
     for i in range(n):
-        out[i] = ab[0, i] * x[i] + bb[0, i] * y[i]
-    for k in range(1, b1):
-        for j in range(n - k):
-            a = ab[k, j]
-            c = bb[k, j]
-            out[j + k] += a * x[j] + c * y[j]
-            out[j] += a * x[j + k] + c * y[j + k]
+        s = rhs[i]
+        p0 = ptr[i] - first[i]
+        for j in range(first[i], i):
+            s -= lv[p0 + j] * rhs[j]
+        rhs[i] = s * inv[i]
+    for i in range(n - 1, -1, -1):
+        xi = rhs[i] * inv[i]
+        rhs[i] = xi
+        p0 = ptr[i] - first[i]
+        for j in range(first[i], i):
+            rhs[j] -= lv[p0 + j] * xi
 
 
 @numba.njit(cache=True)
-def _matvec(ab: FloatArray, x: FloatArray, out: FloatArray) -> None:  # pragma: no cover - jit
-    """``out = A x`` for a symmetric lower-banded A (b+1, n); entries beyond n ignored."""
-    b1 = ab.shape[0]
+def _env_pair(
+    ptr: IntArray,
+    first: IntArray,
+    av: FloatArray,
+    x: FloatArray,
+    bv: FloatArray,
+    y: FloatArray,
+    out: FloatArray,
+) -> None:  # pragma: no cover - jit
+    """``out = A x + B y`` for symmetric A, B in row-envelope storage (lower triangle)."""
     n = x.size
     for i in range(n):
-        out[i] = ab[0, i] * x[i]
-    for k in range(1, b1):
-        for j in range(n - k):
-            a = ab[k, j]
-            out[j + k] += a * x[j]
-            out[j] += a * x[j + k]
+        out[i] = 0.0
+    for i in range(n):
+        p0 = ptr[i] - first[i]
+        xi = x[i]
+        yi = y[i]
+        s = 0.0
+        for j in range(first[i], i):
+            a = av[p0 + j]
+            c = bv[p0 + j]
+            s += a * x[j] + c * y[j]
+            out[j] += a * xi + c * yi
+        out[i] += s + av[p0 + i] * xi + bv[p0 + i] * yi
 
 
 @numba.njit(cache=True)
-def _inverse_columns(
-    lt: FloatArray, lr: FloatArray, inv: FloatArray, dofs: IntArray
+def _env_matvec(
+    ptr: IntArray, first: IntArray, av: FloatArray, x: FloatArray, out: FloatArray
+) -> None:  # pragma: no cover - jit
+    """``out = A x`` for a symmetric A in row-envelope storage (lower triangle)."""
+    n = x.size
+    for i in range(n):
+        out[i] = 0.0
+    for i in range(n):
+        p0 = ptr[i] - first[i]
+        xi = x[i]
+        s = 0.0
+        for j in range(first[i], i):
+            a = av[p0 + j]
+            s += a * x[j]
+            out[j] += a * xi
+        out[i] += s + av[p0 + i] * xi
+
+
+@numba.njit(cache=True)
+def _env_inverse_columns(
+    ptr: IntArray, first: IntArray, lv: FloatArray, inv: FloatArray, dofs: IntArray
 ) -> FloatArray:  # pragma: no cover - jit
     """Columns of ``S^-1`` for the given DOFs, shape (len(dofs), n)."""
-    n = lt.shape[0]
+    n = inv.size
     out = np.zeros((dofs.size, n))
     for i in range(dofs.size):
         col = np.zeros(n)
         col[dofs[i]] = 1.0
-        _solve(lt, lr, inv, col)
+        _env_solve(ptr, first, lv, inv, col)
         out[i, :] = col
     return out
 
@@ -175,12 +190,40 @@ def _profile_at(x: float, x0: float, dx: float, z: FloatArray) -> float:  # prag
 
 
 @numba.njit(cache=True)
-def _segment(  # noqa: PLR0913, PLR0915 - one flat kernel on purpose
-    kb: FloatArray,
-    cb: FloatArray,
-    mb: FloatArray,
-    lt: FloatArray,
-    lr: FloatArray,
+def _spd_solve_small(h: FloatArray, b: FloatArray, x: FloatArray) -> None:  # pragma: no cover
+    """Solve the small SPD system ``h x = b`` by Cholesky (``h`` is overwritten)."""
+    n = b.size
+    for j in range(n):
+        d = h[j, j]
+        for k in range(j):
+            d -= h[j, k] * h[j, k]
+        d = np.sqrt(d)
+        h[j, j] = d
+        for i in range(j + 1, n):
+            s = h[i, j]
+            for k in range(j):
+                s -= h[i, k] * h[j, k]
+            h[i, j] = s / d
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= h[i, k] * x[k]
+        x[i] = s / h[i, i]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, n):
+            s -= h[k, i] * x[k]
+        x[i] = s / h[i, i]
+
+
+@numba.njit(cache=True)
+def _segment(
+    ptr: IntArray,
+    first: IntArray,
+    kvals: FloatArray,
+    cvals: FloatArray,
+    mvals: FloatArray,
+    lvals: FloatArray,
     inv: FloatArray,
     cols: FloatArray,
     cmap: IntArray,
@@ -230,7 +273,7 @@ def _segment(  # noqa: PLR0913, PLR0915 - one flat kernel on purpose
     gamma = 0.5 - alpha
     bdt2 = beta * dt * dt
     qs_struct = np.zeros(n)
-    _pair_matvec(cb, v, kb, u, qs_struct)
+    _env_pair(ptr, first, cvals, v, kvals, u, qs_struct)
     qv = cv @ qd + kv @ q
     us = np.empty(n)
     vs = np.empty(n)
@@ -240,6 +283,8 @@ def _segment(  # noqa: PLR0913, PLR0915 - one flat kernel on purpose
     qsv = np.empty(nv)
     qdsv = np.empty(nv)
     rv = np.empty(nv)
+    aq0 = np.empty(nv)
+    lam = np.zeros(nw)
     nmat = np.zeros((nw, 4))
     dmat = np.zeros((nw, 4), dtype=np.int64)
     nvec = np.zeros(4)
@@ -254,11 +299,11 @@ def _segment(  # noqa: PLR0913, PLR0915 - one flat kernel on purpose
         for i in range(n):
             us[i] = u[i] + dt * v[i] + c2 * a[i]
             vs[i] = v[i] + c1 * a[i]
-        _pair_matvec(cb, vs, kb, us, p)
+        _env_pair(ptr, first, cvals, vs, kvals, us, p)
         for i in range(n):
             rs[i] = -(1.0 + alpha) * p[i] + alpha * qs_struct[i]
             tmp[i] = rs[i]
-        _solve(lt, lr, inv, tmp)  # tmp = a0
+        _env_solve(ptr, first, lvals, inv, tmp)  # tmp = a0
         # --- vehicle predictor and free acceleration
         for i in range(nv):
             qsv[i] = q[i] + dt * qd[i] + c2 * qdd[i]
@@ -268,7 +313,11 @@ def _segment(  # noqa: PLR0913, PLR0915 - one flat kernel on purpose
             for k in range(nv):
                 s -= (1.0 + alpha) * (cv[i, k] * qdsv[k] + kv[i, k] * qsv[k])
             rv[i] = s
-        aq0 = sv_inv @ rv
+        for i in range(nv):
+            s = 0.0
+            for k in range(nv):
+                s += sv_inv[i, k] * rv[k]
+            aq0[i] = s
         # --- contact geometry at t_{n+1}
         for j in range(nw):
             xj = x_lead0 + speed * t + wheel_off[j]
@@ -305,7 +354,7 @@ def _segment(  # noqa: PLR0913, PLR0915 - one flat kernel on purpose
                             continue
                         hv += nmat[j, i] * nmat[k, m] * cols[cmap[e], d]
                 h[j, k] = bdt2 * hv
-        lam = np.linalg.solve(h, rhs)
+        _spd_solve_small(h, rhs, lam)
         # --- accelerations and update
         for j in range(nw):
             for i in range(4):
@@ -329,7 +378,7 @@ def _segment(  # noqa: PLR0913, PLR0915 - one flat kernel on purpose
             q[i] = qsv[i] + bdt2 * s
             qd[i] = qdsv[i] + gamma * dt * s
         if alpha != 0.0:
-            _matvec(mb, a, tmp)
+            _env_matvec(ptr, first, mvals, a, tmp)
             for i in range(n):
                 qs_struct[i] = p[i] + (rs[i] - tmp[i]) / (1.0 + alpha)
             for i in range(nv):
@@ -351,27 +400,52 @@ def _segment(  # noqa: PLR0913, PLR0915 - one flat kernel on purpose
 
 
 @dataclass(frozen=True)
+class Envelope:
+    """Row-envelope (skyline) storage of a symmetric matrix's lower triangle.
+
+    Row ``i`` holds columns ``first[i] .. i`` at ``values[ptr[i] : ptr[i + 1]]``. The Cholesky
+    factor keeps the envelope, so the solve costs ``O(sum of row widths)`` instead of ``O(n b)``.
+    """
+
+    ptr: IntArray
+    first: IntArray
+
+    @staticmethod
+    def of(pattern_band: FloatArray) -> Envelope:
+        """Envelope of the non-zeros of a lower-banded matrix (b+1, n)."""
+        b1, n = pattern_band.shape
+        width = np.zeros(n, dtype=np.int64)
+        for k in range(1, b1):
+            rows = np.flatnonzero(pattern_band[k, : n - k] != 0.0) + k
+            width[rows] = np.maximum(width[rows], k)
+        first = np.arange(n, dtype=np.int64) - width
+        ptr = np.zeros(n + 1, dtype=np.int64)
+        ptr[1:] = np.cumsum(width + 1)
+        return Envelope(ptr=ptr, first=first)
+
+    def values(self, band: FloatArray) -> FloatArray:
+        """Values of a lower-banded matrix (b+1, n) with this envelope."""
+        n = self.first.size
+        rows = np.repeat(np.arange(n), np.diff(self.ptr))
+        cols = np.arange(self.ptr[-1]) - self.ptr[rows] + self.first[rows]
+        return np.ascontiguousarray(band[rows - cols, cols])
+
+
+@dataclass(frozen=True)
 class WindowFactor:
-    """Factorisation and contact columns of one window ``[lo, hi)`` of the structure's DOFs."""
+    """Matrices, factorisation and contact columns of one window ``[lo, hi)`` of the DOFs."""
 
     lo: int
     hi: int
-    lt: FloatArray
-    lr: FloatArray
+    envelope: Envelope
+    k_values: FloatArray
+    c_values: FloatArray
+    m_values: FloatArray
+    l_values: FloatArray
     inv: FloatArray
     cols: FloatArray
     cmap: IntArray
     k_factor: FloatArray
-
-
-def _factor_parts(band: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    fac = scipy.linalg.cholesky_banded(band, lower=True)
-    lt = np.ascontiguousarray(fac.T)
-    n, b1 = lt.shape
-    lr = np.zeros_like(lt)
-    for k in range(b1):
-        lr[k:, k] = lt[: n - k, k]
-    return lt, lr, 1.0 / lt[:, 0]
 
 
 @dataclass(frozen=True)
@@ -399,18 +473,33 @@ class Integrator:
         if hit is not None:
             return hit
         st = self.structure
-        lt, lr, inv = _factor_parts(np.ascontiguousarray(self.s_band[:, lo:hi]))
+        mats = st.matrices
+        s_band = np.ascontiguousarray(self.s_band[:, lo:hi])
+        fac = scipy.linalg.cholesky_banded(s_band, lower=True)
+        env = Envelope.of(s_band)
+        inv = 1.0 / fac[0]
+        l_values = env.values(fac)
         d = st.contact_dofs[c_lo:c_hi].ravel()
         cdofs = np.unique(d[d >= 0]) - lo
         if cdofs.size and (cdofs[0] < 0 or cdofs[-1] >= hi - lo):
             raise GeometryError("contact elements outside the active window")
         cmap = np.full(hi - lo, -1, dtype=np.int64)
         cmap[cdofs] = np.arange(cdofs.size)
-        cols = _inverse_columns(lt, lr, inv, cdofs.astype(np.int64))
-        k_fac = scipy.linalg.cholesky_banded(
-            np.ascontiguousarray(st.matrices.stiffness[:, lo:hi]), lower=True
+        cols = _env_inverse_columns(env.ptr, env.first, l_values, inv, cdofs.astype(np.int64))
+        k_band = np.ascontiguousarray(mats.stiffness[:, lo:hi])
+        wf = WindowFactor(
+            lo=lo,
+            hi=hi,
+            envelope=env,
+            k_values=env.values(k_band),
+            c_values=env.values(np.ascontiguousarray(mats.damping[:, lo:hi])),
+            m_values=env.values(np.ascontiguousarray(mats.mass[:, lo:hi])),
+            l_values=l_values,
+            inv=inv,
+            cols=cols,
+            cmap=cmap,
+            k_factor=scipy.linalg.cholesky_banded(k_band, lower=True),
         )
-        wf = WindowFactor(lo=lo, hi=hi, lt=lt, lr=lr, inv=inv, cols=cols, cmap=cmap, k_factor=k_fac)
         self._cache[key] = wf
         return wf
 
@@ -425,8 +514,8 @@ def prepare(
     dt_s: float,
     alpha: float = -0.05,
     windowed: bool = True,
-    window_margin_m: float = 15.0,
-    bridge_margin_m: float = 15.0,
+    window_margin_m: float = 10.0,
+    bridge_margin_m: float = 5.0,
     window_step_m: float = 3.0,
 ) -> Integrator:
     """Prepare the structure for time step ``dt_s`` [s] and HHT ``alpha`` (see module notes)."""
@@ -623,7 +712,6 @@ def simulate_crossing(
     if n_samples < 1:
         raise ScenarioError("n_samples", "must be >= 1")
     st = integ.structure
-    mats = st.matrices
     dt = integ.dt_s
     n_steps = (n_samples - 1) * substeps
     x_steps = x_lead_start_m + speed_m_s * dt * np.arange(n_steps + 1)
@@ -662,11 +750,12 @@ def simulate_crossing(
         v[:wlo] = 0.0
         a[:wlo] = 0.0
         code = _segment(
-            mats.stiffness[:, wlo:whi],
-            mats.damping[:, wlo:whi],
-            mats.mass[:, wlo:whi],
-            wf.lt,
-            wf.lr,
+            wf.envelope.ptr,
+            wf.envelope.first,
+            wf.k_values,
+            wf.c_values,
+            wf.m_values,
+            wf.l_values,
             wf.inv,
             wf.cols,
             wf.cmap,

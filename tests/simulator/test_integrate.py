@@ -9,7 +9,13 @@ from numpy.testing import assert_allclose
 
 from simulator.assembly import band_to_dense
 from simulator.bridge import BridgeParams, foundation_stiffnesses
-from simulator.integrate import _factor_parts, _solve, prepare, simulate_crossing
+from simulator.integrate import (
+    _env_pair,
+    _env_solve,
+    prepare,
+    simulate_crossing,
+    simulate_crossing_reference,
+)
 from simulator.interaction import build_structure
 from simulator.profile import Profile, zero_profile
 from simulator.track import TrackParams
@@ -27,21 +33,30 @@ def _dof(structure, kind: str, x_m: float) -> int:  # type: ignore[no-untyped-de
     )
 
 
-def test_banded_solver_matches_dense() -> None:
+def test_envelope_solver_and_products_match_dense() -> None:
     rng = np.random.default_rng(0)
     p = BridgeParams(spans_m=(20.0, 20.0))
-    st = build_structure(bridge=p, foundation_stiffness_n_m=foundation_stiffnesses(p))
-    integ = prepare(st, dt_s=1e-3)
-    lt, lr, inv = _factor_parts(integ.s_band)
-    mats = st.matrices
-    s_dense = band_to_dense(
-        mats.mass
-        + (1 - 0.05) * (0.55 * 1e-3 * mats.damping + (1.05**2 / 4) * 1e-6 * mats.stiffness)
+    st = build_structure(
+        bridge=p,
+        foundation_stiffness_n_m=foundation_stiffnesses(p),
+        track=TrackParams(),
+        x_start_m=-5.0,
+        x_end_m=45.0,
     )
+    integ = prepare(st, dt_s=1e-3, windowed=False)
+    wf = integ.window(0, st.n_dofs, 0, st.contact_x_left_m.size)
+    env = wf.envelope
     b = rng.standard_normal(st.n_dofs)
     x = b.copy()
-    _solve(lt, lr, inv, x)
-    assert_allclose(x, scipy.linalg.solve(s_dense, b), rtol=1e-9, atol=1e-14)
+    _env_solve(env.ptr, env.first, wf.l_values, wf.inv, x)
+    assert_allclose(x, scipy.linalg.solve(band_to_dense(integ.s_band), b), rtol=1e-8, atol=1e-14)
+    y = rng.standard_normal(st.n_dofs)
+    out = np.zeros(st.n_dofs)
+    _env_pair(env.ptr, env.first, wf.k_values, b, wf.c_values, y, out)
+    mats = st.matrices
+    expected = band_to_dense(mats.stiffness) @ b + band_to_dense(mats.damping) @ y
+    assert_allclose(out, expected, rtol=1e-10, atol=1e-6)
+    assert np.diff(env.ptr).mean() < mats.bandwidth + 1  # the envelope is narrower than the band
 
 
 def test_crawling_vehicle_midspan_deflection_is_pl3_over_48ei() -> None:
@@ -177,3 +192,43 @@ def test_scour_at_60m_changes_the_bogie_response_most_around_60m(
     rms = np.array([band_rms(c - 10.0, c + 10.0) for c in centres])
     assert 45.0 <= centres[np.argmax(rms)] <= 85.0
     assert band_rms(40.0, 90.0) > 3 * max(band_rms(0.0, 30.0), band_rms(120.0, 160.0))
+
+
+def _short_track_structure():  # type: ignore[no-untyped-def]
+    p = BridgeParams(spans_m=(20.0, 20.0))
+    return build_structure(
+        bridge=p,
+        foundation_stiffness_n_m=foundation_stiffnesses(p),
+        track=TrackParams(),
+        x_start_m=-80.0,
+        x_end_m=90.0,
+    )
+
+
+def test_fast_kernel_matches_the_plain_splu_reference(fra_profile: Profile) -> None:
+    st = _short_track_structure()
+    veh = carriage(CarriageParams())
+    kw = {"x_lead_start_m": -8.0, "speed_m_s": 25.0, "n_samples": 240}
+    fast = simulate_crossing(
+        prepare(st, dt_s=1 / 400, windowed=False), veh, fra_profile, **kw
+    ).sensor_accel_m_s2
+    ref = simulate_crossing_reference(st, veh, fra_profile, dt_s=1 / 400, alpha=-0.05, **kw)
+    assert np.sqrt(np.mean(ref**2)) > 0.1
+    assert_allclose(fast, ref, rtol=0, atol=1e-9 * np.max(np.abs(ref)))
+
+
+def test_active_window_matches_the_whole_structure(fra_profile: Profile) -> None:
+    st = _short_track_structure()
+    veh = carriage(CarriageParams())
+    speed = 29.0
+    kw = {
+        "x_lead_start_m": -40.0,
+        "speed_m_s": speed,
+        "n_samples": int(105 / speed * 400),
+    }
+    windowed = prepare(st, dt_s=1 / 400)
+    full = simulate_crossing(prepare(st, dt_s=1 / 400, windowed=False), veh, fra_profile, **kw)
+    win = simulate_crossing(windowed, veh, fra_profile, **kw)
+    assert windowed.cached_windows > 5  # the window did move
+    rms = np.sqrt(np.mean(full.sensor_accel_m_s2**2))
+    assert np.max(np.abs(win.sensor_accel_m_s2 - full.sensor_accel_m_s2)) < 1e-4 * rms
