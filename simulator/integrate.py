@@ -714,7 +714,7 @@ def simulate_crossing(
     st = integ.structure
     dt = integ.dt_s
     n_steps = (n_samples - 1) * substeps
-    x_steps = x_lead_start_m + speed_m_s * dt * np.arange(n_steps + 1)
+    x_steps = np.asarray(x_lead_start_m + speed_m_s * dt * np.arange(n_steps + 1), np.float64)
     lo, hi, c_lo, c_hi = window_plan(integ, vehicle, x_steps)
     wf0 = integ.window(int(lo[0]), int(hi[0]), int(c_lo[0]), int(c_hi[0]))
     u0, q0, lam0 = static_equilibrium(
