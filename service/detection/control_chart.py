@@ -13,8 +13,8 @@ Two charts per batch size and indicator:
     are independent of the real one (batches drawn from the very events that define the mean
     would be biased low: for B = n the variance of M_batch - M_healthy would be halved). The
     upcrossing rate ν(u) of each stream is counted at many levels; log ν(u) is fitted by a
-    straight line over the upper tail and extrapolated to ν = 1/ARL_chart (conservative for
-    lighter-than-exponential tails).
+    concave quadratic in log u (Rice's Gaussian form) and extrapolated to ν = 1/ARL_chart
+    (see :func:`upcrossing_limit`).
 ``ewma``
     An EWMA of log S.I. over *non-overlapping* batches, ``z_m = λ log y_m + (1-λ) z_{m-1}``,
     ``z_0 = μ``, alarm when ``z > μ + L σ sqrt(λ/(2-λ))``. μ and σ are the bootstrap mean and
@@ -62,7 +62,7 @@ def _norm_cdf(x: NDArray[np.float64]) -> NDArray[np.float64]:
     return 0.5 * scipy.special.erfc(-x / math.sqrt(2.0))
 
 
-def ewma_arl(h: float, *, lam: float, n_states: int = 301) -> float:
+def ewma_arl(h: float, *, lam: float, n_states: int = 151) -> float:
     """In-control ARL of an upper EWMA on N(0, 1) data with limit ``h`` (Brook–Evans).
 
     The chart ``z_m = (1-λ) z_{m-1} + λ x_m``, ``z_0 = 0``, signals when ``z_m > h``; the
@@ -86,7 +86,7 @@ def ewma_limit_factor(target_arl_batches: float, *, lam: float) -> float:
     """L such that the upper EWMA (limit ``L σ sqrt(λ/(2-λ))``) has the target in-control ARL."""
     sd = math.sqrt(lam / (2.0 - lam))
     lo_l, hi_l = 0.5, 8.0
-    for _ in range(50):
+    for _ in range(30):
         mid = 0.5 * (lo_l + hi_l)
         if ewma_arl(mid * sd, lam=lam) < target_arl_batches:
             lo_l = mid
@@ -100,6 +100,14 @@ def upcrossing_limit(
 ) -> tuple[float, dict[str, float]]:
     """Level whose upcrossing rate is ``target_rate`` per event, by tail extrapolation.
 
+    The upcrossing rate ``ν(u)`` (exceedance episodes per event) is counted at levels from the
+    median to the largest value seen, and ``log ν`` is fitted by a concave quadratic (the
+    Rice form ``ν(u) = ν₀ exp(-(w - m)²/2s²)`` of a Gaussian process) in ``w = log u`` when the
+    statistic is positive (S.I. values are skewed) or ``w = u`` otherwise, using levels crossed
+    at least 5 times. The fitted curve is solved for ``ν = target_rate``; if the fit is not
+    concave, a straight line through the upper half of the levels is used instead (more
+    conservative). Never below the largest value seen.
+
     Parameters
     ----------
     series : list of ndarray
@@ -108,35 +116,44 @@ def upcrossing_limit(
         Wanted upcrossings per event (1/ARL).
     """
     allv = np.concatenate(series)
+    positive = bool(np.all(allv > 0))
     total = float(sum(s.size for s in series))
     levels = np.quantile(allv, np.linspace(0.5, 1.0, n_levels, endpoint=False))
     counts = np.zeros(levels.size)
     for s in series:
         above = s[None, :] > levels[:, None]
         counts += np.sum(above[:, 1:] & ~above[:, :-1], axis=1) + above[:, 0]
-    rate = counts / total
-    keep = counts >= 2
-    lv, lr = levels[keep], np.log(rate[keep])
-    if lv.size >= 3:
-        upper = lv >= np.quantile(lv, 0.4)
-        if upper.sum() >= 3:
-            lv, lr = lv[upper], lr[upper]
-        slope, intercept = np.polyfit(lv, lr, 1)
-    else:
-        slope, intercept = 0.0, 0.0
+    keep = counts >= 5
+    w_all = np.log(levels) if positive else levels
+    w, lr = w_all[keep], np.log(counts[keep] / total)
     vmax = float(allv.max())
-    if slope >= 0:
-        limit = 1.5 * vmax
-        method = "fallback 1.5 x max"
-    else:
-        limit = float((math.log(target_rate) - intercept) / slope)
-        method = "log-linear tail"
-        limit = max(limit, vmax)
+    target = math.log(target_rate)
+    method = "fallback 1.5 x max"
+    limit = 1.5 * vmax
+    coef = np.zeros(3)
+    if w.size >= 4:
+        coef = np.polyfit(w, lr, 2)
+        a2, a1, a0 = coef
+        disc = a1 * a1 - 4 * a2 * (a0 - target)
+        if a2 < 0 and disc >= 0:
+            root = (-a1 - math.sqrt(disc)) / (2 * a2)  # the larger root (a2 < 0)
+            limit = math.exp(root) if positive else root
+            method = "quadratic tail"
+        else:
+            upper = w >= np.median(w)
+            slope, intercept = np.polyfit(w[upper], lr[upper], 1)
+            if slope < 0:
+                root = (target - intercept) / slope
+                limit = math.exp(root) if positive else root
+                method = "linear tail"
+    limit = max(float(limit), vmax)
     return limit, {
-        "slope": float(slope),
-        "intercept": float(intercept),
+        "tail_a2": float(coef[0]),
+        "tail_a1": float(coef[1]),
+        "tail_a0": float(coef[2]),
         "max_seen": vmax,
-        "method_fallback": float(method != "log-linear tail"),
+        "levels_used": float(w.size),
+        "method_quadratic": float(method == "quadratic tail"),
     }
 
 
@@ -269,12 +286,13 @@ def calibrate(
         "arl_per_chart_trains": arl_chart,
         "ewma_lambda": ewma_lambda,
     }
+    factors = {b: ewma_limit_factor(arl_chart / b, lam=ewma_lambda) for b in batch_sizes}
     for (b, ind), series in streams.items():
         lim, fit = upcrossing_limit(series, target_rate=1.0 / arl_chart)
         limits[(b, ind, "moving")] = lim
         logs = np.log(np.maximum(np.concatenate(series), 1e-300))
         mu, sd = float(logs.mean()), float(logs.std(ddof=1))
-        big_l = ewma_limit_factor(arl_chart / b, lam=ewma_lambda)
+        big_l = factors[b]
         limits[(b, ind, "ewma")] = math.exp(
             mu + big_l * sd * math.sqrt(ewma_lambda / (2 - ewma_lambda))
         )

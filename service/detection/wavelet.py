@@ -14,8 +14,10 @@ Three implementations of the same transform, compared in the tests:
     The fast path used by the engine: the analytic Morlet spectrum
     ``sqrt(s) exp(-π² F_b (s f / fs - F_c)²)`` applied after an exact spectral decimation to a
     working rate that still holds every filter's pass band (above ``f_edge`` every filter is
-    below 1e-12 of its peak), scales grouped by their FFT length, moduli linearly interpolated
-    at the requested times. Validated against the full-rate result on the bridge window.
+    below 1e-12 of its peak), scales grouped by their FFT length, the *demodulated*
+    coefficient ``W·exp(-2πi f t)`` linearly interpolated at the requested times (its modulus
+    is the modulus of W; it varies far more slowly than W or even |W|). Validated against
+    the full-rate transform in the tests.
 
 Record edges: the record is zero-padded on both sides (exactly what ``pywt.cwt`` does), so
 near the ends the moduli fall; the cone of influence ``coi_half_width_s`` tells the caller how
@@ -343,9 +345,13 @@ class MorletFilterBank:
         for g in groups:
             xf = scipy.fft.fft(x_w, g.nfft)
             w = scipy.fft.ifft(g.response * xf[np.newaxis, :], axis=-1)[:, lo : hi + 1]
-            m = np.abs(w)
             if hi > lo:
-                out[g.rows] = m[:, idx - lo] * (1.0 - frac) + m[:, idx - lo + 1] * frac
+                # Interpolate the demodulated coefficient W·exp(-2πi f t): between two samples
+                # it only turns by the constant angle 2π f / fs_w, and it is far smoother than W.
+                turn = np.exp(-2j * np.pi * self.frequencies_hz[g.rows] / fs_w)[:, np.newaxis]
+                w0 = w[:, idx - lo]
+                w1 = w[:, idx - lo + 1] * turn
+                out[g.rows] = np.abs(w0 * (1.0 - frac) + w1 * frac)
             else:
-                out[g.rows] = m[:, idx - lo]
+                out[g.rows] = np.abs(w[:, idx - lo])
         return out

@@ -1,0 +1,1 @@
+"""Seeded simulation experiments behind docs/results.md (``make experiments``)."""

@@ -1,0 +1,188 @@
+"""Cached simulated datasets for the tests and the experiments.
+
+Simulating is expensive (the carriage model costs ≈0.6 s of wall time per event on 2 cores
+here), so datasets are written once into a cache directory (``SCOURWATCH_SIM_CACHE``, default
+``/tmp/scourwatch-sim-cache``) keyed by the scenario, and scenarios that share a seed share
+their healthy events: the simulator draws the line and each event's vehicle from the seed and
+the sequence only, so event k of two scenarios with the same seed is identical as long as
+neither bridge is scoured at k. ``reuse`` copies those events instead of simulating them again;
+the first reused event is re-simulated and compared byte for byte, so a wrong reuse fails.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gzip
+import hashlib
+import io
+import json
+import multiprocessing
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from simulator.dataset import EventSimulator, answer_key, line_setup, manifest
+from simulator.scenario import Scenario
+
+_SIM: dict[str, EventSimulator] = {}
+
+
+def cache_root() -> Path:
+    return Path(os.environ.get("SCOURWATCH_SIM_CACHE", "/tmp/scourwatch-sim-cache"))
+
+
+def scenario_key(sc: Scenario) -> str:
+    text = json.dumps(sc.to_dict(), sort_keys=True, default=list)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def _init(sc: Scenario) -> None:
+    _SIM["sim"] = EventSimulator(sc)
+
+
+def _work(seq: int) -> tuple[str, dict[str, Any]]:
+    event, truth = _SIM["sim"].simulate(seq)
+    return json.dumps(event, separators=(",", ":")), truth
+
+
+def _simulate(
+    sc: Scenario, sequences: list[int], workers: int
+) -> Iterator[tuple[str, dict[str, Any]]]:
+    if not sequences:
+        return
+    if workers <= 1:
+        _init(sc)
+        for s in sequences:
+            yield _work(s)
+        return
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(workers, initializer=_init, initargs=(sc,)) as pool:
+        yield from pool.imap(_work, sequences, chunksize=1)
+
+
+def _read_lines(dataset_dir: Path) -> Iterator[str]:
+    with gzip.open(dataset_dir / "events.jsonl.gz", "rt", encoding="utf-8") as fh:
+        for line in fh:
+            yield line.rstrip("\n")
+
+
+def dataset(
+    sc: Scenario,
+    *,
+    label: str,
+    reuse: tuple[Path, int] | None = None,
+    workers: int | None = None,
+) -> tuple[Path, Path]:
+    """``(dataset_dir, answer_dir)`` of ``sc``, simulated on first use.
+
+    Parameters
+    ----------
+    reuse : (dataset_dir, last_sequence), optional
+        Copy events 1 … last_sequence from that dataset (same seed, both healthy there).
+    """
+    root = cache_root() / f"{label}-{scenario_key(sc)}"
+    out, ans = root / "data", root / "answer"
+    if (out / "events.jsonl.gz").is_file() and (ans / "answer.json").is_file():
+        return out, ans
+    out.mkdir(parents=True, exist_ok=True)
+    ans.mkdir(parents=True, exist_ok=True)
+    n_workers = (os.cpu_count() or 1) if workers is None else workers
+    truths: list[dict[str, Any]] = []
+    lines: list[str] = []
+    start = 1
+    if reuse is not None:
+        src, last = reuse
+        src_truths = json.loads((src.parent / "answer" / "answer.json").read_text())["events"]
+        for i, line in enumerate(_read_lines(src), start=1):
+            if i > last:
+                break
+            lines.append(line)
+            truths.append(src_truths[i - 1])
+        check, _ = next(_simulate(sc, [1], 1))
+        if check != lines[0]:
+            raise RuntimeError(f"cannot reuse {src}: event 1 differs for {label}")
+        start = last + 1
+    for line, truth in _simulate(sc, list(range(start, sc.n_events + 1)), n_workers):
+        lines.append(line)
+        truths.append(truth)
+    tmp = out / "events.jsonl.gz.partial"
+    with open(tmp, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as gz:
+        text = io.TextIOWrapper(gz, encoding="utf-8", newline="\n")
+        for line in lines:
+            text.write(line + "\n")
+        text.flush()
+        text.detach()
+    (out / "manifest.json").write_text(json.dumps(manifest(sc), indent=2) + "\n")
+    (ans / "answer.json").write_text(
+        json.dumps(answer_key(sc, line_setup(sc), truths), indent=1) + "\n"
+    )
+    tmp.replace(out / "events.jsonl.gz")
+    return out, ans
+
+
+# ---------------------------------------------------------------------------- the scenarios
+def blind_test() -> Scenario:
+    from simulator.scenario import paper_blind_test
+
+    return paper_blind_test()
+
+
+def blind_variant() -> Scenario:
+    """20 % at the 80 m pier from event 906, 1100 events (same seed as the blind test)."""
+    return dataclasses.replace(blind_test(), n_events=1100, severity=0.20, scour_pier_m=80.0)
+
+
+def healthy_run() -> Scenario:
+    """The blind test's line and vehicles, never scoured: 1755 events (1555 after the baseline)."""
+    return dataclasses.replace(blind_test(), onset_sequence=None, scour_pier_m=None, severity=0.0)
+
+
+def grid_scenario(pier_m: float, severity: float) -> Scenario:
+    """§5.3: 200 healthy events then 200 scoured (same seed as the blind test)."""
+    return dataclasses.replace(
+        blind_test(), n_events=400, onset_sequence=201, scour_pier_m=pier_m, severity=severity
+    )
+
+
+def blind_dataset() -> tuple[Path, Path]:
+    return dataset(blind_test(), label="blind")
+
+
+def variant_dataset() -> tuple[Path, Path]:
+    blind, _ = blind_dataset()
+    return dataset(blind_variant(), label="variant20-80", reuse=(blind, 905))
+
+
+def healthy_dataset() -> tuple[Path, Path]:
+    blind, _ = blind_dataset()
+    return dataset(healthy_run(), label="healthy", reuse=(blind, 905))
+
+
+def grid_dataset(pier_m: float, severity: float) -> tuple[Path, Path]:
+    blind, _ = blind_dataset()
+    return dataset(
+        grid_scenario(pier_m, severity), label=f"grid-{pier_m:g}-{severity:g}", reuse=(blind, 200)
+    )
+
+
+PIERS_M = (20.0, 40.0, 60.0, 80.0, 100.0)
+SEVERITIES = (0.075, 0.15, 0.225, 0.30)
+
+
+def main() -> None:
+    """Simulate everything the experiments need (in order of importance)."""
+    blind_dataset()
+    print("blind done", flush=True)
+    variant_dataset()
+    print("variant done", flush=True)
+    healthy_dataset()
+    print("healthy done", flush=True)
+    for sev in (0.30, 0.15, 0.075, 0.225):
+        for p in PIERS_M:
+            grid_dataset(p, sev)
+            print("grid", p, sev, flush=True)
+
+
+if __name__ == "__main__":
+    main()

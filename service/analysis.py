@@ -1,0 +1,250 @@
+"""Offline analysis (the imperative shell of ``scourwatch analyze``): dataset -> Engine -> dict.
+
+``analyze_dataset`` reads a ``scour-events/1`` directory, feeds every event through
+:class:`service.detection.pipeline.Engine` in sequence order (exactly what the service does,
+so the results are bit-identical to a replay), and collects the alarms and the S.I. series.
+``plot_analysis`` draws the S.I. series, limits, alarm onsets and locations with matplotlib.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.dataset import iter_events, read_manifest
+from service.detection.pipeline import (
+    AlarmChange,
+    BridgeGeometry,
+    Engine,
+    EngineConfig,
+    EventInput,
+    EventResult,
+)
+from service.scoring import score
+
+
+def geometry_from_manifest(manifest: dict[str, Any]) -> BridgeGeometry:
+    """The manifest's bridge as a :class:`BridgeGeometry`."""
+    b = manifest["bridge"]
+    return BridgeGeometry(
+        spans_m=tuple(float(s) for s in b["spans_m"]),
+        pier_positions_m=tuple(float(p) for p in b["pier_positions_m"]),
+        length_m=float(b["length_m"]) if b.get("length_m") is not None else None,
+    )
+
+
+def event_input(event: dict[str, Any]) -> EventInput:
+    """A wire event dict as an :class:`EventInput`."""
+    return EventInput(
+        sequence=int(event["sequence"]),
+        sample_rate_hz=float(event["sample_rate_hz"]),
+        speed_m_s=float(event["speed_m_s"]),
+        accel_m_s2=np.asarray(event["accel_m_s2"], dtype=np.float64),
+    )
+
+
+class ResultCollector:
+    """Accumulates EventResults into the ``--json`` dict (alarm episodes and S.I. series)."""
+
+    def __init__(self, *, indicator: str) -> None:
+        self.indicator = indicator
+        self.events = 0
+        self.baseline: Any = None
+        self.series: dict[str, dict[str, Any]] = {}
+        self.alarms: list[dict[str, Any]] = []
+        self._open: dict[tuple[int, str], dict[str, Any]] = {}
+        self._open_locs: dict[tuple[int, str], list[float]] = {}
+
+    def add(self, result: EventResult) -> None:
+        self.events += 1
+        if result.baseline is not None:
+            self.baseline = result.baseline
+        for p in result.points:
+            key = f"{p.indicator}/{p.chart}/{p.batch_size}"
+            s = self.series.setdefault(
+                key,
+                {
+                    "indicator": p.indicator,
+                    "chart": p.chart,
+                    "batch_size": p.batch_size,
+                    "sequence": [],
+                    "si": [],
+                    "location_m": [],
+                    "limit": None,
+                },
+            )
+            s["sequence"].append(p.sequence)
+            s["si"].append(p.si)
+            s["location_m"].append(p.location_m)
+            if p.limit is not None:
+                s["limit"] = p.limit
+            if p.indicator == self.indicator and (p.batch_size, p.chart) in self._open:
+                self._open_locs[(p.batch_size, p.chart)].append(p.location_m)
+        for c in result.alarm_changes:
+            self._change(c)
+
+    def _change(self, c: AlarmChange) -> None:
+        key = (c.batch_size, c.chart)
+        if c.kind == "raised":
+            entry = {
+                "batch_size": c.batch_size,
+                "chart": c.chart,
+                "indicator": c.indicator,
+                "raised_at_sequence": c.raised_at_sequence,
+                "cleared_at_sequence": None,
+                "location_m": c.location_m,
+                "nearest_pier_m": c.nearest_pier_m,
+                "si": c.si,
+                "limit": c.limit,
+            }
+            self.alarms.append(entry)
+            self._open[key] = entry
+            self._open_locs[key] = []
+        else:
+            entry = self._open.pop(key)
+            self._open_locs.pop(key, None)
+            entry["cleared_at_sequence"] = c.sequence
+            entry["location_m"] = c.location_m
+            entry["nearest_pier_m"] = c.nearest_pier_m
+
+    def finish(self, nearest_pier: Callable[[float], float | None]) -> None:
+        """Give still-open alarms the robust location over their points so far."""
+        for key, entry in self._open.items():
+            locs = self._open_locs.get(key) or [entry["location_m"]]
+            loc = float(statistics.median(locs))
+            entry["location_m"] = loc
+            entry["nearest_pier_m"] = nearest_pier(loc)
+
+
+def analyze_events(
+    events: Iterable[dict[str, Any]],
+    *,
+    geometry: BridgeGeometry,
+    config: EngineConfig,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[dict[str, Any], Engine]:
+    """Run the engine over wire events; return the result dict (without score) and the engine."""
+    engine = Engine(geometry, config)
+    collector = ResultCollector(indicator=config.indicator)
+    for ev in events:
+        collector.add(engine.process(event_input(ev)))
+        if progress is not None:
+            progress(1)
+
+    def nearest(loc: float) -> float | None:
+        piers = geometry.pier_positions_m
+        return float(min(piers, key=lambda p: (abs(p - loc), p))) if piers else None
+
+    collector.finish(nearest)
+    ends = engine.bridge_ends_m
+    result: dict[str, Any] = {
+        "bridge_start_m": ends[0] if ends else None,
+        "bridge_end_m": ends[1] if ends else None,
+        "events": collector.events,
+        "indicator": config.indicator,
+        "alarms": collector.alarms,
+        "limits": (
+            [
+                {"batch_size": b, "indicator": i, "chart": c, "limit": v}
+                for (b, i, c), v in collector.baseline.limits.items()
+            ]
+            if collector.baseline is not None
+            else []
+        ),
+        "series": collector.series,
+        "provenance": collector.baseline.provenance if collector.baseline is not None else None,
+    }
+    return result, engine
+
+
+def read_answer(answer_dir: str | Path) -> dict[str, Any]:
+    """``answer.json`` of an answer directory."""
+    return dict(json.loads((Path(answer_dir) / "answer.json").read_text(encoding="utf-8")))
+
+
+def config_from_manifest(manifest: dict[str, Any], **overrides: Any) -> EngineConfig:
+    """Engine defaults with the manifest's ``baseline_events``."""
+    return EngineConfig(baseline_events=int(manifest["baseline_events"]), **overrides)
+
+
+def analyze_dataset(
+    dataset_dir: str | Path,
+    *,
+    answer_dir: str | Path | None = None,
+    config: EngineConfig | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
+    """The whole offline pipeline over a dataset directory (see ``scourwatch analyze``).
+
+    Raises
+    ------
+    service.dataset.DatasetError
+        A bad dataset (file, line, field named).
+    service.detection.errors.DetectionInputError
+        An event the engine cannot use.
+    """
+    manifest = read_manifest(dataset_dir)
+    cfg = config or config_from_manifest(manifest)
+    events: Iterator[dict[str, Any]] = iter_events(dataset_dir)
+    result, _ = analyze_events(
+        events, geometry=geometry_from_manifest(manifest), config=cfg, progress=progress
+    )
+    if answer_dir is not None:
+        answer = read_answer(answer_dir)
+        result["score"] = score(
+            result["alarms"], answer, bridge_start_m_estimate=result["bridge_start_m"]
+        )
+    return result
+
+
+def plot_analysis(
+    result: dict[str, Any], out_png: str | Path, *, onset_sequence: int | None = None
+) -> None:
+    """S.I. against event number for every batch size (Fig. 14) and locations (Fig. 15)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series = result["series"]
+    sizes = sorted({s["batch_size"] for s in series.values()}, reverse=True)
+    fig, axes = plt.subplots(len(sizes), 3, figsize=(15, 2.6 * len(sizes)), squeeze=False)
+    for row, b in enumerate(sizes):
+        for col, ind in enumerate(("paper", "improved")):
+            ax = axes[row][col]
+            for chart, style in (("moving", "-"), ("ewma", "o-")):
+                s = series.get(f"{ind}/{chart}/{b}")
+                if not s:
+                    continue
+                ax.plot(s["sequence"], s["si"], style, ms=2, lw=0.8, label=f"{chart}")
+                if s["limit"] is not None:
+                    ax.axhline(
+                        s["limit"], ls="--", lw=0.8, color="C3" if chart == "moving" else "C2"
+                    )
+            for a in result["alarms"]:
+                if a["batch_size"] == b and a["indicator"] == ind:
+                    ax.axvline(a["raised_at_sequence"], color="r", lw=0.6)
+            if onset_sequence is not None:
+                ax.axvline(onset_sequence, color="k", ls=":", lw=1)
+            ax.set_title(f"{ind} S.I., batches of {b}", fontsize=9)
+            ax.set_yscale("log")
+            ax.legend(fontsize=7)
+        ax = axes[row][2]
+        for ind, color in (("paper", "C0"), ("improved", "C1")):
+            s = series.get(f"{ind}/moving/{b}")
+            if s:
+                ax.plot(s["sequence"], s["location_m"], ".", ms=1.5, color=color, label=ind)
+        if onset_sequence is not None:
+            ax.axvline(onset_sequence, color="k", ls=":", lw=1)
+        ax.set_title(f"location of max S (batches of {b}) [m]", fontsize=9)
+        ax.legend(fontsize=7)
+    for ax in axes[-1]:
+        ax.set_xlabel("event number")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,104 @@
+"""``scourwatch analyze DATASET_DIR``: the whole detection pipeline offline."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from service.dataset import DatasetError, read_manifest
+from service.detection.errors import DetectionInputError
+
+
+def _summary(result: dict[str, Any]) -> str:
+    lines = [
+        f"events: {result['events']}",
+        f"bridge: {result['bridge_start_m']:.2f} m to {result['bridge_end_m']:.2f} m "
+        "from the recording start"
+        if result["bridge_start_m"] is not None
+        else "bridge: not estimated (baseline incomplete)",
+        f"indicator driving the alarms: {result['indicator']}",
+    ]
+    if not result["alarms"]:
+        lines.append("alarms: none")
+    for a in result["alarms"]:
+        pier = (
+            f", nearest pier {a['nearest_pier_m']:.1f} m" if a["nearest_pier_m"] is not None else ""
+        )
+        cleared = f", cleared at {a['cleared_at_sequence']}" if a["cleared_at_sequence"] else ""
+        lines.append(
+            f"alarm: batch {a['batch_size']} {a['chart']} raised at event {a['raised_at_sequence']}"
+            f" (S.I. {a['si']:.3g} > {a['limit']:.3g}), "
+            f"location {a['location_m']:.1f} m{pier}{cleared}"
+        )
+    if "score" in result:
+        lines.append("score: " + json.dumps(result["score"]))
+    return "\n".join(lines)
+
+
+def analyze(
+    dataset_dir: Annotated[Path, typer.Argument(help="A scour-events/1 dataset directory.")],
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    answer_dir: Annotated[
+        Path | None,
+        typer.Option("--answer-dir", help="Answer directory (answer.json) to score against."),
+    ] = None,
+    plot: Annotated[
+        Path | None, typer.Option("--plot", help="Write a PNG of the S.I. series.")
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+    indicator: Annotated[
+        str | None,
+        typer.Option("--indicator", help="Indicator driving the alarms: improved or paper."),
+    ] = None,
+) -> None:
+    """Run the scour detection pipeline over a dataset directory (bridge ends, S.I., alarms)."""
+    from service.analysis import analyze_dataset, config_from_manifest, plot_analysis, read_answer
+
+    try:
+        manifest = read_manifest(dataset_dir)
+        overrides: dict[str, Any] = {}
+        if indicator is not None:
+            if indicator not in ("improved", "paper"):
+                typer.echo("--indicator must be 'improved' or 'paper'", err=True)
+                raise typer.Exit(2)
+            overrides["indicator"] = indicator
+        config = config_from_manifest(manifest, **overrides)
+        if answer_dir is not None and not (answer_dir / "answer.json").is_file():
+            typer.echo(f"{answer_dir / 'answer.json'}: answer file is missing", err=True)
+            raise typer.Exit(2)
+        if json_out or quiet:
+            result = analyze_dataset(dataset_dir, answer_dir=answer_dir, config=config)
+        else:
+            from rich.progress import Progress
+
+            with Progress(transient=True) as bar:
+                task = bar.add_task("events", total=None)
+                result = analyze_dataset(
+                    dataset_dir,
+                    answer_dir=answer_dir,
+                    config=config,
+                    progress=lambda n: bar.advance(task, n),
+                )
+    except DatasetError as exc:
+        typer.echo(f"bad dataset: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    except DetectionInputError as exc:
+        typer.echo(f"unusable event (field '{exc.field}'): {exc}", err=True)
+        raise typer.Exit(2) from exc
+    if plot is not None:
+        onset = None
+        if answer_dir is not None:
+            onset = read_answer(answer_dir).get("onset_sequence")
+        plot_analysis(result, plot, onset_sequence=onset)
+    if json_out:
+        typer.echo(json.dumps(result))
+    else:
+        typer.echo(_summary(result))
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``analyze`` command to a Typer app."""
+    app.command("analyze")(analyze)

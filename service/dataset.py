@@ -1,0 +1,211 @@
+"""Read a ``scour-events/1`` dataset directory (see ``docs/wire-format.md``).
+
+``read_manifest(dir)`` and ``iter_events(dir)`` check every field they use and raise
+:class:`DatasetError` naming the file, the line and the field, so a user knows what to fix.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import math
+import re
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
+
+FORMAT = "scour-events/1"
+_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+_EVENT_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:-]*$")
+_TIME_RE = re.compile(r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?Z$")
+_EVENT_KEYS = {"event_id", "sequence", "recorded_at", "sample_rate_hz", "speed_m_s", "accel_m_s2"}
+
+
+class DatasetError(ValueError):
+    """A dataset that cannot be read.
+
+    ``file``, ``line`` (1-based or None) and ``field`` say where.
+    """
+
+    def __init__(
+        self, message: str, *, file: str, line: int | None = None, field: str | None = None
+    ) -> None:
+        where = (
+            file
+            + (f", line {line}" if line is not None else "")
+            + (f", field '{field}'" if field else "")
+        )
+        super().__init__(f"{where}: {message}")
+        self.file = file
+        self.line = line
+        self.field = field
+        self.reason = message
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
+    """The manifest as a dict, checked against the ``scour-events/1`` rules.
+
+    Raises
+    ------
+    DatasetError
+        Missing directory or file, invalid JSON, or a missing / ill-typed field.
+    """
+    d = Path(dataset_dir)
+    path = d / "manifest.json"
+    name = str(path)
+    if not d.is_dir():
+        raise DatasetError("dataset directory does not exist", file=str(d))
+    if not path.is_file():
+        raise DatasetError("manifest.json is missing", file=name)
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"not valid JSON ({exc})", file=name) from exc
+    if not isinstance(manifest, dict):
+        raise DatasetError("the manifest must be a JSON object", file=name)
+    if manifest.get("format") != FORMAT:
+        raise DatasetError(
+            f"must be {FORMAT!r}, got {manifest.get('format')!r}", file=name, field="format"
+        )
+    allowed = {"format", "bridge", "baseline_events", "description"}
+    extra = set(manifest) - allowed
+    if extra:
+        raise DatasetError(f"unknown field(s) {sorted(extra)}", file=name, field=sorted(extra)[0])
+    bridge = manifest.get("bridge")
+    if not isinstance(bridge, dict):
+        raise DatasetError("must be an object", file=name, field="bridge")
+    bid = bridge.get("id")
+    if not isinstance(bid, str) or not _ID_RE.match(bid) or len(bid) > 64:
+        raise DatasetError(
+            "must match [A-Za-z0-9][A-Za-z0-9._-]* (≤ 64 chars)", file=name, field="bridge.id"
+        )
+    if not isinstance(bridge.get("name"), str) or not bridge["name"]:
+        raise DatasetError("must be a non-empty string", file=name, field="bridge.name")
+    spans = bridge.get("spans_m")
+    if not isinstance(spans, list) or not spans or not all(_is_number(s) and s > 0 for s in spans):
+        raise DatasetError(
+            "must be a non-empty list of positive numbers [m]", file=name, field="bridge.spans_m"
+        )
+    piers = bridge.get("pier_positions_m")
+    if not isinstance(piers, list) or not all(_is_number(p) and p > 0 for p in piers):
+        raise DatasetError(
+            "must be a list of positive numbers [m]", file=name, field="bridge.pier_positions_m"
+        )
+    if "length_m" in bridge and not (_is_number(bridge["length_m"]) and bridge["length_m"] > 0):
+        raise DatasetError("must be a positive number [m]", file=name, field="bridge.length_m")
+    extra_b = set(bridge) - {"id", "name", "length_m", "spans_m", "pier_positions_m"}
+    if extra_b:
+        raise DatasetError(
+            f"unknown field(s) {sorted(extra_b)}", file=name, field=f"bridge.{sorted(extra_b)[0]}"
+        )
+    nb = manifest.get("baseline_events")
+    if not isinstance(nb, int) or isinstance(nb, bool) or nb < 1:
+        raise DatasetError("must be a positive integer", file=name, field="baseline_events")
+    return manifest
+
+
+def _open_events(d: Path) -> tuple[IO[str], str]:
+    gz = d / "events.jsonl.gz"
+    plain = d / "events.jsonl"
+    if gz.is_file():
+        return gzip.open(gz, "rt", encoding="utf-8"), str(gz)
+    if plain.is_file():
+        return plain.open("r", encoding="utf-8"), str(plain)
+    raise DatasetError(
+        "neither events.jsonl.gz nor events.jsonl exists", file=str(d / "events.jsonl.gz")
+    )
+
+
+def check_event(
+    event: object, *, file: str, line: int | None, expected_sequence: int | None
+) -> dict[str, Any]:
+    """Check one wire event (the same rules as the JSON Schema); return it."""
+    if not isinstance(event, dict):
+        raise DatasetError("an event must be a JSON object", file=file, line=line)
+    missing = _EVENT_KEYS - set(event)
+    if missing:
+        raise DatasetError(
+            "required field is missing", file=file, line=line, field=sorted(missing)[0]
+        )
+    extra = set(event) - _EVENT_KEYS
+    if extra:
+        raise DatasetError("unknown field", file=file, line=line, field=sorted(extra)[0])
+    eid = event["event_id"]
+    if not isinstance(eid, str) or not _EVENT_ID_RE.match(eid) or len(eid) > 128:
+        raise DatasetError(
+            "must match [A-Za-z0-9][A-Za-z0-9._:-]* (≤ 128 chars)",
+            file=file,
+            line=line,
+            field="event_id",
+        )
+    seq = event["sequence"]
+    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 1:
+        raise DatasetError("must be a positive integer", file=file, line=line, field="sequence")
+    if expected_sequence is not None and seq != expected_sequence:
+        raise DatasetError(
+            f"expected {expected_sequence} (1-based, no gaps), got {seq}",
+            file=file,
+            line=line,
+            field="sequence",
+        )
+    if not isinstance(event["recorded_at"], str) or not _TIME_RE.match(event["recorded_at"]):
+        raise DatasetError(
+            "must be ISO-8601 UTC ending in Z", file=file, line=line, field="recorded_at"
+        )
+    for key in ("sample_rate_hz", "speed_m_s"):
+        if not (_is_number(event[key]) and event[key] > 0):
+            raise DatasetError("must be a positive number", file=file, line=line, field=key)
+    acc = event["accel_m_s2"]
+    if not isinstance(acc, list) or not acc:
+        raise DatasetError(
+            "must be a non-empty list of numbers [m/s²]", file=file, line=line, field="accel_m_s2"
+        )
+    if not all(_is_number(a) for a in acc):
+        raise DatasetError(
+            "must contain only finite numbers [m/s²]", file=file, line=line, field="accel_m_s2"
+        )
+    return event
+
+
+def iter_events(dataset_dir: str | Path) -> Iterator[dict[str, Any]]:
+    """The events of ``events.jsonl.gz`` (or ``events.jsonl``), in order, each checked.
+
+    Raises
+    ------
+    DatasetError
+        Naming the file, the line and the field.
+    """
+    d = Path(dataset_dir)
+    fh, name = _open_events(d)
+    expected = 1
+    last_time = ""
+    with fh:
+        lineno = 0
+        while True:
+            try:
+                text = fh.readline()
+            except (OSError, EOFError, UnicodeDecodeError) as exc:
+                raise DatasetError(f"cannot read ({exc})", file=name, line=lineno + 1) from exc
+            if not text:
+                break
+            lineno += 1
+            if not text.strip():
+                continue
+            try:
+                obj = json.loads(text)
+            except json.JSONDecodeError as exc:
+                raise DatasetError(f"not valid JSON ({exc.msg})", file=name, line=lineno) from exc
+            ev = check_event(obj, file=name, line=lineno, expected_sequence=expected)
+            if ev["recorded_at"] < last_time:
+                raise DatasetError(
+                    "must increase with sequence", file=name, line=lineno, field="recorded_at"
+                )
+            last_time = ev["recorded_at"]
+            expected += 1
+            yield ev
+    if expected == 1:
+        raise DatasetError("holds no events", file=name)

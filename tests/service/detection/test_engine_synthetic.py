@@ -1,0 +1,161 @@
+"""The engine on synthetic records: determinism, snapshots, chunking, input errors, bridge ends."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from service.detection.bridge_ends import estimate_bridge_ends
+from service.detection.errors import DetectionInputError, DetectionStateError
+from service.detection.pipeline import (
+    BridgeGeometry,
+    Engine,
+    EngineConfig,
+    EventInput,
+    EventResult,
+    engine_provenance,
+)
+from service.detection.wavelet import MorletFilterBank, frequency_grid_hz
+
+GEOMETRY = BridgeGeometry(spans_m=(20.0,) * 6, pier_positions_m=(20.0, 40.0, 60.0, 80.0, 100.0))
+SMALL = EngineConfig(
+    baseline_events=30,
+    batch_sizes=(5, 10),
+    f_step_hz=0.5,
+    position_step_m=2.0,
+    calibration_stream_events=300,
+    calibration_replicates=2,
+    seed=7,
+)
+
+
+def _events(
+    make_event: Callable[..., EventInput], n: int, *, scour_from: int | None = None
+) -> list[EventInput]:
+    rng = np.random.default_rng(11)
+    return [
+        make_event(k, rng, scour=0.4 if scour_from is not None and k >= scour_from else 0.0)
+        for k in range(1, n + 1)
+    ]
+
+
+def _key(r: EventResult) -> tuple[object, ...]:
+    return (r.sequence, r.points, r.alarm_changes, r.baseline is not None)
+
+
+def test_results_are_identical_across_snapshots_and_chunking(
+    make_event: Callable[..., EventInput],
+) -> None:
+    events = _events(make_event, 60, scour_from=45)
+    straight = Engine(GEOMETRY, SMALL)
+    ref = [straight.process(e) for e in events]
+    assert ref[29].baseline is not None and all(r.baseline is None for r in ref[30:])
+    assert ref[40].points, "points after the baseline"
+    for cut_points in ([10, 30, 31, 50], [29], [45, 46, 47]):
+        eng = Engine(GEOMETRY, SMALL)
+        out: list[EventResult] = []
+        start = 0
+        for cut in [*cut_points, len(events)]:
+            for e in events[start:cut]:
+                out.append(eng.process(e))
+            eng = Engine.restore(eng.snapshot())
+            start = cut
+        assert [_key(r) for r in out] == [_key(r) for r in ref]
+        assert eng.next_sequence == 61
+    base = ref[29].baseline
+    assert base is not None
+    assert base.mean_moduli.shape == (base.frequencies_hz.size, base.positions_m.size)
+    assert set(base.limits) == {
+        (b, i, c) for b in (5, 10) for i in ("paper", "improved") for c in ("moving", "ewma")
+    }
+    assert base.provenance["engine_version"] == Engine.ENGINE_VERSION
+
+
+def test_inputs_are_not_mutated(make_event: Callable[..., EventInput]) -> None:
+    ev = _events(make_event, 1)[0]
+    before = ev.accel_m_s2.copy()
+    Engine(GEOMETRY, SMALL).process(ev)
+    np.testing.assert_array_equal(ev.accel_m_s2, before)
+
+
+def test_bad_inputs_name_the_field(make_event: Callable[..., EventInput]) -> None:
+    eng = Engine(GEOMETRY, SMALL)
+    ev = _events(make_event, 2)
+    with pytest.raises(DetectionInputError) as err:
+        eng.process(ev[1])
+    assert err.value.field == "sequence"
+    bad = EventInput(1, 400.0, 29.0, np.array([0.0, np.nan] * 100))
+    with pytest.raises(DetectionInputError) as err:
+        eng.process(bad)
+    assert err.value.field == "accel_m_s2"
+    with pytest.raises(DetectionInputError) as err:
+        eng.process(EventInput(1, 30.0, 29.0, np.zeros(400)))
+    assert err.value.field == "sample_rate_hz"
+    with pytest.raises(DetectionInputError) as err:
+        eng.process(EventInput(1, 400.0, -3.0, np.zeros(400)))
+    assert err.value.field == "speed_m_s"
+    assert eng.next_sequence == 1
+    with pytest.raises(DetectionInputError) as err:
+        Engine(GEOMETRY, EngineConfig(indicator="magic"))
+    assert err.value.field == "indicator"
+
+
+def test_too_short_record_after_the_baseline_is_refused(
+    make_event: Callable[..., EventInput],
+) -> None:
+    eng = Engine(GEOMETRY, SMALL)
+    for e in _events(make_event, 30):
+        eng.process(e)
+    short = EventInput(31, 400.0, 29.0, np.zeros(400))  # 1 s: 29 m, the bridge is ~90-210 m
+    with pytest.raises(DetectionInputError) as err:
+        eng.process(short)
+    assert err.value.field == "accel_m_s2"
+
+
+def test_restore_rejects_garbage() -> None:
+    with pytest.raises(DetectionStateError):
+        Engine.restore(b"not a snapshot")
+
+
+def test_provenance_is_json_like() -> None:
+    prov = engine_provenance(EngineConfig())
+    assert prov["wavelet"] == "cmor1.0-1.5" and prov["batch_sizes"] == [20, 50, 100, 200]
+
+
+@pytest.mark.parametrize("approach_m", [70.0, 95.5, 131.0])
+def test_bridge_ends_of_a_box_signature(
+    approach_m: float, make_event: Callable[..., EventInput]
+) -> None:
+    """A synthetic bridge (4 Hz mode + span crossing) on a weak random profile: ends within 1.5 m.
+
+    With the profile response as strong as the bridge's (``profile_gain=3``) the box fit errs
+    by several metres; the simulated datasets show the same (docs/results.md).
+    """
+    rng = np.random.default_rng(2)
+    freqs = frequency_grid_hz(f_min_hz=0.5, f_max_hz=15.0, f_step_hz=0.5)
+    bank = MorletFilterBank(freqs)
+    evs = [make_event(k, rng, approach_m=approach_m, profile_gain=0.3) for k in range(1, 21)]
+    length = min((e.accel_m_s2.size - 1) / e.sample_rate_hz * e.speed_m_s for e in evs)
+    grid = np.arange(0.0, length, 0.25)
+    mean = np.mean(
+        [
+            bank.moduli_at(
+                e.accel_m_s2, sample_rate_hz=e.sample_rate_hz, times_s=grid / e.speed_m_s
+            )
+            for e in evs
+        ],
+        axis=0,
+    )
+    ends = estimate_bridge_ends(
+        mean,
+        positions_m=grid,
+        frequencies_hz=freqs,
+        length_m=120.0,
+        mean_speed_m_s=29.2,
+        f_b=1.0,
+        f_c=1.5,
+    )
+    assert abs(ends.start_m - approach_m) < 1.5
+    assert abs(ends.end_m - (approach_m + 120.0)) < 1.5
