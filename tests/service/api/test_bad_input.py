@@ -1,0 +1,252 @@
+"""Bad input gets a clear 4xx problem naming the field, and nothing stored changes."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import AsyncIterator, Callable
+from typing import Any
+
+import pytest
+from conftest import Api, make_event
+
+pytestmark = pytest.mark.anyio
+
+PROBLEM = "application/problem+json"
+
+
+def _with(**changes: Any) -> Callable[[dict[str, Any]], bytes]:
+    def build(event: dict[str, Any]) -> bytes:
+        event = dict(event)
+        for key, value in changes.items():
+            if value is _DROP:
+                event.pop(key)
+            else:
+                event[key] = value
+        return json.dumps(event).encode()
+
+    return build
+
+
+_DROP = object()
+
+
+def _raw(fn: Callable[[str], str]) -> Callable[[dict[str, Any]], bytes]:
+    return lambda event: fn(json.dumps(event)).encode()
+
+
+# (name, body builder, expected status, field named in the problem or None)
+CASES: list[tuple[str, Callable[[dict[str, Any]], bytes], int, str | None]] = [
+    (
+        "nan sample",
+        _raw(lambda s: s.replace('"accel_m_s2": [', '"accel_m_s2": [NaN, ', 1)),
+        422,
+        "accel_m_s2[0]",
+    ),
+    (
+        "infinite sample",
+        _raw(lambda s: s.replace('"accel_m_s2": [', '"accel_m_s2": [1e999, ', 1)),
+        422,
+        "accel_m_s2[0]",
+    ),
+    (
+        "string sample",
+        _raw(lambda s: s.replace('"accel_m_s2": [', '"accel_m_s2": ["0.1", ', 1)),
+        422,
+        "accel_m_s2[0]",
+    ),
+    (
+        "null sample",
+        _raw(lambda s: s.replace('"accel_m_s2": [', '"accel_m_s2": [null, ', 1)),
+        422,
+        "accel_m_s2[0]",
+    ),
+    (
+        "float32 overflow",
+        _raw(lambda s: s.replace('"accel_m_s2": [', '"accel_m_s2": [1e300, ', 1)),
+        422,
+        "accel_m_s2[0]",
+    ),
+    ("empty record", _with(accel_m_s2=[]), 422, "accel_m_s2"),
+    ("too short for the bridge", _with(accel_m_s2=[0.0] * 500), 422, "accel_m_s2"),
+    ("samples not a list", _with(accel_m_s2="1,2,3"), 422, "accel_m_s2"),
+    ("sample rate zero", _with(sample_rate_hz=0.0), 422, "sample_rate_hz"),
+    ("sample rate negative", _with(sample_rate_hz=-400.0), 422, "sample_rate_hz"),
+    ("sample rate too low for 15 Hz", _with(sample_rate_hz=25.0), 422, "sample_rate_hz"),
+    ("sample rate as string", _with(sample_rate_hz="400"), 422, "sample_rate_hz"),
+    ("speed zero", _with(speed_m_s=0.0), 422, "speed_m_s"),
+    ("speed negative", _with(speed_m_s=-30.0), 422, "speed_m_s"),
+    ("speed absurd", _with(speed_m_s=3000.0), 422, "speed_m_s"),
+    ("unknown field", _with(temperature_c=21.0), 422, "temperature_c"),
+    ("wrong format field", _with(format="scour-events/2"), 422, "format"),
+    ("recorded_at not ISO-8601 Z", _with(recorded_at="2026-01-01 06:00"), 422, "recorded_at"),
+    ("missing event_id", _with(event_id=_DROP), 422, "event_id"),
+    ("bad event_id", _with(event_id="../etc/passwd"), 422, "event_id"),
+    ("sequence zero", _with(sequence=0), 422, "sequence"),
+    ("sequence out of range", _with(sequence=2**40), 422, "sequence"),
+    ("sequence not an integer", _with(sequence=2.5), 422, "sequence"),
+    ("sequence as bool", _with(sequence=True), 422, "sequence"),
+    ("array instead of object", lambda e: json.dumps([e]).encode(), 422, "body"),
+    ("malformed JSON", _raw(lambda s: s[:-10]), 400, "body"),
+    ("not JSON at all", lambda e: b"event=1", 400, "body"),
+]
+
+
+@pytest.fixture
+async def seeded(api: Api) -> AsyncIterator[Api]:
+    """b1 with events 1-2 stored, so conflicts have something to collide with."""
+    for seq in (1, 2):
+        r = await api.client.post(
+            "/v1/bridges/b1/events", json=make_event(seq), headers=api.auth("ingest")
+        )
+        assert r.status_code == 201, r.text
+    yield api
+
+
+async def _expect_problem(
+    api: Api, response: Any, status: int, field: str | None, before: list[Any]
+) -> None:
+    assert response.status_code == status, response.text
+    assert response.headers["content-type"].startswith(PROBLEM)
+    doc = response.json()
+    assert {"type", "title", "status", "detail", "instance"} <= set(doc)
+    assert doc["status"] == status
+    assert "Traceback" not in response.text
+    if field is not None:
+        fields = [e["field"] for e in doc.get("errors", [])]
+        assert field in fields, doc
+    assert api.stored_state() == before
+
+
+@pytest.mark.parametrize(("name", "build", "status", "field"), CASES, ids=[c[0] for c in CASES])
+async def test_bad_event_is_refused_and_nothing_changes(
+    seeded: Api, name: str, build: Callable[[dict[str, Any]], bytes], status: int, field: str | None
+) -> None:
+    api = seeded
+    before = api.stored_state()
+    body = build(make_event(3))
+    r = await api.client.post(
+        "/v1/bridges/b1/events",
+        content=body,
+        headers={**api.auth("ingest"), "Content-Type": "application/json"},
+    )
+    await _expect_problem(api, r, status, field, before)
+
+
+async def test_repeated_sequence_is_a_conflict(seeded: Api) -> None:
+    before = seeded.stored_state()
+    event = make_event(2, seed=9)
+    event["event_id"] = "b1-other"
+    r = await seeded.client.post("/v1/bridges/b1/events", json=event, headers=seeded.auth("ingest"))
+    await _expect_problem(seeded, r, 409, "sequence", before)
+
+
+async def test_same_event_id_other_content_is_a_conflict(seeded: Api) -> None:
+    before = seeded.stored_state()
+    event = make_event(2, seed=9)  # same id b1-000002, other samples
+    r = await seeded.client.post("/v1/bridges/b1/events", json=event, headers=seeded.auth("ingest"))
+    await _expect_problem(seeded, r, 409, "event_id", before)
+
+
+async def test_exact_duplicate_is_200_and_changes_nothing(seeded: Api) -> None:
+    before = seeded.stored_state()
+    r = await seeded.client.post(
+        "/v1/bridges/b1/events", json=make_event(2), headers=seeded.auth("ingest")
+    )
+    assert r.status_code == 200 and r.json()["status"] == "duplicate"
+    assert seeded.stored_state() == before
+
+
+async def test_wrong_content_type(seeded: Api) -> None:
+    before = seeded.stored_state()
+    r = await seeded.client.post(
+        "/v1/bridges/b1/events",
+        content=json.dumps(make_event(3)).encode(),
+        headers={**seeded.auth("ingest"), "Content-Type": "text/plain"},
+    )
+    await _expect_problem(seeded, r, 415, "Content-Type", before)
+
+
+async def test_unknown_bridge(seeded: Api) -> None:
+    before = seeded.stored_state()
+    r = await seeded.client.post(
+        "/v1/bridges/nope/events", json=make_event(3), headers=seeded.auth("ingest")
+    )
+    await _expect_problem(seeded, r, 404, None, before)
+
+
+async def test_too_large_declared(api_factory: Callable[..., Any]) -> None:
+    api: Api = await api_factory(max_event_bytes=10_000)
+    await api.client.put("/v1/bridges/b1", json=_bridge(), headers=api.auth())
+    before = api.stored_state()
+    r = await api.client.post(
+        "/v1/bridges/b1/events", json=make_event(1), headers=api.auth("ingest")
+    )
+    await _expect_problem(api, r, 413, None, before)
+
+
+async def test_too_large_chunked(api_factory: Callable[..., Any]) -> None:
+    api: Api = await api_factory(max_event_bytes=10_000)
+    await api.client.put("/v1/bridges/b1", json=_bridge(), headers=api.auth())
+    before = api.stored_state()
+    body = json.dumps(make_event(1)).encode()
+
+    async def chunks() -> AsyncIterator[bytes]:  # no Content-Length: chunked transfer
+        for i in range(0, len(body), 4096):
+            yield body[i : i + 4096]
+
+    r = await api.client.post(
+        "/v1/bridges/b1/events",
+        content=chunks(),
+        headers={**api.auth("ingest"), "Content-Type": "application/json"},
+    )
+    await _expect_problem(api, r, 413, None, before)
+
+
+async def test_bulk_over_the_event_limit(api_factory: Callable[..., Any]) -> None:
+    api: Api = await api_factory(max_bulk_events=2)
+    await api.client.put("/v1/bridges/b1", json=_bridge(), headers=api.auth())
+    before = api.stored_state()
+    r = await api.client.post(
+        "/v1/bridges/b1/events:bulk",
+        json=[make_event(i) for i in (1, 2, 3)],
+        headers=api.auth("ingest"),
+    )
+    await _expect_problem(api, r, 413, None, before)
+
+
+async def test_bulk_reports_each_bad_event_and_stores_the_good(seeded: Api) -> None:
+    good = make_event(3)
+    bad = make_event(4)
+    bad["speed_m_s"] = -1.0
+    conflict = make_event(2, seed=5)
+    r = await seeded.client.post(
+        "/v1/bridges/b1/events:bulk", json=[good, bad, conflict], headers=seeded.auth("ingest")
+    )
+    assert r.status_code == 200, r.text
+    statuses = [item["status"] for item in r.json()["results"]]
+    assert statuses == [201, 422, 409]
+    assert r.json()["results"][1]["errors"][0]["field"] == "speed_m_s"
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"spans_m": []}, "spans_m"),
+        ({"spans_m": [20.0, -1.0]}, "spans_m[1]"),
+        ({"baseline_events": 0}, "baseline_events"),
+        ({"pier_positions_m": [40.0, 20.0]}, "pier_positions_m"),
+        ({"engine_options": {"no_such_setting": 1}}, "engine_options.no_such_setting"),
+        ({"batch_sizes": [5, 5]}, "batch_sizes"),
+        ({"colour": "red"}, "colour"),
+    ],
+)
+async def test_bad_bridge_is_refused(api: Api, change: dict[str, Any], field: str) -> None:
+    before = api.stored_state()
+    r = await api.client.put("/v1/bridges/b2", json={**_bridge(), **change}, headers=api.auth())
+    await _expect_problem(api, r, 422, field, before)
+
+
+def _bridge() -> dict[str, Any]:
+    from conftest import BRIDGE
+
+    return dict(BRIDGE)

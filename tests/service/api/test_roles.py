@@ -1,0 +1,140 @@
+"""Role matrix over every route: 401 without a token, 403 with a wrong role, and a failure for
+any route that lacks an auth dependency (unless it is deliberately public)."""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+from conftest import Api
+from fastapi.routing import APIRoute
+
+from service.api.health import PUBLIC_PATHS
+from service.auth import Authorizer
+
+pytestmark = pytest.mark.anyio
+
+ROLES = ("ingest", "read", "admin")
+
+
+def _authorizers(route: APIRoute) -> list[Authorizer]:
+    found = []
+    stack = list(route.dependant.dependencies)
+    while stack:
+        dep = stack.pop()
+        if isinstance(dep.call, Authorizer):
+            found.append(dep.call)
+        stack.extend(dep.dependencies)
+    return found
+
+
+def _walk(routes: list[Any]) -> list[APIRoute]:
+    out: list[APIRoute] = []
+    for route in routes:
+        if isinstance(route, APIRoute):
+            out.append(route)
+        elif hasattr(route, "original_router"):  # FastAPI's included-router wrapper
+            out.extend(_walk(route.original_router.routes))
+    return out
+
+
+def _routes(api: Api) -> list[tuple[str, str, APIRoute]]:
+    out = []
+    for route in _walk(list(api.app.routes)):
+        for method in sorted(route.methods - {"HEAD", "OPTIONS"}):
+            out.append((method, route.path, route))
+    # nothing escapes the walk: every documented operation is in it
+    documented = {(m.upper(), p) for p, ops in api.app.openapi()["paths"].items() for m in ops}
+    assert documented <= {(m, p) for m, p, _ in out}
+    return out
+
+
+def _concrete(path: str) -> str:
+    if path.endswith("/stream"):
+        return path + "?close_after_s=0.2"
+    return re.sub(r"\{alarm_id\}", "1", re.sub(r"\{bridge_id\}", "b1", path))
+
+
+async def test_every_route_has_an_auth_dependency_or_is_public(api: Api) -> None:
+    routes = _routes(api)
+    assert len(routes) >= 12
+    missing = [f"{m} {p}" for m, p, r in routes if p not in PUBLIC_PATHS and not _authorizers(r)]
+    assert missing == [], f"routes without an auth dependency: {missing}"
+
+
+async def test_role_matrix(api: Api) -> None:
+    checked = 0
+    for method, path, route in _routes(api):
+        if path in PUBLIC_PATHS:
+            continue
+        [authz] = _authorizers(route)
+        url = _concrete(path)
+        kwargs: dict[str, Any] = {}
+        if method in ("PUT", "POST"):
+            kwargs["content"] = b"{}"
+            kwargs["headers"] = {"Content-Type": "application/json"}
+        r = await api.client.request(method, url, **kwargs)
+        assert r.status_code == 401, (method, path, r.status_code)
+        assert r.headers["content-type"].startswith("application/problem+json")
+        assert "bearer" in r.headers.get("www-authenticate", "").lower()
+        bad = await api.client.request(
+            method,
+            url,
+            headers={**kwargs.get("headers", {}), "Authorization": "Bearer nope"},
+            content=kwargs.get("content"),
+        )
+        assert bad.status_code == 401, (method, path)
+        for role in ROLES:
+            headers = {**kwargs.get("headers", {}), **api.auth(role)}
+            r = await api.client.request(
+                method, url, headers=headers, content=kwargs.get("content")
+            )
+            if role in authz.roles:
+                assert r.status_code not in (401, 403), (method, path, role, r.text)
+            else:
+                assert r.status_code == 403, (method, path, role, r.status_code)
+                assert "role" in r.json()["detail"]
+            checked += 1
+    assert checked >= 36
+
+
+async def test_expected_roles(api: Api) -> None:
+    expected = {
+        ("PUT", "/v1/bridges/{bridge_id}"): {"admin"},
+        ("POST", "/v1/bridges/{bridge_id}/events"): {"admin", "ingest"},
+        ("POST", "/v1/bridges/{bridge_id}/events:bulk"): {"admin", "ingest"},
+        ("GET", "/v1/bridges"): {"admin", "read"},
+        ("GET", "/v1/bridges/{bridge_id}/indicator"): {"admin", "read"},
+        ("GET", "/v1/alarms"): {"admin", "read"},
+        ("POST", "/v1/alarms/{alarm_id}/ack"): {"admin"},
+        ("POST", "/v1/alarms/{alarm_id}/resolve"): {"admin"},
+        ("GET", "/metrics"): {"admin", "read"},
+    }
+    table = {(m, p): set(_authorizers(r)[0].roles) for m, p, r in _routes(api) if _authorizers(r)}
+    for key, roles in expected.items():
+        assert table[key] == roles, key
+
+
+async def test_public_probes_need_no_token(api: Api) -> None:
+    assert (await api.client.get("/healthz")).status_code == 200
+    assert (await api.client.get("/readyz")).json()["status"] == "ok"
+    assert (await api.client.get("/openapi.json")).status_code == 200
+
+
+async def test_open_loopback_mode_without_tokens(api_factory: Callable[..., Any]) -> None:
+    local: Api = await api_factory(with_tokens=False)
+    assert (await local.client.get("/v1/bridges")).status_code == 200
+    remote: Api = await api_factory(with_tokens=False, client_host="10.1.2.3")
+    r = await remote.client.get("/v1/bridges")
+    assert r.status_code == 401
+
+
+async def test_tokens_are_stored_hashed(api: Api) -> None:
+    from sqlalchemy import text
+
+    with api.db.read() as session:
+        stored = {row[0] for row in session.execute(text("SELECT token_hash FROM api_tokens"))}
+    assert not set(api.tokens.values()) & stored
+    assert len(stored) == 3
