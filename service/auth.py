@@ -19,6 +19,22 @@ from storage.db import Database
 
 ROLES = ("ingest", "read", "admin")
 LOOPBACK_HOSTS = frozenset({"127.0.0.1", "::1", "localhost"})
+#: HttpOnly cookie set by the dashboard's login form; browsers cannot send the header on page
+#: loads or EventSource. Unsafe methods use it only with the dashboard's own header (a
+#: cross-site form cannot set it: CSRF), and the cookie is SameSite=Strict.
+TOKEN_COOKIE = "scourwatch_token"
+DASHBOARD_HEADER = "x-scourwatch-dashboard"
+
+
+def _authorization(request: Request) -> str:
+    """The Authorization header, else ``Bearer <cookie>`` (see :data:`TOKEN_COOKIE`)."""
+    header = request.headers.get("authorization", "")
+    cookie = request.cookies.get(TOKEN_COOKIE, "")
+    if header or not cookie:
+        return header
+    if request.method in ("GET", "HEAD") or request.headers.get(DASHBOARD_HEADER) == "1":
+        return f"Bearer {cookie}"
+    return ""
 
 
 def new_token() -> str:
@@ -48,7 +64,7 @@ class Authorizer:
 
     def __call__(self, request: Request) -> Principal:
         db: Database = request.app.state.db
-        header = request.headers.get("authorization", "")
+        header = _authorization(request)
         scheme, _, token = header.partition(" ")
         if not header:
             with db.read() as session:
