@@ -190,16 +190,17 @@ def bootstrap_streams(
     """
     n_pool = pool.shape[0]
     shape = pool.shape[1:]
-    flat = pool.reshape(n_pool, -1).astype(np.float64)
+    # float32 arithmetic: the calibration needs 1e-5 relative accuracy, not bit identity.
+    flat = np.ascontiguousarray(pool.reshape(n_pool, -1), dtype=np.float32)
     u = (pool_speeds_m_s - speed_model.center_m_s) / speed_model.scale_m_s
-    phi = u[:, None] ** np.arange(speed_model.degree + 1, dtype=np.float64)[None, :]
+    phi = (u[:, None] ** np.arange(speed_model.degree + 1, dtype=np.float64)[None, :]).astype(np.float32)
     out: dict[tuple[int, str], list[NDArray[np.float64]]] = {}
     b_max = max(batch_sizes)
     for _ in range(replicates):
         counts = np.bincount(rng.integers(0, n_pool, n_baseline), minlength=n_pool).astype(
             np.float64
         )
-        m_h = (counts @ flat) / counts.sum()
+        m_h = ((counts @ flat.astype(np.float64)) / counts.sum()).astype(np.float32)
         model = fit_speed_model(
             pool.astype(np.float64),
             pool_speeds_m_s,
@@ -208,8 +209,9 @@ def bootstrap_streams(
             center_m_s=speed_model.center_m_s,
             scale_m_s=speed_model.scale_m_s,
         )
-        beta = model.beta.reshape(model.beta.shape[0], -1)
-        inv_sigma = 1.0 / model.sigma.reshape(-1)
+        beta = model.beta.reshape(model.beta.shape[0], -1).astype(np.float32)
+        inv_sigma = (1.0 / model.sigma.reshape(-1)).astype(np.float32)
+        gram_inv = model.gram_inv.astype(np.float32)
         idx = rng.integers(0, n_pool, stream_events + b_max)
         for b in batch_sizes:
             paper = np.empty(stream_events)
@@ -243,8 +245,8 @@ def bootstrap_streams(
                 )
                 phi_bar = psum / b
                 resid = mean - phi_bar @ beta
-                lev = np.einsum("kp,pq,kq->k", phi_bar, model.gram_inv, phi_bar)
-                z = resid * inv_sigma[None, :] / np.sqrt(1.0 / b + lev)[:, None]
+                lev = np.einsum("kp,pq,kq->k", phi_bar, gram_inv, phi_bar)
+                z = resid * (inv_sigma[None, :] / np.sqrt(1.0 / b + lev).astype(np.float32)[:, None])
                 improved[k : k + kk] = (z * z).reshape(kk, *shape).mean(axis=1).max(axis=1)
                 k += kk
             out.setdefault((b, "paper"), []).append(paper)

@@ -1,0 +1,487 @@
+"""Regenerate docs/results.md and docs/figures/ from seeded simulations (``make experiments``).
+
+Every number in the report is measured here, by the same engine the service runs. Datasets are
+simulated once into the cache of :mod:`experiments.datasets`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pywt
+
+from experiments import datasets as ds
+from service.analysis import (
+    analyze_events,
+    event_input,
+    geometry_from_manifest,
+    read_answer,
+)
+from service.dataset import iter_events, read_manifest
+from service.detection.indicator import (
+    paper_profile,
+)
+from service.detection.pipeline import Engine, EngineConfig
+from service.detection.wavelet import (
+    MorletFilterBank,
+    cwt_moduli_exact,
+    cwt_moduli_reference,
+    frequency_grid_hz,
+    scales_for,
+)
+from service.scoring import score
+
+FIG_DIR_NAME = "figures"
+
+
+def _events(d: Path, *, first: int = 1, last: int | None = None) -> Iterator[dict[str, Any]]:
+    for ev in iter_events(d):
+        s = ev["sequence"]
+        if s < first:
+            continue
+        if last is not None and s > last:
+            return
+        yield ev
+
+
+# ---------------------------------------------------------------------------- CWT validation
+def cwt_section(fig_dir: Path) -> list[str]:
+    blind, _ = ds.blind_dataset()
+    ev = next(iter_events(blind))
+    x = np.asarray(ev["accel_m_s2"])
+    fs = float(ev["sample_rate_hz"])
+    v = float(ev["speed_m_s"])
+    freqs = frequency_grid_hz(f_min_hz=0.5, f_max_hz=15.0, f_step_hz=0.1)
+    ref = cwt_moduli_reference(x, sample_rate_hz=fs, frequencies_hz=freqs)
+    exact = cwt_moduli_exact(x, sample_rate_hz=fs, frequencies_hz=freqs)
+    scales = scales_for(freqs, sample_rate_hz=fs, center_frequency=1.5)
+    fine, _ = pywt.cwt(x, scales, "cmor1.0-1.5", sampling_period=1 / fs, method="fft", precision=20)
+    fine = np.abs(fine)
+    answer = read_answer(blind.parent / "answer")
+    start = float(answer["bridge_start_m"])
+    win = slice(int(start / v * fs), int((start + 120.0) / v * fs))
+    times = np.arange(x.size)[win] / fs
+    bank = MorletFilterBank(freqs)
+    fast = bank.moduli_at(x, sample_rate_hz=fs, times_s=times)
+
+    def rel(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+        e = np.abs(a - b) / b.max(axis=1, keepdims=True)
+        return float(np.median(e)), float(e.max())
+
+    e_exact = float(np.max(np.abs(exact - ref)) / ref.max())
+    m_fast, x_fast = rel(fast, fine[:, win])
+    m_def, x_def = rel(ref[:, win], fine[:, win])
+    return [
+        "## 1. The CWT",
+        "",
+        "First event of the blind test (400 Hz, "
+        f"{x.size} samples), 146 frequencies, errors over the bridge window, relative to each "
+        "frequency row's maximum:",
+        "",
+        "| comparison | median | max |",
+        "| --- | ---: | ---: |",
+        f"| `cwt_moduli_exact` vs `pywt.cwt(method='fft')` (whole record) | – | {e_exact:.1e} |",
+        f"| engine's fast CWT (decimated ×{bank.decimation(fs)}) vs pywt with precision=20 | "
+        f"{m_fast:.1e} | {x_fast:.1e} |",
+        f"| pywt default (precision=12) vs pywt precision=20 | {m_def:.1e} | {x_def:.1e} |",
+        "",
+        "PyWavelets' default integration grid resamples the integrated wavelet by nearest index, "
+        "which at large scales (low frequencies) is a staircase whose images fold high-frequency "
+        "content into the low rows; the fast path computes the analytic Morlet response, equal to "
+        "pywt with a fine grid. Timing: see BENCHMARKS.md (`make bench`).",
+        "",
+    ]
+
+
+# ---------------------------------------------------------------------------- §4.3 quarter car
+def quarter_car_section(fig_dir: Path) -> list[str]:
+    from simulator.scenario import Scenario
+
+    base = Scenario(
+        model="quarter-car",
+        n_events=400,
+        seed=43,
+        spans_m=(20.0,) * 8,
+        approach_m=50.0,
+        exit_m=50.0,
+        baseline_events=200,
+    )
+    healthy, _ = ds.dataset(base, label="qc-healthy")
+    mats: dict[str, np.ndarray] = {}
+    freqs = frequency_grid_hz(f_min_hz=0.5, f_max_hz=15.0, f_step_hz=0.1)
+    bank = MorletFilterBank(freqs)
+    pos = np.arange(0.0, 160.0 + 1e-9, 1.0)
+
+    def matrices(d: Path, first: int, last: int) -> np.ndarray:
+        out = []
+        for ev in _events(d, first=first, last=last):
+            t = (50.0 + pos) / float(ev["speed_m_s"])
+            out.append(
+                bank.moduli_at(np.asarray(ev["accel_m_s2"]), sample_rate_hz=400.0, times_s=t)
+            )
+        return np.array(out)
+
+    mats["healthy A"] = matrices(healthy, 1, 200)
+    mats["healthy B"] = matrices(healthy, 201, 400)
+    for sev in (0.30, 0.20, 0.10):
+        sc = dataclasses.replace(base, onset_sequence=201, scour_pier_m=60.0, severity=sev)
+        d, _ = ds.dataset(sc, label=f"qc-60-{sev:g}", reuse=(healthy, 200))
+        mats[f"{sev:.0%} at 60 m"] = matrices(d, 201, 400)
+    m_h = mats["healthy A"].mean(axis=0)
+    rows = [
+        "## 2. §4.3: quarter car, scour at the 60 m pier, batches of 200",
+        "",
+        "Eight 20 m spans, 50 m approach (known, as in §4.3), Table 1 vehicle, §4.1 fleet, 5 % "
+        "noise. Healthy batch A (events 1–200) is M_healthy; each scoured batch is 200 other "
+        "vehicles over the scoured bridge; healthy B is 200 other healthy vehicles.",
+        "",
+        "| batch | paper S.I. | location [m] | S.I. / healthy-B S.I. |",
+        "| --- | ---: | ---: | ---: |",
+    ]
+    s_healthy = paper_profile(m_h, mats["healthy B"].mean(axis=0))
+    fig, ax = plt.subplots(1, 2, figsize=(13, 4))
+    for name, m in mats.items():
+        if name == "healthy A":
+            continue
+        s = paper_profile(m_h, m.mean(axis=0))
+        j = int(np.argmax(s))
+        rows.append(f"| {name} | {s[j]:.3g} | {pos[j]:.0f} | {s[j] / s_healthy.max():.2f} |")
+        ax[1].plot(pos, s, label=name)
+    ax[1].set_xlabel("position on the bridge [m]")
+    ax[1].set_ylabel("S (Eq. 11)")
+    ax[1].axvline(60.0, color="k", ls=":")
+    ax[1].legend()
+    ax[1].set_title("Fig. 10 equivalent: vector S")
+    c = np.abs(m_h - mats["30% at 60 m"].mean(axis=0))
+    im = ax[0].pcolormesh(pos, freqs, c, shading="auto")
+    fig.colorbar(im, ax=ax[0])
+    ax[0].set_title("Fig. 9 equivalent: matrix C, 30 % at 60 m")
+    ax[0].set_xlabel("position on the bridge [m]")
+    ax[0].set_ylabel("frequency [Hz]")
+    fig.tight_layout()
+    fig.savefig(fig_dir / "fig09_10_quarter_car.png", dpi=100)
+    plt.close(fig)
+    rows += ["", "![Figs. 9 and 10](figures/fig09_10_quarter_car.png)", ""]
+    return rows
+
+
+# ---------------------------------------------------------------------------- blind tests
+def _run(d: Path, indicator: str) -> tuple[dict[str, Any], Engine]:
+    manifest = read_manifest(d)
+    cfg = EngineConfig(baseline_events=int(manifest["baseline_events"]), indicator=indicator)
+    return analyze_events(iter_events(d), geometry=geometry_from_manifest(manifest), config=cfg)
+
+
+def _first_alarms(result: dict[str, Any]) -> dict[tuple[int, str], dict[str, Any]]:
+    first: dict[tuple[int, str], dict[str, Any]] = {}
+    for a in result["alarms"]:
+        key = (a["batch_size"], a["chart"])
+        first.setdefault(key, a)
+    return first
+
+
+def _fig13(engine: Engine, answer: dict[str, Any], path: Path) -> None:
+    rec = engine.baseline_record_mean
+    if rec is None:
+        return
+    x, m = rec
+    ends = engine.bridge_ends_m
+    fig, ax = plt.subplots(figsize=(12, 4))
+    norm = m / m.max(axis=1, keepdims=True)
+    ax.pcolormesh(x, engine.frequencies_hz, norm, shading="auto")
+    for e in (answer["bridge_start_m"], answer["bridge_start_m"] + answer["bridge_length_m"]):
+        ax.axvline(e, color="w", ls="--", lw=1.2)
+    if ends:
+        for e in ends:
+            ax.axvline(e, color="r", lw=1.2)
+    ax.set_xlabel("distance from the recording start [m]")
+    ax.set_ylabel("frequency [Hz]")
+    ax.set_title(
+        "Fig. 13 equivalent: baseline mean moduli (row-normalised); white dashed = true ends, red = estimate"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _fig14_15(
+    results: dict[str, dict[str, Any]], onset: int | None, path: Path, title: str
+) -> None:
+    sizes = (200, 100, 50, 20)
+    fig, axes = plt.subplots(len(sizes), 3, figsize=(16, 11), squeeze=False)
+    for r, b in enumerate(sizes):
+        for c, ind in enumerate(("paper", "improved")):
+            ax = axes[r][c]
+            res = results[ind]
+            s = res["series"].get(f"{ind}/moving/{b}")
+            if s is None:
+                continue
+            ax.plot(s["sequence"], s["si"], lw=0.7, label="moving S.I.")
+            ax.axhline(s["limit"], color="C3", ls="--", lw=0.8, label="moving limit")
+            e = res["series"].get(f"{ind}/ewma/{b}")
+            if e:
+                ax.plot(e["sequence"], e["si"], "o-", ms=2, lw=0.6, color="C2", label="EWMA")
+                ax.axhline(e["limit"], color="C2", ls="--", lw=0.8)
+            for a in res["alarms"]:
+                if a["batch_size"] == b:
+                    ax.axvline(a["raised_at_sequence"], color="r", lw=0.5)
+            if onset:
+                ax.axvline(onset, color="k", ls=":", lw=1)
+            ax.set_yscale("log")
+            ax.set_title(f"{ind} S.I., batches of {b}", fontsize=9)
+            if r == 0:
+                ax.legend(fontsize=7)
+        ax = axes[r][2]
+        for ind, col in (("paper", "C0"), ("improved", "C1")):
+            s = results[ind]["series"].get(f"{ind}/moving/{b}")
+            if s:
+                ax.plot(s["sequence"], s["location_m"], ".", ms=1.2, color=col, label=ind)
+        if onset:
+            ax.axvline(onset, color="k", ls=":", lw=1)
+        ax.set_title(f"Fig. 15: location of max, batches of {b} [m from bridge start]", fontsize=9)
+        ax.legend(fontsize=7)
+    for ax in axes[-1]:
+        ax.set_xlabel("event number")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def blind_section(
+    label: str, d: Path, a: Path, fig_dir: Path, heading: str
+) -> tuple[list[str], dict[str, Any]]:
+    answer = read_answer(a)
+    results: dict[str, dict[str, Any]] = {}
+    engines: dict[str, Engine] = {}
+    t0 = time.perf_counter()
+    for ind in ("improved", "paper"):
+        results[ind], engines[ind] = _run(d, ind)
+    wall = time.perf_counter() - t0
+    onset = answer["onset_sequence"]
+    r0 = results["improved"]
+    rows = [
+        heading,
+        "",
+        f"Truth: onset {onset}, pier {answer['pier_position_m']} m, severity "
+        f"{answer['severity']:.0%}, bridge start {answer['bridge_start_m']:.2f} m from the recording "
+        f"start. {r0['events']} events, analysed twice (alarms driven by each indicator) in {wall:.0f} s.",
+        "",
+        f"Bridge ends: estimated {r0['bridge_start_m']:.2f} m – {r0['bridge_end_m']:.2f} m, error "
+        f"{r0['bridge_start_m'] - answer['bridge_start_m']:+.2f} m (target ±1 m).",
+        "",
+        "| indicator | chart | batch | first alarm (event) | delay | S.I. / limit | location [m] | nearest pier | false alarms before onset |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    summary: dict[str, Any] = {"answer": answer, "bridge_start_m": r0["bridge_start_m"]}
+    for ind in ("improved", "paper"):
+        res = results[ind]
+        sc = score(res["alarms"], answer, bridge_start_m_estimate=res["bridge_start_m"])
+        summary[ind] = sc
+        for b in (20, 50, 100, 200):
+            for chart in ("moving", "ewma"):
+                alarms = [x for x in res["alarms"] if x["batch_size"] == b and x["chart"] == chart]
+                before = [
+                    x for x in alarms if onset is not None and x["raised_at_sequence"] < onset
+                ]
+                after = [x for x in alarms if onset is None or x["raised_at_sequence"] >= onset]
+                if onset is None:
+                    before, after = alarms, []
+                if after:
+                    f = after[0]
+                    delay = f["raised_at_sequence"] - onset
+                    rows.append(
+                        f"| {ind} | {chart} | {b} | {f['raised_at_sequence']} | {delay} | "
+                        f"{f['si']:.3g} / {f['limit']:.3g} | {f['location_m']:.1f} | "
+                        f"{f['nearest_pier_m']} | {len(before)} |"
+                    )
+                else:
+                    rows.append(f"| {ind} | {chart} | {b} | – | – | – | – | – | {len(before)} |")
+    rows += [
+        "",
+        f"Score (first alarm of any chart of the driving indicator): improved {json.dumps(summary['improved'])}; "
+        f"paper {json.dumps(summary['paper'])}.",
+        "",
+    ]
+    _fig13(engines["improved"], answer, fig_dir / f"fig13_{label}.png")
+    _fig14_15(results, onset, fig_dir / f"fig14_15_{label}.png", heading.lstrip("# "))
+    rows += [
+        f"![Fig. 13 {label}](figures/fig13_{label}.png)",
+        "",
+        f"![Figs. 14 and 15 {label}](figures/fig14_15_{label}.png)",
+        "",
+    ]
+    summary["results"] = results
+    return rows, summary
+
+
+# ---------------------------------------------------------------------------- §5.3 grid
+def grid_section(fig_dir: Path, *, severities: tuple[float, ...]) -> list[str]:
+    blind, blind_ans = ds.blind_dataset()
+    manifest = read_manifest(blind)
+    geometry = geometry_from_manifest(manifest)
+    engine = Engine(geometry, EngineConfig(baseline_events=200))
+    for ev in _events(blind, last=200):
+        engine.process(event_input(ev))
+    snap = engine.snapshot()
+    true_start = float(read_answer(blind_ans)["bridge_start_m"])
+    ends = engine.bridge_ends_m
+    assert ends is not None
+    out: dict[tuple[float, float], dict[str, tuple[float, float]]] = {}
+    healthy_si: dict[str, list[float]] = {"paper": [], "improved": []}
+
+    def last_points(events: Iterator[dict[str, Any]]) -> dict[str, tuple[float, float]]:
+        eng = Engine.restore(snap)
+        res = None
+        for ev in events:
+            res = eng.process(event_input(ev))
+        assert res is not None
+        got = {}
+        for p in res.points:
+            if p.batch_size == 200 and p.chart == "moving":
+                got[p.indicator] = (p.si, p.location_m)
+        return got
+
+    healthy_d, _ = ds.healthy_dataset()
+    for k in range(3):
+        # three healthy cases: events 201–400, 401–600, 601–800 of the healthy run, each as
+        # the only batch after the baseline (the batch holds exactly 200 healthy events)
+        evs = list(_events(healthy_d, first=201 + 200 * k, last=400 + 200 * k))
+        for i, ev in enumerate(evs):
+            ev = dict(ev)
+            ev["sequence"] = 201 + i
+            evs[i] = ev
+        got = last_points(iter(evs))
+        for ind in ("paper", "improved"):
+            healthy_si[ind].append(got[ind][0])
+    for sev in severities:
+        for pier in ds.PIERS_M:
+            d, _ = ds.grid_dataset(pier, sev)
+            out[(pier, sev)] = last_points(_events(d, first=201, last=400))
+    rows = [
+        "## 5. §5.3: every pier × severity, 200 healthy versus 200 scoured (batches of 200)",
+        "",
+        f"Baseline = blind-test events 1–200 (bridge start estimated {ends[0]:.2f} m, true "
+        f"{true_start:.2f} m: every location below carries that {ends[0] - true_start:+.2f} m offset). "
+        "Scoured batch = 200 other vehicles (events 201–400 of the scenario). Location = argmax of "
+        "the indicator profile, metres from the estimated bridge start.",
+        "",
+    ]
+    for ind in ("paper", "improved"):
+        rows += [
+            f"### {ind} indicator: location of the maximum (✓ within 3 m of the pier)",
+            "",
+            "| severity | " + " | ".join(f"{p:g} m" for p in ds.PIERS_M) + " |",
+            "| --- | " + " | ".join("---:" for _ in ds.PIERS_M) + " |",
+        ]
+        hits = 0
+        for sev in severities:
+            cells = []
+            for pier in ds.PIERS_M:
+                _si, loc = out[(pier, sev)][ind]
+                ok = abs(loc - pier) <= 3.0
+                hits += ok
+                cells.append(f"{loc:.1f} m {'✓' if ok else '✗'}")
+            rows.append(f"| {sev:.1%} | " + " | ".join(cells) + " |")
+        rows += [
+            "",
+            f"{ind}: {hits} of {len(severities) * len(ds.PIERS_M)} within 3 m (paper's Table 5: 17 of 20).",
+            "",
+        ]
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4))
+    for ax, ind in zip(axes, ("paper", "improved"), strict=True):
+        for i, pier in enumerate(ds.PIERS_M):
+            vals = [out[(pier, s)][ind][0] for s in severities]
+            ax.plot([i + 0.15 * j for j in range(len(severities))], vals, "o", label=None)
+            for j, v in enumerate(vals):
+                ax.annotate(f"{severities[j]:.1%}", (i + 0.15 * j, v), fontsize=6)
+        for h in healthy_si[ind]:
+            ax.axhline(h, color="k", ls=":", lw=0.8)
+        ax.set_xticks(
+            range(len(ds.PIERS_M)), [f"pier {k + 1}\n{p:g} m" for k, p in enumerate(ds.PIERS_M)]
+        )
+        ax.set_yscale("log")
+        ax.set_title(f"Fig. 16 equivalent: {ind} S.I. (dotted: three healthy batches)")
+    fig.tight_layout()
+    fig.savefig(fig_dir / "fig16_grid.png", dpi=100)
+    plt.close(fig)
+    rows += [
+        "| indicator | healthy S.I. (three batches) | smallest scoured S.I. |",
+        "| --- | --- | ---: |",
+    ]
+    for ind in ("paper", "improved"):
+        smallest = min(out[k][ind][0] for k in out)
+        rows.append(
+            f"| {ind} | {', '.join(f'{h:.3g}' for h in healthy_si[ind])} | {smallest:.3g} |"
+        )
+    rows += ["", "![Fig. 16](figures/fig16_grid.png)", ""]
+    return rows
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--output", default="docs/results.md")
+    parser.add_argument("--skip-grid", action="store_true")
+    args = parser.parse_args(argv)
+    out = Path(args.output)
+    fig_dir = out.parent / FIG_DIR_NAME
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    lines = [
+        "# Results (generated by `make experiments`)",
+        "",
+        "Every number below is measured by `experiments/run.py` on seeded simulations of the "
+        "project's simulator, through the same `service.detection.pipeline.Engine` the service "
+        "runs (defaults: 146 frequencies, 1 m grid, batches 20/50/100/200, target in-control ARL "
+        "10,000 trains for the whole alarm system). Failures are reported as measured.",
+        "",
+    ]
+    lines += cwt_section(fig_dir)
+    lines += quarter_car_section(fig_dir)
+    blind, blind_ans = ds.blind_dataset()
+    rows, _blind_sum = blind_section(
+        "blind",
+        blind,
+        blind_ans,
+        fig_dir,
+        "## 3. The blind test (§5.2): 30 % at the 40 m pier from event 906",
+    )
+    lines += rows
+    var, var_ans = ds.variant_dataset()
+    rows, _var_sum = blind_section(
+        "variant",
+        var,
+        var_ans,
+        fig_dir,
+        "## 4. Blind-test variant: 20 % at the 80 m pier from event 906",
+    )
+    lines += rows
+    healthy, healthy_ans = ds.healthy_dataset()
+    rows, _h_sum = blind_section(
+        "healthy",
+        healthy,
+        healthy_ans,
+        fig_dir,
+        "## 6. A healthy run: 1555 events after the baseline",
+    )
+    lines += rows
+    if not args.skip_grid:
+        sev = tuple(s for s in ds.SEVERITIES)
+        lines += grid_section(fig_dir, severities=sev)
+    lines += [f"_Generated in {time.perf_counter() - t0:.0f} s._", ""]
+    out.write_text("\n".join(lines), encoding="utf-8")
+
+
+if __name__ == "__main__":
+    main()

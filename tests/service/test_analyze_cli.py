@@ -1,0 +1,104 @@
+"""``scourwatch analyze``: the offline command on a small simulated dataset and on bad ones."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from scourwatch.cli import build_app
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    from simulator.dataset import write_dataset
+    from simulator.scenario import Scenario
+
+    root = tmp_path_factory.mktemp("qc")
+    sc = Scenario(model="quarter-car", n_events=45, seed=5, baseline_events=30)
+    write_dataset(sc, root / "data", root / "answer")
+    return root / "data", root / "answer"
+
+
+def test_analyze_json_with_answer_and_plot(
+    small_dataset: tuple[Path, Path], tmp_path: Path
+) -> None:
+    data, answer = small_dataset
+    png = tmp_path / "si.png"
+    result = CliRunner().invoke(
+        build_app(),
+        ["analyze", str(data), "--json", "--answer-dir", str(answer), "--plot", str(png)],
+    )
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.stdout)
+    assert out["events"] == 45
+    assert out["indicator"] == "improved"
+    truth = json.loads((answer / "answer.json").read_text())
+    assert out["bridge_end_m"] - out["bridge_start_m"] == pytest.approx(truth["bridge_length_m"])
+    assert set(out["score"]) >= {
+        "detected",
+        "delay_events",
+        "location_error_m",
+        "false_alarms_before_onset",
+    }
+    assert out["score"]["detected"] is False  # never scoured
+    for alarm in out["alarms"]:
+        assert {
+            "batch_size",
+            "chart",
+            "raised_at_sequence",
+            "location_m",
+            "nearest_pier_m",
+            "si",
+            "limit",
+        } <= set(alarm)
+    assert "improved/moving/20" in out["series"] and "paper/moving/20" in out["series"]
+    assert png.stat().st_size > 1000
+
+
+def test_analyze_human_summary(small_dataset: tuple[Path, Path]) -> None:
+    data, _ = small_dataset
+    result = CliRunner().invoke(
+        build_app(), ["analyze", str(data), "--quiet", "--indicator", "paper"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "bridge:" in result.stdout and "indicator driving the alarms: paper" in result.stdout
+
+
+def test_missing_manifest_exits_2(tmp_path: Path) -> None:
+    result = CliRunner().invoke(build_app(), ["analyze", str(tmp_path), "--json"])
+    assert result.exit_code == 2
+    assert "manifest.json" in result.output
+
+
+def test_bad_event_names_file_line_and_field(
+    small_dataset: tuple[Path, Path], tmp_path: Path
+) -> None:
+    data, _ = small_dataset
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    shutil.copy(data / "manifest.json", bad / "manifest.json")
+    with gzip.open(data / "events.jsonl.gz", "rt") as fh:
+        lines = [fh.readline(), fh.readline()]
+    second = json.loads(lines[1])
+    second["speed_m_s"] = -3.0
+    (bad / "events.jsonl").write_text(lines[0] + json.dumps(second) + "\n")
+    result = CliRunner().invoke(build_app(), ["analyze", str(bad), "--json"])
+    assert result.exit_code == 2
+    assert "events.jsonl, line 2, field 'speed_m_s'" in result.output
+
+
+def test_bad_manifest_field(small_dataset: tuple[Path, Path], tmp_path: Path) -> None:
+    data, _ = small_dataset
+    bad = tmp_path / "badm"
+    bad.mkdir()
+    m = json.loads((data / "manifest.json").read_text())
+    m["baseline_events"] = 0
+    (bad / "manifest.json").write_text(json.dumps(m))
+    result = CliRunner().invoke(build_app(), ["analyze", str(bad)])
+    assert result.exit_code == 2
+    assert "baseline_events" in result.output
