@@ -1,0 +1,548 @@
+/* scourwatch dashboard: bridges table, per-bridge figures (uPlot + canvas heat maps) and the
+   live alarm list (EventSource on /v1/alarms/stream). No framework, no CDN. */
+(function () {
+  "use strict";
+
+  const body = document.body;
+  const IS_ADMIN = body.dataset.admin === "1";
+  const BRIDGE = body.dataset.bridgeId || null;
+  const PAGE = body.dataset.page;
+  const REFRESH_MS = 4000;
+  const charts = {};          // name -> uPlot (exposed for tests)
+  window.scourwatch = { charts: charts };
+
+  // ------------------------------------------------------------------ helpers
+  async function api(path, opts) {
+    opts = opts || {};
+    const headers = Object.assign(
+      { "Accept": "application/json", "X-Scourwatch-Dashboard": "1" }, opts.headers || {});
+    const r = await fetch(path, Object.assign({ credentials: "same-origin" }, opts,
+      { headers: headers }));
+    if (r.status === 401) {
+      location.href = "/login?next=" + encodeURIComponent(location.pathname);
+      throw new Error("not logged in");
+    }
+    const doc = (r.headers.get("content-type") || "").includes("json") ? await r.json() : null;
+    if (!r.ok) {
+      const err = new Error((doc && doc.detail) || ("HTTP " + r.status));
+      err.status = r.status;
+      throw err;
+    }
+    return doc;
+  }
+
+  function el(tag, attrs, children) {
+    const e = document.createElement(tag);
+    for (const [k, v] of Object.entries(attrs || {})) {
+      if (k === "class") e.className = v;
+      else if (k === "text") e.textContent = v;
+      else if (k.startsWith("data-")) e.setAttribute(k, v);
+      else e[k] = v;
+    }
+    for (const c of children || []) e.append(c);
+    return e;
+  }
+
+  function fmt(v, digits) {
+    if (v === null || v === undefined || !isFinite(v)) return "–";
+    const a = Math.abs(v);
+    if (a !== 0 && (a >= 1e4 || a < 1e-2)) return v.toExponential(2);
+    return v.toFixed(digits === undefined ? 2 : digits);
+  }
+
+  function pierName(piers, x) {
+    if (x === null || x === undefined) return "–";
+    const i = piers.findIndex(p => Math.abs(p - x) < 1e-6);
+    return i >= 0 ? "pier " + (i + 1) + " (" + fmt(x, 0) + " m)" : fmt(x, 0) + " m";
+  }
+
+  document.getElementById("logout").addEventListener("click", async () => {
+    try { await fetch("/logout", { method: "POST", credentials: "same-origin",
+                                   headers: { "X-Scourwatch-Dashboard": "1" } }); }
+    finally { location.href = "/login"; }
+  });
+
+  // ------------------------------------------------------------------ alarm list (live)
+  const alarms = new Map();   // id -> alarm document
+  let piersOf = {};           // bridge id -> pier positions [m]
+  const alarmListeners = [];
+
+  function alarmRow(a) {
+    const tr = el("tr", { "data-alarm-id": String(a.id), "data-status": a.status });
+    const bridge = a.labels.bridge;
+    const where = pierName(piersOf[bridge] || [], a.nearest_pier_m) +
+      " · max at " + fmt(a.location_m, 1) + " m";
+    tr.append(
+      el("td", { class: "num", text: String(a.id) }),
+      el("td", {}, [el("a", { href: "/bridges/" + encodeURIComponent(bridge), text: bridge })]),
+      el("td", { class: "num", text: String(a.raised_at_sequence) }),
+      el("td", { text: a.labels.indicator + " " + a.labels.chart + ", batches of " +
+                       a.labels.batch_size }),
+      el("td", { text: where }),
+      el("td", { class: "num", text: fmt(a.si) + " / " + fmt(a.limit) }),
+      el("td", { class: "status status-" + a.status, text: a.status +
+                 (a.acknowledged_by && a.status !== "firing" ? " by " +
+                  (a.status === "resolved" ? (a.resolved_by || "") : a.acknowledged_by) : "") }),
+      el("td", { text: a.engine_state +
+                 (a.cleared_at_sequence ? " at " + a.cleared_at_sequence : "") }));
+    if (IS_ADMIN) {
+      const td = el("td");
+      if (a.status === "firing") td.append(actionButton(a, "ack", "Acknowledge"));
+      if (a.status !== "resolved") td.append(actionButton(a, "resolve", "Resolve"));
+      tr.append(td);
+    }
+    return tr;
+  }
+
+  function actionButton(a, action, label) {
+    const b = el("button", { class: "act", type: "button", text: label,
+                             "data-action": action });
+    b.addEventListener("click", async () => {
+      b.disabled = true;
+      try {
+        const doc = await api("/v1/alarms/" + a.id + "/" + action, {
+          method: "POST", headers: { "Content-Type": "application/json" }, body: "{}" });
+        upsertAlarm(doc, false);
+      } catch (e) { b.disabled = false; alert(label + " failed: " + e.message); }
+    });
+    return b;
+  }
+
+  function renderAlarms(flashId) {
+    const tbody = document.querySelector("#alarms tbody");
+    if (!tbody) return;
+    const rows = [...alarms.values()].sort((x, y) => {
+      const ox = x.status === "resolved" ? 1 : 0, oy = y.status === "resolved" ? 1 : 0;
+      return ox - oy || y.id - x.id;
+    });
+    tbody.replaceChildren();
+    for (const a of rows) {
+      const tr = alarmRow(a);
+      if (a.id === flashId) tr.classList.add("flash");
+      tbody.append(tr);
+    }
+    if (!rows.length) {
+      tbody.append(el("tr", { class: "empty" }, [el("td", { colSpan: 9,
+        text: "No alarms." })]));
+    }
+    const open = rows.filter(a => a.status !== "resolved").length;
+    document.getElementById("alarm-count").textContent = "(" + open + " open, " +
+      rows.length + " in all)";
+  }
+
+  function upsertAlarm(a, flash) {
+    if (BRIDGE && a.labels.bridge !== BRIDGE) return;
+    alarms.set(a.id, a);
+    renderAlarms(flash ? a.id : null);
+    for (const f of alarmListeners) f(a);
+  }
+
+  async function startAlarms() {
+    const q = BRIDGE ? "?bridge_id=" + encodeURIComponent(BRIDGE) : "";
+    const doc = await api("/v1/dashboard/alarms" + q);
+    for (const a of doc.alarms) alarms.set(a.id, a);
+    renderAlarms(null);
+    for (const f of alarmListeners) for (const a of alarms.values()) f(a);
+    const params = new URLSearchParams({ after: String(doc.cursor) });
+    if (BRIDGE) params.set("bridge_id", BRIDGE);
+    const live = document.getElementById("live");
+    const source = new EventSource("/v1/alarms/stream?" + params.toString());
+    source.onopen = () => { live.textContent = "● live"; live.classList.add("on"); };
+    source.onerror = () => { live.textContent = "○ reconnecting"; live.classList.remove("on"); };
+    for (const kind of ["raised", "cleared", "acknowledged", "resolved"]) {
+      source.addEventListener(kind, ev => {
+        const change = JSON.parse(ev.data);
+        upsertAlarm(change.alarm, kind === "raised");
+      });
+    }
+  }
+
+  // ------------------------------------------------------------------ bridges table
+  async function refreshBridges() {
+    const doc = await api("/v1/dashboard/bridges");
+    const tbody = document.querySelector("#bridges tbody");
+    tbody.replaceChildren();
+    for (const b of doc.bridges) {
+      piersOf[b.id] = b.pier_positions_m;
+      const done = Math.min(b.processed_through_sequence, b.baseline_events);
+      const pct = Math.round(100 * done / b.baseline_events);
+      const baseline = b.baseline_state === "established"
+        ? el("span", { text: "established (" + b.baseline_events + " events)" })
+        : el("span", {}, [el("span", { class: "progress" }, [el("span",
+            { style: "width:" + pct + "%" })]), pct + " % of " + b.baseline_events]);
+      const open = b.open_alarms.length;
+      const latest = b.latest.filter(p => p.indicator === b.driving_indicator &&
+        p.chart === "moving").map(p => "B" + p.batch_size + ": " + fmt(p.si) + " / " +
+        fmt(p.limit)).join(" · ");
+      tbody.append(el("tr", { "data-bridge-id": b.id }, [
+        el("td", {}, [el("a", { href: "/bridges/" + encodeURIComponent(b.id),
+                               text: b.name + " (" + b.id + ")" })]),
+        el("td", {}, [baseline]),
+        el("td", { class: "num", text: String(b.events_stored) }),
+        el("td", { class: "num", text: String(b.processed_through_sequence) +
+          (b.waiting_for_sequence ? " (waiting for " + b.waiting_for_sequence + ")" : "") }),
+        el("td", {}, [el("span", { class: "badge" + (open ? " alarm" : ""),
+                                   text: String(open) })]),
+        el("td", { text: b.last_event ? b.last_event.recorded_at + " (#" +
+                   b.last_event.sequence + ")" : "–" }),
+        el("td", { class: "num", text: latest || "–" })]));
+    }
+    if (!doc.bridges.length) {
+      tbody.append(el("tr", { class: "empty" }, [el("td", { colSpan: 7,
+        text: "No bridge registered yet." })]));
+    }
+    renderAlarms(null);
+  }
+
+  // ------------------------------------------------------------------ canvas heat maps
+  const VIRIDIS = [[68, 1, 84], [72, 40, 120], [62, 74, 137], [49, 104, 142], [38, 130, 142],
+                   [31, 158, 137], [53, 183, 121], [110, 206, 88], [181, 222, 43],
+                   [253, 231, 37]];
+
+  function colour(t) {
+    t = Math.max(0, Math.min(1, t)) * (VIRIDIS.length - 1);
+    const i = Math.min(VIRIDIS.length - 2, Math.floor(t)), f = t - i;
+    const a = VIRIDIS[i], b = VIRIDIS[i + 1];
+    return [a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), a[2] + f * (b[2] - a[2])];
+  }
+
+  function niceTicks(lo, hi, n) {
+    const span = hi - lo;
+    if (!(span > 0)) return [lo];
+    const raw = span / n, mag = Math.pow(10, Math.floor(Math.log10(raw)));
+    const step = [1, 2, 5, 10].map(m => m * mag).find(s => s >= raw);
+    const out = [];
+    for (let v = Math.ceil(lo / step) * step; v <= hi + 1e-9; v += step) out.push(+v.toFixed(6));
+    return out;
+  }
+
+  function quantile(values, q) {
+    const s = values.filter(isFinite).sort((a, b) => a - b);
+    return s.length ? s[Math.min(s.length - 1, Math.floor(q * (s.length - 1)))] : 0;
+  }
+
+  /* opts: x[], y[] (increasing), z[y][x], xLabel, yLabel, zLabel, vlines [{x, label, colour,
+     dash, width}], strip {x[], v[], label} drawn above the map. */
+  function heatmap(canvas, opts) {
+    const dpr = window.devicePixelRatio || 1;
+    const W = canvas.clientWidth, H = canvas.clientHeight;
+    canvas.width = Math.round(W * dpr); canvas.height = Math.round(H * dpr);
+    const ctx = canvas.getContext("2d");
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    ctx.clearRect(0, 0, W, H);
+    const stripH = opts.strip ? 60 : 0;
+    const m = { l: 52, r: 78, t: 10 + stripH + (opts.strip ? 8 : 0), b: 38 };
+    const pw = W - m.l - m.r, ph = H - m.t - m.b;
+    const nx = opts.x.length, ny = opts.y.length;
+    const flat = [].concat(...opts.z);
+    const zmax = quantile(flat, 0.995) || 1;
+    // the image, one cell per pixel, low frequencies at the bottom
+    const img = ctx.createImageData(nx, ny);
+    for (let j = 0; j < ny; j++) {
+      const row = opts.z[j];
+      for (let i = 0; i < nx; i++) {
+        const c = colour(row[i] / zmax), k = 4 * ((ny - 1 - j) * nx + i);
+        img.data[k] = c[0]; img.data[k + 1] = c[1]; img.data[k + 2] = c[2]; img.data[k + 3] = 255;
+      }
+    }
+    const off = document.createElement("canvas");
+    off.width = nx; off.height = ny;
+    off.getContext("2d").putImageData(img, 0, 0);
+    ctx.imageSmoothingEnabled = false;
+    ctx.drawImage(off, m.l, m.t, pw, ph);
+    const x0 = opts.x[0], x1 = opts.x[nx - 1], y0 = opts.y[0], y1 = opts.y[ny - 1];
+    const X = v => m.l + (v - x0) / (x1 - x0) * pw;
+    const Y = v => m.t + ph - (v - y0) / (y1 - y0) * ph;
+    // axes
+    ctx.strokeStyle = "#1d2330"; ctx.lineWidth = 1; ctx.strokeRect(m.l, m.t, pw, ph);
+    ctx.fillStyle = "#1d2330"; ctx.font = "11px system-ui, sans-serif";
+    ctx.textAlign = "center"; ctx.textBaseline = "top";
+    for (const t of niceTicks(x0, x1, 8)) {
+      ctx.fillText(String(t), X(t), m.t + ph + 4);
+      ctx.beginPath(); ctx.moveTo(X(t), m.t + ph); ctx.lineTo(X(t), m.t + ph + 3); ctx.stroke();
+    }
+    ctx.fillText(opts.xLabel, m.l + pw / 2, m.t + ph + 20);
+    ctx.textAlign = "right"; ctx.textBaseline = "middle";
+    for (const t of niceTicks(y0, y1, 6)) {
+      ctx.fillText(String(t), m.l - 5, Y(t));
+    }
+    ctx.save(); ctx.translate(13, m.t + ph / 2); ctx.rotate(-Math.PI / 2);
+    ctx.textAlign = "center"; ctx.fillText(opts.yLabel, 0, 0); ctx.restore();
+    // colour bar
+    const cbx = m.l + pw + 14, cbw = 12;
+    for (let k = 0; k < ph; k++) {
+      const c = colour(1 - k / ph);
+      ctx.fillStyle = "rgb(" + c.map(Math.round).join(",") + ")";
+      ctx.fillRect(cbx, m.t + k, cbw, 1.5);
+    }
+    ctx.strokeRect(cbx, m.t, cbw, ph);
+    ctx.fillStyle = "#1d2330"; ctx.textAlign = "left";
+    ctx.fillText(fmt(zmax), cbx + cbw + 3, m.t + 5);
+    ctx.fillText("0", cbx + cbw + 3, m.t + ph - 5);
+    ctx.save(); ctx.translate(cbx + cbw + 12, m.t + ph / 2); ctx.rotate(-Math.PI / 2);
+    ctx.textAlign = "center"; ctx.fillText(opts.zLabel, 0, 12); ctx.restore();
+    // the S profile strip
+    if (opts.strip) {
+      const s = opts.strip, top = 10, vmax = Math.max(...s.v) || 1;
+      ctx.strokeStyle = "#9aa3b5"; ctx.strokeRect(m.l, top, pw, stripH);
+      ctx.strokeStyle = "#c62828"; ctx.lineWidth = 1.6; ctx.beginPath();
+      s.x.forEach((xv, i) => {
+        const px = X(xv), py = top + stripH - s.v[i] / vmax * (stripH - 4);
+        if (i) ctx.lineTo(px, py); else ctx.moveTo(px, py);
+      });
+      ctx.stroke();
+      ctx.fillStyle = "#1d2330"; ctx.textAlign = "left"; ctx.textBaseline = "top";
+      ctx.fillText(s.label, m.l + 4, top + 2);
+    }
+    // vertical markers (bridge ends, piers)
+    for (const v of opts.vlines || []) {
+      if (v.x < x0 || v.x > x1) continue;
+      ctx.save();
+      ctx.strokeStyle = v.colour || "#fff"; ctx.lineWidth = v.width || 1.5;
+      ctx.setLineDash(v.dash || []);
+      ctx.beginPath(); ctx.moveTo(X(v.x), opts.strip ? 10 : m.t); ctx.lineTo(X(v.x), m.t + ph);
+      ctx.stroke(); ctx.restore();
+      if (v.label) {
+        ctx.save(); ctx.fillStyle = v.colour || "#fff"; ctx.font = "bold 11px system-ui";
+        ctx.textAlign = "left"; ctx.textBaseline = "top";
+        ctx.fillText(v.label, X(v.x) + 3, m.t + 3 + (v.row || 0) * 13); ctx.restore();
+      }
+    }
+    canvas.dataset.rendered = "1";
+    canvas.dataset.cells = String(nx * ny);
+  }
+
+  // ------------------------------------------------------------------ bridge page
+  function alarmDrawHook(state, b) {
+    return u => {
+      const ctx = u.ctx;
+      for (const a of state.alarmsFor(b)) {
+        const x = u.valToPos(a.raised_at_sequence, "x", true);
+        if (x < u.bbox.left || x > u.bbox.left + u.bbox.width) continue;
+        ctx.save();
+        ctx.strokeStyle = "rgba(198,40,40,0.8)"; ctx.lineWidth = 2 * devicePixelRatio;
+        ctx.setLineDash([6 * devicePixelRatio, 4 * devicePixelRatio]);
+        ctx.beginPath(); ctx.moveTo(x, u.bbox.top); ctx.lineTo(x, u.bbox.top + u.bbox.height);
+        ctx.stroke(); ctx.restore();
+      }
+    };
+  }
+
+  function pierDrawHook(state) {
+    return u => {
+      const ctx = u.ctx, dpr = devicePixelRatio;
+      const lines = [[0, "bridge start", "#5b6475", []], [state.length_m, "bridge end",
+        "#5b6475", []]].concat(state.piers.map((p, i) => [p, "pier " + (i + 1), "#3f6fd8",
+        [5 * dpr, 4 * dpr]]));
+      for (const [v, label, col, dash] of lines) {
+        const y = u.valToPos(v, "y", true);
+        ctx.save(); ctx.strokeStyle = col; ctx.lineWidth = 1.2 * dpr; ctx.setLineDash(dash);
+        ctx.beginPath(); ctx.moveTo(u.bbox.left, y); ctx.lineTo(u.bbox.left + u.bbox.width, y);
+        ctx.stroke();
+        ctx.fillStyle = col; ctx.font = (11 * dpr) + "px system-ui"; ctx.textBaseline = "bottom";
+        ctx.fillText(label + " (" + v + " m)", u.bbox.left + 4 * dpr, y - 2 * dpr);
+        ctx.restore();
+      }
+    };
+  }
+
+  function chartWidth(container) { return Math.max(420, container.clientWidth - 8); }
+
+  async function startBridge() {
+    const bridge = await api("/v1/bridges/" + encodeURIComponent(BRIDGE));
+    piersOf[BRIDGE] = bridge.pier_positions_m;
+    renderAlarms(null);
+    let lastDoc = bridge;
+    const cfg = bridge.engine_config || {};
+    const sizes = (cfg.batch_sizes || [20, 50, 100, 200]).slice().sort((a, b) => b - a);
+    const indicator = cfg.indicator || "improved";
+    const state = {
+      piers: bridge.pier_positions_m, length_m: bridge.length_m, sizes: sizes,
+      series: {}, si: {}, loc: {},
+      alarmsFor: b => [...alarms.values()].filter(a => +a.labels.batch_size === b &&
+        a.labels.indicator === indicator && a.labels.chart === "moving"),
+    };
+    document.getElementById("bridge-title").textContent = bridge.name + " (" + bridge.id + ")";
+    const siBox = document.getElementById("si-charts");
+    const locBox = document.getElementById("loc-charts");
+    for (const b of sizes) {
+      state.series[b] = { seq: [], si: [], limit: [], loc: [] };
+      const siDiv = el("div", { class: "chart", id: "si-" + b, "data-points": "0" },
+        [el("div", { class: "title", text: "Batches of " + b + " events (" + indicator +
+                     " S.I., moving)" })]);
+      const locDiv = el("div", { class: "chart", id: "loc-" + b, "data-points": "0" },
+        [el("div", { class: "title", text: "Batches of " + b + " events" })]);
+      siBox.append(siDiv); locBox.append(locDiv);
+      state.si[b] = new uPlot({
+        width: chartWidth(siDiv), height: 220,
+        scales: { x: { time: false }, y: { distr: 3 } },
+        axes: [{ label: "event number" }, { label: "S.I.", size: 60 }],
+        series: [{ label: "event" },
+          { label: "S.I.", stroke: "#1d2330", width: 1.2 },
+          { label: "control limit", stroke: "#c62828", width: 1.5, dash: [8, 5] },
+          { label: "alarm raised", stroke: "#c62828", paths: () => null,
+            points: { show: true, size: 11, fill: "#c62828", stroke: "#7f0000" } }],
+        hooks: { draw: [alarmDrawHook(state, b)] },
+      }, [[], [], [], []], siDiv);
+      state.loc[b] = new uPlot({
+        width: chartWidth(locDiv), height: 220,
+        scales: { x: { time: false }, y: { range: [-5, bridge.length_m + 5] } },
+        axes: [{ label: "event number" }, { label: "max of S at [m]", size: 60 }],
+        series: [{ label: "event" },
+          { label: "location", stroke: "#6b7385", paths: () => null,
+            points: { show: true, size: 3, fill: "#6b7385", stroke: "#6b7385" } },
+          { label: "since an alarm", stroke: "#c62828", paths: () => null,
+            points: { show: true, size: 4, fill: "#c62828", stroke: "#c62828" } }],
+        hooks: { draw: [pierDrawHook(state), alarmDrawHook(state, b)] },
+      }, [[], [], []], locDiv);
+      charts["si-" + b] = state.si[b];
+      charts["loc-" + b] = state.loc[b];
+    }
+
+    function redraw(b) {
+      const s = state.series[b];
+      const marks = new Map(state.alarmsFor(b).map(a => [a.raised_at_sequence, a]));
+      const first = Math.min(...[...marks.keys()], Infinity);
+      const alarmY = s.seq.map((q, i) => marks.has(q) ? s.si[i] : null);
+      state.si[b].setData([s.seq, s.si, s.limit, alarmY]);
+      state.loc[b].setData([s.seq, s.loc.map((v, i) => s.seq[i] < first ? v : null),
+                            s.loc.map((v, i) => s.seq[i] >= first ? v : null)]);
+      document.getElementById("si-" + b).dataset.points = String(s.seq.length);
+      document.getElementById("loc-" + b).dataset.points = String(s.seq.length);
+      document.getElementById("si-" + b).dataset.alarms = String(marks.size);
+    }
+
+    async function pull(b) {
+      const s = state.series[b];
+      for (;;) {
+        const after = s.seq.length ? s.seq[s.seq.length - 1] : 0;
+        const doc = await api("/v1/bridges/" + encodeURIComponent(BRIDGE) +
+          "/indicator?batch_size=" + b + "&indicator=" + indicator +
+          "&chart=moving&limit=5000&after_sequence=" + after);
+        for (const p of doc.points) {
+          s.seq.push(p.sequence); s.si.push(p.si); s.limit.push(p.limit); s.loc.push(p.location_m);
+        }
+        if (doc.points.length < 5000) break;
+      }
+      redraw(b);
+    }
+
+    function verdict(doc) {
+      const v = document.getElementById("verdict");
+      const open = [...alarms.values()].filter(a => a.status !== "resolved");
+      if (open.length) {
+        const first = open.reduce((x, y) => x.raised_at_sequence <= y.raised_at_sequence ? x : y);
+        v.className = "verdict alarm";
+        v.textContent = "Scour suspected near " + pierName(state.piers, first.nearest_pier_m) +
+          " since event " + first.raised_at_sequence + " (" + open.length + " open alarm" +
+          (open.length > 1 ? "s" : "") + ")";
+      } else if (doc.baseline_state !== "established") {
+        v.className = "verdict waiting";
+        v.textContent = "Collecting the healthy baseline: " +
+          Math.min(doc.processed_through_sequence, doc.baseline_events) + " of " +
+          doc.baseline_events + " events";
+      } else {
+        v.className = "verdict";
+        v.textContent = "No open alarm: every chart is in control";
+      }
+      document.getElementById("bridge-state").textContent =
+        doc.events_stored + " events stored, " + doc.processed_through_sequence +
+        " processed" + (doc.bridge_ends ? "; bridge estimated from " +
+        fmt(doc.bridge_ends.bridge_start_m, 1) + " m to " + fmt(doc.bridge_ends.bridge_end_m, 1) +
+        " m after the recording start" : "") + (doc.lost_sequences.length ? "; " +
+        doc.lost_sequences.length + " sequences lost" : "");
+    }
+
+    let baselineDone = false;
+    async function drawBaseline() {
+      if (baselineDone) return;
+      try {
+        const d = await api("/v1/bridges/" + encodeURIComponent(BRIDGE) + "/baseline/moduli");
+        const vl = [
+          { x: d.bridge_start_m, label: "bridge start " + fmt(d.bridge_start_m, 1) + " m",
+            colour: "#ffffff", width: 2.5 },
+          { x: d.bridge_end_m, label: "bridge end " + fmt(d.bridge_end_m, 1) + " m",
+            colour: "#ffffff", width: 2.5, row: 1 }]
+          .concat(d.pier_positions_m.map(p => ({ x: d.bridge_start_m + p, colour:
+            "rgba(255,255,255,0.55)", width: 1, dash: [4, 4] })));
+        heatmap(document.getElementById("baseline-heat"), {
+          x: d.positions_m, y: d.frequencies_hz, z: d.mean_moduli,
+          xLabel: "distance from the recording start [m]", yLabel: "frequency [Hz]",
+          zLabel: "mean |W|", vlines: vl });
+        document.getElementById("baseline-note").textContent = "Mean of the " +
+          d.baseline_events + " baseline events; dashed: the piers at the estimated positions.";
+        baselineDone = true;
+      } catch (e) {
+        if (e.status !== 409) throw e;
+        document.getElementById("baseline-note").textContent = e.message;
+      }
+    }
+
+    const select = document.getElementById("delta-batch");
+    for (const b of sizes) select.append(el("option", { value: String(b), text: String(b) }));
+    let deltaKey = null;
+    async function drawDelta(force) {
+      const b = +select.value;
+      try {
+        const d = await api("/v1/bridges/" + encodeURIComponent(BRIDGE) +
+          "/delta-moduli?batch_size=" + b);
+        const key = b + ":" + d.last_sequence;
+        if (key === deltaKey && !force) return;
+        deltaKey = key;
+        const vl = [{ x: 0, colour: "#ffffff", width: 2 }, { x: d.length_m, colour: "#ffffff",
+          width: 2 }].concat(d.pier_positions_m.map((p, i) => ({ x: p, label: "P" + (i + 1),
+            colour: "#ffffff", width: 1.2, dash: [5, 4] })));
+        heatmap(document.getElementById("delta-heat"), {
+          x: d.positions_m, y: d.frequencies_hz, z: d.delta_moduli,
+          xLabel: "position on the bridge [m]", yLabel: "frequency [Hz]", zLabel: "|ΔM|",
+          vlines: vl, strip: { x: d.profile_positions_m, v: d.profile,
+                               label: "S = Σ_f |ΔM| (Eq. 11)" } });
+        document.getElementById("delta-note").textContent = "Events " + d.first_sequence +
+          "–" + d.last_sequence + " against the baseline.";
+      } catch (e) {
+        if (e.status !== 409) throw e;
+        document.getElementById("delta-note").textContent = e.message;
+      }
+    }
+    select.addEventListener("change", () => drawDelta(true));
+
+    alarmListeners.push(() => { for (const b of sizes) redraw(b); });
+
+    async function refresh() {
+      const doc = await api("/v1/bridges/" + encodeURIComponent(BRIDGE));
+      lastDoc = doc;
+      verdict(doc);
+      for (const b of sizes) await pull(b);
+      if (doc.baseline_state === "established") {
+        await drawBaseline();
+        await drawDelta(false);
+      }
+    }
+    alarmListeners.push(() => verdict(lastDoc));
+    await refresh();
+    setInterval(() => refresh().catch(e => console.error(e)), REFRESH_MS);
+    window.addEventListener("resize", () => {
+      for (const b of sizes) {
+        const w = chartWidth(document.getElementById("si-" + b));
+        state.si[b].setSize({ width: w, height: 220 });
+        state.loc[b].setSize({ width: w, height: 220 });
+      }
+      baselineDone = false; deltaKey = null;
+      drawBaseline(); drawDelta(true);
+    });
+  }
+
+  // ------------------------------------------------------------------ start
+  async function main() {
+    if (PAGE === "index") {
+      await refreshBridges();
+      setInterval(() => refreshBridges().catch(e => console.error(e)), REFRESH_MS);
+      await startAlarms();
+    } else if (PAGE === "bridge") {
+      await startAlarms();
+      await startBridge();
+    }
+    body.dataset.ready = "1";
+  }
+  main().catch(e => { console.error(e); body.dataset.error = String(e.message || e); });
+})();
