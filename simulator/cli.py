@@ -177,7 +177,7 @@ def modes(
         typer.echo(f"mode {i:2d}: {f:8.3f} Hz")
 
 
-def _progress_runner(quiet: bool, total: int, label: str) -> Any:
+def _progress_bar(quiet: bool) -> Any:
     if quiet:
         return None
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
@@ -238,7 +238,7 @@ def simulate(
             bridge_id=bridge_id,
             track=track,
         )
-        progress = _progress_runner(quiet, sc.n_events, "simulating")
+        progress = _progress_bar(quiet)
         if progress is None:
             write_dataset(sc, out_dir, answer_dir, workers=workers)
         else:
@@ -311,7 +311,7 @@ def play(
             bridge_id=bridge_id,
             track=track,
         )
-        progress = _progress_runner(quiet, sc.n_events, "posting")
+        progress = _progress_bar(quiet)
         if progress is None:
             report = run_play(
                 sc,

@@ -265,14 +265,15 @@ def manifest(sc: Scenario) -> dict[str, Any]:
 
 def answer_key(sc: Scenario, line: LineSetup, truths: list[dict[str, Any]]) -> dict[str, Any]:
     """answer.json (contract 2): what the analyst must find, plus the per-event truth."""
+    scour = sc.onset_sequence is not None and sc.severity > 0
     return {
         "format": ANSWER_FORMAT,
         "seed": sc.seed,
         "model": sc.model,
         "with_track": sc.track,
-        "onset_sequence": sc.onset_sequence if sc.severity > 0 else None,
-        "pier_position_m": sc.scour_pier_m if sc.onset_sequence is not None else None,
-        "severity": sc.severity if sc.onset_sequence is not None else 0.0,
+        "onset_sequence": sc.onset_sequence if scour else None,
+        "pier_position_m": sc.scour_pier_m if scour else None,
+        "severity": sc.severity if scour else 0.0,
         "bridge_start_m": round(line.approach_m, 6),
         "bridge_length_m": sc.bridge_length_m,
         "approach_m": round(line.approach_m, 6),
