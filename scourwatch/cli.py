@@ -33,6 +33,10 @@ def build_app() -> typer.Typer:
         app.registered_commands.extend(side.registered_commands)
         app.registered_groups.extend(side.registered_groups)
 
+    from scourwatch import demo
+
+    demo.register(app)
+
     @app.callback()
     def _root() -> None:
         """Drive-by scour monitoring of railway bridges."""

@@ -517,6 +517,11 @@ class Processor:
             alarm = found
             alarm.engine_state = "cleared"
             alarm.cleared_at_sequence = change.sequence
+            # the robust location over the whole episode (as ``scourwatch analyze`` reports)
+            alarm.location_m = float(change.location_m)
+            alarm.nearest_pier_m = (
+                None if change.nearest_pier_m is None else float(change.nearest_pier_m)
+            )
             session.flush()
         repository.add_alarm_change(
             session=session,

@@ -487,3 +487,54 @@ async def get_baseline(
 ) -> BaselineOut:
     """The estimated bridge ends and a summary of the baseline moduli matrix."""
     return await anyio.to_thread.run_sync(_baseline, _db(request), bridge_id)
+
+
+def _score(db: Database, bridge_id: str, answer: dict[str, Any]) -> dict[str, Any]:
+    from service.scoring import score
+
+    with db.read() as session:
+        bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
+        if bridge is None:
+            raise NotFoundError(f"unknown bridge '{bridge_id}'")
+        baseline = repository.get_baseline(session=session, bridge_id=bridge_id)
+        alarms = [
+            {
+                "kind": "raised",
+                "raised_at_sequence": a.raised_at_sequence,
+                "batch_size": a.batch_size,
+                "chart": a.chart,
+                "location_m": a.location_m,
+            }
+            for a in repository.list_alarms(session=session, bridge_id=bridge_id)
+        ]
+        proc = repository.get_processing(session=session, bridge_id=bridge_id)
+    result = score(
+        alarms,
+        answer,
+        bridge_start_m_estimate=None if baseline is None else baseline.bridge_start_m,
+    )
+    result["alarms"] = len(alarms)
+    result["processed_through_sequence"] = proc.processed_through_sequence if proc else 0
+    return result
+
+
+@router.post(
+    "/{bridge_id}/score",
+    responses=_ERROR_RESPONSES,
+    summary="Score the bridge's alarms against an answer key (read)",
+)
+async def score_bridge(
+    bridge_id: BridgeId,
+    answer: dict[str, Any],
+    request: Request,
+    _p: Annotated[Principal, Depends(require_read)],
+) -> dict[str, Any]:
+    """``scourwatch analyze --answer-dir`` semantics (``service.scoring.score``) over the
+    alarms this service raised: detected, delay, location error, false alarms, bridge-start
+    error. The body is the simulator's ``answer.json``."""
+    if answer.get("format") != "scour-events-answer/1":
+        raise InvalidContentError(
+            "the body must be an answer.json (format scour-events-answer/1)",
+            errors=[{"field": "format", "message": "expected 'scour-events-answer/1'"}],
+        )
+    return await anyio.to_thread.run_sync(_score, _db(request), bridge_id, answer)

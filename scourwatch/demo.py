@@ -1,0 +1,286 @@
+"""``scourwatch demo``: the blind test of the paper (§5.2), shortened, end to end on SQLite.
+
+The composition root runs both sides as separate programs, exactly as a user would:
+
+1. a fresh data directory with an SQLite database (``scourwatch db upgrade``, ``token create``);
+2. the monitoring service (``scourwatch serve``) on 127.0.0.1;
+3. the simulator as the live external party (``scourwatch play``), posting each crossing as it
+   is "recorded"; a poller long-polls ``GET /v1/alarms`` and prints alarms as they arrive;
+4. the answer key, sealed until now (``scourwatch simulate`` writes it for the same seeded
+   scenario), and the score of the service's alarms (``POST /v1/bridges/{id}/score``, the
+   ``scourwatch analyze --answer-dir`` semantics).
+
+Only the CLI and the HTTP API are used here; nothing of the service or the simulator is
+imported.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import httpx
+import typer
+
+BRIDGE_ID = "ntnu-blind"
+
+
+def _exe() -> str:
+    found = Path(sys.executable).parent / "scourwatch"
+    return str(found) if found.exists() else (shutil.which("scourwatch") or "scourwatch")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _say(message: str) -> None:
+    typer.echo(f"[demo {time.strftime('%H:%M:%S')}] {message}")
+
+
+def _cli(*args: str) -> str:
+    proc = subprocess.run([_exe(), *args], capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise typer.Exit(_fail(f"`scourwatch {' '.join(args)}` failed:\n{proc.stderr.strip()}"))
+    return proc.stdout.strip()
+
+
+def _fail(message: str) -> int:
+    typer.echo(f"demo: {message}", err=True)
+    return 1
+
+
+class _Poller(threading.Thread):
+    """Long-polls the alarm feed and prints each change as an operator would see it."""
+
+    def __init__(self, url: str, token: str) -> None:
+        super().__init__(daemon=True)
+        self.url = url
+        self.token = token
+        self.stop = threading.Event()
+        self.changes: list[dict[str, Any]] = []
+
+    def run(self) -> None:
+        cursor = 0
+        with httpx.Client(headers={"Authorization": f"Bearer {self.token}"}, timeout=30) as c:
+            while not self.stop.is_set():
+                try:
+                    feed = c.get(f"{self.url}/v1/alarms", params={"after": cursor, "wait_s": 2})
+                    feed.raise_for_status()
+                except httpx.HTTPError:
+                    time.sleep(0.5)
+                    continue
+                doc = feed.json()
+                for change in doc["changes"]:
+                    self.changes.append(change)
+                    _say(_describe(change))
+                cursor = doc["next_cursor"]
+
+
+def _describe(change: dict[str, Any]) -> str:
+    a = change["alarm"]
+    labels = a["labels"]
+    where = f"{a['location_m']:.0f} m from the bridge start"
+    if a.get("nearest_pier_m") is not None:
+        where += f" (nearest pier {a['nearest_pier_m']:g} m)"
+    what = (
+        f"{labels['indicator']} S.I. {a['si']:.3g} > limit {a['limit']:.3g}, "
+        f"batches of {labels['batch_size']}, {labels['chart']} chart"
+    )
+    kind = change["change"].upper()
+    return f"ALARM {kind} #{a['id']} at event {change['sequence']}: {what}, {where}"
+
+
+def demo(
+    events: Annotated[int, typer.Option(help="Crossings of the shortened blind test.")] = 650,
+    baseline: Annotated[int, typer.Option(help="Events declared healthy.")] = 200,
+    onset: Annotated[int, typer.Option(help="First scoured event (sealed in the answer).")] = 400,
+    severity: Annotated[float, typer.Option(help="Foundation stiffness loss. [-]")] = 0.30,
+    pier_m: Annotated[float, typer.Option(help="Scoured pier from the bridge start. [m]")] = 40.0,
+    seed: Annotated[int, typer.Option(help="Seed of the blind test.")] = 2019,
+    data_dir: Annotated[
+        Path, typer.Option(help="Where the database and the answer key go (wiped first).")
+    ] = Path("data/demo"),
+    port: Annotated[int, typer.Option(help="Service port (0: a free one).")] = 0,
+) -> None:
+    """Run the shortened blind test: service on SQLite, simulator as the live external party,
+    alarms as they arrive, then the answer key and the score."""
+    started = time.monotonic()
+    data_dir = data_dir.resolve()
+    if data_dir.exists():
+        shutil.rmtree(data_dir)
+    (data_dir / "answer").mkdir(parents=True)
+    db_url = f"sqlite:///{data_dir / 'scourwatch.db'}"
+    port = port or _free_port()
+    url = f"http://127.0.0.1:{port}"
+    _say(f"data directory {data_dir} (SQLite database scourwatch.db)")
+    _cli("db", "upgrade", "--db", db_url)
+    admin = _cli("token", "create", "--role", "admin", "--name", "demo-admin", "--db", db_url)
+    ingest = _cli("token", "create", "--role", "ingest", "--name", "demo-train", "--db", db_url)
+    reader = _cli("token", "create", "--role", "read", "--name", "demo-poller", "--db", db_url)
+    (data_dir / "tokens.txt").write_text(f"admin {admin}\ningest {ingest}\nread {reader}\n")
+    log = (data_dir / "service.log").open("ab")
+    server = subprocess.Popen(
+        [_exe(), "serve", "--db", db_url, "--port", str(port)],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    poller: _Poller | None = None
+    try:
+        _wait_ready(url, server)
+        _say(f"service up at {url}  (API docs {url}/docs, OpenAPI {url}/openapi.json)")
+        poller = _Poller(url, reader)
+        poller.start()
+        scenario = [
+            "--scenario", "paper-blind-test", "--events", str(events), "--seed", str(seed),
+            "--onset", str(onset), "--pier-m", str(pier_m), "--severity", str(severity),
+            "--baseline-events", str(baseline), "--bridge-id", BRIDGE_ID,
+        ]  # fmt: skip
+        _say(
+            f"the external party plays a blind test of {events} crossings "
+            f"(first {baseline} declared healthy; scour onset sealed in the answer key)"
+        )
+        # the sealed envelope: the same seeded scenario's answer key, written aside meanwhile
+        sealed = subprocess.Popen(
+            [_exe(), "simulate", str(data_dir / "external-party-copy"), "--answer-dir",
+             str(data_dir / "answer"), *scenario, "--workers", "1", "--quiet"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )  # fmt: skip
+        player = subprocess.Popen(
+            [_exe(), "play", "--url", url, "--token", ingest, "--admin-token", admin,
+             *scenario, "--workers", "1", "--quiet"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )  # fmt: skip
+        _follow(url, reader, events, player)
+        if player.wait() != 0:
+            raise typer.Exit(_fail("the player failed: " + _stderr(player)))
+        status = _wait_processed(url, reader, events)
+        ends = status.get("bridge_ends") or {}
+        _say(
+            f"all {events} events stored and processed; estimated bridge start "
+            f"{ends.get('bridge_start_m', float('nan')):.1f} m, end "
+            f"{ends.get('bridge_end_m', float('nan')):.1f} m from the recording start"
+        )
+        time.sleep(2.5)  # let the poller drain the feed
+        poller.stop.set()
+        if sealed.wait() != 0:
+            raise typer.Exit(_fail("writing the answer key failed: " + _stderr(sealed)))
+        shutil.rmtree(data_dir / "external-party-copy", ignore_errors=True)
+        answer = json.loads((data_dir / "answer" / "answer.json").read_text())
+        _say(
+            f"answer key revealed: scour from event {answer['onset_sequence']} at the "
+            f"{answer['pier_position_m']:g} m pier, {100 * answer['severity']:.0f} % stiffness "
+            f"loss; true bridge start {answer['bridge_start_m']:.1f} m"
+        )
+        r = httpx.post(
+            f"{url}/v1/bridges/{BRIDGE_ID}/score",
+            json=answer,
+            headers={"Authorization": f"Bearer {reader}"},
+            timeout=60,
+        )
+        r.raise_for_status()
+        score = r.json()
+        _say("score: " + _score_line(score))
+        _say(f"{len(poller.changes)} alarm changes seen by the poller")
+    finally:
+        if poller is not None:
+            poller.stop.set()
+        if server.poll() is None:
+            os.killpg(server.pid, signal.SIGINT)
+            try:
+                server.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(server.pid, signal.SIGKILL)
+        log.close()
+    _say(
+        f"done in {time.monotonic() - started:.0f} s. Data: {data_dir} (database, tokens.txt, "
+        f"answer/answer.json, service.log). Restart the service with `scourwatch serve --db "
+        f"{db_url}` and browse http://127.0.0.1:8000/docs; docs/api.md describes the API."
+    )
+
+
+def _score_line(score: dict[str, Any]) -> str:
+    parts = [f"detected={score['detected']}"]
+    if score.get("delay_events") is not None:
+        parts.append(f"delay={score['delay_events']} events")
+    if score.get("location_error_m") is not None:
+        parts.append(f"location error={score['location_error_m']:.1f} m")
+    parts.append(f"false alarms before onset={score['false_alarms_before_onset']}")
+    if score.get("bridge_start_error_m") is not None:
+        parts.append(f"bridge start error={score['bridge_start_error_m']:+.2f} m")
+    return ", ".join(parts)
+
+
+def _stderr(proc: subprocess.Popen[bytes]) -> str:
+    return (proc.stderr.read().decode(errors="replace") if proc.stderr else "")[-2000:]
+
+
+def _wait_ready(url: str, server: subprocess.Popen[bytes]) -> None:
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if server.poll() is not None:
+            raise typer.Exit(_fail("the service did not start; see service.log"))
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    raise typer.Exit(_fail("the service did not become ready within 60 s"))
+
+
+def _status(url: str, token: str) -> dict[str, Any] | None:
+    try:
+        r = httpx.get(
+            f"{url}/v1/bridges/{BRIDGE_ID}",
+            headers={"Authorization": f"Bearer {token}"},
+            timeout=10,
+        )
+    except httpx.TransportError:
+        return None
+    return r.json() if r.status_code == 200 else None
+
+
+def _follow(url: str, token: str, total: int, player: subprocess.Popen[bytes]) -> None:
+    last = 0.0
+    while player.poll() is None:
+        time.sleep(0.5)
+        if time.monotonic() - last < 10:
+            continue
+        last = time.monotonic()
+        s = _status(url, token)
+        if s is not None:
+            _say(
+                f"progress: {s['events_stored']}/{total} stored, processed through "
+                f"{s['processed_through_sequence']}, baseline {s['baseline_state']}, "
+                f"{len(s['open_alarms'])} open alarm(s)"
+            )
+
+
+def _wait_processed(url: str, token: str, total: int) -> dict[str, Any]:
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        s = _status(url, token)
+        if s is not None and s["processed_through_sequence"] >= total:
+            return s
+        time.sleep(0.5)
+    raise typer.Exit(_fail("processing did not finish within 300 s"))
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``demo`` to the top-level app."""
+    app.command("demo")(demo)

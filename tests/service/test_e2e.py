@@ -1,0 +1,445 @@
+"""End to end over real HTTP: a simulated dataset replayed into ``scourwatch serve`` gives
+exactly what ``scourwatch analyze`` gives offline on the stored (float32) samples; kill -9 at
+random moments loses or duplicates nothing; 8 clients against 2 workers on PostgreSQL.
+
+The server is a real uvicorn (``scourwatch serve``) on 127.0.0.1 and a free port.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+
+from service.cli_server import replay
+
+BIN = Path(sys.executable).parent
+SCOURWATCH = str(BIN / "scourwatch")
+CACHE = Path(os.environ.get("SCOURWATCH_TEST_CACHE", "/tmp/scourwatch-test-cache"))
+
+#: engine settings of the crash and concurrency runs (a cheaper calibration; same code path)
+SMALL_ENGINE = {
+    "baseline_events": 50,
+    "batch_sizes": [10, 25],
+    "engine_options": {"calibration_stream_events": 200, "calibration_replicates": 1},
+}
+
+
+# --- datasets -----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def dataset() -> tuple[Path, Path]:
+    """A small simulated blind test (quarter car, 240 events, baseline 80, scour from 161),
+    cached between runs (the simulator is byte-identical for the same scenario)."""
+    from simulator.dataset import write_dataset
+    from simulator.scenario import Scenario
+
+    sc = Scenario(
+        model="quarter-car",
+        n_events=240,
+        seed=3,
+        onset_sequence=161,
+        scour_pier_m=40.0,
+        severity=0.3,
+        baseline_events=80,
+        bridge_id="qc",
+    )
+    out = CACHE / "e2e-qc-240"
+    data, answer = out / "data", out / "answer"
+    if not (data / "events.jsonl.gz").is_file() or not (answer / "answer.json").is_file():
+        write_dataset(sc, data, answer, workers=2)
+    return data, answer
+
+
+def _events(data: Path) -> list[dict[str, Any]]:
+    with gzip.open(data / "events.jsonl.gz", "rt", encoding="utf-8") as fh:
+        return [json.loads(line) for line in fh if line.strip()]
+
+
+def _float32_copy(data: Path, out: Path) -> Path:
+    """The dataset as the service stores it: every sample rounded to float32."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "manifest.json").write_bytes((data / "manifest.json").read_bytes())
+    with gzip.open(out / "events.jsonl.gz", "wt", encoding="utf-8") as fh:
+        for ev in _events(data):
+            x = np.asarray(ev["accel_m_s2"], dtype=np.float32).astype(np.float64)
+            ev["accel_m_s2"] = [float(v) for v in x]
+            fh.write(json.dumps(ev) + "\n")
+    return out
+
+
+# --- a real server ------------------------------------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _run(*args: str) -> str:
+    proc = subprocess.run(
+        [SCOURWATCH, *args], capture_output=True, text=True, timeout=300, check=False
+    )
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    return proc.stdout
+
+
+class Server:
+    """``scourwatch serve`` in a subprocess."""
+
+    def __init__(self, db_url: str, log: Path, *, workers: int = 1) -> None:
+        self.db_url = db_url
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.workers = workers
+        self.log = log
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> None:
+        env = {
+            **os.environ,
+            "SCOURWATCH_SWEEP_INTERVAL_S": "0.2",
+            "SCOURWATCH_CHECKPOINT_EVENTS": "40",
+            "SCOURWATCH_CHECKPOINT_EVERY_EVENTS": "40",
+            "SCOURWATCH_LEASE_S": "5",
+        }
+        with self.log.open("ab") as log:
+            self.proc = subprocess.Popen(
+                [
+                    SCOURWATCH,
+                    "serve",
+                    "--db",
+                    self.db_url,
+                    "--port",
+                    str(self.port),
+                    "--workers",
+                    str(self.workers),
+                ],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+                start_new_session=True,
+            )
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            assert self.proc.poll() is None, self.log.read_text()[-2000:]
+            try:
+                if httpx.get(self.url + "/readyz", timeout=1.0).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            time.sleep(0.1)
+        raise AssertionError("server did not become ready: " + self.log.read_text()[-2000:])
+
+    def kill9(self) -> None:
+        assert self.proc is not None
+        os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(timeout=10)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGINT)
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(timeout=10)
+
+
+@pytest.fixture
+def server_factory(tmp_path: Path) -> Iterator[Any]:
+    servers: list[Server] = []
+
+    def make(db_url: str, *, workers: int = 1) -> tuple[Server, str]:
+        _run("db", "upgrade", "--db", db_url)
+        token = _run("token", "create", "--role", "admin", "--db", db_url).strip()
+        server = Server(db_url, tmp_path / f"server-{len(servers)}.log", workers=workers)
+        servers.append(server)
+        server.start()
+        return server, token
+
+    yield make
+    for s in servers:
+        s.stop()
+
+
+def _wait_processed(url: str, token: str, bridge_id: str, n: int, timeout_s: float = 240) -> dict:
+    deadline = time.monotonic() + timeout_s
+    status: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        try:
+            r = httpx.get(
+                f"{url}/v1/bridges/{bridge_id}",
+                headers={"Authorization": f"Bearer {token}"},
+                timeout=10,
+            )
+            status = r.json()
+            if status.get("processed_through_sequence") == n:
+                return status
+        except httpx.TransportError:
+            pass
+        time.sleep(0.3)
+    raise AssertionError(f"not processed in time: {status}")
+
+
+def _series(url: str, token: str, bridge_id: str, batch_sizes: list[int]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    h = {"Authorization": f"Bearer {token}"}
+    for b in batch_sizes:
+        pts = httpx.get(
+            f"{url}/v1/bridges/{bridge_id}/indicator?batch_size={b}&limit=100000",
+            headers=h,
+            timeout=30,
+        ).json()["points"]
+        for p in pts:
+            key = f"{p['indicator']}/{p['chart']}/{b}"
+            s = out.setdefault(key, {"sequence": [], "si": [], "location_m": []})
+            s["sequence"].append(p["sequence"])
+            s["si"].append(p["si"])
+            s["location_m"].append(p["location_m"])
+    return out
+
+
+def _alarms(url: str, token: str, bridge_id: str) -> list[tuple[Any, ...]]:
+    """Alarm episodes from the feed: (batch, chart, indicator, raised, cleared, si, limit)."""
+    h = {"Authorization": f"Bearer {token}"}
+    feed = httpx.get(
+        f"{url}/v1/alarms?bridge_id={bridge_id}&limit=1000", headers=h, timeout=30
+    ).json()
+    episodes: dict[int, dict[str, Any]] = {}
+    for c in feed["changes"]:
+        a = c["alarm"]
+        episodes[a["id"]] = a
+    return sorted(
+        (
+            int(a["labels"]["batch_size"]),
+            a["labels"]["chart"],
+            a["labels"]["indicator"],
+            a["raised_at_sequence"],
+            a["cleared_at_sequence"],
+            a["si"],
+            a["limit"],
+        )
+        for a in episodes.values()
+    )
+
+
+# --- the tests ----------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_replay_over_http_equals_scourwatch_analyze(
+    dataset: tuple[Path, Path], server_factory: Any, tmp_path: Path, database_url: str
+) -> None:
+    data, _answer = dataset
+    server, token = server_factory(database_url)
+    stats = replay(data, url=server.url, token=token, concurrency=2, batch_events=20)
+    assert stats.stored == 240 and not stats.rejected
+    status = _wait_processed(server.url, token, "qc", 240)
+    assert status["lost_sequences"] == [] and status["baseline_state"] == "established"
+
+    offline = json.loads(
+        _run("analyze", str(_float32_copy(data, tmp_path / "f32")), "--json", "--quiet")
+    )
+    batch_sizes = sorted({s["batch_size"] for s in offline["series"].values()})
+    online = _series(server.url, token, "qc", batch_sizes)
+    assert set(online) == set(offline["series"])
+    for key, s in offline["series"].items():
+        assert online[key]["sequence"] == s["sequence"], key
+        assert online[key]["si"] == s["si"], key  # bit-identical
+        assert online[key]["location_m"] == s["location_m"], key
+    expected = sorted(
+        (
+            a["batch_size"],
+            a["chart"],
+            a["indicator"],
+            a["raised_at_sequence"],
+            a["cleared_at_sequence"],
+            a["si"],
+            a["limit"],
+        )
+        for a in offline["alarms"]
+    )
+    assert _alarms(server.url, token, "qc") == expected
+    assert status["bridge_ends"]["bridge_start_m"] == offline["bridge_start_m"]
+    # resumable: a second replay stores nothing new
+    again = replay(data, url=server.url, token=token, concurrency=2, batch_events=50)
+    assert again.stored == 0 and again.duplicates == 240
+
+
+def _reference(events: list[dict[str, Any]], manifest: dict[str, Any]) -> dict[str, Any]:
+    """An uninterrupted in-process run of the same engine on the float32-rounded samples."""
+    from service.analysis import analyze_events, geometry_from_manifest
+    from service.detection.pipeline import EngineConfig
+
+    rounded = []
+    for ev in events:
+        x = np.asarray(ev["accel_m_s2"], dtype=np.float32).astype(np.float64)
+        rounded.append({**ev, "accel_m_s2": x})
+    config = EngineConfig(
+        baseline_events=SMALL_ENGINE["baseline_events"],
+        batch_sizes=tuple(SMALL_ENGINE["batch_sizes"]),
+        **SMALL_ENGINE["engine_options"],
+    )
+    result, _ = analyze_events(rounded, geometry=geometry_from_manifest(manifest), config=config)
+    return result
+
+
+def _register_small(url: str, token: str, manifest: dict[str, Any], bridge_id: str) -> None:
+    b = manifest["bridge"]
+    r = httpx.put(
+        f"{url}/v1/bridges/{bridge_id}",
+        json={
+            "name": b["name"],
+            "length_m": b["length_m"],
+            "spans_m": b["spans_m"],
+            "pier_positions_m": b["pier_positions_m"],
+            **SMALL_ENGINE,
+        },
+        headers={"Authorization": f"Bearer {token}"},
+        timeout=30,
+    )
+    assert r.status_code in (200, 201), r.text
+
+
+def _compare(url: str, token: str, bridge_id: str, reference: dict[str, Any]) -> None:
+    online = _series(url, token, bridge_id, SMALL_ENGINE["batch_sizes"])
+    assert set(online) == set(reference["series"])
+    for key, s in reference["series"].items():
+        assert online[key]["sequence"] == s["sequence"], key
+        assert online[key]["si"] == s["si"], key
+    expected = sorted(
+        (
+            a["batch_size"],
+            a["chart"],
+            a["indicator"],
+            a["raised_at_sequence"],
+            a["cleared_at_sequence"],
+            a["si"],
+            a["limit"],
+        )
+        for a in reference["alarms"]
+    )
+    assert _alarms(url, token, bridge_id) == expected
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [11, 22, 33])
+def test_kill_9_during_replay_loses_and_duplicates_nothing(
+    seed: int, dataset: tuple[Path, Path], server_factory: Any, tmp_path: Path
+) -> None:
+    data, _ = dataset
+    manifest = json.loads((data / "manifest.json").read_text())
+    events = _events(data)[:150]
+    reference = _reference(events, manifest)
+    small = tmp_path / "small"
+    small.mkdir()
+    (small / "manifest.json").write_text(json.dumps(manifest))
+    with gzip.open(small / "events.jsonl.gz", "wt") as fh:
+        for ev in events:
+            fh.write(json.dumps(ev) + "\n")
+    db_path = tmp_path / "crash.db"
+    db_url = f"sqlite:///{db_path}"
+    server, token = server_factory(db_url)
+    _register_small(server.url, token, manifest, "qc")
+
+    rng = np.random.default_rng(seed)
+    done = threading.Event()
+    errors: list[BaseException] = []
+
+    def run_replay() -> None:
+        try:
+            replay(
+                small,
+                url=server.url,
+                token=token,
+                concurrency=2,
+                batch_events=10,
+                retry_for_s=120,
+                register=False,
+            )
+        except BaseException as exc:
+            errors.append(exc)
+        finally:
+            done.set()
+
+    thread = threading.Thread(target=run_replay, daemon=True)
+    thread.start()
+    kills = 0
+    deadline = time.monotonic() + 180
+    while kills < 3 and time.monotonic() < deadline:
+        time.sleep(float(rng.uniform(0.3, 2.5)))
+        server.kill9()
+        kills += 1
+        server.start()
+    thread.join(timeout=240)
+    assert done.is_set() and not errors, errors
+    status = _wait_processed(server.url, token, "qc", len(events))
+    assert status["events_stored"] == len(events) and status["lost_sequences"] == []
+    _compare(server.url, token, "qc", reference)
+    server.kill9()  # and once more at rest, then check the file
+    with sqlite3.connect(db_path) as conn:
+        assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        n_points = conn.execute("SELECT count(*) FROM indicator_points").fetchone()[0]
+        dup = conn.execute(
+            "SELECT count(*) FROM (SELECT sequence FROM events GROUP BY sequence "
+            "HAVING count(*) > 1)"
+        ).fetchone()[0]
+    assert dup == 0
+    assert n_points == sum(len(s["sequence"]) for s in reference["series"].values())
+
+
+@pytest.mark.slow
+@pytest.mark.postgres
+def test_eight_clients_two_workers_postgres(
+    dataset: tuple[Path, Path], server_factory: Any, postgres_url: str
+) -> None:
+    data, _ = dataset
+    manifest = json.loads((data / "manifest.json").read_text())
+    events = _events(data)[:120]
+    reference = _reference(events, manifest)
+    server, token = server_factory(postgres_url, workers=2)
+    _register_small(server.url, token, manifest, "qc")
+    results: list[list[int]] = [[] for _ in range(8)]
+
+    def client(k: int) -> None:
+        mine = events[k::8] + events[(k + 1) % 8 :: 8][:5]  # plus some of a neighbour's
+        with httpx.Client(headers={"Authorization": f"Bearer {token}"}, timeout=60) as c:
+            for ev in mine:
+                for _attempt in range(20):
+                    try:
+                        r = c.post(f"{server.url}/v1/bridges/qc/events", json=ev)
+                    except httpx.TransportError:
+                        time.sleep(0.2)
+                        continue
+                    if r.status_code < 500:
+                        break
+                results[k].append(r.status_code)
+
+    threads = [threading.Thread(target=client, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=300)
+    codes = [c for r in results for c in r]
+    assert set(codes) <= {200, 201}
+    assert codes.count(201) == len(events)
+    status = _wait_processed(server.url, token, "qc", len(events))
+    assert status["events_stored"] == len(events)
+    _compare(server.url, token, "qc", reference)
