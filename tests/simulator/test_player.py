@@ -141,3 +141,46 @@ def test_unreachable_service_gives_up_with_a_clear_error() -> None:
             max_attempts=3,
             timeout_s=1.0,
         )
+
+
+def test_rate_limit_and_cli(flaky: tuple[str, FlakyStore]) -> None:
+    import time
+
+    from typer.testing import CliRunner
+
+    from simulator.cli import app
+
+    url, store = flaky
+    args = [
+        "play",
+        "--url",
+        url,
+        "--token",
+        "cli-token",
+        "--rate",
+        "20",
+        "--model",
+        "quarter-car",
+        "--spans",
+        "2",
+        "--events",
+        "4",
+        "--seed",
+        "3",
+        "--approach-m",
+        "30",
+        "--exit-m",
+        "20",
+        "--bridge-id",
+        "flaky",
+        "--workers",
+        "1",
+        "--quiet",
+    ]
+    t0 = time.monotonic()
+    result = CliRunner().invoke(app, args)
+    elapsed = time.monotonic() - t0
+    assert result.exit_code == 0, result.output
+    assert store.created == [f"flaky-{i:06d}" for i in range(1, 5)]
+    assert elapsed >= 3 / 20  # at most 20 events per second
+    assert store.auth == {"Bearer cli-token"}
