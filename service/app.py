@@ -18,6 +18,7 @@ from service import __version__
 from service.api import alarms, bridges, health
 from service.api.alarms import FeedNotifier
 from service.config import Settings
+from service.dashboard import mount_dashboard
 from service.errors import PayloadTooLargeError, error_response, install_handlers
 from service.metrics import Metrics
 from service.processing import Processor
@@ -228,6 +229,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(bridges.router)
     app.include_router(alarms.router)
     app.include_router(health.router)
+    mount_dashboard(app, settings)
     limit = max(settings.max_bulk_bytes, settings.max_event_bytes, settings.max_other_bytes)
     app.add_middleware(BodyLimitMiddleware, limit_bytes=limit)
 
