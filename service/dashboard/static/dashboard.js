@@ -291,6 +291,14 @@
         if (i) ctx.lineTo(px, py); else ctx.moveTo(px, py);
       });
       ctx.stroke();
+      let k = 0;
+      s.v.forEach((v, i) => { if (v > s.v[k]) k = i; });
+      ctx.fillStyle = "#c62828"; ctx.beginPath();
+      ctx.arc(X(s.x[k]), top + stripH - s.v[k] / vmax * (stripH - 4), 4, 0, 2 * Math.PI);
+      ctx.fill();
+      ctx.textAlign = "center"; ctx.textBaseline = "bottom";
+      ctx.fillText("max " + fmt(s.x[k], 0) + " m", Math.min(Math.max(X(s.x[k]), m.l + 30),
+        m.l + pw - 30), top + stripH - 2);
       ctx.fillStyle = "#1d2330"; ctx.textAlign = "left"; ctx.textBaseline = "top";
       ctx.fillText(s.label, m.l + 4, top + 2);
     }
@@ -340,7 +348,8 @@
         ctx.beginPath(); ctx.moveTo(u.bbox.left, y); ctx.lineTo(u.bbox.left + u.bbox.width, y);
         ctx.stroke();
         ctx.fillStyle = col; ctx.font = (11 * dpr) + "px system-ui"; ctx.textBaseline = "bottom";
-        ctx.fillText(label + " (" + v + " m)", u.bbox.left + 4 * dpr, y - 2 * dpr);
+        ctx.textAlign = "right";
+        ctx.fillText(label + " (" + v + " m)", u.bbox.left + u.bbox.width - 4 * dpr, y - 2 * dpr);
         ctx.restore();
       }
     };
@@ -360,7 +369,7 @@
       piers: bridge.pier_positions_m, length_m: bridge.length_m, sizes: sizes,
       series: {}, si: {}, loc: {},
       alarmsFor: b => [...alarms.values()].filter(a => +a.labels.batch_size === b &&
-        a.labels.indicator === indicator && a.labels.chart === "moving"),
+        a.labels.indicator === indicator),
     };
     document.getElementById("bridge-title").textContent = bridge.name + " (" + bridge.id + ")";
     const siBox = document.getElementById("si-charts");
@@ -376,7 +385,8 @@
       state.si[b] = new uPlot({
         width: chartWidth(siDiv), height: 220,
         scales: { x: { time: false }, y: { distr: 3 } },
-        axes: [{ label: "event number" }, { label: "S.I.", size: 60 }],
+        axes: [{ label: "event number" }, { label: "S.I.", size: 60, labelSize: 20 }],
+        legend: { live: false },
         series: [{ label: "event" },
           { label: "S.I.", stroke: "#1d2330", width: 1.2 },
           { label: "control limit", stroke: "#c62828", width: 1.5, dash: [8, 5] },
@@ -387,12 +397,14 @@
       state.loc[b] = new uPlot({
         width: chartWidth(locDiv), height: 220,
         scales: { x: { time: false }, y: { range: [-5, bridge.length_m + 5] } },
-        axes: [{ label: "event number" }, { label: "max of S at [m]", size: 60 }],
+        legend: { live: false },
+        axes: [{ label: "event number" }, { label: "location of the max. [m]", size: 70,
+                 labelSize: 20 }],
         series: [{ label: "event" },
           { label: "location", stroke: "#6b7385", paths: () => null,
-            points: { show: true, size: 3, fill: "#6b7385", stroke: "#6b7385" } },
+            points: { show: true, size: 5, fill: "#6b7385", stroke: "#6b7385" } },
           { label: "since an alarm", stroke: "#c62828", paths: () => null,
-            points: { show: true, size: 4, fill: "#c62828", stroke: "#c62828" } }],
+            points: { show: true, size: 6, fill: "#c62828", stroke: "#c62828" } }],
         hooks: { draw: [pierDrawHook(state), alarmDrawHook(state, b)] },
       }, [[], [], []], locDiv);
       charts["si-" + b] = state.si[b];

@@ -1,0 +1,216 @@
+"""The dashboard in a real browser: headless Chromium (the Debian package) driven by Playwright,
+against a real uvicorn filled by a replay of a small simulated scoured dataset.
+
+Checks that the charts hold data (points in every uPlot, non-blank heat maps), that an alarm
+raised by events replayed after the page loaded appears without a reload, and that
+acknowledging it from the page works. Screenshots go to ``test-artifacts/dashboard/``.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from dashboard_live import (
+    ARTIFACTS,
+    FIRST_PART,
+    SCENARIO,
+    LiveService,
+    live_service,
+    make_dataset,
+)
+
+CHROMIUM = Path("/usr/bin/chromium")
+LAUNCH_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+pytestmark = pytest.mark.slow
+
+
+def _require_chromium() -> None:
+    if CHROMIUM.exists():
+        return
+    message = f"{CHROMIUM} is missing (apt-get install chromium chromium-driver; `make test` does)"
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(message + " -- CI=true: the browser tests must run")
+    pytest.skip(message + " -- the dashboard browser tests are SKIPPED")
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveService]:
+    _require_chromium()
+    data = make_dataset(tmp_path_factory.mktemp("dashboard-data"))
+    with live_service(data, tmp_path_factory.mktemp("dashboard-db")) as svc:
+        yield svc
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    _require_chromium()
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=str(CHROMIUM), args=LAUNCH_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def _shot(page: Any, name: str) -> Path:
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    path = ARTIFACTS / f"{name}.png"
+    page.screenshot(path=str(path), full_page=True)
+    return path
+
+
+def _login(browser: Any, service: LiveService, role: str, next_path: str) -> Any:
+    context = browser.new_context(viewport={"width": 1400, "height": 900})
+    page = context.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(service.url + next_path)
+    assert "/login" in page.url  # no cookie yet: the page sends the browser to the form
+    page.fill("#token", service.tokens[role])
+    page.click("button[type=submit]")
+    page.wait_for_url(service.url + next_path)
+    page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+    page.js_errors = errors  # type: ignore[attr-defined]
+    return page
+
+
+def _canvas_stats(page: Any, selector: str) -> dict[str, float]:
+    """Distinct colours and luminance spread of a canvas (blank -> 1 colour)."""
+    return dict(
+        page.eval_on_selector(
+            selector,
+            """c => { const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+                const seen = new Set(); let s = 0, s2 = 0, n = 0;
+                for (let i = 0; i < d.length; i += 16) {
+                  const l = 0.3 * d[i] + 0.6 * d[i + 1] + 0.1 * d[i + 2];
+                  s += l; s2 += l * l; n++; seen.add((d[i] << 16) | (d[i + 1] << 8) | d[i + 2]);
+                }
+                return {colours: seen.size, sd: Math.sqrt(s2 / n - (s / n) ** 2)}; }""",
+        )
+    )
+
+
+def test_dashboard_shows_figures_live_alarm_and_ack(browser: Any, service: LiveService) -> None:
+    bid = service.bridge_id
+    # --- the bridges list
+    page = _login(browser, service, "admin", "/")
+    row = page.wait_for_selector(f"#bridges tr[data-bridge-id='{bid}']")
+    text = row.inner_text()
+    assert "established" in text and str(FIRST_PART) in text
+    assert page.locator("#alarms tr[data-alarm-id]").count() == 0
+    _shot(page, "01-bridges")
+
+    # --- the bridge page: every chart holds data
+    page.goto(f"{service.url}/bridges/{bid}")
+    page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+    page.wait_for_selector("#baseline-heat[data-rendered='1']", timeout=60_000)
+    page.wait_for_selector("#delta-heat[data-rendered='1']", timeout=60_000)
+    for b in (25, 10):
+        for kind in ("si", "loc"):
+            n = int(page.get_attribute(f"#{kind}-{b}", "data-points") or 0)
+            # batch b: one point per event from the baseline's last event on
+            assert n >= FIRST_PART - SCENARIO.baseline_events, (kind, b, n)
+        drawn = page.evaluate(
+            f"() => window.scourwatch.charts['si-{b}'].data[1].filter(v => v > 0).length"
+        )
+        assert drawn >= FIRST_PART - SCENARIO.baseline_events
+    for canvas in ("#baseline-heat", "#delta-heat"):
+        stats = _canvas_stats(page, canvas)
+        assert stats["colours"] > 50 and stats["sd"] > 10, (canvas, stats)
+    assert "No open alarm" in page.inner_text("#verdict")
+    page.evaluate("() => { window.__sameDocument = 'yes'; }")
+    _shot(page, "02-bridge-before-scour-detected")
+
+    # --- the rest of the dataset arrives while the page is open: an alarm appears live
+    errors: list[BaseException] = []
+
+    def feed() -> None:
+        try:
+            service.post_live(service.dataset.part2)
+        except BaseException as exc:  # reported below
+            errors.append(exc)
+
+    t = threading.Thread(target=feed)
+    t.start()
+    page.wait_for_selector("#alarms tr[data-alarm-id][data-status='firing']", timeout=120_000)
+    t.join(timeout=120)
+    assert not errors, errors
+    service.wait_processed(SCENARIO.n_events)
+    assert page.evaluate("() => window.__sameDocument") == "yes"  # no reload happened
+    page.wait_for_function(
+        "() => document.querySelector('#verdict').className.includes('alarm')", timeout=30_000
+    )
+    verdict = page.inner_text("#verdict")
+    assert "Scour suspected" in verdict
+    page.wait_for_function(
+        f"() => +document.querySelector('#si-25').dataset.points >= "
+        f"{SCENARIO.n_events - SCENARIO.baseline_events}",
+        timeout=30_000,
+    )
+    page.wait_for_timeout(1500)  # the next refresh redraws the |ΔM| map of the newest batch
+    _shot(page, "03-bridge-alarm-live")
+
+    # --- acknowledge from the page
+    firing = page.locator("#alarms tr[data-status='firing']").first
+    alarm_id = int(firing.get_attribute("data-alarm-id") or 0)
+    firing.locator("button[data-action='ack']").click()
+    page.wait_for_selector(
+        f"#alarms tr[data-alarm-id='{alarm_id}'][data-status='acknowledged']", timeout=30_000
+    )
+    with service.client("read") as c:
+        doc = c.get(f"/v1/alarms/{alarm_id}").json()
+    assert doc["status"] == "acknowledged"
+    assert doc["acknowledged_by"] == "test-admin"
+    _shot(page, "04-bridge-acknowledged")
+    assert page.js_errors == []  # type: ignore[attr-defined]
+    page.context.close()
+
+
+def test_read_role_sees_no_actions_and_cannot_ack(browser: Any, service: LiveService) -> None:
+    page = _login(browser, service, "read", f"/bridges/{service.bridge_id}")
+    page.wait_for_selector("#delta-heat[data-rendered='1']", timeout=60_000)
+    assert page.locator("button[data-action]").count() == 0
+    status = page.evaluate(
+        """async () => (await fetch('/v1/alarms/1/ack', {method: 'POST',
+             headers: {'X-Scourwatch-Dashboard': '1', 'Content-Type': 'application/json'},
+             body: '{}'})).status"""
+    )
+    assert status == 403
+    # without the dashboard header the cookie does not count for a POST (CSRF)
+    status = page.evaluate("async () => (await fetch('/v1/alarms/1/ack', {method: 'POST'})).status")
+    assert status == 401
+    _shot(page, "05-bridge-read-role")
+    page.context.close()
+
+
+def test_login_refuses_bad_and_ingest_tokens(service: LiveService) -> None:
+    with httpx.Client(base_url=service.url, timeout=30) as c:
+        r = c.get("/", headers={"Accept": "text/html"})
+        assert r.status_code == 303 and r.headers["location"].startswith("/login?next=")
+        assert c.get("/", headers={"Accept": "application/json"}).status_code == 401
+        r = c.post("/login", data={"token": "sw_nope", "next": "/"})
+        assert r.status_code == 401 and "unknown or revoked token" in r.text
+        r = c.post("/login", data={"token": service.tokens["ingest"], "next": "/"})
+        assert r.status_code == 401 and "ingest" in r.text
+        r = c.post("/login", data={"token": service.tokens["read"], "next": "//evil.example/"})
+        assert r.status_code == 303 and r.headers["location"] == "/"
+        cookie = r.headers["set-cookie"].lower()
+        assert "httponly" in cookie and "samesite=strict" in cookie
