@@ -56,6 +56,13 @@ Track = Annotated[
     bool | None,
     typer.Option("--track/--no-track", help="Model the track (default: with the carriage only)."),
 ]
+Condense = Annotated[
+    bool | None,
+    typer.Option(
+        "--condense-idle-track/--full-track",
+        help="Track on the bridge follows the deck rigidly away from the train (faster).",
+    ),
+]
 Preset = Annotated[
     str | None,
     typer.Option("--scenario", help="Preset: paper-blind-test (§5.2); options override it."),
@@ -90,6 +97,7 @@ def build_scenario(
     jitter_s: float | None = None,
     bridge_id: str | None = None,
     track: bool | None = None,
+    condense: bool | None = None,
 ) -> Any:
     """A :class:`~simulator.scenario.Scenario` from a preset plus explicit overrides."""
     from simulator.scenario import PRESETS, Scenario
@@ -115,6 +123,7 @@ def build_scenario(
         "trigger_jitter_s": jitter_s,
         "bridge_id": bridge_id,
         "with_track": track,
+        "condense_idle_track": condense,
     }
     changes.update({k: v for k, v in pairs.items() if v is not None})
     if onset is not None:
@@ -212,6 +221,7 @@ def simulate(
     jitter_s: Jitter = None,
     bridge_id: BridgeId = None,
     track: Track = None,
+    condense: Condense = None,
     workers: Workers = None,
     quiet: Quiet = False,
 ) -> None:
@@ -237,6 +247,7 @@ def simulate(
             jitter_s=jitter_s,
             bridge_id=bridge_id,
             track=track,
+            condense=condense,
         )
         progress = _progress_bar(quiet)
         if progress is None:
@@ -285,6 +296,7 @@ def play(
     jitter_s: Jitter = None,
     bridge_id: BridgeId = None,
     track: Track = None,
+    condense: Condense = None,
     workers: Workers = None,
     quiet: Quiet = False,
 ) -> None:
@@ -310,6 +322,7 @@ def play(
             jitter_s=jitter_s,
             bridge_id=bridge_id,
             track=track,
+            condense=condense,
         )
         progress = _progress_bar(quiet)
         if progress is None:

@@ -148,7 +148,10 @@ class EventSimulator:
                 x_end_m=self.line.track_end_m,
             )
             self._integrators[scoured] = prepare(
-                structure, dt_s=1.0 / (sc.sample_rate_hz * sc.substeps), alpha=sc.hht_alpha
+                structure,
+                dt_s=1.0 / (sc.sample_rate_hz * sc.substeps),
+                alpha=sc.hht_alpha,
+                condense_idle_track=sc.condense_idle_track,
             )
         return self._integrators[scoured]
 

@@ -227,7 +227,7 @@ def _segment(
     inv: FloatArray,
     cols: FloatArray,
     cmap: IntArray,
-    lo: int,
+    g2l: IntArray,
     xl: FloatArray,
     le: FloatArray,
     edofs: IntArray,
@@ -262,8 +262,8 @@ def _segment(
 ) -> int:  # pragma: no cover - jit
     """Integrate steps ``step0 + 1 .. step1`` on one window (state arrays updated in place).
 
-    ``u, v, a`` are the window's slices of the global structure state; contact DOFs are global
-    indices, ``lo`` the window's first global DOF. Outputs are written at every ``sub``-th step.
+    ``u, v, a`` are the window's state; contact DOFs are global indices, ``g2l`` maps them to
+    the window (-1: not active). Outputs are written at every ``sub``-th step.
     Returns 0, or 1 + the step at which a wheel left the window's contact DOFs.
     """
     n = u.size
@@ -328,8 +328,8 @@ def _segment(
                 nmat[j, i] = nvec[i]
                 d = dvec[i]
                 if d >= 0:
-                    d -= lo
-                    if d < 0 or d >= n or cmap[d] < 0:
+                    d = g2l[d]
+                    if d < 0 or cmap[d] < 0:
                         return 1 + step
                 dmat[j, i] = d
         # --- Schur complement of the constraints
@@ -433,10 +433,17 @@ class Envelope:
 
 @dataclass(frozen=True)
 class WindowFactor:
-    """Matrices, factorisation and contact columns of one window ``[lo, hi)`` of the DOFs."""
+    """Matrices, factorisation and contact columns of one window of the DOFs.
 
-    lo: int
-    hi: int
+    ``active`` are the window's DOFs (global indices, sorted = by position), ``g2l`` maps a
+    global DOF to its window index (-1: inactive). ``slaves`` are track DOFs on the bridge that
+    follow the deck rigidly while the vehicle is elsewhere: ``u[slaves] = slave_map @ u_window``.
+    """
+
+    active: IntArray
+    g2l: IntArray
+    slaves: IntArray
+    slave_map: scipy.sparse.csr_matrix
     envelope: Envelope
     k_values: FloatArray
     c_values: FloatArray
@@ -446,6 +453,32 @@ class WindowFactor:
     cols: FloatArray
     cmap: IntArray
     k_factor: FloatArray
+
+
+def _band_to_sparse(band: FloatArray) -> scipy.sparse.csr_matrix:
+    b1, n = band.shape
+    lower = scipy.sparse.diags(
+        [band[k, : n - k] for k in range(b1)], [-k for k in range(b1)], shape=(n, n)
+    )
+    return scipy.sparse.csr_matrix(lower + lower.T - scipy.sparse.diags(band[0]))
+
+
+def _sparse_to_band(a: scipy.sparse.csr_matrix) -> FloatArray:
+    coo = a.tocoo()
+    low = coo.row >= coo.col
+    r, c, v = coo.row[low], coo.col[low], coo.data[low]
+    b = int(np.max(r - c)) if r.size else 0
+    band = np.zeros((b + 1, a.shape[0]))
+    np.add.at(band, (r - c, c), v)
+    return band
+
+
+def _pad_band(band: FloatArray, width: int) -> FloatArray:
+    if band.shape[0] == width:
+        return np.ascontiguousarray(band)
+    out = np.zeros((width, band.shape[1]))
+    out[: band.shape[0]] = band
+    return out
 
 
 @dataclass(frozen=True)
@@ -464,7 +497,9 @@ class Integrator:
     window_margin_m: float
     bridge_margin_m: float
     window_step_m: float
+    condense_idle_track: bool = False
     _cache: dict[tuple[int, int, int, int], WindowFactor] = field(default_factory=dict)
+    _extra: dict[object, scipy.sparse.csr_matrix] = field(default_factory=dict)
 
     def window(self, lo: int, hi: int, c_lo: int, c_hi: int) -> WindowFactor:
         """Factorised window ``[lo, hi)`` with contact elements ``[c_lo, c_hi)`` (cached)."""
@@ -473,32 +508,41 @@ class Integrator:
         if hit is not None:
             return hit
         st = self.structure
-        mats = st.matrices
-        s_band = np.ascontiguousarray(self.s_band[:, lo:hi])
-        fac = scipy.linalg.cholesky_banded(s_band, lower=True)
-        env = Envelope.of(s_band)
+        n_all = st.n_dofs
+        active, slaves, phi = self._window_sets(lo, hi, c_lo, c_hi)
+        k_red, c_red, m_red = (self._reduced(i, active, slaves, phi) for i in range(3))
+        beta, gamma = hht_coefficients(self.alpha)
+        dt = self.dt_s
+        width = max(k_red.shape[0], c_red.shape[0], m_red.shape[0])
+        k_red, c_red, m_red = (_pad_band(b, width) for b in (k_red, c_red, m_red))
+        s_red = m_red + (1.0 + self.alpha) * (gamma * dt * c_red + beta * dt**2 * k_red)
+        fac = scipy.linalg.cholesky_banded(s_red, lower=True)
+        env = Envelope.of(np.abs(k_red) + np.abs(c_red) + np.abs(m_red))
         inv = 1.0 / fac[0]
         l_values = env.values(fac)
+        g2l = np.full(n_all, -1, dtype=np.int64)
+        g2l[active] = np.arange(active.size)
         d = st.contact_dofs[c_lo:c_hi].ravel()
-        cdofs = np.unique(d[d >= 0]) - lo
-        if cdofs.size and (cdofs[0] < 0 or cdofs[-1] >= hi - lo):
+        cdofs = g2l[np.unique(d[d >= 0])]
+        if cdofs.size and cdofs.min() < 0:
             raise GeometryError("contact elements outside the active window")
-        cmap = np.full(hi - lo, -1, dtype=np.int64)
+        cmap = np.full(active.size, -1, dtype=np.int64)
         cmap[cdofs] = np.arange(cdofs.size)
         cols = _env_inverse_columns(env.ptr, env.first, l_values, inv, cdofs.astype(np.int64))
-        k_band = np.ascontiguousarray(mats.stiffness[:, lo:hi])
         wf = WindowFactor(
-            lo=lo,
-            hi=hi,
+            active=active,
+            g2l=g2l,
+            slaves=slaves,
+            slave_map=phi,
             envelope=env,
-            k_values=env.values(k_band),
-            c_values=env.values(np.ascontiguousarray(mats.damping[:, lo:hi])),
-            m_values=env.values(np.ascontiguousarray(mats.mass[:, lo:hi])),
+            k_values=env.values(k_red),
+            c_values=env.values(c_red),
+            m_values=env.values(m_red),
             l_values=l_values,
             inv=inv,
             cols=cols,
             cmap=cmap,
-            k_factor=scipy.linalg.cholesky_banded(k_band, lower=True),
+            k_factor=scipy.linalg.cholesky_banded(k_red, lower=True),
         )
         self._cache[key] = wf
         return wf
@@ -506,6 +550,87 @@ class Integrator:
     @property
     def cached_windows(self) -> int:
         return len(self._cache)
+
+    def _sparse(self, which: int) -> scipy.sparse.csr_matrix:
+        """Global K (0), C (1) or M (2) as a sparse matrix (built once)."""
+        key = ("sparse", which)
+        hit = self._extra.get(key)
+        if hit is None:
+            mats = self.structure.matrices
+            hit = _band_to_sparse((mats.stiffness, mats.damping, mats.mass)[which])
+            self._extra[key] = hit
+        return hit
+
+    def _window_sets(
+        self, lo: int, hi: int, c_lo: int, c_hi: int
+    ) -> tuple[IntArray, IntArray, scipy.sparse.csr_matrix]:
+        """Active DOFs, slaved DOFs and the slave map of the window ``[lo, hi)``."""
+        st = self.structure
+        rng = np.arange(lo, hi, dtype=np.int64)
+        if not self.condense_idle_track:
+            return rng, np.zeros(0, dtype=np.int64), scipy.sparse.csr_matrix((0, rng.size))
+        pos = st.matrices.positions_m
+        is_track = np.isin(
+            np.asarray(st.matrices.kinds, dtype=object)[rng],
+            ("rail_deflection", "rail_rotation", "sleeper"),
+        )
+        xa = float(st.contact_x_left_m[c_lo]) - 1e-9
+        xb = float(st.contact_x_left_m[c_hi - 1] + st.contact_length_m[c_hi - 1]) + 1e-9
+        in_w = (pos[rng] >= xa) & (pos[rng] <= xb)
+        on_bridge = (pos[rng] > 0.0) & (pos[rng] < st.bridge_length_m)
+        active = rng[~is_track | in_w]
+        slaves = rng[is_track & ~in_w & on_bridge]
+        g2l = np.full(st.n_dofs, -1, dtype=np.int64)
+        g2l[active] = np.arange(active.size)
+        rows: list[int] = []
+        cols: list[int] = []
+        vals: list[float] = []
+        kinds = st.matrices.kinds
+        for r, dof in enumerate(slaves):
+            x = float(pos[dof])
+            e = int(np.searchsorted(st.deck_x_left_m, x, side="right")) - 1
+            le = float(st.deck_length_m[e])
+            xi = (x - float(st.deck_x_left_m[e])) / le
+            if kinds[dof] == "rail_rotation":
+                w = np.array(
+                    [
+                        (-6 * xi + 6 * xi**2) / le,
+                        1 - 4 * xi + 3 * xi**2,
+                        (6 * xi - 6 * xi**2) / le,
+                        -2 * xi + 3 * xi**2,
+                    ]
+                )
+            else:
+                w = np.array(
+                    [
+                        1 - 3 * xi**2 + 2 * xi**3,
+                        le * (xi - 2 * xi**2 + xi**3),
+                        3 * xi**2 - 2 * xi**3,
+                        le * (-(xi**2) + xi**3),
+                    ]
+                )
+            for d, c in zip(st.deck_dofs[e], w, strict=True):
+                if d >= 0:
+                    if g2l[d] < 0:
+                        raise GeometryError("a slaved track DOF needs an inactive deck DOF")
+                    rows.append(r)
+                    cols.append(int(g2l[d]))
+                    vals.append(float(c))
+        phi = scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(slaves.size, active.size))
+        return active, slaves, phi
+
+    def _reduced(
+        self, which: int, active: IntArray, slaves: IntArray, phi: scipy.sparse.csr_matrix
+    ) -> FloatArray:
+        """Lower band of ``Phi^T A Phi`` over the window (``Phi`` = identity + slave map)."""
+        a = self._sparse(which)
+        red = a[active][:, active]
+        if slaves.size:
+            a_sa = a[slaves][:, active]
+            a_ss = a[slaves][:, slaves]
+            cross = phi.T @ a_sa
+            red = red + cross + cross.T + phi.T @ a_ss @ phi
+        return _sparse_to_band(scipy.sparse.csr_matrix(red))
 
 
 def prepare(
@@ -517,8 +642,13 @@ def prepare(
     window_margin_m: float = 10.0,
     bridge_margin_m: float = 5.0,
     window_step_m: float = 3.0,
+    condense_idle_track: bool = False,
 ) -> Integrator:
-    """Prepare the structure for time step ``dt_s`` [s] and HHT ``alpha`` (see module notes)."""
+    """Prepare the structure for time step ``dt_s`` [s] and HHT ``alpha`` (see module notes).
+
+    ``condense_idle_track``: outside the vehicle's window the track on the bridge follows the
+    deck rigidly (its mass and stiffness condensed onto the deck) instead of being integrated.
+    """
     if not dt_s > 0:
         raise ScenarioError("dt_s", "must be > 0")
     if not -1.0 / 3.0 <= alpha <= 0.0:
@@ -544,6 +674,7 @@ def prepare(
         window_margin_m=float(window_margin_m),
         bridge_margin_m=float(bridge_margin_m),
         window_step_m=float(window_step_m),
+        condense_idle_track=bool(condense_idle_track and windowed and structure.with_track),
     )
 
 
@@ -634,13 +765,15 @@ def _wheel_vectors(
 def static_equilibrium(
     structure: Structure,
     k_factor: FloatArray,
-    lo: int,
+    g2l: IntArray,
     vehicle: VehicleModel,
     profile: Profile,
     *,
     x_lead_m: float,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Coupled static equilibrium with the sensor at ``x_lead_m`` [m] on the window from ``lo``.
+    """Coupled static equilibrium with the sensor at ``x_lead_m`` [m] on a window.
+
+    ``k_factor`` is the window's banded Cholesky factor of K, ``g2l`` maps global DOFs to it.
 
     Returns
     -------
@@ -656,7 +789,10 @@ def static_equilibrium(
     for j in range(nw):
         for i in range(4):
             if dmat[j, i] >= 0:
-                lmat[dmat[j, i] - lo, j] += nmat[j, i]
+                local = g2l[dmat[j, i]]
+                if local < 0:
+                    raise GeometryError("a wheel stands on an inactive DOF")
+                lmat[local, j] += nmat[j, i]
     kinv_l = scipy.linalg.cho_solve_banded((k_factor, True), lmat)
     hs = lmat.T @ kinv_l
     nv = vehicle.n_dofs
@@ -672,6 +808,13 @@ def static_equilibrium(
     q, lam = sol[:nv], sol[nv:]
     u = -kinv_l @ lam
     return u, q, lam
+
+
+def _scatter(full: FloatArray, local: FloatArray, wf: WindowFactor) -> None:
+    """Write a window's state back into the global vector (slaved DOFs follow the deck)."""
+    full[wf.active] = local
+    if wf.slaves.size:
+        full[wf.slaves] = wf.slave_map @ local
 
 
 def _vehicle_s_inverse(vehicle: VehicleModel, *, dt: float, alpha: float) -> FloatArray:
@@ -718,10 +861,11 @@ def simulate_crossing(
     lo, hi, c_lo, c_hi = window_plan(integ, vehicle, x_steps)
     wf0 = integ.window(int(lo[0]), int(hi[0]), int(c_lo[0]), int(c_hi[0]))
     u0, q0, lam0 = static_equilibrium(
-        st, wf0.k_factor, wf0.lo, vehicle, profile, x_lead_m=x_lead_start_m
+        st, wf0.k_factor, wf0.g2l, vehicle, profile, x_lead_m=x_lead_start_m
     )
     u = np.zeros(st.n_dofs)
-    u[wf0.lo : wf0.hi] = u0
+    _scatter(u, u0, wf0)
+    u_static = u.copy()
     v = np.zeros(st.n_dofs)
     a = np.zeros(st.n_dofs)
     q = q0.copy()
@@ -745,10 +889,8 @@ def simulate_crossing(
     for s0, s1 in zip(starts, ends, strict=True):
         wlo, whi, wclo, wchi = (int(k) for k in key[:, s0])
         wf = integ.window(wlo, whi, wclo, wchi)
-        # DOFs leaving the window are dropped for good; entering ones are at rest
-        u[:wlo] = 0.0
-        v[:wlo] = 0.0
-        a[:wlo] = 0.0
+        # DOFs entering the window are at rest (or follow the deck); leaving ones never return
+        ul, vl, al = u[wf.active], v[wf.active], a[wf.active]
         code = _segment(
             wf.envelope.ptr,
             wf.envelope.first,
@@ -759,7 +901,7 @@ def simulate_crossing(
             wf.inv,
             wf.cols,
             wf.cmap,
-            wlo,
+            wf.g2l,
             st.contact_x_left_m,
             st.contact_length_m,
             st.contact_dofs,
@@ -781,13 +923,13 @@ def simulate_crossing(
             integ.alpha,
             int(s0),
             int(s1),
-            u[wlo:whi],
-            v[wlo:whi],
-            a[wlo:whi],
+            ul,
+            vl,
+            al,
             q,
             qd,
             qdd,
-            np.where((rec >= wlo) & (rec < whi), rec - wlo, -1).astype(np.int64),
+            wf.g2l[rec] if rec.size else rec,
             out_acc,
             out_rec,
             out_force,
@@ -796,9 +938,10 @@ def simulate_crossing(
             raise GeometryError(
                 f"a wheel left the modelled track at step {code - 1}; extend the track"
             )
+        _scatter(u, ul, wf)
+        _scatter(v, vl, wf)
+        _scatter(a, al, wf)
     time = np.asarray(np.arange(n_samples) * substeps * dt, dtype=np.float64)
-    u_static = np.zeros(st.n_dofs)
-    u_static[wf0.lo : wf0.hi] = u0
     return CrossingResult(
         time_s=time,
         sensor_accel_m_s2=out_acc,
@@ -837,7 +980,9 @@ def simulate_crossing_reference(
     dt = dt_s
     s_mat = (m + (1 + alpha) * (gamma * dt * c + beta * dt**2 * k)).tocsc()
     k_fac = scipy.linalg.cholesky_banded(mats.stiffness, lower=True)
-    u, q, _ = static_equilibrium(structure, k_fac, 0, vehicle, profile, x_lead_m=x_lead_start_m)
+    u, q, _ = static_equilibrium(
+        structure, k_fac, np.arange(structure.n_dofs), vehicle, profile, x_lead_m=x_lead_start_m
+    )
     n = structure.n_dofs
     v = np.zeros(n)
     a = np.zeros(n)

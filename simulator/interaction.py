@@ -42,6 +42,10 @@ class Structure:
     pier_dofs : ndarray of int, shape (n_piers,)
     bridge_length_m : float [m]
     with_track : bool
+    deck_x_left_m, deck_length_m : ndarray, shape (n_deck,)
+        The deck's beam elements. [m]
+    deck_dofs : ndarray of int, shape (n_deck, 4)
+        Their ``(w1, theta1, w2, theta2)``; -1 for a support.
     """
 
     matrices: AssembledMatrices
@@ -51,6 +55,9 @@ class Structure:
     pier_dofs: IntArray
     bridge_length_m: float
     with_track: bool
+    deck_x_left_m: FloatArray
+    deck_length_m: FloatArray
+    deck_dofs: IntArray
 
     @property
     def n_dofs(self) -> int:
@@ -99,6 +106,7 @@ def build_structure(
         x_left, length, dofs = deck.x_left_m, deck.length_m, deck.dofs
     mats = finish(asm)
     remap = np.where(dofs >= 0, mats.old_to_new[np.maximum(dofs, 0)], -1)
+    deck_remap = np.where(deck.dofs >= 0, mats.old_to_new[np.maximum(deck.dofs, 0)], -1)
     return Structure(
         matrices=mats,
         contact_x_left_m=np.asarray(x_left, dtype=np.float64),
@@ -107,6 +115,9 @@ def build_structure(
         pier_dofs=mats.old_to_new[deck.pier_dofs],
         bridge_length_m=bridge.length_m,
         with_track=track is not None,
+        deck_x_left_m=deck.x_left_m,
+        deck_length_m=deck.length_m,
+        deck_dofs=deck_remap.astype(np.int64),
     )
 
 

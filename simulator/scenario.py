@@ -45,6 +45,8 @@ class Scenario:
         car (the models of §5 and §2)
     substeps : integration steps per output sample (dt = 1 / (substeps sample_rate_hz))
     hht_alpha : HHT-alpha parameter of the integrator (0 = Newmark average acceleration)
+    condense_idle_track : let the bridge's track follow the deck rigidly away from the vehicle
+        (about 1.7x faster, bogie response within 0.2 % RMS; see docs/simulator.md)
     """
 
     model: str = "carriage"
@@ -67,6 +69,7 @@ class Scenario:
     with_track: bool | None = None
     substeps: int = 1
     hht_alpha: float = -0.05
+    condense_idle_track: bool = False
     flexural_rigidity_n_m2: float = 35e9 * 0.33
     deck_mass_kg_m: float = 9600.0
     pier_mass_kg: float = 42e3

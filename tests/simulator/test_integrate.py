@@ -232,3 +232,19 @@ def test_active_window_matches_the_whole_structure(fra_profile: Profile) -> None
     assert windowed.cached_windows > 5  # the window did move
     rms = np.sqrt(np.mean(full.sensor_accel_m_s2**2))
     assert np.max(np.abs(win.sensor_accel_m_s2 - full.sensor_accel_m_s2)) < 1e-4 * rms
+
+
+def test_condensed_idle_track_stays_close_to_the_whole_structure(fra_profile: Profile) -> None:
+    st = _short_track_structure()
+    veh = carriage(CarriageParams())
+    speed = 29.0
+    kw = {"x_lead_start_m": -40.0, "speed_m_s": speed, "n_samples": int(105 / speed * 400)}
+    full = simulate_crossing(prepare(st, dt_s=1 / 400, windowed=False), veh, fra_profile, **kw)
+    cond_integ = prepare(st, dt_s=1 / 400, condense_idle_track=True)
+    cond = simulate_crossing(cond_integ, veh, fra_profile, **kw)
+    assert any(w.slaves.size for w in cond_integ._cache.values())  # track was condensed
+    ref = full.sensor_accel_m_s2
+    rms = np.sqrt(np.mean(ref**2))
+    err = cond.sensor_accel_m_s2 - ref
+    assert np.sqrt(np.mean(err**2)) < 0.01 * rms
+    assert np.max(np.abs(err)) < 0.05 * rms
