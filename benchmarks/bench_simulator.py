@@ -78,8 +78,17 @@ def run() -> str:
         prod = statistics.median(
             _cpu(lambda f=fast, v=veh, k=kw: simulate_crossing(f, v, profile, **k))
         )
+        cond = prepare(st, dt_s=1 / FS_HZ, condense_idle_track=True)
+        a_cond = simulate_crossing(cond, veh, profile, **kw).sensor_accel_m_s2
+        condensed = statistics.median(
+            _cpu(lambda f=cond, v=veh, k=kw: simulate_crossing(f, v, profile, **k))
+        )
         full = prepare(st, dt_s=1 / FS_HZ, windowed=False)
-        simulate_crossing(full, veh, profile, **kw)
+        a_full = simulate_crossing(full, veh, profile, **kw).sensor_accel_m_s2
+        a_prod = simulate_crossing(fast, veh, profile, **kw).sensor_accel_m_s2
+        rms = float(np.sqrt(np.mean(a_full**2)))
+        err_prod = float(np.sqrt(np.mean((a_prod - a_full) ** 2))) / rms
+        err_cond = float(np.sqrt(np.mean((a_cond - a_full) ** 2))) / rms
         whole = statistics.median(
             _cpu(lambda f=full, v=veh, k=kw: simulate_crossing(f, v, profile, **k), 3)
         )
@@ -97,8 +106,10 @@ def run() -> str:
         results[name] = prod
         speed_kmh = f"{speed * 3.6:.0f} km/h"
         lines += [
-            f"| {name} | {speed_kmh} | **production** (window + envelope, fixed factorisations) "
-            f"| **{prod:.3f}** | 1.0 |",
+            f"| {name} | {speed_kmh} | **production** (window + envelope, fixed factorisations; "
+            f"RMS deviation from baseline 1: {err_prod:.1e}) | **{prod:.3f}** | 1.0 |",
+            f"| {name} | {speed_kmh} | option `condense_idle_track` (RMS deviation "
+            f"{err_cond:.1e}) | {condensed:.3f} | {condensed / prod:.2f} |",
             f"| {name} | {speed_kmh} | first event of a worker (window factorisations) "
             f"| {cold:.3f} | {cold / prod:.1f} |",
             f"| {name} | {speed_kmh} | baseline 1: whole track, one fixed factorisation "
