@@ -58,7 +58,7 @@ def iter_events(dataset_dir: Path) -> Iterator[dict[str, Any]]:
         path = gz if gz.exists() else dataset_dir / "events.jsonl"
         opener = gzip.open if path.suffix == ".gz" else open
         try:
-            with opener(path, "rt", encoding="utf-8") as fh:  # type: ignore[operator]
+            with opener(path, "rt", encoding="utf-8") as fh:
                 for lineno, line in enumerate(fh, 1):
                     if line.strip():
                         try:

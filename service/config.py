@@ -18,52 +18,61 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="SCOURWATCH_", extra="ignore")
 
     data_dir: Path = Field(
-        Path("data"), description="Directory of the default SQLite database and other state."
+        default=Path("data"),
+        description="Directory of the default SQLite database and other state.",
     )
     database_url: str | None = Field(
-        None,
+        default=None,
         description="SQLAlchemy URL (sqlite:///… or postgresql+psycopg://…); "
         "default: sqlite under data_dir.",
     )
     auto_upgrade: bool = Field(
-        False, description="Apply pending migrations at start instead of refusing to start."
+        default=False, description="Apply pending migrations at start instead of refusing to start."
     )
     max_event_bytes: int = Field(
-        16 * 1024 * 1024, gt=0, description="Body size limit of one event POST. [bytes]"
+        default=16 * 1024 * 1024, gt=0, description="Body size limit of one event POST. [bytes]"
     )
     max_bulk_bytes: int = Field(
-        128 * 1024 * 1024, gt=0, description="Body size limit of a bulk POST. [bytes]"
+        default=128 * 1024 * 1024, gt=0, description="Body size limit of a bulk POST. [bytes]"
     )
     max_other_bytes: int = Field(
-        1024 * 1024, gt=0, description="Body size limit of every other request. [bytes]"
+        default=1024 * 1024, gt=0, description="Body size limit of every other request. [bytes]"
     )
-    max_bulk_events: int = Field(500, gt=0, description="Most events in one bulk POST.")
-    max_samples: int = Field(4_000_000, gt=0, description="Most samples in one event's accel_m_s2.")
-    max_speed_m_s: float = Field(150.0, gt=0, description="Highest plausible train speed. [m/s]")
+    max_bulk_events: int = Field(default=500, gt=0, description="Most events in one bulk POST.")
+    max_samples: int = Field(
+        default=4_000_000, gt=0, description="Most samples in one event's accel_m_s2."
+    )
+    max_speed_m_s: float = Field(
+        default=150.0, gt=0, description="Highest plausible train speed. [m/s]"
+    )
     max_sample_rate_hz: float = Field(
-        100_000.0, gt=0, description="Highest accepted sampling rate. [Hz]"
+        default=100_000.0, gt=0, description="Highest accepted sampling rate. [Hz]"
     )
     gap_timeout_s: float = Field(
-        300.0,
+        default=300.0,
         gt=0,
         description="How long a missing sequence holds later events back before it is "
         "declared lost. [s]",
     )
     checkpoint_every_events: int = Field(
-        100, gt=0, description="Engine snapshot interval. [events]"
+        default=100, gt=0, description="Engine snapshot interval. [events]"
     )
     process_chunk_events: int = Field(
-        25, gt=0, description="Events processed per database transaction (at most)."
+        default=25, gt=0, description="Events processed per database transaction (at most)."
     )
     sweep_interval_s: float = Field(
-        1.0, gt=0, description="How often the processor looks for work from other workers. [s]"
+        default=1.0,
+        gt=0,
+        description="How often the processor looks for work from other workers. [s]",
     )
     lease_s: float = Field(
-        30.0, gt=0, description="Processing lease of a worker on a bridge (optimisation). [s]"
+        default=30.0,
+        gt=0,
+        description="Processing lease of a worker on a bridge (optimisation). [s]",
     )
-    long_poll_max_s: float = Field(60.0, gt=0, description="Longest alarm long-poll. [s]")
+    long_poll_max_s: float = Field(default=60.0, gt=0, description="Longest alarm long-poll. [s]")
     background_processing: bool = Field(
-        True, description="Process stored events in the background (off: only on demand)."
+        default=True, description="Process stored events in the background (off: only on demand)."
     )
 
     def resolved_database_url(self) -> str:

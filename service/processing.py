@@ -68,7 +68,7 @@ def engine_inputs(bridge: Bridge) -> tuple[BridgeGeometry, EngineConfig]:
     kwargs = {
         k: tuple(v) if isinstance(v, list) else v for k, v in dict(bridge.engine_config).items()
     }
-    return geometry, EngineConfig(**kwargs)
+    return geometry, EngineConfig(**kwargs)  # type: ignore[arg-type]
 
 
 def engine_config_kwargs(values: dict[str, Any]) -> dict[str, Any]:
@@ -84,7 +84,7 @@ def engine_config_kwargs(values: dict[str, Any]) -> dict[str, Any]:
     if unknown:
         raise KeyError(unknown[0])
     kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
-    validate_config(EngineConfig(**kwargs))  # DetectionInputError (a ValueError) names the field
+    validate_config(EngineConfig(**kwargs))  # type: ignore[arg-type] # DetectionInputError (a ValueError) names the field
     return {k: list(v) if isinstance(v, tuple) else v for k, v in kwargs.items()}
 
 

@@ -58,7 +58,7 @@ class BridgeIn(BaseModel):
 
     name: str = Field(min_length=1, max_length=200, description="Human-readable name.")
     length_m: PositiveLength | None = Field(
-        None, description="Total bridge length; default the sum of spans_m. [m]"
+        default=None, description="Total bridge length; default the sum of spans_m. [m]"
     )
     spans_m: list[PositiveLength] = Field(
         min_length=1, max_length=200, description="Span lengths in the direction of travel. [m]"
@@ -70,24 +70,24 @@ class BridgeIn(BaseModel):
         ge=1, le=100_000, description="The first N events are known to be healthy."
     )
     batch_sizes: list[Annotated[int, Field(ge=1, le=100_000)]] | None = Field(
-        None, min_length=1, max_length=16, description="Moving-batch sizes. [events]"
+        default=None, min_length=1, max_length=16, description="Moving-batch sizes. [events]"
     )
-    f_min_hz: PositiveLength | None = Field(None, description="Lowest CWT frequency. [Hz]")
-    f_max_hz: PositiveLength | None = Field(None, description="Highest CWT frequency. [Hz]")
-    f_step_hz: PositiveLength | None = Field(None, description="CWT frequency step. [Hz]")
+    f_min_hz: PositiveLength | None = Field(default=None, description="Lowest CWT frequency. [Hz]")
+    f_max_hz: PositiveLength | None = Field(default=None, description="Highest CWT frequency. [Hz]")
+    f_step_hz: PositiveLength | None = Field(default=None, description="CWT frequency step. [Hz]")
     wavelet: str | None = Field(
-        None, max_length=40, description="PyWavelets name, e.g. cmor1.0-1.5."
+        default=None, max_length=40, description="PyWavelets name, e.g. cmor1.0-1.5."
     )
     indicator: Literal["improved", "paper"] | None = Field(
-        None, description="The scour indicator that drives the alarms."
+        default=None, description="The scour indicator that drives the alarms."
     )
     target_arl_trains: PositiveLength | None = Field(
-        None, description="Target in-control average run length of the charts. [events]"
+        default=None, description="Target in-control average run length of the charts. [events]"
     )
     calibration_events: int | None = Field(
-        None, ge=0, le=100_000, description="Declared healthy calibration window. [events]"
+        default=None, ge=0, le=100_000, description="Declared healthy calibration window. [events]"
     )
-    seed: int | None = Field(None, ge=0, le=2**31 - 1, description="Bootstrap seed.")
+    seed: int | None = Field(default=None, ge=0, le=2**31 - 1, description="Bootstrap seed.")
     engine_options: dict[str, Any] = Field(
         default_factory=dict,
         description="Further EngineConfig fields (JSON scalars or lists), by name.",
@@ -254,7 +254,7 @@ class BaselineOut(BaseModel):
     frequency_range_hz: list[float] | None
     position_range_m: list[float] | None
     mean_modulus: dict[str, float] | None = Field(
-        None, description="min, mean, max of the baseline moduli matrix. [m/s²]"
+        default=None, description="min, mean, max of the baseline moduli matrix. [m/s²]"
     )
     limits: list[dict[str, Any]] | None
     provenance: dict[str, Any] | None
@@ -283,8 +283,8 @@ class AlarmAction(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    by: str | None = Field(None, max_length=200, description="Who acts.")
-    comment: str | None = Field(None, max_length=2000)
+    by: str | None = Field(default=None, max_length=200, description="Who acts.")
+    comment: str | None = Field(default=None, max_length=2000)
 
 
 class Health(BaseModel):

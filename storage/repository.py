@@ -13,7 +13,7 @@ import json
 from collections.abc import Sequence
 from typing import Any
 
-from sqlalchemy import delete, func, select, update
+from sqlalchemy import delete, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from storage.models import (
@@ -353,7 +353,7 @@ def get_baseline(*, session: Session, bridge_id: str) -> Baseline | None:
 def add_points(*, session: Session, rows: list[dict[str, Any]]) -> None:
     """Bulk-insert indicator points (dicts of :class:`IndicatorPoint` columns)."""
     if rows:
-        session.execute(IndicatorPoint.__table__.insert(), rows)
+        session.execute(insert(IndicatorPoint), rows)
 
 
 def indicator_series(

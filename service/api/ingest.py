@@ -81,7 +81,7 @@ def parse_event_json(body: bytes) -> WireEvent:
 
 
 def _as_service_error(exc: ValidationError) -> ServiceError:
-    errs = exc.errors(include_input=False)
+    errs: list[Any] = list(exc.errors(include_input=False))
     if any(e["type"] == "json_invalid" for e in errs):
         return BadRequestError(
             "the body is not valid JSON", errors=[{"field": "body", "message": "malformed JSON"}]
