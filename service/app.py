@@ -123,17 +123,22 @@ class Scheduler:
 class BodyLimitMiddleware:
     """413 for any body over ``limit_bytes`` (declared or streamed/chunked)."""
 
-    def __init__(self, app: ASGIApp, *, limit_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, *, limit_bytes: int, events_limit_bytes: int) -> None:
         self.app = app
         self.limit_bytes = limit_bytes
+        self.events_limit_bytes = events_limit_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        too_large = PayloadTooLargeError(f"body is over the limit of {self.limit_bytes} bytes")
+        path = str(scope.get("path", ""))
+        # event routes enforce their own (larger) limits while reading the body
+        events = path.endswith("/events") or path.endswith("/events:bulk")
+        limit = self.events_limit_bytes if events else self.limit_bytes
+        too_large = PayloadTooLargeError(f"body is over the limit of {limit} bytes")
         for name, value in scope.get("headers", []):
-            if name == b"content-length" and value.isdigit() and int(value) > self.limit_bytes:
+            if name == b"content-length" and value.isdigit() and int(value) > limit:
                 await error_response(too_large, instance=scope["path"])(scope, receive, send)
                 return
         received = 0
@@ -144,7 +149,7 @@ class BodyLimitMiddleware:
             message = await receive()
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
-                if received > self.limit_bytes:
+                if received > limit:
                     raise too_large
             return message
 
@@ -230,8 +235,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(alarms.router)
     app.include_router(health.router)
     mount_dashboard(app, settings)
-    limit = max(settings.max_bulk_bytes, settings.max_event_bytes, settings.max_other_bytes)
-    app.add_middleware(BodyLimitMiddleware, limit_bytes=limit)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        limit_bytes=settings.max_other_bytes,
+        events_limit_bytes=max(settings.max_bulk_bytes, settings.max_event_bytes),
+    )
 
     @app.middleware("http")
     async def _observe(request: Any, call_next: Callable[[Any], Awaitable[Any]]) -> Any:
