@@ -3,8 +3,9 @@
 ``POST {url}/v1/bridges/{bridge_id}/events`` with ``Authorization: Bearer TOKEN`` and the wire
 event as JSON (contract 4). 201 (stored) and 200 (exact duplicate) are success; network errors
 and 5xx are retried with exponential back-off, always with the same body, so a retry is
-idempotent (the ``event_id`` identifies the event) and nothing is ever counted twice. Any other
-status stops the player with :class:`~simulator.errors.DeliveryError`.
+idempotent (the ``event_id`` identifies the event) and nothing is ever counted twice; 408 and 429
+are retried the same way. Any other status (409 conflict, 404, 401/403, 422, 413) stops the player
+with :class:`~simulator.errors.DeliveryError`.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from simulator.dataset import manifest, simulate_events
 from simulator.errors import DeliveryError
 from simulator.scenario import Scenario
 
-RETRYABLE_STATUS = frozenset({500, 502, 503, 504})
+RETRYABLE_STATUS = frozenset({408, 429})  # besides every 5xx
 
 
 @dataclass
@@ -56,7 +57,7 @@ def _post_with_retry(
             report.statuses[resp.status_code] = report.statuses.get(resp.status_code, 0) + 1
             if resp.status_code in (200, 201):
                 return resp.status_code
-            if resp.status_code not in RETRYABLE_STATUS:
+            if resp.status_code < 500 and resp.status_code not in RETRYABLE_STATUS:
                 raise DeliveryError(
                     f"event {body.get('event_id')}: HTTP {resp.status_code}: {resp.text[:500]}",
                     status_code=resp.status_code,
