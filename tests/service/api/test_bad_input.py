@@ -253,7 +253,7 @@ def _bridge() -> dict[str, Any]:
 
 
 async def test_other_bodies_have_their_own_limit(api_factory: Callable[..., Any]) -> None:
-    api: Api = await api_factory(max_other_bytes=2_000)
+    api: Api = await api_factory(max_other_bytes=1_000)
     before = api.stored_state()
     big = {**_bridge(), "name": "x" * 150, "spans_m": [1.0] * 190, "pier_positions_m": []}
     r = await api.client.put("/v1/bridges/b9", json=big, headers=api.auth())
