@@ -117,19 +117,24 @@ async def _expect_problem(
     assert api.stored_state() == before
 
 
-@pytest.mark.parametrize(("name", "build", "status", "field"), CASES, ids=[c[0] for c in CASES])
-async def test_bad_event_is_refused_and_nothing_changes(
-    seeded: Api, name: str, build: Callable[[dict[str, Any]], bytes], status: int, field: str | None
-) -> None:
+async def test_bad_events_are_refused_and_nothing_changes(seeded: Api) -> None:
+    """Every case of CASES, one after the other on the same database (keeps the suite fast)."""
     api = seeded
-    before = api.stored_state()
-    body = build(make_event(3))
-    r = await api.client.post(
-        "/v1/bridges/b1/events",
-        content=body,
-        headers={**api.auth("ingest"), "Content-Type": "application/json"},
-    )
-    await _expect_problem(api, r, status, field, before)
+    failures = []
+    for name, build, status, field in CASES:
+        before = api.stored_state()
+        body = build(make_event(3))
+        r = await api.client.post(
+            "/v1/bridges/b1/events",
+            content=body,
+            headers={**api.auth("ingest"), "Content-Type": "application/json"},
+        )
+        try:
+            await _expect_problem(api, r, status, field, before)
+        except AssertionError as exc:
+            failures.append(f"{name}: {exc}")
+    assert failures == []
+    assert len(CASES) >= 25
 
 
 async def test_repeated_sequence_is_a_conflict(seeded: Api) -> None:
@@ -228,22 +233,27 @@ async def test_bulk_reports_each_bad_event_and_stores_the_good(seeded: Api) -> N
     assert r.json()["results"][1]["errors"][0]["field"] == "speed_m_s"
 
 
-@pytest.mark.parametrize(
-    ("change", "field"),
-    [
-        ({"spans_m": []}, "spans_m"),
-        ({"spans_m": [20.0, -1.0]}, "spans_m[1]"),
-        ({"baseline_events": 0}, "baseline_events"),
-        ({"pier_positions_m": [40.0, 20.0]}, "pier_positions_m"),
-        ({"engine_options": {"no_such_setting": 1}}, "engine_options.no_such_setting"),
-        ({"batch_sizes": [5, 5]}, "batch_sizes"),
-        ({"colour": "red"}, "colour"),
-    ],
-)
-async def test_bad_bridge_is_refused(api: Api, change: dict[str, Any], field: str) -> None:
-    before = api.stored_state()
-    r = await api.client.put("/v1/bridges/b2", json={**_bridge(), **change}, headers=api.auth())
-    await _expect_problem(api, r, 422, field, before)
+BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
+    ({"spans_m": []}, "spans_m"),
+    ({"spans_m": [20.0, -1.0]}, "spans_m[1]"),
+    ({"baseline_events": 0}, "baseline_events"),
+    ({"pier_positions_m": [40.0, 20.0]}, "pier_positions_m"),
+    ({"engine_options": {"no_such_setting": 1}}, "engine_options.no_such_setting"),
+    ({"batch_sizes": [5, 5]}, "batch_sizes"),
+    ({"colour": "red"}, "colour"),
+]
+
+
+async def test_bad_bridges_are_refused(api: Api) -> None:
+    failures = []
+    for change, field in BAD_BRIDGES:
+        before = api.stored_state()
+        r = await api.client.put("/v1/bridges/b2", json={**_bridge(), **change}, headers=api.auth())
+        try:
+            await _expect_problem(api, r, 422, field, before)
+        except AssertionError as exc:
+            failures.append(f"{change}: {exc}")
+    assert failures == []
 
 
 def _bridge() -> dict[str, Any]:
