@@ -13,6 +13,7 @@ Measured in one run:
 from __future__ import annotations
 
 import os
+import resource
 import statistics
 import tempfile
 import time
@@ -126,16 +127,26 @@ def run() -> str:
         "",
     ]
     sc = paper_blind_test()
+    load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
+        c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        m0 = time.process_time()
         t0 = time.perf_counter()
         write_dataset(sc, Path(tmp) / "data", Path(tmp) / "answer", workers=None)
         wall = time.perf_counter() - t0
+        c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime) + time.process_time() - m0
         size_mb = (Path(tmp) / "data" / "events.jsonl.gz").stat().st_size / 1e6
+    load_after = os.getloadavg()[0]
+    cores = os.cpu_count() or 1
     verdict = "met" if wall <= 180 else "MISSED"
     lines += [
         f"`paper-blind-test` preset ({sc.n_events} carriage events, seed {sc.seed}, "
-        f"{os.cpu_count()} workers): wall time **{wall:.0f} s** (one run; target <= 180 s: "
-        f"**{verdict}**), events.jsonl.gz {size_mb:.0f} MB.",
+        f"{cores} workers): wall time **{wall:.0f} s** (one run; target <= 180 s: "
+        f"**{verdict}**), total CPU {cpu:.0f} s (= {cpu / sc.n_events:.3f} s per event, "
+        f"{cpu / cores:.0f} s of wall on {cores} otherwise idle cores), "
+        f"events.jsonl.gz {size_mb:.0f} MB. Load average {load_before:.1f} before, "
+        f"{load_after:.1f} after (other jobs share the machine; wall time suffers first).",
     ]
     return "\n".join(lines) + "\n"
 
