@@ -234,6 +234,8 @@ def simulate_events(
         raise ScenarioError("workers", "must be >= 1")
     line = line_setup(sc)
     n_workers = min(n_workers, sc.n_events)
+    if multiprocessing.current_process().daemon:
+        n_workers = 1  # a pool worker may not start its own pool
     sequences = range(1, sc.n_events + 1)
     if n_workers == 1:
         sim = EventSimulator(sc, line)
