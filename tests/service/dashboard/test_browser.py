@@ -51,7 +51,6 @@ def _require_chromium() -> None:
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveService]:
-    _require_chromium()
     data = make_dataset(tmp_path_factory.mktemp("dashboard-data"))
     with live_service(data, tmp_path_factory.mktemp("dashboard-db")) as svc:
         yield svc
@@ -214,3 +213,25 @@ def test_login_refuses_bad_and_ingest_tokens(service: LiveService) -> None:
         assert r.status_code == 303 and r.headers["location"] == "/"
         cookie = r.headers["set-cookie"].lower()
         assert "httponly" in cookie and "samesite=strict" in cookie
+
+
+def test_report_from_the_service(service: LiveService, tmp_path: Path) -> None:
+    from service.report import report_data_from_api, write_report
+
+    data = report_data_from_api(service.url, service.bridge_id, token=service.tokens["read"])
+    with service.client("read") as c:
+        bridge = c.get(f"/v1/bridges/{service.bridge_id}").json()
+        alarms = c.get("/v1/dashboard/alarms").json()["alarms"]
+    assert data.events_processed == bridge["processed_through_sequence"]
+    assert sorted(data.series) == [10, 25]
+    assert len(data.alarms) == len(alarms)
+    assert data.baseline is not None and data.delta is not None
+    assert data.delta["batch_size"] == 25
+    out = tmp_path / "service.html"
+    assert write_report(data, out) == "html"
+    assert out.read_text().count("data:image/png") == 4
+    # a read token is needed: without one the service refuses and the report says why
+    from service.report import ReportError
+
+    with pytest.raises(ReportError, match="HTTP 401"):
+        report_data_from_api(service.url, service.bridge_id, token=None)

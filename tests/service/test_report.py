@@ -1,0 +1,206 @@
+"""The static report and the figure recomputations behind it and the dashboard.
+
+Known answers: the recomputed Fig. 13 and baseline matrices equal what the engine itself holds
+for the same records; ``|ΔM|`` of a batch against itself is zero. Then the report renders a
+small synthetic dataset to PDF and HTML, through the function and through ``scourwatch``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from typer.testing import CliRunner
+
+from service.dashboard import figures
+from service.detection.pipeline import BridgeGeometry, Engine, EngineConfig, EventInput
+from service.detection.positioning import position_grid_m
+from service.report import ReportData, report_data_from_dataset, write_report
+
+GEOMETRY = BridgeGeometry(spans_m=(20.0,) * 6, pier_positions_m=(20.0, 40.0, 60.0, 80.0, 100.0))
+N_BASELINE = 12
+N_EVENTS = 40
+ONSET = 24
+
+
+def synthetic_event(sequence: int, *, scoured: bool) -> dict[str, Any]:
+    """Noise plus a 3.7 Hz response over the bridge (60–180 m from the recording start) and,
+    when scoured, a 6.5 Hz component over 130–150 m (the 80 m pier). [m/s²]"""
+    rng = np.random.default_rng([7, sequence])
+    speed_m_s = 28.0 + 4.0 * rng.random()
+    fs = 400.0
+    n = int(250.0 / speed_m_s * fs)
+    t = np.arange(n) / fs
+    x_m = speed_m_s * t
+    accel = 0.05 * rng.standard_normal(n) + 0.2 * np.sin(2 * np.pi * 3.7 * t) * (
+        (x_m > 60.0) & (x_m < 180.0)
+    )
+    if scoured:
+        accel += 0.3 * np.sin(2 * np.pi * 6.5 * t) * ((x_m > 130.0) & (x_m < 150.0))
+    return {
+        "event_id": f"syn-{sequence:05d}",
+        "sequence": sequence,
+        "recorded_at": f"2026-01-01T{sequence // 3600:02d}:{sequence // 60 % 60:02d}:"
+        f"{sequence % 60:02d}Z",
+        "sample_rate_hz": fs,
+        "speed_m_s": speed_m_s,
+        "accel_m_s2": [float(a) for a in accel],
+    }
+
+
+def _record(ev: dict[str, Any]) -> figures.Record:
+    return figures.Record(
+        sample_rate_hz=ev["sample_rate_hz"],
+        speed_m_s=ev["speed_m_s"],
+        accel_m_s2=np.asarray(ev["accel_m_s2"], dtype=np.float64),
+    )
+
+
+@pytest.fixture(scope="module")
+def events() -> list[dict[str, Any]]:
+    return [synthetic_event(i, scoured=i >= ONSET) for i in range(1, N_EVENTS + 1)]
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory: pytest.TempPathFactory, events: list[dict[str, Any]]) -> Path:
+    d = tmp_path_factory.mktemp("report-dataset")
+    manifest = {
+        "format": "scour-events/1",
+        "bridge": {
+            "id": "syn-bridge",
+            "name": "Synthetic six-span bridge",
+            "length_m": 120.0,
+            "spans_m": list(GEOMETRY.spans_m),
+            "pier_positions_m": list(GEOMETRY.pier_positions_m),
+        },
+        "baseline_events": N_BASELINE,
+        "description": f"{N_EVENTS} synthetic crossings",
+    }
+    (d / "manifest.json").write_text(json.dumps(manifest))
+    with open(d / "events.jsonl", "w", encoding="utf-8") as f:
+        for ev in events:
+            f.write(json.dumps(ev) + "\n")
+    return d
+
+
+def test_recomputed_baseline_matrices_equal_the_engines(events: list[dict[str, Any]]) -> None:
+    config = EngineConfig(baseline_events=N_BASELINE, batch_sizes=(4,))
+    engine = Engine(GEOMETRY, config)
+    baseline = None
+    for ev in events[:N_BASELINE]:
+        result = engine.process(
+            EventInput(
+                sequence=ev["sequence"],
+                sample_rate_hz=ev["sample_rate_hz"],
+                speed_m_s=ev["speed_m_s"],
+                accel_m_s2=np.asarray(ev["accel_m_s2"]),
+            )
+        )
+        baseline = result.baseline or baseline
+    assert baseline is not None and engine.baseline_record_mean is not None
+    records = [_record(ev) for ev in events[:N_BASELINE]]
+    bank = figures.filter_bank(config)
+    # Fig. 13: the engine's own accumulation over distance from the recording start
+    x_ref, m_ref = engine.baseline_record_mean
+    x, m = figures.record_mean_moduli(records, bank=bank, step_m=config.record_step_m)
+    assert_allclose(x, x_ref)
+    assert_allclose(m, m_ref, rtol=1e-10, atol=1e-12)
+    # Eq. 9 on the bridge grid: the engine keeps float32 matrices, hence the tolerance
+    positions = position_grid_m(
+        start_m=0.0, length_m=GEOMETRY.total_length_m, step_m=config.position_step_m
+    )
+    assert_allclose(positions, baseline.positions_m)
+    healthy = figures.bridge_mean_moduli(
+        records,
+        bank=bank,
+        bridge_start_m=baseline.bridge_start_m,
+        positions_m=positions,
+        ref_rate_hz=records[0].sample_rate_hz,
+    )
+    assert_allclose(healthy, baseline.mean_moduli, rtol=2e-6, atol=1e-6 * healthy.max())
+    # |ΔM| of the baseline against itself vanishes; against a scaled copy it is known
+    assert np.abs(figures.delta_moduli(healthy, baseline.mean_moduli)).max() < 1e-5 * m.max()
+    assert_allclose(figures.delta_moduli(healthy, 1.5 * healthy), 0.5 * healthy)
+
+
+def test_delta_and_downsampling_checks() -> None:
+    with pytest.raises(ValueError, match="shapes differ"):
+        figures.delta_moduli(np.zeros((2, 3)), np.zeros((3, 2)))
+    x = np.arange(10.0)
+    z = np.vstack([x, 2 * x])
+    xs, zs = figures.downsample_columns(x, z, max_columns=5)
+    assert_allclose(xs, [0.5, 2.5, 4.5, 6.5, 8.5])
+    assert_allclose(zs, [[0.5, 2.5, 4.5, 6.5, 8.5], [1, 5, 9, 13, 17]])
+    with pytest.raises(ValueError, match="records"):
+        figures.record_mean_moduli([], bank=figures.filter_bank(EngineConfig()), step_m=1.0)
+
+
+@pytest.fixture(scope="module")
+def report_data(dataset_dir: Path) -> ReportData:
+    return report_data_from_dataset(dataset_dir, batch_sizes=(8, 4))
+
+
+def test_report_data_from_a_dataset(report_data: ReportData, dataset_dir: Path) -> None:
+    d = report_data
+    assert d.bridge_id == "syn-bridge" and d.events_processed == N_EVENTS
+    assert sorted(d.series) == [4, 8]
+    for b, s in d.series.items():
+        # one moving-batch point per event from the baseline's last event on
+        assert s.sequence == list(range(N_BASELINE, N_EVENTS + 1)), b
+        assert len(s.si) == len(s.location_m) == len(s.limit)
+    assert d.baseline is not None and d.delta is not None
+    bl = d.baseline
+    assert np.asarray(bl["mean_moduli"]).shape == (
+        len(bl["frequencies_hz"]),
+        len(bl["positions_m"]),
+    )
+    # the synthetic bridge response spans 60–180 m from the recording start
+    assert 45.0 < bl["bridge_start_m"] < 75.0 and 165.0 < bl["bridge_end_m"] < 195.0
+    dm = np.asarray(d.delta["delta_moduli"])
+    assert dm.shape == (len(d.delta["frequencies_hz"]), len(d.delta["positions_m"]))
+    assert (d.delta["first_sequence"], d.delta["last_sequence"]) == (N_EVENTS - 7, N_EVENTS)
+    # the scour signal lies over 70–90 m of the bridge: |ΔM| peaks there (±15 m)
+    profile = dm.sum(axis=0)
+    peak_m = float(np.asarray(d.delta["positions_m"])[int(np.argmax(profile))])
+    assert abs(peak_m - (80.0 + 60.0 - bl["bridge_start_m"])) < 15.0, peak_m
+
+
+def test_report_renders_pdf_and_html(report_data: ReportData, tmp_path: Path) -> None:
+    pdf, page = tmp_path / "r.pdf", tmp_path / "r.html"
+    assert write_report(report_data, pdf) == "pdf"
+    assert write_report(report_data, page) == "html"
+    data = pdf.read_bytes()
+    assert data.startswith(b"%PDF")
+    assert data.count(b"/Type /Page\n") + data.count(b"/Type /Page ") >= 5  # summary + 4 figures
+    text = page.read_text()
+    assert text.count('src="data:image/png;base64,') == 4
+    for caption in ("Fig. 14", "Fig. 15", "Fig. 13", "Fig. 9"):
+        assert caption in text
+    assert report_data.verdict() in text
+
+
+def test_report_command(dataset_dir: Path, tmp_path: Path) -> None:
+    from service.cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "cli.html"
+    r = runner.invoke(app, ["report", str(dataset_dir), str(out), "--batch-sizes", "8,4", "--json"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout.strip().splitlines()[-1])
+    assert doc["format"] == "html" and doc["events_processed"] == N_EVENTS
+    assert all(doc["figures"].values())
+    assert out.read_text().count("data:image/png") == 4
+    bad = runner.invoke(app, ["report", str(dataset_dir), str(tmp_path / "x.docx")])
+    assert bad.exit_code == 2 and "must end in .pdf or .html" in bad.output
+    bad = runner.invoke(app, ["report", str(tmp_path), str(out)])
+    assert bad.exit_code == 2 and "not a dataset directory" in bad.output
+    bad = runner.invoke(app, ["report", "--url", "http://127.0.0.1:9", str(out)])
+    assert bad.exit_code == 2 and "--bridge is required" in bad.output
+    bad = runner.invoke(app, ["report", "--url", "http://127.0.0.1:9", "--bridge", "b", str(out)])
+    assert bad.exit_code == 2 and "GET /v1/bridges/b" in bad.output
+    bad = runner.invoke(app, ["report", str(dataset_dir), str(out), "--batch-sizes", "a,b"])
+    assert bad.exit_code == 2 and "--batch-sizes" in bad.output
