@@ -53,7 +53,8 @@ class FigureCache:
 
 
 def _round(matrix: np.ndarray) -> list[list[float]]:
-    return np.asarray(matrix, dtype=np.float32).round(6).tolist()  # type: ignore[no-any-return]
+    out: list[list[float]] = np.asarray(matrix, dtype=np.float32).round(6).tolist()
+    return out
 
 
 def _bridge(session: Any, bridge_id: str) -> Bridge:

@@ -134,7 +134,7 @@ def test_delta_and_downsampling_checks() -> None:
     z = np.vstack([x, 2 * x])
     xs, zs = figures.downsample_columns(x, z, max_columns=5)
     assert_allclose(xs, [0.5, 2.5, 4.5, 6.5, 8.5])
-    assert_allclose(zs, [[0.5, 2.5, 4.5, 6.5, 8.5], [1, 5, 9, 13, 17]])
+    assert_allclose(zs, np.array([[0.5, 2.5, 4.5, 6.5, 8.5], [1.0, 5.0, 9.0, 13.0, 17.0]]))
     with pytest.raises(ValueError, match="records"):
         figures.record_mean_moduli([], bank=figures.filter_bank(EngineConfig()), step_m=1.0)
 
