@@ -248,3 +248,38 @@ def test_condensed_idle_track_stays_close_to_the_whole_structure(fra_profile: Pr
     err = cond.sensor_accel_m_s2 - ref
     assert np.sqrt(np.mean(err**2)) < 0.01 * rms
     assert np.max(np.abs(err)) < 0.05 * rms
+
+
+@pytest.mark.slow
+def test_carriage_on_track_feels_scour_at_40m_most_around_40m(fra_profile: Profile) -> None:
+    """The §5 model (carriage, track, 6 spans), same vehicle, healthy vs 30 % at 40 m."""
+    p = BridgeParams(spans_m=(20.0,) * 6)
+    veh = carriage(CarriageParams())
+    speed = 105 / 3.6
+    n = int((40.0 + 120.0 + 40.0) / speed * 400) + 1
+    acc = {}
+    for scoured in (False, True):
+        kf = foundation_stiffnesses(
+            p, scour_pier_m=40.0 if scoured else None, severity=0.3 if scoured else 0.0
+        )
+        st = build_structure(
+            bridge=p,
+            foundation_stiffness_n_m=kf,
+            track=TrackParams(),
+            x_start_m=-40.0 - 21.0 - 15.0,
+            x_end_m=120.0 + 40.0 + 15.0,
+        )
+        acc[scoured] = simulate_crossing(
+            prepare(st, dt_s=1 / 400),
+            veh,
+            fra_profile,
+            x_lead_start_m=-40.0,
+            speed_m_s=speed,
+            n_samples=n,
+        ).sensor_accel_m_s2
+    x = -40.0 + speed * np.arange(n) / 400
+    diff = np.abs(acc[True] - acc[False])
+    assert np.max(diff[x < -15.0]) < 1e-9  # no difference before the bridge
+    centres = np.arange(5.0, 120.0, 5.0)
+    rms = [float(np.sqrt(np.mean(diff[(x >= c - 10) & (x < c + 10)] ** 2))) for c in centres]
+    assert 25.0 <= centres[int(np.argmax(rms))] <= 65.0
