@@ -132,8 +132,6 @@ def build_scenario(
         n = spans if spans is not None else len(base.spans_m)
         length = span_length_m if span_length_m is not None else base.spans_m[0]
         changes["spans_m"] = (float(length),) * int(n)
-        if onset is None and base.onset_sequence is not None and pier_m is None:
-            changes["onset_sequence"] = None
     return dataclasses.replace(base, **changes)
 
 

@@ -82,10 +82,19 @@ class Scenario:
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise ScenarioError("model", f"must be one of {MODELS}, got {self.model!r}")
-        if not isinstance(self.n_events, int) or self.n_events < 1:
-            raise ScenarioError("n_events", "must be an integer >= 1")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ScenarioError("seed", "must be an integer >= 0")
+        for name in ("n_events", "seed", "baseline_events", "substeps"):
+            val = getattr(self, name)
+            if not isinstance(val, int | np.integer) or isinstance(val, bool):
+                raise ScenarioError(name, "must be an integer")
+            object.__setattr__(self, name, int(val))
+        if self.onset_sequence is not None:
+            if not isinstance(self.onset_sequence, int | np.integer):
+                raise ScenarioError("onset_sequence", "must be an integer or None")
+            object.__setattr__(self, "onset_sequence", int(self.onset_sequence))
+        if self.n_events < 1:
+            raise ScenarioError("n_events", "must be >= 1")
+        if self.seed < 0:
+            raise ScenarioError("seed", "must be >= 0")
         object.__setattr__(self, "spans_m", tuple(float(s) for s in self.spans_m))
         if not self.spans_m or any(not s > 0 for s in self.spans_m):
             raise ScenarioError("spans_m", "needs at least one span, every span > 0 m")
@@ -122,8 +131,8 @@ class Scenario:
             raise ScenarioError("trigger_jitter_s", "must be >= 0 s")
         if not _ID_RE.match(self.bridge_id) or len(self.bridge_id) > 64:
             raise ScenarioError("bridge_id", "use [A-Za-z0-9._-], at most 64 characters")
-        if not isinstance(self.substeps, int) or self.substeps < 1:
-            raise ScenarioError("substeps", "must be an integer >= 1")
+        if self.substeps < 1:
+            raise ScenarioError("substeps", "must be >= 1")
         if not -1.0 / 3.0 <= self.hht_alpha <= 0.0:
             raise ScenarioError("hht_alpha", "must be in [-1/3, 0]")
         if not self.event_interval_s > 0:
