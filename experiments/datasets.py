@@ -145,6 +145,18 @@ def grid_scenario(pier_m: float, severity: float) -> Scenario:
     )
 
 
+def is_cached(sc: Scenario, *, label: str) -> bool:
+    """Whether the dataset of ``sc`` is already in the cache."""
+    root = cache_root() / f"{label}-{scenario_key(sc)}"
+    return (root / "data" / "events.jsonl.gz").is_file() and (
+        root / "answer" / "answer.json"
+    ).is_file()
+
+
+def grid_cached(pier_m: float, severity: float) -> bool:
+    return is_cached(grid_scenario(pier_m, severity), label=f"grid-{pier_m:g}-{severity:g}")
+
+
 def blind_dataset() -> tuple[Path, Path]:
     return dataset(blind_test(), label="blind")
 

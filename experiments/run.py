@@ -208,7 +208,8 @@ def _fig13(engine: Engine, answer: dict[str, Any], path: Path) -> None:
     ax.set_xlabel("distance from the recording start [m]")
     ax.set_ylabel("frequency [Hz]")
     ax.set_title(
-        "Fig. 13 equivalent: baseline mean moduli (row-normalised); white dashed = true ends, red = estimate"
+        "Fig. 13 equivalent: baseline mean moduli (row-normalised); "
+        "white dashed = true ends, red = estimate"
     )
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -275,13 +276,15 @@ def blind_section(
         heading,
         "",
         f"Truth: onset {onset}, pier {answer['pier_position_m']} m, severity "
-        f"{answer['severity']:.0%}, bridge start {answer['bridge_start_m']:.2f} m from the recording "
-        f"start. {r0['events']} events, analysed twice (alarms driven by each indicator) in {wall:.0f} s.",
+        f"{answer['severity']:.0%}, bridge start {answer['bridge_start_m']:.2f} m from the "
+        f"recording start. {r0['events']} events, analysed twice (alarms driven by each "
+        f"indicator) in {wall:.0f} s.",
         "",
         f"Bridge ends: estimated {r0['bridge_start_m']:.2f} m – {r0['bridge_end_m']:.2f} m, error "
         f"{r0['bridge_start_m'] - answer['bridge_start_m']:+.2f} m (target ±1 m).",
         "",
-        "| indicator | chart | batch | first alarm (event) | delay | S.I. / limit | location [m] | nearest pier | false alarms before onset |",
+        "| indicator | chart | batch | first alarm (event) | delay | S.I. / limit "
+        "| location [m] | nearest pier | false alarms before onset |",
         "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     summary: dict[str, Any] = {"answer": answer, "bridge_start_m": r0["bridge_start_m"]}
@@ -310,7 +313,8 @@ def blind_section(
                     rows.append(f"| {ind} | {chart} | {b} | – | – | – | – | – | {len(before)} |")
     rows += [
         "",
-        f"Score (first alarm of any chart of the driving indicator): improved {json.dumps(summary['improved'])}; "
+        "Score (first alarm of any chart of the driving indicator): "
+        f"improved {json.dumps(summary['improved'])}; "
         f"paper {json.dumps(summary['paper'])}.",
         "",
     ]
@@ -373,7 +377,8 @@ def grid_section(fig_dir: Path, *, severities: tuple[float, ...]) -> list[str]:
         "## 5. §5.3: every pier × severity, 200 healthy versus 200 scoured (batches of 200)",
         "",
         f"Baseline = blind-test events 1–200 (bridge start estimated {ends[0]:.2f} m, true "
-        f"{true_start:.2f} m: every location below carries that {ends[0] - true_start:+.2f} m offset). "
+        f"{true_start:.2f} m: every location below carries that "
+        f"{ends[0] - true_start:+.2f} m offset). "
         "Scoured batch = 200 other vehicles (events 201–400 of the scenario). Location = argmax of "
         "the indicator profile, metres from the estimated bridge start.",
         "",
@@ -396,7 +401,8 @@ def grid_section(fig_dir: Path, *, severities: tuple[float, ...]) -> list[str]:
             rows.append(f"| {sev:.1%} | " + " | ".join(cells) + " |")
         rows += [
             "",
-            f"{ind}: {hits} of {len(severities) * len(ds.PIERS_M)} within 3 m (paper's Table 5: 17 of 20).",
+            f"{ind}: {hits} of {len(severities) * len(ds.PIERS_M)} within 3 m "
+            "(paper's Table 5: 17 of 20).",
             "",
         ]
     fig, axes = plt.subplots(1, 2, figsize=(13, 4))
@@ -433,6 +439,11 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--output", default="docs/results.md")
     parser.add_argument("--skip-grid", action="store_true")
+    parser.add_argument(
+        "--cached-grid-only",
+        action="store_true",
+        help="only the §5.3 severities whose five datasets are already simulated",
+    )
     args = parser.parse_args(argv)
     out = Path(args.output)
     fig_dir = out.parent / FIG_DIR_NAME
@@ -477,8 +488,20 @@ def main(argv: list[str] | None = None) -> None:
     )
     lines += rows
     if not args.skip_grid:
-        sev = tuple(s for s in ds.SEVERITIES)
-        lines += grid_section(fig_dir, severities=sev)
+        sev = tuple(
+            s
+            for s in ds.SEVERITIES
+            if not args.cached_grid_only or all(ds.grid_cached(p, s) for p in ds.PIERS_M)
+        )
+        if sev != ds.SEVERITIES:
+            lines += [
+                "> §5.3 grid: only severities "
+                + ", ".join(f"{s:.1%}" for s in sev)
+                + " were simulated in time for this run (simulator ≈ 0.6 s per event).",
+                "",
+            ]
+        if sev:
+            lines += grid_section(fig_dir, severities=sev)
     lines += [f"_Generated in {time.perf_counter() - t0:.0f} s._", ""]
     out.write_text("\n".join(lines), encoding="utf-8")
 

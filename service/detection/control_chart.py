@@ -30,6 +30,7 @@ whole alarm system of a bridge (every chart of the driving indicator), split eve
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -193,7 +194,9 @@ def bootstrap_streams(
     # float32 arithmetic: the calibration needs 1e-5 relative accuracy, not bit identity.
     flat = np.ascontiguousarray(pool.reshape(n_pool, -1), dtype=np.float32)
     u = (pool_speeds_m_s - speed_model.center_m_s) / speed_model.scale_m_s
-    phi = (u[:, None] ** np.arange(speed_model.degree + 1, dtype=np.float64)[None, :]).astype(np.float32)
+    phi = (u[:, None] ** np.arange(speed_model.degree + 1, dtype=np.float64)[None, :]).astype(
+        np.float32
+    )
     out: dict[tuple[int, str], list[NDArray[np.float64]]] = {}
     b_max = max(batch_sizes)
     for _ in range(replicates):
@@ -246,12 +249,133 @@ def bootstrap_streams(
                 phi_bar = psum / b
                 resid = mean - phi_bar @ beta
                 lev = np.einsum("kp,pq,kq->k", phi_bar, gram_inv, phi_bar)
-                z = resid * (inv_sigma[None, :] / np.sqrt(1.0 / b + lev).astype(np.float32)[:, None])
+                z = resid * (
+                    inv_sigma[None, :] / np.sqrt(1.0 / b + lev).astype(np.float32)[:, None]
+                )
                 improved[k : k + kk] = (z * z).reshape(kk, *shape).mean(axis=1).max(axis=1)
                 k += kk
             out.setdefault((b, "paper"), []).append(paper)
             out.setdefault((b, "improved"), []).append(improved)
     return out
+
+
+_GH_NODES, _GH_WEIGHTS = np.polynomial.hermite_e.hermegauss(9)
+_GH_WEIGHTS = _GH_WEIGHTS / _GH_WEIGHTS.sum()
+
+
+def variance_components(
+    series: list[NDArray[np.float64]],
+) -> tuple[float, float, list[NDArray[np.float64]]]:
+    """Split log statistics of bootstrap replicates into a baseline offset and a batch part.
+
+    Each replicate has its own bootstrap baseline, whose estimation error shifts the whole
+    series (a fixed offset for the life of a bridge). Returns the grand mean μ, the standard
+    deviation σ_b of the replicate means (the offset; slightly overestimated, conservative) and
+    the replicate series centred on their own means (the batch-to-batch part).
+    """
+    means = np.array([float(x.mean()) for x in series])
+    mu = float(means.mean())
+    sd_b = float(means.std(ddof=1)) if means.size > 1 else 0.0
+    return mu, sd_b, [x - m for x, m in zip(series, means, strict=True)]
+
+
+def _tail_fit(series: list[NDArray[np.float64]], *, n_levels: int = 60) -> NDArray[np.float64]:
+    """Quadratic fit of log upcrossing rate per event against level (Rice form), see above."""
+    allv = np.concatenate(series)
+    total = float(sum(x.size for x in series))
+    levels = np.quantile(allv, np.linspace(0.5, 1.0, n_levels, endpoint=False))
+    counts = np.zeros(levels.size)
+    for x in series:
+        above = x[None, :] > levels[:, None]
+        counts += np.sum(above[:, 1:] & ~above[:, :-1], axis=1) + above[:, 0]
+    keep = counts >= 5
+    lv, lr = levels[keep], np.log(counts[keep] / total)
+    if lv.size >= 4:
+        coef = np.polyfit(lv, lr, 2)
+        if coef[0] < 0:
+            return coef
+    if lv.size >= 2:
+        slope, intercept = (
+            np.polyfit(lv[lv >= np.median(lv)], lr[lv >= np.median(lv)], 1)
+            if lv.size >= 4
+            else np.polyfit(lv, lr, 1)
+        )
+        if slope < 0:
+            return np.array([0.0, slope, intercept])
+    # no usable tail: a steep exponential through the largest value seen
+    return np.array(
+        [
+            0.0,
+            -10.0 / max(float(np.std(allv)), 1e-12),
+            10.0 * float(allv.max()) / max(float(np.std(allv)), 1e-12) + math.log(1.0 / total),
+        ]
+    )
+
+
+def _solve_decreasing(
+    fn: Callable[[float], float], target: float, lo: float, hi: float, iters: int = 60
+) -> float:
+    """Bisection for a decreasing function ``fn(x) = target`` on [lo, hi]."""
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        if fn(mid) > target:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def moving_limit(
+    log_series: list[NDArray[np.float64]], *, target_rate: float
+) -> tuple[float, dict[str, float]]:
+    """Limit (in log S.I.) of the moving chart: upcrossing rate averaged over baseline offsets.
+
+    ``ν(u) = E_δ[ν_w(u - μ - δ)]`` with ``ν_w`` the Rice-form tail fit of the centred
+    replicate series and ``δ ~ N(0, σ_b²)`` (9-point Gauss–Hermite), solved for
+    ``ν(u) = target_rate``; never below the largest value seen.
+    """
+    mu, sd_b, centred = variance_components(log_series)
+    coef = _tail_fit(centred)
+
+    def rate(u: float) -> float:
+        w = u - mu - sd_b * _GH_NODES
+        return float(np.sum(_GH_WEIGHTS * np.exp(np.minimum(np.polyval(coef, w), 0.0))))
+
+    vmax = float(max(x.max() for x in log_series))
+    spread = float(np.concatenate(centred).std()) + sd_b + 1e-12
+    limit = _solve_decreasing(rate, target_rate, mu, vmax + 50.0 * spread)
+    return max(limit, vmax), {
+        "log_mean": mu,
+        "log_sd_between": sd_b,
+        "log_sd_within": float(np.concatenate(centred).std()),
+        "tail_a2": float(coef[0]),
+        "tail_a1": float(coef[1]),
+        "tail_a0": float(coef[2]),
+        "log_max_seen": vmax,
+    }
+
+
+def ewma_limit(
+    mu: float, sd_within: float, sd_between: float, *, target_arl_batches: float, lam: float
+) -> float:
+    """EWMA limit (log S.I.) whose alarm rate averaged over baseline offsets is 1/ARL.
+
+    Conditional on an offset δ the chart is an EWMA of N(μ + δ, σ_w²) batches; its ARL is the
+    Brook–Evans value. The rate ``E_δ[1/ARL]`` (9-point Gauss–Hermite) is set to the target.
+    """
+    sd_w = max(sd_within, 1e-12)
+    sd = math.sqrt(lam / (2.0 - lam))
+
+    def rate(h: float) -> float:
+        r = 0.0
+        for x, w in zip(_GH_NODES, _GH_WEIGHTS, strict=True):
+            hz = (h - mu - sd_between * x) / sd_w
+            r += w * (1.0 if hz <= -7.5 * sd else 1.0 / ewma_arl(hz, lam=lam, n_states=101))
+        return r
+
+    return _solve_decreasing(
+        rate, 1.0 / target_arl_batches, mu - 5 * sd_w, mu + 12 * (sd_w + sd_between), iters=30
+    )
 
 
 def calibrate(
@@ -288,16 +412,16 @@ def calibrate(
         "arl_per_chart_trains": arl_chart,
         "ewma_lambda": ewma_lambda,
     }
-    factors = {b: ewma_limit_factor(arl_chart / b, lam=ewma_lambda) for b in batch_sizes}
     for (b, ind), series in streams.items():
-        lim, fit = upcrossing_limit(series, target_rate=1.0 / arl_chart)
-        limits[(b, ind, "moving")] = lim
-        logs = np.log(np.maximum(np.concatenate(series), 1e-300))
-        mu, sd = float(logs.mean()), float(logs.std(ddof=1))
-        big_l = factors[b]
-        limits[(b, ind, "ewma")] = math.exp(
-            mu + big_l * sd * math.sqrt(ewma_lambda / (2 - ewma_lambda))
-        )
+        logs = [np.log(np.maximum(x, 1e-300)) for x in series]
+        lim, fit = moving_limit(logs, target_rate=1.0 / arl_chart)
+        limits[(b, ind, "moving")] = math.exp(lim)
+        # EWMA on non-overlapping batches: the batch-to-batch part is the marginal spread of
+        # the centred series (overlapping points are identically distributed).
+        mu, sd_b, centred = variance_components(logs)
+        sd_w = float(np.concatenate(centred).std(ddof=1))
+        h = ewma_limit(mu, sd_w, sd_b, target_arl_batches=arl_chart / b, lam=ewma_lambda)
+        limits[(b, ind, "ewma")] = math.exp(h)
         centers[(b, ind)] = mu
-        details[f"{ind}/{b}"] = {**fit, "log_mean": mu, "log_sd": sd, "ewma_L": big_l}
+        details[f"{ind}/{b}"] = {**fit, "ewma_log_limit": h}
     return ChartCalibration(limits=limits, ewma_center=centers, details=details)

@@ -83,8 +83,8 @@ class EngineConfig:
     record_step_m: float = 0.25  # grid for the bridge-end estimate [m]
     speed_degree: int = 2  # polynomial degree of the speed model
     ewma_lambda: float = 0.2
-    calibration_stream_events: int = 600  # bootstrap stream length per replicate
-    calibration_replicates: int = 4
+    calibration_stream_events: int = 300  # bootstrap stream length per replicate
+    calibration_replicates: int = 12
     working_rate_factor: float = 2.5  # working rate >= factor x band edge (see wavelet.py)
 
 
