@@ -25,31 +25,33 @@ Onset = Annotated[
     int | None, typer.Option("--onset", help="First scoured event (1-based); omit for none.")
 ]
 PierM = Annotated[
-    float | None, typer.Option("--pier-m", help="Scoured pier, metres from the bridge start. [m]")
+    float | None, typer.Option("--pier-m", help="Scoured pier, metres from the bridge start. \\[m]")
 ]
 Severity = Annotated[
-    float | None, typer.Option("--severity", help="Foundation stiffness loss, 0.3 = 30 %. [-]")
+    float | None, typer.Option("--severity", help="Foundation stiffness loss, 0.3 = 30 %. \\[-]")
 ]
 SampleRate = Annotated[
-    float | None, typer.Option("--sample-rate-hz", help="Output sampling rate. [Hz]")
+    float | None, typer.Option("--sample-rate-hz", help="Output sampling rate. \\[Hz]")
 ]
 Spans = Annotated[int | None, typer.Option("--spans", help="Number of equal spans.")]
-SpanLength = Annotated[float | None, typer.Option("--span-length-m", help="Span length. [m]")]
-Noise = Annotated[float | None, typer.Option("--noise", help="Noise level E_p of Eq. 7. [-]")]
+SpanLength = Annotated[float | None, typer.Option("--span-length-m", help="Span length. \\[m]")]
+Noise = Annotated[float | None, typer.Option("--noise", help="Noise level E_p of Eq. 7. \\[-]")]
 Approach = Annotated[
     float | None,
-    typer.Option("--approach-m", help="Recorded approach before the bridge; default: seeded. [m]"),
+    typer.Option(
+        "--approach-m", help="Recorded approach before the bridge; default: seeded. \\[m]"
+    ),
 ]
 Exit = Annotated[
     float | None,
-    typer.Option("--exit-m", help="Recorded exit after the bridge; default: seeded. [m]"),
+    typer.Option("--exit-m", help="Recorded exit after the bridge; default: seeded. \\[m]"),
 ]
 Baseline = Annotated[
     int | None, typer.Option("--baseline-events", help="Events declared healthy in the manifest.")
 ]
 Jitter = Annotated[
     float | None,
-    typer.Option("--jitter-s", help="Per-event trigger jitter of the recording start, ±. [s]"),
+    typer.Option("--jitter-s", help="Per-event trigger jitter of the recording start, ±. \\[s]"),
 ]
 BridgeId = Annotated[str | None, typer.Option("--bridge-id", help="Bridge identifier.")]
 Track = Annotated[
@@ -138,19 +140,19 @@ def build_scenario(
 @app.command()
 def modes(
     spans: Annotated[int, typer.Option("--spans", help="Number of equal spans.")] = 8,
-    span_length_m: Annotated[float, typer.Option("--span-length-m", help="[m]")] = 20.0,
+    span_length_m: Annotated[float, typer.Option("--span-length-m", help="\\[m]")] = 20.0,
     n_modes: Annotated[int, typer.Option("--n-modes", help="How many modes.")] = 10,
-    pier_mass_kg: Annotated[float, typer.Option("--pier-mass-kg", help="[kg]")] = 42e3,
+    pier_mass_kg: Annotated[float, typer.Option("--pier-mass-kg", help="\\[kg]")] = 42e3,
     pier_stiffness_n_m: Annotated[
-        float, typer.Option("--pier-stiffness-n-m", help="[N/m]")
+        float, typer.Option("--pier-stiffness-n-m", help="\\[N/m]")
     ] = 12.5e9,
     foundation_stiffness_n_m: Annotated[
-        float, typer.Option("--foundation-stiffness-n-m", help="[N/m]")
+        float, typer.Option("--foundation-stiffness-n-m", help="\\[N/m]")
     ] = 344e6,
     scour_pier_m: Annotated[
-        float | None, typer.Option("--pier-m", help="Scoured pier position. [m]")
+        float | None, typer.Option("--pier-m", help="Scoured pier position. \\[m]")
     ] = None,
-    severity: Annotated[float, typer.Option("--severity", help="Stiffness loss. [-]")] = 0.0,
+    severity: Annotated[float, typer.Option("--severity", help="Stiffness loss. \\[-]")] = 0.0,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
     """Natural frequencies of the bare bridge (the §2 model, no track), in Hz."""
@@ -271,7 +273,7 @@ def play(
     url: Annotated[str, typer.Option("--url", help="Base URL of the monitoring service.")],
     token: Annotated[str, typer.Option("--token", help="Ingest token (Bearer).")],
     rate: Annotated[
-        float | None, typer.Option("--rate", help="At most this many events per second. [1/s]")
+        float | None, typer.Option("--rate", help="At most this many events per second. \\[1/s]")
     ] = None,
     admin_token: Annotated[
         str | None,
