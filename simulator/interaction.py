@@ -20,7 +20,6 @@ from numpy.typing import NDArray
 
 from simulator.assembly import AssembledMatrices, Assembler, finish
 from simulator.bridge import BridgeParams, add_bridge, bridge_rayleigh
-from simulator.errors import GeometryError
 from simulator.track import TrackParams, add_track
 
 FloatArray = NDArray[np.float64]
@@ -62,12 +61,6 @@ class Structure:
     @property
     def n_dofs(self) -> int:
         return self.matrices.n_dofs
-
-    @property
-    def contact_dof_set(self) -> IntArray:
-        """Sorted unique DOFs of the contact elements."""
-        d = self.contact_dofs.ravel()
-        return np.unique(d[d >= 0])
 
     def contact_x_end_m(self) -> float:
         return float(self.contact_x_left_m[-1] + self.contact_length_m[-1])
@@ -119,30 +112,3 @@ def build_structure(
         deck_length_m=deck.length_m,
         deck_dofs=deck_remap.astype(np.int64),
     )
-
-
-def contact_vector(structure: Structure, x_m: float) -> tuple[IntArray, FloatArray]:
-    """DOFs and Hermite weights of the rail deflection under a wheel at ``x_m`` [m].
-
-    Returns ``(dofs, weights)``, both shape (4,); an empty pair off the contact elements (rigid
-    ground, only possible without track).
-    """
-    xl = structure.contact_x_left_m
-    e = int(np.searchsorted(xl, x_m, side="right")) - 1
-    if e < 0 or x_m > xl[e] + structure.contact_length_m[e]:
-        if structure.with_track:
-            raise GeometryError(f"wheel at {x_m:.3f} m is outside the modelled track")
-        return np.zeros(0, dtype=np.int64), np.zeros(0)
-    le = float(structure.contact_length_m[e])
-    xi = (x_m - float(xl[e])) / le
-    n = np.array(
-        [
-            1 - 3 * xi**2 + 2 * xi**3,
-            le * (xi - 2 * xi**2 + xi**3),
-            3 * xi**2 - 2 * xi**3,
-            le * (-(xi**2) + xi**3),
-        ]
-    )
-    d = structure.contact_dofs[e]
-    keep = d >= 0
-    return d[keep], n[keep]
