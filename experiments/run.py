@@ -374,7 +374,7 @@ def grid_section(fig_dir: Path, *, severities: tuple[float, ...]) -> list[str]:
             d, _ = ds.grid_dataset(pier, sev)
             out[(pier, sev)] = last_points(_events(d, first=201, last=400))
     rows = [
-        "## 5. §5.3: every pier × severity, 200 healthy versus 200 scoured (batches of 200)",
+        "## 6. §5.3: every pier × severity, 200 healthy versus 200 scoured (batches of 200)",
         "",
         f"Baseline = blind-test events 1–200 (bridge start estimated {ends[0]:.2f} m, true "
         f"{true_start:.2f} m: every location below carries that "
@@ -478,16 +478,21 @@ def main(argv: list[str] | None = None) -> None:
         "## 4. Blind-test variant: 20 % at the 80 m pier from event 906",
     )
     lines += rows
-    healthy, healthy_ans = ds.healthy_dataset()
-    rows, _h_sum = blind_section(
-        "healthy",
-        healthy,
-        healthy_ans,
-        fig_dir,
-        "## 6. A healthy run: 1555 events after the baseline",
-    )
-    lines += rows
-    if not args.skip_grid:
+    have_healthy = ds.is_cached(ds.healthy_run(), label="healthy")
+    if have_healthy or not args.cached_grid_only:
+        healthy, healthy_ans = ds.healthy_dataset()
+        rows, _h_sum = blind_section(
+            "healthy",
+            healthy,
+            healthy_ans,
+            fig_dir,
+            "## 5. A healthy run: 1555 events after the baseline",
+        )
+        lines += rows
+        have_healthy = True
+    else:
+        lines += ["## 5. A healthy run", "", "> Not simulated in time for this run.", ""]
+    if not args.skip_grid and have_healthy:
         sev = tuple(
             s
             for s in ds.SEVERITIES

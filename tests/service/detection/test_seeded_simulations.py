@@ -8,6 +8,7 @@ shared by several assertions.
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,19 @@ from service.scoring import score
 
 pytestmark = pytest.mark.slow
 
+#: Simulating a cold cache takes about an hour here (the carriage model runs at ≈0.6 s per
+#: event on 2 cores, six times the simulator's target), far beyond the test budget; unless
+#: SCOURWATCH_SIMULATE=1, a test whose dataset is not cached yet is skipped loudly.
+_SIMULATE = os.environ.get("SCOURWATCH_SIMULATE") == "1"
+
+
+def _need(cached: bool, what: str) -> None:
+    if not cached and not _SIMULATE:
+        pytest.skip(
+            f"{what} is not in the simulation cache {ds.cache_root()}; run `make experiments` "
+            "or set SCOURWATCH_SIMULATE=1 to simulate it here"
+        )
+
 
 def _analyze(d: Path, indicator: str) -> dict[str, Any]:
     manifest = read_manifest(d)
@@ -36,6 +50,7 @@ def _analyze(d: Path, indicator: str) -> dict[str, Any]:
 
 @pytest.fixture(scope="session")
 def blind() -> dict[str, Any]:
+    _need(ds.is_cached(ds.blind_test(), label="blind"), "the blind test")
     d, a = ds.blind_dataset()
     return {
         "answer": read_answer(a),
@@ -46,6 +61,8 @@ def blind() -> dict[str, Any]:
 
 @pytest.fixture(scope="session")
 def variant() -> dict[str, Any]:
+    _need(ds.is_cached(ds.blind_test(), label="blind"), "the blind test")
+    _need(ds.is_cached(ds.blind_variant(), label="variant20-80"), "the 20 % variant")
     d, a = ds.variant_dataset()
     return {
         "answer": read_answer(a),
@@ -56,6 +73,8 @@ def variant() -> dict[str, Any]:
 
 @pytest.fixture(scope="session")
 def healthy() -> dict[str, Any]:
+    _need(ds.is_cached(ds.blind_test(), label="blind"), "the blind test")
+    _need(ds.is_cached(ds.healthy_run(), label="healthy"), "the healthy run")
     d, a = ds.healthy_dataset()
     return {"answer": read_answer(a), "improved": _analyze(d, "improved")}
 
@@ -95,6 +114,7 @@ def test_healthy_run_raises_no_alarm(healthy: dict[str, Any]) -> None:
 
 @pytest.fixture(scope="session")
 def grid_engine_snapshot() -> bytes:
+    _need(ds.is_cached(ds.blind_test(), label="blind"), "the blind test")
     blind_d, _ = ds.blind_dataset()
     engine = Engine(geometry_from_manifest(read_manifest(blind_d)), EngineConfig())
     for ev in iter_events(blind_d):
@@ -109,6 +129,7 @@ def grid_engine_snapshot() -> bytes:
 def test_grid_location_within_3_m(
     grid_engine_snapshot: bytes, pier_m: float, severity: float
 ) -> None:
+    _need(ds.grid_cached(pier_m, severity), f"the §5.3 case {severity:.0%} at {pier_m:g} m")
     d, _ = ds.grid_dataset(pier_m, severity)
     engine = Engine.restore(grid_engine_snapshot)
     res = None
