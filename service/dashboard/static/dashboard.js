@@ -324,6 +324,14 @@
   function alarmDrawHook(state, b) {
     return u => {
       const ctx = u.ctx;
+      const raised = state.alarmsFor(b).map(a => a.raised_at_sequence);
+      if (raised.length) {
+        // shade everything since the first alarm: where the scour shows up
+        const x0 = Math.max(u.bbox.left, u.valToPos(Math.min(...raised), "x", true));
+        ctx.save(); ctx.fillStyle = "rgba(198,40,40,0.07)";
+        ctx.fillRect(x0, u.bbox.top, u.bbox.left + u.bbox.width - x0, u.bbox.height);
+        ctx.restore();
+      }
       for (const a of state.alarmsFor(b)) {
         const x = u.valToPos(a.raised_at_sequence, "x", true);
         if (x < u.bbox.left || x > u.bbox.left + u.bbox.width) continue;
@@ -415,8 +423,12 @@
       const s = state.series[b];
       const marks = new Map(state.alarmsFor(b).map(a => [a.raised_at_sequence, a]));
       const first = Math.min(...[...marks.keys()], Infinity);
-      const alarmY = s.seq.map((q, i) => marks.has(q) ? s.si[i] : null);
-      state.si[b].setData([s.seq, s.si, s.limit, alarmY]);
+      // a log axis: a (numerically) zero S.I. -- the batch that is the baseline itself -- is
+      // not drawn, it would stretch the axis over dozens of decades
+      const top = s.si.reduce((m, v) => (v > m ? v : m), 0);
+      const pos = v => (v !== null && v > top * 1e-9 ? v : null);
+      const alarmY = s.seq.map((q, i) => marks.has(q) ? pos(s.si[i]) : null);
+      state.si[b].setData([s.seq, s.si.map(pos), s.limit.map(pos), alarmY]);
       state.loc[b].setData([s.seq, s.loc.map((v, i) => s.seq[i] < first ? v : null),
                             s.loc.map((v, i) => s.seq[i] >= first ? v : null)]);
       document.getElementById("si-" + b).dataset.points = String(s.seq.length);
