@@ -357,10 +357,16 @@ def figure_si(data: ReportData) -> Figure:
     axes = np.atleast_1d(axes)
     for ax, b in zip(axes, sizes, strict=False):
         s = data.series[b]
-        ax.plot(s.sequence, s.si, color="#1d2330", lw=0.9, label="S.I.")
+        si = np.asarray(s.si, dtype=np.float64)
+        # log axis: a numerically zero S.I. (the batch that is the baseline) is not drawn
+        si = np.where(si > (si.max() if si.size else 0.0) * 1e-9, si, np.nan)
+        ax.plot(s.sequence, si, color="#1d2330", lw=0.9, label="S.I.")
         lim = [np.nan if v is None else v for v in s.limit]
         ax.plot(s.sequence, lim, color="#c62828", ls="--", lw=1.3, label="control limit")
         si_at = dict(zip(s.sequence, s.si, strict=True))
+        raised = [a["raised_at_sequence"] for a in _alarms_of(data, b)]
+        if raised and s.sequence:
+            ax.axvspan(min(raised), max(s.sequence), color="#c62828", alpha=0.07, lw=0)
         for a in _alarms_of(data, b):
             q = a["raised_at_sequence"]
             ax.axvline(q, color="#c62828", ls=":", lw=1.2)
@@ -407,6 +413,8 @@ def figure_location(data: ReportData) -> Figure:
             ax.axhline(edge, color="#5b6475", lw=0.9)
         for r in raised:
             ax.axvline(r, color="#c62828", ls=":", lw=1.2)
+        if onset is not None and q.size:
+            ax.axvspan(onset, q.max(), color="#c62828", alpha=0.07, lw=0)
         ax.set_ylim(-5, data.length_m + 5)
         ax.set_ylabel("location [m]")
         ax.set_title(f"Batches of {b} events", fontsize=10)
