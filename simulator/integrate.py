@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 import scipy.linalg
+import scipy.signal
 import scipy.sparse
 import scipy.sparse.linalg
 from numpy.typing import NDArray
@@ -848,7 +849,9 @@ def simulate_crossing(
 ) -> CrossingResult:
     """Integrate one crossing: the sensor starts at ``x_lead_start_m`` [m] (bridge start = 0).
 
-    Samples are taken every ``substeps`` time steps, i.e. at ``1 / (substeps * dt)``. [Hz]
+    Output at ``1 / (substeps * dt)`` [Hz]: with ``substeps > 1`` the sensor acceleration is
+    low-pass filtered (polyphase FIR, ``scipy.signal.resample_poly``) before decimation; the
+    recorded displacements and contact forces are plain samples.
     """
     if speed_m_s < 0:
         raise ScenarioError("speed_m_s", "must be >= 0")
@@ -873,9 +876,10 @@ def simulate_crossing(
     qdd = np.zeros(vehicle.n_dofs)
     sv_inv = _vehicle_s_inverse(vehicle, dt=dt, alpha=integ.alpha)
     rec = np.zeros(0, dtype=np.int64) if record_dofs is None else np.asarray(record_dofs, np.int64)
-    out_acc = np.zeros(n_samples)
-    out_rec = np.zeros((n_samples, rec.size))
-    out_force = np.zeros((n_samples, vehicle.wheel_dofs.size))
+    # every step is recorded; with substeps > 1 the output is decimated after an anti-alias filter
+    out_acc = np.zeros(n_steps + 1)
+    out_rec = np.zeros((n_steps + 1, rec.size))
+    out_force = np.zeros((n_steps + 1, vehicle.wheel_dofs.size))
     out_rec[0] = u[rec]
     out_force[0] = lam0
     # segments of constant window over steps 1..n_steps
@@ -919,7 +923,7 @@ def simulate_crossing(
             float(x_lead_start_m),
             float(speed_m_s),
             dt,
-            int(substeps),
+            1,
             integ.alpha,
             int(s0),
             int(s1),
@@ -942,11 +946,16 @@ def simulate_crossing(
         _scatter(v, vl, wf)
         _scatter(a, al, wf)
     time = np.asarray(np.arange(n_samples) * substeps * dt, dtype=np.float64)
+    if substeps > 1:
+        # polyphase FIR low-pass (Kaiser window) at the output Nyquist, then every substeps-th
+        accel = scipy.signal.resample_poly(out_acc, 1, substeps)[:n_samples]
+    else:
+        accel = out_acc
     return CrossingResult(
         time_s=time,
-        sensor_accel_m_s2=out_acc,
-        recorded_displacement_m=out_rec,
-        contact_force_n=out_force,
+        sensor_accel_m_s2=np.ascontiguousarray(accel, dtype=np.float64),
+        recorded_displacement_m=out_rec[::substeps],
+        contact_force_n=out_force[::substeps],
         static_displacement_m=u_static,
     )
 
