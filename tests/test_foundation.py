@@ -26,7 +26,18 @@ def test_cli_help_lists_only_registered_commands() -> None:
     registered |= {g.name for g in app.registered_groups if g.name}
     listed = set(re.findall(r"^│ (\w[\w-]*)\s", result.output, flags=re.MULTILINE)) - {"--help"}
     assert listed == registered
-    planned = {"simulate", "play", "modes", "analyze", "serve", "replay", "token", "db", "demo"}
+    planned = {
+        "simulate",
+        "play",
+        "modes",
+        "analyze",
+        "serve",
+        "replay",
+        "token",
+        "db",
+        "demo",
+        "report",
+    }
     assert registered <= planned
 
 
