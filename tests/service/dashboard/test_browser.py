@@ -235,3 +235,28 @@ def test_report_from_the_service(service: LiveService, tmp_path: Path) -> None:
 
     with pytest.raises(ReportError, match="HTTP 401"):
         report_data_from_api(service.url, service.bridge_id, token=None)
+
+
+def test_figure_routes(service: LiveService) -> None:
+    bid = service.bridge_id
+    with service.client("read") as c:
+        bl = c.get(f"/v1/bridges/{bid}/baseline/moduli").json()
+        m = bl["mean_moduli"]
+        assert len(m) == len(bl["frequencies_hz"]) and len(m[0]) == len(bl["positions_m"])
+        assert bl["baseline_events"] == SCENARIO.baseline_events
+        # the estimated bridge lies inside the recorded distance and is as long as the bridge
+        assert 0 < bl["bridge_start_m"] < bl["bridge_end_m"] < bl["positions_m"][-1]
+        assert abs(bl["bridge_end_m"] - bl["bridge_start_m"] - bl["length_m"]) < 1.0
+        d = c.get(f"/v1/bridges/{bid}/delta-moduli", params={"batch_size": 10}).json()
+        assert d["events_in_batch"] == 10 and d["last_sequence"] - d["first_sequence"] == 9
+        dm = d["delta_moduli"]
+        assert len(dm) == len(d["frequencies_hz"]) and len(dm[0]) == len(d["positions_m"])
+        assert min(min(r) for r in dm) >= 0 and len(d["profile"]) == len(d["profile_positions_m"])
+        r = c.get(f"/v1/bridges/{bid}/delta-moduli", params={"batch_size": 7})
+        assert r.status_code == 422 and r.json()["errors"][0]["field"] == "batch_size"
+        assert c.get("/v1/bridges/nope/baseline/moduli").status_code == 404
+        listed = c.get("/v1/dashboard/bridges").json()["bridges"]
+        assert [b["id"] for b in listed] == [bid]
+        assert listed[0]["last_event"]["sequence"] == listed[0]["max_sequence"]
+        with service.client("ingest") as ci:
+            assert ci.get(f"/v1/bridges/{bid}/baseline/moduli").status_code == 403
