@@ -383,10 +383,10 @@
     const siBox = document.getElementById("si-charts");
     const locBox = document.getElementById("loc-charts");
     for (const b of sizes) {
-      state.series[b] = { seq: [], si: [], limit: [], loc: [] };
+      state.series[b] = { seq: [], si: [], limit: [], loc: [], ewma: new Map() };
       const siDiv = el("div", { class: "chart", id: "si-" + b, "data-points": "0" },
         [el("div", { class: "title", text: "Batches of " + b + " events (" + indicator +
-                     " S.I., moving)" })]);
+                     " S.I.)" })]);
       const locDiv = el("div", { class: "chart", id: "loc-" + b, "data-points": "0" },
         [el("div", { class: "title", text: "Batches of " + b + " events" })]);
       siBox.append(siDiv); locBox.append(locDiv);
@@ -398,10 +398,13 @@
         series: [{ label: "event" },
           { label: "S.I.", stroke: "#1d2330", width: 1.2 },
           { label: "control limit", stroke: "#c62828", width: 1.5, dash: [8, 5] },
+          { label: "EWMA S.I.", stroke: "#ef6c00", width: 1.2, spanGaps: true,
+            points: { show: true, size: 4, fill: "#ef6c00", stroke: "#ef6c00" } },
+          { label: "EWMA limit", stroke: "#ef6c00", width: 1.2, dash: [2, 4], spanGaps: true },
           { label: "alarm raised", stroke: "#c62828", paths: () => null,
             points: { show: true, size: 11, fill: "#c62828", stroke: "#7f0000" } }],
         hooks: { draw: [alarmDrawHook(state, b)] },
-      }, [[], [], [], []], siDiv);
+      }, [[], [], [], [], [], []], siDiv);
       state.loc[b] = new uPlot({
         width: chartWidth(locDiv), height: 220,
         scales: { x: { time: false }, y: { range: [-5, bridge.length_m + 5] } },
@@ -427,8 +430,15 @@
       // not drawn, it would stretch the axis over dozens of decades
       const top = s.si.reduce((m, v) => (v > m ? v : m), 0);
       const pos = v => (v !== null && v > top * 1e-9 ? v : null);
-      const alarmY = s.seq.map((q, i) => marks.has(q) ? pos(s.si[i]) : null);
-      state.si[b].setData([s.seq, s.si.map(pos), s.limit.map(pos), alarmY]);
+      const ew = s.seq.map(q => (s.ewma.has(q) ? s.ewma.get(q) : null));
+      // the marker sits on the curve of the chart that raised the alarm
+      const alarmY = s.seq.map((q, i) => {
+        const a = marks.get(q);
+        if (!a) return null;
+        return a.labels.chart === "ewma" && ew[i] ? pos(ew[i].si) : pos(s.si[i]);
+      });
+      state.si[b].setData([s.seq, s.si.map(pos), s.limit.map(pos),
+        ew.map(e => (e ? pos(e.si) : null)), ew.map(e => (e ? pos(e.limit) : null)), alarmY]);
       state.loc[b].setData([s.seq, s.loc.map((v, i) => s.seq[i] < first ? v : null),
                             s.loc.map((v, i) => s.seq[i] >= first ? v : null)]);
       document.getElementById("si-" + b).dataset.points = String(s.seq.length);
@@ -448,6 +458,11 @@
         }
         if (doc.points.length < 5000) break;
       }
+      const afterE = s.ewma.size ? Math.max(...s.ewma.keys()) : 0;
+      const ed = await api("/v1/bridges/" + encodeURIComponent(BRIDGE) +
+        "/indicator?batch_size=" + b + "&indicator=" + indicator +
+        "&chart=ewma&limit=5000&after_sequence=" + afterE);
+      for (const p of ed.points) s.ewma.set(p.sequence, { si: p.si, limit: p.limit });
       redraw(b);
     }
 
