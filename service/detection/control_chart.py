@@ -37,7 +37,7 @@ import numpy as np
 import scipy.special
 from numpy.typing import NDArray
 
-from service.detection.indicator import SpeedModel, fit_speed_model
+from service.detection.indicator import Z2_CLIP, SpeedModel, fit_speed_model
 
 
 @dataclass(frozen=True)
@@ -215,10 +215,12 @@ def bootstrap_streams(
         beta = model.beta.reshape(model.beta.shape[0], -1).astype(np.float32)
         inv_sigma = (1.0 / model.sigma.reshape(-1)).astype(np.float32)
         gram_inv = model.gram_inv.astype(np.float32)
-        idx = rng.integers(0, n_pool, stream_events + b_max)
+        longest = max(stream_events, 4 * b_max)
+        idx = rng.integers(0, n_pool, longest + b_max)
         for b in batch_sizes:
-            paper = np.empty(stream_events)
-            improved = np.empty(stream_events)
+            n_points = max(stream_events, 4 * b)  # at least four batch lengths per replicate
+            paper = np.empty(n_points)
+            improved = np.empty(n_points)
             first = b_max  # stream time index of the first point
             window = np.bincount(idx[first - b + 1 : first + 1], minlength=n_pool).astype(
                 np.float64
@@ -228,8 +230,8 @@ def bootstrap_streams(
             s_prev: NDArray[np.float64] = np.zeros_like(s0)
             p_prev: NDArray[np.float64] = np.zeros_like(f0)
             k = 0
-            while k < stream_events:
-                kk = min(chunk, stream_events - k)
+            while k < n_points:
+                kk = min(chunk, n_points - k)
                 t = first + k + np.arange(kk)
                 if k == 0:
                     dr = np.vstack([s0[None, :], flat[idx[t[1:]]] - flat[idx[t[1:] - b]]])
@@ -252,7 +254,8 @@ def bootstrap_streams(
                 z = resid * (
                     inv_sigma[None, :] / np.sqrt(1.0 / b + lev).astype(np.float32)[:, None]
                 )
-                improved[k : k + kk] = (z * z).reshape(kk, *shape).mean(axis=1).max(axis=1)
+                z2 = np.minimum(z * z, Z2_CLIP)
+                improved[k : k + kk] = z2.reshape(kk, *shape).mean(axis=1).max(axis=1)
                 k += kk
             out.setdefault((b, "paper"), []).append(paper)
             out.setdefault((b, "improved"), []).append(improved)
@@ -264,7 +267,7 @@ _GH_WEIGHTS = _GH_WEIGHTS / _GH_WEIGHTS.sum()
 
 
 def variance_components(
-    series: list[NDArray[np.float64]],
+    series: list[NDArray[np.float64]], *, batch_size: int = 1
 ) -> tuple[float, float, list[NDArray[np.float64]]]:
     """Split log statistics of bootstrap replicates into a baseline offset and a batch part.
 
@@ -275,8 +278,15 @@ def variance_components(
     """
     means = np.array([float(x.mean()) for x in series])
     mu = float(means.mean())
-    sd_b = float(means.std(ddof=1)) if means.size > 1 else 0.0
-    return mu, sd_b, [x - m for x, m in zip(series, means, strict=True)]
+    centred = [x - m for x, m in zip(series, means, strict=True)]
+    if means.size < 2:
+        return mu, 0.0, centred
+    # The mean of a moving average of B events over T points still carries ≈ σ_w² B/T of
+    # batch noise: remove it from the between-replicate variance.
+    var_w = float(np.mean([c.var() for c in centred]))
+    length = float(np.mean([x.size for x in series]))
+    var_b = float(means.var(ddof=1)) - var_w * min(1.0, batch_size / length)
+    return mu, math.sqrt(max(var_b, 0.0)), centred
 
 
 def _tail_fit(series: list[NDArray[np.float64]], *, n_levels: int = 60) -> NDArray[np.float64]:
@@ -326,7 +336,7 @@ def _solve_decreasing(
 
 
 def moving_limit(
-    log_series: list[NDArray[np.float64]], *, target_rate: float
+    log_series: list[NDArray[np.float64]], *, target_rate: float, batch_size: int = 1
 ) -> tuple[float, dict[str, float]]:
     """Limit (in log S.I.) of the moving chart: upcrossing rate averaged over baseline offsets.
 
@@ -334,7 +344,7 @@ def moving_limit(
     replicate series and ``δ ~ N(0, σ_b²)`` (9-point Gauss–Hermite), solved for
     ``ν(u) = target_rate``; never below the largest value seen.
     """
-    mu, sd_b, centred = variance_components(log_series)
+    mu, sd_b, centred = variance_components(log_series, batch_size=batch_size)
     coef = _tail_fit(centred)
 
     def rate(u: float) -> float:
@@ -414,11 +424,11 @@ def calibrate(
     }
     for (b, ind), series in streams.items():
         logs = [np.log(np.maximum(x, 1e-300)) for x in series]
-        lim, fit = moving_limit(logs, target_rate=1.0 / arl_chart)
+        lim, fit = moving_limit(logs, target_rate=1.0 / arl_chart, batch_size=b)
         limits[(b, ind, "moving")] = math.exp(lim)
         # EWMA on non-overlapping batches: the batch-to-batch part is the marginal spread of
         # the centred series (overlapping points are identically distributed).
-        mu, sd_b, centred = variance_components(logs)
+        mu, sd_b, centred = variance_components(logs, batch_size=b)
         sd_w = float(np.concatenate(centred).std(ddof=1))
         h = ewma_limit(mu, sd_w, sd_b, target_arl_batches=arl_chart / b, lam=ewma_lambda)
         limits[(b, ind, "ewma")] = math.exp(h)

@@ -14,7 +14,7 @@ Improved
 
         ē_fx = M̄_fx - β_fxᵀ φ̄
         z_fx = ē_fx / (σ_fx · sqrt(1/B + φ̄ᵀ (ΦᵀΦ)⁻¹ φ̄))   # the batch's and the fit's noise
-        T_x  = (1/N_s) Σ_f z_fx²
+        T_x  = (1/N_s) Σ_f min(z_fx², 100)
         S.I. = max_x T_x,  location = argmax_x T_x
 
     For an in-control batch of new events E[z²] ≈ 1, so T ≈ 1 whatever the cell's scale, speed
@@ -30,6 +30,9 @@ from numpy.typing import NDArray
 
 #: Floor on the residual standard deviation, relative to the median over cells.
 SIGMA_FLOOR = 1e-3
+#: Each cell's z² is clipped here (10 σ): no single cell (e.g. a cancellation point of the
+#: moduli, where the residuals are far from normal) can dominate the sum over frequencies.
+Z2_CLIP = 100.0
 
 
 def paper_profile(
@@ -167,7 +170,7 @@ def improved_profile(
     resid = batch_sum / batch_size - pred
     lev = float(phi_bar @ model.gram_inv @ phi_bar)
     z = resid / (model.sigma * np.sqrt(1.0 / batch_size + lev))
-    return np.mean(z * z, axis=0)
+    return np.mean(np.minimum(z * z, Z2_CLIP), axis=0)
 
 
 def peak(profile: NDArray[np.float64], positions_m: NDArray[np.float64]) -> tuple[float, float]:
