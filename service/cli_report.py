@@ -16,6 +16,7 @@ def report(
         typer.Argument(
             help="DATASET_DIR OUT (offline analysis of a dataset) or, with --url, just OUT; "
             "OUT ends in .pdf or .html.",
+            metavar="[DATASET_DIR] OUT",
             show_default=False,
         ),
     ],
@@ -36,7 +37,7 @@ def report(
     batch_sizes: Annotated[
         str | None,
         typer.Option(
-            "--batch-sizes", help="Dataset mode: moving-batch sizes, e.g. 20,50,100,200 [events]."
+            "--batch-sizes", help="Dataset mode: moving-batch sizes, e.g. 20,50,100,200 \\[events]."
         ),
     ] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
