@@ -49,6 +49,10 @@ class Series:
     si: list[float]
     limit: list[float | None]
     location_m: list[float]
+    #: the EWMA chart of the same batch size (one point every batch_size events)
+    ewma_sequence: list[int] = field(default_factory=list)
+    ewma_si: list[float] = field(default_factory=list)
+    ewma_limit: list[float | None] = field(default_factory=list)
 
 
 @dataclass
@@ -183,6 +187,18 @@ def report_data_from_api(
                 if len(doc["points"]) < 10_000:
                     break
                 after = int(doc["next_after_sequence"])
+            ewma = _get(
+                client,
+                f"/v1/bridges/{bridge_id}/indicator",
+                batch_size=b,
+                indicator=indicator,
+                chart="ewma",
+                limit=100_000,
+            )
+            for p in ewma["points"]:
+                s.ewma_sequence.append(int(p["sequence"]))
+                s.ewma_si.append(float(p["si"]))
+                s.ewma_limit.append(p["limit"])
             series[b] = s
         alarm_doc = _get(client, "/v1/dashboard/alarms", bridge_id=bridge_id)
         alarms = [
@@ -275,12 +291,16 @@ def report_data_from_dataset(
         s = result["series"].get(f"{config.indicator}/moving/{b}")
         if s is None:
             continue
+        e = result["series"].get(f"{config.indicator}/ewma/{b}") or {"sequence": [], "si": []}
         series[b] = Series(
             batch_size=b,
             sequence=list(s["sequence"]),
             si=list(s["si"]),
             limit=[s["limit"]] * len(s["sequence"]),
             location_m=list(s["location_m"]),
+            ewma_sequence=list(e["sequence"]),
+            ewma_si=list(e["si"]),
+            ewma_limit=[e.get("limit")] * len(e["sequence"]),
         )
     baseline: dict[str, Any] | None = None
     delta: dict[str, Any] | None = None
@@ -363,18 +383,24 @@ def figure_si(data: ReportData) -> Figure:
         ax.plot(s.sequence, si, color="#1d2330", lw=0.9, label="S.I.")
         lim = [np.nan if v is None else v for v in s.limit]
         ax.plot(s.sequence, lim, color="#c62828", ls="--", lw=1.3, label="control limit")
+        if s.ewma_sequence:
+            ax.plot(s.ewma_sequence, s.ewma_si, ".-", color="#ef6c00", lw=1, ms=3, label="EWMA")
+            elim = [np.nan if v is None else v for v in s.ewma_limit]
+            ax.plot(s.ewma_sequence, elim, ":", color="#ef6c00", lw=1.2, label="EWMA limit")
         si_at = dict(zip(s.sequence, s.si, strict=True))
+        ewma_at = dict(zip(s.ewma_sequence, s.ewma_si, strict=True))
         raised = [a["raised_at_sequence"] for a in _alarms_of(data, b)]
         if raised and s.sequence:
             ax.axvspan(min(raised), max(s.sequence), color="#c62828", alpha=0.07, lw=0)
         for a in _alarms_of(data, b):
             q = a["raised_at_sequence"]
             ax.axvline(q, color="#c62828", ls=":", lw=1.2)
-            if q in si_at:
-                ax.plot([q], [si_at[q]], "^", color="#c62828", ms=9)
+            at = ewma_at if a["chart"] == "ewma" and q in ewma_at else si_at
+            if q in at:
+                ax.plot([q], [at[q]], "^", color="#c62828", ms=9)
         ax.set_yscale("log")
         ax.set_ylabel("S.I.")
-        ax.set_title(f"Batches of {b} events ({data.indicator} S.I., moving)", fontsize=10)
+        ax.set_title(f"Batches of {b} events ({data.indicator} S.I.)", fontsize=10)
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper left", fontsize=8)
     axes[-1].set_xlabel("event number")
