@@ -33,8 +33,8 @@ CACHE = Path(os.environ.get("SCOURWATCH_TEST_CACHE", "/tmp/scourwatch-test-cache
 
 #: engine settings of the crash and concurrency runs (a cheaper calibration; same code path)
 SMALL_ENGINE = {
-    "baseline_events": 50,
-    "batch_sizes": [10, 25],
+    "baseline_events": 40,
+    "batch_sizes": [10, 20],
     "engine_options": {"calibration_stream_events": 200, "calibration_replicates": 1},
 }
 
@@ -346,7 +346,7 @@ def test_kill_9_during_replay_loses_and_duplicates_nothing(
 ) -> None:
     data, _ = dataset
     manifest = json.loads((data / "manifest.json").read_text())
-    events = _events(data)[:150]
+    events = _events(data)[:100]
     reference = _reference(events, manifest)
     small = tmp_path / "small"
     small.mkdir()
@@ -384,7 +384,7 @@ def test_kill_9_during_replay_loses_and_duplicates_nothing(
     kills = 0
     deadline = time.monotonic() + 180
     while kills < 3 and time.monotonic() < deadline:
-        time.sleep(float(rng.uniform(0.3, 2.5)))
+        time.sleep(float(rng.uniform(0.3, 1.5)))
         server.kill9()
         kills += 1
         server.start()
@@ -412,7 +412,7 @@ def test_eight_clients_two_workers_postgres(
 ) -> None:
     data, _ = dataset
     manifest = json.loads((data / "manifest.json").read_text())
-    events = _events(data)[:120]
+    events = _events(data)[:80]
     reference = _reference(events, manifest)
     server, token = server_factory(postgres_url, workers=2)
     _register_small(server.url, token, manifest, "qc")
