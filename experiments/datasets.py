@@ -32,8 +32,14 @@ def cache_root() -> Path:
     return Path(os.environ.get("SCOURWATCH_SIM_CACHE", "/tmp/scourwatch-sim-cache"))
 
 
+#: Scenario fields left out of the cache key: performance options of the simulator that were
+#: added after these datasets were simulated (commit 5e4c905, "opt-in" condensation).
+_KEY_EXCLUDED = ("condense_idle_track",)
+
+
 def scenario_key(sc: Scenario) -> str:
-    text = json.dumps(sc.to_dict(), sort_keys=True, default=list)
+    fields = {k: v for k, v in sc.to_dict().items() if k not in _KEY_EXCLUDED}
+    text = json.dumps(fields, sort_keys=True, default=list)
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 

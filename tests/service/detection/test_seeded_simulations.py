@@ -193,6 +193,12 @@ def quarter_car() -> dict[str, np.ndarray]:
     return out
 
 
+@pytest.mark.xfail(
+    strict=True,
+    reason="known gap: on our quarter-car simulation the paper's S peaks at ~85 m for every "
+    "batch, healthy or scoured (fleet variation between batches exceeds the scour signal; "
+    "docs/results.md §2, Fig. 10 equivalent)",
+)
 def test_quarter_car_s_peaks_at_the_pier_and_grows_with_severity(
     quarter_car: dict[str, np.ndarray],
 ) -> None:
