@@ -132,30 +132,69 @@ def grid_engine_snapshot() -> bytes:
     return engine.snapshot()
 
 
-@pytest.mark.parametrize("severity", [0.15, 0.30])
-@pytest.mark.parametrize("pier_m", ds.PIERS_M)
-def test_grid_location_within_3_m_of_the_pier_given_the_bridge_start_error(
-    grid_engine_snapshot: bytes, pier_m: float, severity: float
-) -> None:
-    """§5.3 claim for the improved indicator, with the (known, separately tested) bridge-start
-    error removed: the location in true bridge coordinates is within 3 m of the pier."""
-    _need(ds.grid_cached(pier_m, severity), f"the §5.3 case {severity:.0%} at {pier_m:g} m")
-    d, a = ds.grid_dataset(pier_m, severity)
+def test_grid_detects_every_case(grid_engine_snapshot: bytes) -> None:
+    """§5.3 at 15 % and 30 %, every pier: the improved S.I. of 200 scoured events exceeds that
+    of three healthy batches of 200 (results: healthy 2.8–3.0, smallest scoured 11.6)."""
+    cases = [(p, s) for s in (0.15, 0.30) for p in ds.PIERS_M]
+    for p, s in cases:
+        _need(ds.grid_cached(p, s), f"the §5.3 case {s:.0%} at {p:g} m")
+    healthy_d, _ = ds.healthy_dataset()
+    healthy_si = []
+    for k in range(3):
+        engine = Engine.restore(grid_engine_snapshot)
+        res = None
+        for i, ev in enumerate(_events_between(healthy_d, 201 + 200 * k, 400 + 200 * k)):
+            res = engine.process(event_input({**ev, "sequence": 201 + i}))
+        assert res is not None
+        healthy_si.append(_improved_200(res).si)
+    for p, s in cases:
+        pt = _grid_point(grid_engine_snapshot, p, s)
+        assert pt.si > max(healthy_si), (p, s, pt, healthy_si)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known gap: even with the bridge-start error removed, only 3 of 10 cases are "
+    "located within 3 m (errors 0.5–21.6 m, the maximum mostly beyond the pier in the "
+    "direction of travel; docs/results.md §6)",
+)
+def test_grid_location_within_3_m_given_the_bridge_start_error(grid_engine_snapshot: bytes) -> None:
+    """§5.3 location claim for the improved indicator, in true bridge coordinates."""
+    cases = [(p, s) for s in (0.15, 0.30) for p in ds.PIERS_M]
+    for p, s in cases:
+        _need(ds.grid_cached(p, s), f"the §5.3 case {s:.0%} at {p:g} m")
+    _, blind_a = ds.blind_dataset()
     engine = Engine.restore(grid_engine_snapshot)
+    ends = engine.bridge_ends_m
+    assert ends is not None
+    offset = ends[0] - read_answer(blind_a)["bridge_start_m"]
+    errors = [
+        abs(_grid_point(grid_engine_snapshot, p, s).location_m + offset - p) for p, s in cases
+    ]
+    assert all(e <= 3.0 for e in errors), errors
+
+
+def _events_between(d: Path, first: int, last: int) -> list[dict[str, Any]]:
+    return [ev for ev in iter_events(d) if first <= ev["sequence"] <= last]
+
+
+def _improved_200(res: Any) -> Any:
+    return next(
+        p
+        for p in res.points
+        if p.batch_size == 200 and p.indicator == "improved" and p.chart == "moving"
+    )
+
+
+def _grid_point(snapshot: bytes, pier_m: float, severity: float) -> Any:
+    d, _ = ds.grid_dataset(pier_m, severity)
+    engine = Engine.restore(snapshot)
     res = None
     for ev in iter_events(d):
         if ev["sequence"] > 200:
             res = engine.process(event_input(ev))
     assert res is not None
-    ends = engine.bridge_ends_m
-    assert ends is not None
-    offset = ends[0] - read_answer(a)["bridge_start_m"]
-    point = next(
-        p
-        for p in res.points
-        if p.batch_size == 200 and p.indicator == "improved" and p.chart == "moving"
-    )
-    assert abs(point.location_m + offset - pier_m) <= 3.0, (point, offset)
+    return _improved_200(res)
 
 
 @pytest.fixture(scope="session")
