@@ -10,7 +10,7 @@ from typing import Any
 import anyio.to_thread
 import numpy as np
 import pytest
-from conftest import BRIDGE, Api, make_event
+from api_support import BRIDGE, Api, make_event
 from sqlalchemy import text
 
 pytestmark = pytest.mark.anyio

@@ -7,7 +7,7 @@ from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 import pytest
-from conftest import Api, make_event
+from api_support import Api, make_event
 
 pytestmark = pytest.mark.anyio
 
@@ -257,7 +257,7 @@ async def test_bad_bridges_are_refused(api: Api) -> None:
 
 
 def _bridge() -> dict[str, Any]:
-    from conftest import BRIDGE
+    from api_support import BRIDGE
 
     return dict(BRIDGE)
 

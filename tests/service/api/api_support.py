@@ -1,0 +1,96 @@
+"""Helpers shared by the HTTP API tests: a bridge definition, synthetic but valid wire
+events and a small client wrapper. A module of its own (not conftest) so that tests can import
+it by a unique name."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import httpx
+import numpy as np
+from fastapi import FastAPI
+from sqlalchemy import text
+
+from storage.db import Database
+
+BRIDGE = {
+    "name": "Six-span viaduct",
+    "spans_m": [20.0] * 6,
+    "pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.0],
+    "baseline_events": 10,
+    "batch_sizes": [5, 10],
+    # a cheaper bootstrap calibration keeps the tests fast (the engine's defaults: 1000 × 3)
+    "engine_options": {"calibration_stream_events": 200, "calibration_replicates": 1},
+}
+
+
+def make_event(
+    sequence: int,
+    *,
+    seed: int = 0,
+    scour: float = 0.0,
+    speed_m_s: float = 30.0,
+    sample_rate_hz: float = 400.0,
+    bridge_id: str = "b1",
+) -> dict[str, Any]:
+    """A valid wire event: noise plus a 3.7 Hz bridge response over the bridge (60–180 m),
+    and, for ``scour`` > 0, an extra 6.5 Hz component over 70–90 m. [m/s²]"""
+    rng = np.random.default_rng([seed, sequence])
+    n = int(240.0 / speed_m_s * sample_rate_hz)
+    t = np.arange(n) / sample_rate_hz
+    x_m = speed_m_s * t
+    on = (x_m > 60.0) & (x_m < 180.0)
+    accel = 0.05 * rng.standard_normal(n) + 0.2 * np.sin(2 * np.pi * 3.7 * t) * on
+    if scour:
+        accel += scour * np.sin(2 * np.pi * 6.5 * t) * ((x_m > 130.0) & (x_m < 150.0))
+    return {
+        "event_id": f"{bridge_id}-{sequence:06d}",
+        "sequence": sequence,
+        "recorded_at": f"2026-01-01T{6 + sequence // 3600:02d}:{sequence // 60 % 60:02d}:"
+        f"{sequence % 60:02d}Z",
+        "sample_rate_hz": sample_rate_hz,
+        "speed_m_s": speed_m_s,
+        "accel_m_s2": [float(a) for a in accel],
+    }
+
+
+@dataclass
+class Api:
+    """An app under test with a client and a token per role."""
+
+    app: FastAPI
+    client: httpx.AsyncClient
+    tokens: dict[str, str]
+
+    @property
+    def db(self) -> Database:
+        db: Database = self.app.state.db
+        return db
+
+    def auth(self, role: str = "admin") -> dict[str, str]:
+        """The Authorization header of a role."""
+        return {"Authorization": f"Bearer {self.tokens[role]}"}
+
+    def process(self, bridge_id: str = "b1") -> Any:
+        """Run the processor synchronously (background processing is off in these tests)."""
+        return self.app.state.processor.process_bridge(bridge_id)
+
+    def stored_state(self) -> list[Any]:
+        """Everything stored that a bad request must not change."""
+        tables = (
+            "bridges",
+            "bridge_processing",
+            "events",
+            "lost_sequences",
+            "indicator_points",
+            "alarms",
+            "alarm_changes",
+            "baselines",
+        )
+        out: list[Any] = []
+        with self.db.read() as session:
+            for table in tables:
+                rows = session.execute(text(f"SELECT * FROM {table} ORDER BY 1")).all()
+                out.append([tuple(r) for r in rows])
+        return out
