@@ -5,7 +5,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import re
 import time
+import uuid
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from typing import Any
@@ -21,11 +23,18 @@ from service.config import Settings
 from service.dashboard import mount_dashboard
 from service.errors import PayloadTooLargeError, error_response, install_handlers
 from service.metrics import Metrics
-from service.processing import Processor
+from service.processing import ChunkReport, Processor
 from storage import migrate, repository
 from storage.db import Database, open_database
 
 logger = logging.getLogger("scourwatch.service")
+processing_logger = logging.getLogger("scourwatch.processing")
+access_logger = logging.getLogger("scourwatch.access")
+
+#: ingest routes, for the count of requests refused before their events were read
+_INGEST_PATH = re.compile(r"^/v1/bridges/[^/]+/events(:bulk)?$")
+#: an X-Request-ID a client may choose (else one is made up)
+_REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 
 
 class Scheduler:
@@ -72,12 +81,15 @@ class Scheduler:
                         self.processor.process_bridge, bridge_id
                     )
                 except Exception as exc:
-                    logger.error("processing %s failed: %s", bridge_id, type(exc).__name__)
+                    logger.error(
+                        "processing %s failed: %s",
+                        bridge_id,
+                        type(exc).__name__,
+                        extra={"bridge_id": bridge_id, "error": type(exc).__name__},
+                    )
                     await asyncio.sleep(self.sweep_interval_s)
                     continue
                 self.metrics.process_seconds.observe(time.perf_counter() - start)
-                if result.backlog >= 0:
-                    self.metrics.backlog.labels(bridge_id=bridge_id).set(result.backlog)
                 if result.alarm_changes:
                     self.notifier.notify()
         finally:
@@ -167,6 +179,56 @@ class BodyLimitMiddleware:
             await error_response(exc, instance=scope["path"])(scope, receive, send)
 
 
+def _record_chunk(metrics: Metrics, report: ChunkReport) -> None:
+    """Count and log one committed processing transaction."""
+    metrics.events_processed.inc(report.processed)
+    metrics.events_lost.inc(len(report.lost))
+    for delay_s in report.delays_s:
+        metrics.event_delay_seconds.observe(delay_s)
+    for note in report.alarm_changes:
+        metrics.alarm_changes.labels(kind=note.kind).inc()
+    processing_logger.info(
+        "processed %d events of %s",
+        report.processed,
+        report.bridge_id,
+        extra={
+            "bridge_id": report.bridge_id,
+            "events": report.processed,
+            "sequence": report.processed_through_sequence,
+            "lost": len(report.lost),
+            "alarm_changes": len(report.alarm_changes),
+            "max_delay_s": round(max(report.delays_s, default=0.0), 3),
+        },
+    )
+    for sequence, reason in report.lost:
+        processing_logger.warning(
+            "sequence %d of %s skipped: %s",
+            sequence,
+            report.bridge_id,
+            reason,
+            extra={"bridge_id": report.bridge_id, "sequence": sequence, "reason": reason},
+        )
+    for note in report.alarm_changes:
+        processing_logger.warning(
+            "alarm %d %s on %s at event %d",
+            note.alarm_id,
+            note.kind,
+            report.bridge_id,
+            note.sequence,
+            extra={
+                "bridge_id": report.bridge_id,
+                "sequence": note.sequence,
+                "alarm_id": note.alarm_id,
+                "change": note.kind,
+                "batch_size": note.batch_size,
+                "indicator": note.indicator,
+                "chart": note.chart,
+                "location_m": round(note.location_m, 2),
+                "nearest_pier_m": note.nearest_pier_m,
+            },
+        )
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the application; the database opens (and is checked) at startup.
 
@@ -191,9 +253,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         metrics: Metrics = app.state.metrics
         notifier = FeedNotifier()
 
-        def _count(_bridge_id: str, n_processed: int, _n_changes: int, n_lost: int) -> None:
-            metrics.events_processed.inc(n_processed)
-            metrics.events_lost.inc(n_lost)
+        def _count(report: ChunkReport) -> None:
+            _record_chunk(metrics, report)
 
         processor = Processor(
             db,
@@ -215,11 +276,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.notifier = notifier
         app.state.processor = processor
         app.state.scheduler = scheduler
+        metrics.watch_database(db)
         scheduler.start()
         try:
             yield
         finally:
             await scheduler.stop()
+            metrics.unwatch_database()
             db.dispose()
 
     app = FastAPI(
@@ -244,12 +307,41 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.middleware("http")
     async def _observe(request: Any, call_next: Callable[[Any], Awaitable[Any]]) -> Any:
         start = time.perf_counter()
+        given = request.headers.get("x-request-id", "")
+        request_id = given if _REQUEST_ID.match(given) else uuid.uuid4().hex
+        request.state.request_id = request_id
         response = await call_next(request)
+        duration_s = time.perf_counter() - start
         route = request.scope.get("route")
         template = getattr(route, "path", "unmatched")
+        status = int(response.status_code)
         m: Metrics = request.app.state.metrics
-        m.requests.labels(request.method, template, str(response.status_code)).inc()
-        m.request_seconds.labels(request.method, template).observe(time.perf_counter() - start)
+        m.requests.labels(request.method, template, str(status)).inc()
+        m.request_seconds.labels(request.method, template).observe(duration_s)
+        path = str(request.url.path)
+        if (
+            request.method == "POST"
+            and status >= 400
+            and _INGEST_PATH.match(path)
+            and not getattr(request.state, "ingest_counted", False)
+        ):
+            m.request_rejected(route="bulk" if path.endswith(":bulk") else "event", status=status)
+        response.headers["X-Request-ID"] = request_id
+        access_logger.info(
+            "%s %s %d",
+            request.method,
+            path,
+            status,
+            extra={
+                "request_id": request_id,
+                "method": request.method,
+                "path": path,
+                "route": template,
+                "status": status,
+                "duration_s": round(duration_s, 6),
+                "client": request.client.host if request.client else None,
+            },
+        )
         return response
 
     return app

@@ -219,7 +219,18 @@ def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         # the type only: no trace, no message that might carry data or secrets
-        logger.error("unexpected %s on %s %s", type(exc).__name__, request.method, request.url.path)
+        logger.error(
+            "unexpected %s on %s %s",
+            type(exc).__name__,
+            request.method,
+            request.url.path,
+            extra={
+                "request_id": getattr(request.state, "request_id", None),
+                "method": request.method,
+                "path": request.url.path,
+                "error": type(exc).__name__,
+            },
+        )
         return problem(
             status=500,
             title="Internal Server Error",

@@ -154,6 +154,34 @@ class _Outcome:
 
 
 @dataclass(frozen=True)
+class AlarmNote:
+    """One alarm change written by a processing transaction (for metrics and logs)."""
+
+    kind: str
+    alarm_id: int
+    sequence: int
+    batch_size: int
+    indicator: str
+    chart: str
+    location_m: float
+    nearest_pier_m: float | None
+
+
+@dataclass(frozen=True)
+class ChunkReport:
+    """What one committed processing transaction did (passed to ``on_processed``)."""
+
+    bridge_id: str
+    processed: int
+    #: (sequence, reason) of the sequences declared lost or refused
+    lost: tuple[tuple[int, str], ...]
+    alarm_changes: tuple[AlarmNote, ...]
+    #: from each processed event's receipt to this commit, in sequence order [s]
+    delays_s: tuple[float, ...]
+    processed_through_sequence: int
+
+
+@dataclass(frozen=True)
 class PassResult:
     """What one call of :meth:`Processor.process_bridge` did."""
 
@@ -179,7 +207,9 @@ class Processor:
     lease_s : float
         Processing lease duration. [s]
     on_processed : callable, optional
-        Called with ``(bridge_id, n_events, n_alarm_changes, n_lost)`` after each commit.
+        Called with a :class:`ChunkReport` after each commit.
+    on_rebuild : callable, optional
+        Called (no arguments) whenever an engine state is rebuilt from the database.
     """
 
     def __init__(
@@ -190,7 +220,7 @@ class Processor:
         checkpoint_every_events: int = 100,
         gap_timeout_s: float = 300.0,
         lease_s: float = 30.0,
-        on_processed: Callable[[str, int, int, int], None] | None = None,
+        on_processed: Callable[[ChunkReport], None] | None = None,
         on_rebuild: Callable[[], None] | None = None,
     ) -> None:
         self.db = db
@@ -344,13 +374,14 @@ class Processor:
                         outcomes.append(
                             _Outcome(ev.sequence, ev, to_wire_result(result, skipped), None)
                         )
-                committed = self._persist(bridge, start, outcomes, engine)
+                notes = self._persist(bridge, start, outcomes, engine)
             except BaseException:
                 self._cache.pop(bridge_id, None)
                 raise
-            if not committed:
+            if notes is None:
                 self._cache.pop(bridge_id, None)
                 break
+            committed_at = repository.utcnow()
             n_proc = sum(1 for o in outcomes if o.result is not None)
             n_lost = len(outcomes) - n_proc
             n_changes = sum(len(o.result.alarm_changes) for o in outcomes if o.result is not None)
@@ -359,13 +390,37 @@ class Processor:
             changes_total += n_changes
             backlog = max(0, backlog - len(outcomes))
             if self._on_processed is not None:
-                self._on_processed(bridge_id, n_proc, n_changes, n_lost)
+                self._on_processed(
+                    ChunkReport(
+                        bridge_id=bridge_id,
+                        processed=n_proc,
+                        lost=tuple(
+                            (o.sequence, str(o.lost_reason)) for o in outcomes if o.result is None
+                        ),
+                        alarm_changes=tuple(notes),
+                        delays_s=tuple(
+                            max(
+                                0.0,
+                                (
+                                    committed_at - repository.as_utc(o.event.received_at)
+                                ).total_seconds(),
+                            )
+                            for o in outcomes
+                            if o.result is not None and o.event is not None
+                        ),
+                        processed_through_sequence=outcomes[-1].sequence,
+                    )
+                )
         return PassResult(processed, lost_total, changes_total, backlog)
 
     def _persist(
         self, bridge: Bridge, start: int, outcomes: list[_Outcome], engine: Engine
-    ) -> bool:
-        """Write the outcomes and advance ``processed_through_sequence``, atomically."""
+    ) -> list[AlarmNote] | None:
+        """Write the outcomes and advance ``processed_through_sequence``, atomically.
+
+        Returns the alarm changes written, or ``None`` when another worker got there first
+        (nothing written).
+        """
         last = outcomes[-1].sequence
         with self.db.write() as session:
             proc = repository.get_processing(session=session, bridge_id=bridge.id, for_update=True)
@@ -377,7 +432,7 @@ class Processor:
                 or _config_key(current) != _config_key(bridge)
             ):
                 session.rollback()
-                return False
+                return None
             _, config = engine_inputs(bridge)
             prov = dict(engine_provenance(config))
             prov.setdefault("engine_version", Engine.ENGINE_VERSION)
@@ -413,10 +468,13 @@ class Processor:
                     )
                 changes.extend((c, o.event) for c in o.result.alarm_changes)
             repository.add_points(session=session, rows=points)
+            notes: list[AlarmNote] = []
             if changes:
                 cursor = repository.next_cursors(session=session, n=len(changes))
                 for i, (change, event) in enumerate(changes):
-                    self._store_change(session, bridge, change, event, prov_id, cursor + i)
+                    note = self._store_change(session, bridge, change, event, prov_id, cursor + i)
+                    if note is not None:
+                        notes.append(note)
             proc.processed_through_sequence = last
             proc.updated_at = repository.utcnow()
             proc.lease_until = repository.utcnow() + dt.timedelta(seconds=self.lease_s)
@@ -428,7 +486,7 @@ class Processor:
                     engine_version=Engine.ENGINE_VERSION,
                     data=engine.snapshot(),
                 )
-        return True
+        return notes
 
     @staticmethod
     def _store_baseline(session: Any, bridge: Bridge, result: EventResult, prov_id: int) -> None:
@@ -463,7 +521,7 @@ class Processor:
     @staticmethod
     def _store_change(
         session: Any, bridge: Bridge, change: Any, event: Event, prov_id: int, cursor: int
-    ) -> None:
+    ) -> AlarmNote | None:
         if change.kind == "raised":
             pier = None if change.nearest_pier_m is None else float(change.nearest_pier_m)
             where = f"{float(change.location_m):.1f} m from the bridge start"
@@ -513,7 +571,7 @@ class Processor:
                 raised_at_sequence=change.raised_at_sequence,
             )
             if found is None:
-                return
+                return None
             alarm = found
             alarm.engine_state = "cleared"
             alarm.cleared_at_sequence = change.sequence
@@ -530,6 +588,16 @@ class Processor:
             kind=str(change.kind),
             sequence=change.sequence,
             snapshot=alarm_document(alarm),
+        )
+        return AlarmNote(
+            kind=str(change.kind),
+            alarm_id=int(alarm.id),
+            sequence=int(change.sequence),
+            batch_size=int(change.batch_size),
+            indicator=str(change.indicator),
+            chart=str(change.chart),
+            location_m=float(alarm.location_m),
+            nearest_pier_m=alarm.nearest_pier_m,
         )
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import time
 from collections.abc import AsyncIterator
 from typing import Annotated, Any
@@ -27,6 +28,7 @@ from storage.db import Database
 from storage.models import AlarmChange
 
 router = APIRouter(prefix="/v1/alarms", tags=["alarms"])
+logger = logging.getLogger("scourwatch.alarms")
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
     s: {"description": d, "content": {"application/problem+json": {}}}
@@ -188,7 +190,10 @@ async def alarm_stream(
     )
 
 
-def _act(db: Database, alarm_id: int, action: str, by: str, comment: str | None) -> AlarmOut:
+def _act(
+    db: Database, alarm_id: int, action: str, by: str, comment: str | None
+) -> tuple[AlarmOut, bool]:
+    """Acknowledge or resolve; the alarm and whether it changed (idempotent repeats do not)."""
     with db.write() as session:
         alarm = repository.get_alarm(session=session, alarm_id=alarm_id, for_update=True)
         if alarm is None:
@@ -221,7 +226,23 @@ def _act(db: Database, alarm_id: int, action: str, by: str, comment: str | None)
                 sequence=None,
                 snapshot=alarm_document(alarm),
             )
-        return AlarmOut(**alarm_document(alarm))
+        return AlarmOut(**alarm_document(alarm)), changed
+
+
+async def _act_and_count(
+    request: Request, alarm_id: int, action: str, by: str, comment: str | None
+) -> AlarmOut:
+    out, changed = await anyio.to_thread.run_sync(
+        _act, request.app.state.db, alarm_id, action, by, comment
+    )
+    if changed:
+        request.app.state.metrics.alarm_changes.labels(kind=action).inc()
+        logger.info(
+            f"alarm {action}",
+            extra={"alarm_id": alarm_id, "bridge_id": out.labels.get("bridge"), "by": by},
+        )
+        request.app.state.notifier.notify()
+    return out
 
 
 AlarmId = Annotated[int, Path(ge=1, le=2**62, description="Alarm id.")]
@@ -241,11 +262,9 @@ async def ack_alarm(
 ) -> AlarmOut:
     """Acknowledge: someone is looking. The alarm stays open."""
     by = (body.by if body and body.by else None) or principal.name
-    out = await anyio.to_thread.run_sync(
-        _act, request.app.state.db, alarm_id, "acknowledged", by, body.comment if body else None
+    return await _act_and_count(
+        request, alarm_id, "acknowledged", by, body.comment if body else None
     )
-    request.app.state.notifier.notify()
-    return out
 
 
 @router.post(
@@ -263,11 +282,7 @@ async def resolve_alarm(
     """Resolve: a person checked the bridge. Scour does not heal itself, so only this ends an
     alarm (``ends_at``)."""
     by = (body.by if body and body.by else None) or principal.name
-    out = await anyio.to_thread.run_sync(
-        _act, request.app.state.db, alarm_id, "resolved", by, body.comment if body else None
-    )
-    request.app.state.notifier.notify()
-    return out
+    return await _act_and_count(request, alarm_id, "resolved", by, body.comment if body else None)
 
 
 def _get_alarm(db: Database, alarm_id: int) -> AlarmOut:

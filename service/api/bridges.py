@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from typing import Annotated, Any
 
 import anyio.to_thread
@@ -18,6 +19,7 @@ from service.errors import (
     NotFoundError,
     ServiceError,
 )
+from service.metrics import Metrics
 from service.processing import alarm_document, engine_config_kwargs
 from service.schemas import (
     BRIDGE_ID_PATTERN,
@@ -39,6 +41,7 @@ from storage.db import Database
 from storage.models import Bridge
 
 router = APIRouter(prefix="/v1/bridges", tags=["bridges"])
+logger = logging.getLogger("scourwatch.ingest")
 
 BridgeId = Annotated[
     str, Path(min_length=1, max_length=64, pattern=BRIDGE_ID_PATTERN, description="Bridge id.")
@@ -252,6 +255,23 @@ def _ingest_one(request: Request, bridge_id: str, body: bytes) -> ingest.Outcome
     return outcome
 
 
+def _count_outcome(metrics: Metrics, outcome: ingest.Outcome) -> None:
+    if outcome.error is None:
+        metrics.event_accepted(duplicate=outcome.status == 200)
+        return
+    field = outcome.error.errors[0]["field"] if outcome.error.errors else None
+    metrics.event_rejected(reason=outcome.reason or "other", field_path=field)
+
+
+def _count_failure(metrics: Metrics, exc: Exception, *, n: int) -> None:
+    """``n`` events refused by an exception raised while parsing or storing them."""
+    if isinstance(exc, ServiceError):
+        reason, field = ingest.rejection_reason(exc)
+    else:
+        reason, field = "other", None
+    metrics.event_rejected(reason=reason, field_path=field, n=n)
+
+
 @router.post(
     "/{bridge_id}/events",
     response_model=EventStored,
@@ -278,13 +298,36 @@ async def post_event(
     require_media_type(request, JSON_TYPES)
     settings = request.app.state.settings
     body = await read_limited(request, limit_bytes=settings.max_event_bytes)
-    metrics = request.app.state.metrics
+    metrics: Metrics = request.app.state.metrics
+    # the body is read: from here on the event is counted here, not as a refused request
+    request.state.ingest_counted = True
     try:
         outcome = await anyio.to_thread.run_sync(_ingest_one, request, bridge_id, body)
-    except ServiceError as exc:
-        metrics.events_ingested.labels(outcome=str(exc.status)).inc()
+    except Exception as exc:
+        _count_failure(metrics, exc, n=1)
+        logger.info(
+            "event refused",
+            extra={"bridge_id": bridge_id, "status": getattr(exc, "status", 500)},
+        )
         raise
-    metrics.events_ingested.labels(outcome=str(outcome.status)).inc()
+    _count_outcome(metrics, outcome)
+    logger.info(
+        "event "
+        + (
+            "stored"
+            if outcome.status == 201
+            else "duplicate"
+            if outcome.status == 200
+            else "refused"
+        ),
+        extra={
+            "bridge_id": bridge_id,
+            "sequence": outcome.sequence,
+            "event_id": outcome.event_id,
+            "status": outcome.status,
+            **({"reason": outcome.reason} if outcome.reason else {}),
+        },
+    )
     if outcome.error is not None:
         raise outcome.error
     response.status_code = outcome.status
@@ -301,10 +344,21 @@ async def post_event(
     )
 
 
-def _ingest_bulk(request: Request, bridge_id: str, body: bytes, ndjson: bool) -> BulkResult:
+def _parse_bulk(request: Request, body: bytes, ndjson: bool) -> list[WireEvent | ServiceError]:
     settings = request.app.state.settings
-    items = ingest.parse_bulk(body, ndjson=ndjson, max_events=settings.max_bulk_events)
-    outcomes = ingest.store(_db(request), bridge_id=bridge_id, items=items, settings=settings)
+    return ingest.parse_bulk(body, ndjson=ndjson, max_events=settings.max_bulk_events)
+
+
+def _store_bulk(
+    request: Request, bridge_id: str, items: list[WireEvent | ServiceError]
+) -> list[ingest.Outcome]:
+    settings = request.app.state.settings
+    return ingest.store(_db(request), bridge_id=bridge_id, items=items, settings=settings)
+
+
+def _bulk_result(
+    items: list[WireEvent | ServiceError], outcomes: list[ingest.Outcome]
+) -> BulkResult:
     results = []
     for i, (item, o) in enumerate(zip(items, outcomes, strict=True)):
         ev = item if isinstance(item, WireEvent) else None
@@ -350,12 +404,39 @@ async def post_events_bulk(
     mt = require_media_type(request, JSON_TYPES + NDJSON_TYPES)
     settings = request.app.state.settings
     body = await read_limited(request, limit_bytes=settings.max_bulk_bytes)
-    result = await anyio.to_thread.run_sync(
-        _ingest_bulk, request, bridge_id, body, mt in NDJSON_TYPES
+    items = await anyio.to_thread.run_sync(_parse_bulk, request, body, mt in NDJSON_TYPES)
+    metrics: Metrics = request.app.state.metrics
+    # the events are read: from here on they are counted here, not as a refused request
+    request.state.ingest_counted = True
+    try:
+        outcomes = await anyio.to_thread.run_sync(_store_bulk, request, bridge_id, items)
+    except Exception as exc:
+        _count_failure(metrics, exc, n=len(items))
+        logger.info(
+            "bulk refused",
+            extra={
+                "bridge_id": bridge_id,
+                "events": len(items),
+                "status": getattr(exc, "status", 500),
+            },
+        )
+        raise
+    for o in outcomes:
+        _count_outcome(metrics, o)
+    result = _bulk_result(items, outcomes)
+    sequences = [o.sequence for o in outcomes if o.sequence is not None]
+    logger.info(
+        "bulk ingested",
+        extra={
+            "bridge_id": bridge_id,
+            "events": len(items),
+            "stored": result.stored,
+            "duplicates": result.duplicates,
+            "rejected": result.rejected,
+            "first_sequence": min(sequences, default=None),
+            "last_sequence": max(sequences, default=None),
+        },
     )
-    metrics = request.app.state.metrics
-    for item in result.results:
-        metrics.events_ingested.labels(outcome=str(item.status)).inc()
     if result.stored:
         request.app.state.scheduler.kick(bridge_id)
     return result

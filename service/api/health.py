@@ -59,7 +59,8 @@ async def readyz(request: Request) -> Response:
     summary="Prometheus metrics of this worker (read)",
 )
 async def metrics(request: Request, _p: Annotated[Principal, Depends(require_read)]) -> Response:
-    """Prometheus text exposition (per worker process)."""
-    return Response(
-        generate_latest(request.app.state.metrics.registry), media_type=CONTENT_TYPE_LATEST
-    )
+    """Prometheus text exposition: this worker's counters and the database's gauges."""
+    registry = request.app.state.metrics.registry
+    # the per-bridge gauges query the database: not on the event loop
+    body = await anyio.to_thread.run_sync(generate_latest, registry)
+    return Response(body, media_type=CONTENT_TYPE_LATEST)

@@ -58,6 +58,20 @@ class Outcome:
     n_samples: int = 0
     content_sha256: str = ""
     error: ServiceError | None = None
+    #: why it was refused (``service.metrics.EVENT_REJECTION_REASONS``), else ""
+    reason: str = ""
+
+
+def rejection_reason(error: ServiceError) -> tuple[str, str | None]:
+    """The metrics ``reason`` of a refused event and its first offending field (or None)."""
+    field = error.errors[0]["field"] if error.errors else None
+    if isinstance(error, BadRequestError):
+        return "malformed", field
+    if isinstance(error, InvalidContentError):
+        return "invalid", field
+    if isinstance(error, NotFoundError):
+        return "unknown_bridge", None
+    return "other", field
 
 
 def canonical_sha256(event: WireEvent, accel_f64: np.ndarray) -> str:
@@ -258,7 +272,9 @@ def _store_once(
         outcomes: list[Outcome] = []
         for p in prepared:
             if isinstance(p, ServiceError):
-                outcomes.append(Outcome(p.status, None, None, error=p))
+                outcomes.append(
+                    Outcome(p.status, None, None, error=p, reason=rejection_reason(p)[0])
+                )
                 continue
             ev = p.event
             n = len(p.accel_f32) // 4
@@ -277,6 +293,7 @@ def _store_once(
                                 "content",
                                 errors=[{"field": "event_id", "message": "stored differently"}],
                             ),
+                            reason="event_id_conflict",
                         )
                     )
                 continue
@@ -290,6 +307,7 @@ def _store_once(
                             f"sequence {ev.sequence} already holds event '{by_seq[ev.sequence]}'",
                             errors=[{"field": "sequence", "message": "repeated sequence"}],
                         ),
+                        reason="sequence_taken",
                     )
                 )
                 continue
@@ -304,6 +322,7 @@ def _store_once(
                             "skipped; it can no longer be accepted",
                             errors=[{"field": "sequence", "message": "declared lost"}],
                         ),
+                        reason="sequence_lost",
                     )
                 )
                 continue

@@ -229,7 +229,7 @@ async def test_restart_rebuilds_engine_state_from_the_database(
 async def test_metrics_and_openapi(api: Api) -> None:
     await api.client.post("/v1/bridges/b1/events", json=make_event(1), headers=api.auth("ingest"))
     r = await api.client.get("/metrics", headers=api.auth("read"))
-    assert r.status_code == 200 and "scourwatch_events_ingested_total" in r.text
+    assert r.status_code == 200 and "scourwatch_events_received_total 1.0" in r.text
     schema = (await api.client.get("/openapi.json")).json()
     assert "/v1/bridges/{bridge_id}/events:bulk" in schema["paths"]
     body = schema["paths"]["/v1/bridges/{bridge_id}/events"]["post"]["requestBody"]
