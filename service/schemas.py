@@ -9,7 +9,34 @@ import itertools
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    field_validator,
+    model_validator,
+)
+
+
+def _no_nul(value: Any) -> Any:
+    """Refuse U+0000 anywhere in a string, a list or a dict (PostgreSQL text and JSON cannot
+    hold it, and no name or comment needs it)."""
+    if isinstance(value, str):
+        if "\x00" in value:
+            raise ValueError("must not contain the NUL character (U+0000)")
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            _no_nul(k)
+            _no_nul(v)
+    elif isinstance(value, list):
+        for v in value:
+            _no_nul(v)
+    return value
+
+
+#: a string that can be stored (no NUL)
+Text = Annotated[str, AfterValidator(_no_nul)]
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 PositiveLength = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -56,7 +83,7 @@ class BridgeIn(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    name: str = Field(min_length=1, max_length=200, description="Human-readable name.")
+    name: Text = Field(min_length=1, max_length=200, description="Human-readable name.")
     length_m: PositiveLength | None = Field(
         default=None, description="Total bridge length; default the sum of spans_m. [m]"
     )
@@ -75,7 +102,7 @@ class BridgeIn(BaseModel):
     f_min_hz: PositiveLength | None = Field(default=None, description="Lowest CWT frequency. [Hz]")
     f_max_hz: PositiveLength | None = Field(default=None, description="Highest CWT frequency. [Hz]")
     f_step_hz: PositiveLength | None = Field(default=None, description="CWT frequency step. [Hz]")
-    wavelet: str | None = Field(
+    wavelet: Text | None = Field(
         default=None, max_length=40, description="PyWavelets name, e.g. cmor1.0-1.5."
     )
     indicator: Literal["improved", "paper"] | None = Field(
@@ -88,7 +115,7 @@ class BridgeIn(BaseModel):
         default=None, ge=0, le=100_000, description="Declared healthy calibration window. [events]"
     )
     seed: int | None = Field(default=None, ge=0, le=2**31 - 1, description="Bootstrap seed.")
-    engine_options: dict[str, Any] = Field(
+    engine_options: Annotated[dict[str, Any], AfterValidator(_no_nul)] = Field(
         default_factory=dict,
         description="Further EngineConfig fields (JSON scalars or lists), by name.",
     )
@@ -283,8 +310,8 @@ class AlarmAction(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    by: str | None = Field(default=None, max_length=200, description="Who acts.")
-    comment: str | None = Field(default=None, max_length=2000)
+    by: Text | None = Field(default=None, max_length=200, description="Who acts.")
+    comment: Text | None = Field(default=None, max_length=2000)
 
 
 class Health(BaseModel):

@@ -241,6 +241,10 @@ BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
     ({"engine_options": {"no_such_setting": 1}}, "engine_options.no_such_setting"),
     ({"batch_sizes": [5, 5]}, "batch_sizes"),
     ({"colour": "red"}, "colour"),
+    # PostgreSQL cannot store U+0000 in text or JSON (a 500 there before it was refused)
+    ({"name": "Six-span\x00viaduct"}, "name"),
+    ({"wavelet": "cmor1.0-1.5\x00"}, "wavelet"),
+    ({"engine_options": {"calibration_replicates": 1, "note": ["\x00"]}}, "engine_options"),
 ]
 
 
@@ -254,6 +258,14 @@ async def test_bad_bridges_are_refused(api: Api) -> None:
         except AssertionError as exc:
             failures.append(f"{change}: {exc}")
     assert failures == []
+
+
+async def test_alarm_actions_refuse_nul(api: Api) -> None:
+    """The ack body is validated before the alarm is looked up (no alarm needed)."""
+    for body in ({"by": "in\x00spector"}, {"comment": "ok\x00"}):
+        before = api.stored_state()
+        r = await api.client.post("/v1/alarms/1/ack", json=body, headers=api.auth())
+        await _expect_problem(api, r, 422, next(iter(body)), before)
 
 
 def _bridge() -> dict[str, Any]:
