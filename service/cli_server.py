@@ -92,6 +92,9 @@ def bridge_body(manifest: dict[str, Any]) -> dict[str, Any]:
 class ReplayStats:
     """Counts of a replay."""
 
+    bridge_id: str = ""
+    #: events in the dataset
+    total: int = 0
     stored: int = 0
     duplicates: int = 0
     rejected: list[dict[str, Any]] = field(default_factory=list)
@@ -149,7 +152,7 @@ def replay(
     bid = bridge_id or str(manifest["bridge"]["id"])
     base = url.rstrip("/")
     headers = {"Authorization": f"Bearer {token}"} if token else {}
-    stats = ReplayStats()
+    stats = ReplayStats(bridge_id=bid)
     lock = threading.Lock()
     timeout = httpx.Timeout(120.0, connect=10.0)
     with httpx.Client(headers=headers, timeout=timeout) as client:
@@ -179,6 +182,7 @@ def replay(
                 chunk = []
         if chunk:
             chunks.append(chunk)
+        stats.total = total
         if progress is not None:
             progress(0, total)
 
@@ -272,11 +276,34 @@ def serve(
     upgrade: Annotated[
         bool, typer.Option("--upgrade/--no-upgrade", help="Apply pending migrations first.")
     ] = False,
-    log_level: Annotated[str, typer.Option(help="uvicorn log level.")] = "warning",
+    log_level: Annotated[
+        str,
+        typer.Option(
+            help="Log level (debug, info, warning, error): info adds a line per request and "
+            "per processing transaction."
+        ),
+    ] = "warning",
+    log_format: Annotated[
+        str | None,
+        typer.Option(
+            "--log-format",
+            help="text (default) or json: one JSON object per line on stderr "
+            "(default: SCOURWATCH_LOG_FORMAT).",
+        ),
+    ] = None,
 ) -> None:
     """Run the monitoring service (HTTP API and background processing)."""
+    import logging
+
     import uvicorn
 
+    from service.logs import LOG_FORMATS, JsonFormatter, logging_config
+
+    fmt = log_format or Settings().log_format
+    if fmt not in LOG_FORMATS:
+        _fail(f"--log-format must be one of {', '.join(LOG_FORMATS)}, not {fmt!r}")
+    if log_level.lower() not in ("critical", "error", "warning", "info", "debug", "trace"):
+        _fail(f"--log-level must be debug, info, warning or error, not {log_level!r}")
     url = _db_url(db)
     _ensure_parent(url)
     try:
@@ -296,14 +323,26 @@ def serve(
         )
     os.environ["SCOURWATCH_DATABASE_URL"] = url
     os.environ["SCOURWATCH_AUTO_UPGRADE"] = "false"
-    typer.echo(f"scourwatch: serving {_redact(url)} on http://{host}:{port} ({workers} worker(s))")
+    os.environ["SCOURWATCH_LOG_FORMAT"] = fmt
+    message = f"scourwatch: serving {_redact(url)} on http://{host}:{port} ({workers} worker(s))"
+    if fmt == "json":
+        record = logging.LogRecord(
+            "scourwatch.service", logging.INFO, __file__, 0, message, (), None
+        )
+        record.__dict__.update(
+            {"database": _redact(url), "host": host, "port": port, "workers": workers}
+        )
+        typer.echo(JsonFormatter().format(record))
+    else:
+        typer.echo(message)
     uvicorn.run(
         "service.app:create_app_from_env",
         factory=True,
         host=host,
         port=port,
         workers=workers,
-        log_level=log_level,
+        log_level=log_level.lower(),
+        log_config=logging_config(fmt, log_level.lower()),
         access_log=False,
         timeout_graceful_shutdown=10,
     )
@@ -330,24 +369,24 @@ def replay_command(
     retry_for: Annotated[
         float, typer.Option(help="Keep retrying network errors/5xx this long. [s]")
     ] = 300.0,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", help="No progress bar and no summary (errors only).")
+    ] = False,
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print one JSON summary object on stdout at the end.")
+    ] = False,
 ) -> None:
-    """Post a dataset to a running service (bulk, resumable, with progress)."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+    """Post a dataset to a running service (bulk, resumable, with a progress bar on stderr).
+
+    Exit status 0 when every event is stored or already held, 1 when some were rejected, 2
+    when the replay could not go on.
+    """
+    from service.progress import progress_bar
 
     if not dataset_dir.is_dir():
         _fail(f"{dataset_dir} is not a dataset directory (manifest.json + events.jsonl[.gz])")
-    with Progress(
-        "[progress.description]{task.description}",
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeRemainingColumn(),
-        transient=False,
-    ) as bar:
-        task = bar.add_task("replaying", total=None)
-
-        def progress(done: int, total: int) -> None:
-            bar.update(task, completed=done, total=total)
-
+    started = time.perf_counter()
+    with progress_bar("replaying", quiet=quiet) as bar:
         try:
             stats = replay(
                 dataset_dir,
@@ -357,18 +396,58 @@ def replay_command(
                 concurrency=concurrency,
                 batch_events=batch,
                 retry_for_s=retry_for,
-                progress=progress,
+                progress=bar.update,
             )
         except ReplayError as exc:
             _fail(str(exc))
-    typer.echo(
-        f"replay: {stats.stored} stored, {stats.duplicates} already stored, "
-        f"{len(stats.rejected)} rejected, {stats.retries} retries"
-    )
-    for item in stats.rejected[:10]:
-        typer.echo(f"  rejected {item.get('event_id')}: {item.get('status')} {item.get('detail')}")
+    seconds = time.perf_counter() - started
+    if json_out:
+        typer.echo(json.dumps(replay_summary(stats, dataset_dir=dataset_dir, seconds=seconds)))
+    elif not quiet:
+        typer.echo(
+            f"replay: {stats.stored} stored, {stats.duplicates} already stored, "
+            f"{len(stats.rejected)} rejected, {stats.retries} retries "
+            f"({stats.posted} events in {seconds:.1f} s)"
+        )
+    if not json_out:
+        for item in stats.rejected[:10]:
+            typer.echo(
+                f"  rejected {item.get('event_id')}: {item.get('status')} {item.get('detail')}",
+                err=True,
+            )
     if stats.rejected:
         raise typer.Exit(1)
+
+
+#: rejected events listed in the ``--json`` summary (the count is always complete)
+SUMMARY_REJECTED_EVENTS = 20
+
+
+def replay_summary(stats: ReplayStats, *, dataset_dir: Path, seconds: float) -> dict[str, Any]:
+    """The ``scourwatch replay --json`` object.
+
+    ``events`` in the dataset; ``posted`` answered by the service: ``stored`` (new) +
+    ``duplicates`` (already held) = ``accepted``, plus ``rejected``; ``requests`` bulk requests,
+    ``retries`` after network errors or 5xx; ``seconds`` wall time [s], ``events_per_s``.
+    """
+    return {
+        "dataset": str(dataset_dir),
+        "bridge_id": stats.bridge_id,
+        "events": stats.total,
+        "posted": stats.posted,
+        "stored": stats.stored,
+        "duplicates": stats.duplicates,
+        "accepted": stats.stored + stats.duplicates,
+        "rejected": len(stats.rejected),
+        "requests": stats.requests,
+        "retries": stats.retries,
+        "seconds": round(seconds, 3),
+        "events_per_s": round(stats.posted / seconds, 1) if seconds > 0 else None,
+        "rejected_events": [
+            {k: item.get(k) for k in ("event_id", "sequence", "status", "detail")}
+            for item in stats.rejected[:SUMMARY_REJECTED_EVENTS]
+        ],
+    }
 
 
 token_app = typer.Typer(help="Bearer tokens (stored hashed).", no_args_is_help=True)

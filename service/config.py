@@ -7,6 +7,7 @@ Nothing is created at import time: build ``Settings()`` (reads the environment) 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -73,6 +74,11 @@ class Settings(BaseSettings):
     long_poll_max_s: float = Field(default=60.0, gt=0, description="Longest alarm long-poll. [s]")
     background_processing: bool = Field(
         default=True, description="Process stored events in the background (off: only on demand)."
+    )
+    log_format: Literal["text", "json"] = Field(
+        default="text",
+        description="Server log format: human text, or JSON with one object per line "
+        "(`scourwatch serve --log-format`).",
     )
 
     def resolved_database_url(self) -> str:
