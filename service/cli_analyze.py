@@ -10,6 +10,7 @@ import typer
 
 from service.dataset import DatasetError, read_manifest
 from service.detection.errors import DetectionInputError
+from service.progress import progress_bar
 
 
 def _summary(result: dict[str, Any]) -> str:
@@ -48,7 +49,9 @@ def analyze(
     plot: Annotated[
         Path | None, typer.Option("--plot", help="Write a PNG of the S.I. series.")
     ] = None,
-    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", help="No progress bar (it goes to stderr otherwise).")
+    ] = False,
     indicator: Annotated[
         str | None,
         typer.Option("--indicator", help="Indicator driving the alarms: improved or paper."),
@@ -69,19 +72,10 @@ def analyze(
         if answer_dir is not None and not (answer_dir / "answer.json").is_file():
             typer.echo(f"{answer_dir / 'answer.json'}: answer file is missing", err=True)
             raise typer.Exit(2)
-        if json_out or quiet:
-            result = analyze_dataset(dataset_dir, answer_dir=answer_dir, config=config)
-        else:
-            from rich.progress import Progress
-
-            with Progress(transient=True) as bar:
-                task = bar.add_task("events", total=None)
-                result = analyze_dataset(
-                    dataset_dir,
-                    answer_dir=answer_dir,
-                    config=config,
-                    progress=lambda n: bar.advance(task, n),
-                )
+        with progress_bar("events", quiet=quiet, transient=True) as bar:
+            result = analyze_dataset(
+                dataset_dir, answer_dir=answer_dir, config=config, progress=bar.advance
+            )
     except DatasetError as exc:
         typer.echo(f"bad dataset: {exc}", err=True)
         raise typer.Exit(2) from exc

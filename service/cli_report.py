@@ -87,30 +87,16 @@ def report(
             data = report_data_from_api(
                 url, bridge, token=token or os.environ.get("SCOURWATCH_TOKEN")
             )
-        elif quiet or json_out:
-            data = report_data_from_dataset(dataset, batch_sizes=sizes)
         else:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
-
             from service.dataset import read_manifest
+            from service.progress import progress_bar
 
-            total = None
             manifest = read_manifest(dataset)
-            description = str(manifest.get("description", ""))
-            first = description.split(" ", 1)[0]
+            first = str(manifest.get("description", "")).split(" ", 1)[0]
             total = int(first) if first.isdigit() else None
-            columns = (
-                "[progress.description]{task.description}",
-                BarColumn(),
-                MofNCompleteColumn(),
-                TimeElapsedColumn(),
-            )
-            with Progress(*columns, transient=True) as bar:
-                task = bar.add_task("analysing events", total=total)
-                data = report_data_from_dataset(
-                    dataset, batch_sizes=sizes, progress=lambda n: bar.advance(task, n)
-                )
-        if not quiet and not json_out:
+            with progress_bar("analysing events", quiet=quiet, total=total, transient=True) as bar:
+                data = report_data_from_dataset(dataset, batch_sizes=sizes, progress=bar.advance)
+        if not quiet:
             typer.echo("drawing the figures…", err=True)
         fmt = write_report(data, out)
     except ReportError as exc:

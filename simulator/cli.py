@@ -72,7 +72,9 @@ Preset = Annotated[
 Workers = Annotated[
     int | None, typer.Option("--workers", help="Worker processes (default: every core).")
 ]
-Quiet = Annotated[bool, typer.Option("--quiet", help="No progress bar.")]
+Quiet = Annotated[
+    bool, typer.Option("--quiet", help="No progress bar (on stderr) and no closing summary.")
+]
 
 
 def _fail(exc: Exception) -> typer.Exit:
@@ -187,15 +189,25 @@ def modes(
 
 
 def _progress_bar(quiet: bool) -> Any:
+    """A rich progress bar on stderr (stdout stays for results), or None with --quiet."""
     if quiet:
         return None
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     return Progress(
         "[progress.description]{task.description}",
         BarColumn(),
         MofNCompleteColumn(),
+        TimeElapsedColumn(),
         TimeRemainingColumn(),
+        console=Console(stderr=True),
         transient=False,
     )
 
