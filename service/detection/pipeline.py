@@ -59,6 +59,9 @@ class BridgeGeometry:
     spans_m: tuple[float, ...]
     pier_positions_m: tuple[float, ...]
     length_m: float | None = None  # None -> sum(spans_m)
+    #: Known distance from the recording start to the bridge start [m] (e.g. from the position
+    #: of the recording trigger); None -> estimated from the baseline (§5.2.2, bridge_ends.py).
+    bridge_start_m: float | None = None
 
     @property
     def total_length_m(self) -> float:
@@ -197,6 +200,13 @@ class Engine:
         validate_config(config)
         if geometry.total_length_m <= 0:
             raise DetectionInputError("bridge length must be positive", field="length_m")
+        if geometry.bridge_start_m is not None and not (
+            math.isfinite(geometry.bridge_start_m) and geometry.bridge_start_m >= 0
+        ):
+            raise DetectionInputError(
+                "bridge_start_m must be a finite distance >= 0 from the recording start",
+                field="bridge_start_m",
+            )
         self.geometry = geometry
         self.config = config
         self.frequencies_hz = frequency_grid_hz(
@@ -355,17 +365,32 @@ class Engine:
         mean = self._fine_sum[:, :common] / n_b
         f_b, f_c = self._bank.f_b, self._bank.f_c
         speeds = np.array([v for _, v, _ in self._raw])
-        ends = estimate_bridge_ends(
-            mean,
-            positions_m=grid,
-            frequencies_hz=self.frequencies_hz,
-            length_m=self.geometry.total_length_m,
-            mean_speed_m_s=float(speeds.mean()),
-            f_b=f_b,
-            f_c=f_c,
-        )
-        self._bridge_start_m, self._bridge_end_m = ends.start_m, ends.end_m
-        self._provenance_extra["bridge_end_rows_used"] = ends.rows_used
+        known = self.geometry.bridge_start_m
+        if known is not None:
+            covered = float(grid[-1]) if grid.size else 0.0
+            if known + self.geometry.total_length_m > covered:
+                raise DetectionInputError(
+                    f"the baseline records cover {covered:.1f} m from the recording start but "
+                    f"the bridge given at {known:.1f} m ends at "
+                    f"{known + self.geometry.total_length_m:.1f} m",
+                    field="bridge_start_m",
+                )
+            self._bridge_start_m = float(known)
+            self._bridge_end_m = float(known) + self.geometry.total_length_m
+            self._provenance_extra["bridge_ends_method"] = "given"
+        else:
+            ends = estimate_bridge_ends(
+                mean,
+                positions_m=grid,
+                frequencies_hz=self.frequencies_hz,
+                length_m=self.geometry.total_length_m,
+                mean_speed_m_s=float(speeds.mean()),
+                f_b=f_b,
+                f_c=f_c,
+            )
+            self._bridge_start_m, self._bridge_end_m = ends.start_m, ends.end_m
+            self._provenance_extra["bridge_ends_method"] = "estimated"
+            self._provenance_extra["bridge_end_rows_used"] = ends.rows_used
         mats = np.empty((n_b, self.frequencies_hz.size, self._positions_m.size), dtype=np.float32)
         for i, (fs, v, x) in enumerate(self._raw):
             mats[i] = self._bridge_matrix(x, fs, v)
@@ -610,6 +635,7 @@ class Engine:
             spans_m=tuple(g["spans_m"]),
             pier_positions_m=tuple(g["pier_positions_m"]),
             length_m=g["length_m"],
+            bridge_start_m=g.get("bridge_start_m"),
         )
         c = dict(meta["config"])
         c["batch_sizes"] = tuple(c["batch_sizes"])

@@ -159,3 +159,42 @@ def test_bridge_ends_of_a_box_signature(
     )
     assert abs(ends.start_m - approach_m) < 1.5
     assert abs(ends.end_m - (approach_m + 120.0)) < 1.5
+
+
+def test_a_given_bridge_start_is_used_and_survives_snapshots(
+    make_event: Callable[..., EventInput],
+) -> None:
+    """With ``bridge_start_m`` known (e.g. from the trigger position) nothing is estimated."""
+    geometry = BridgeGeometry(
+        spans_m=GEOMETRY.spans_m, pier_positions_m=GEOMETRY.pier_positions_m, bridge_start_m=90.0
+    )
+    events = _events(make_event, 40, scour_from=36)
+    engine = Engine(geometry, SMALL)
+    results = [engine.process(ev) for ev in events[:30]]
+    assert engine.bridge_ends_m == (90.0, 210.0)
+    baseline = results[-1].baseline
+    assert baseline is not None and baseline.bridge_start_m == 90.0
+    assert baseline.provenance["bridge_ends_method"] == "given"
+    restored = Engine.restore(engine.snapshot())
+    assert restored.geometry.bridge_start_m == 90.0
+    assert [_key(restored.process(ev)) for ev in events[30:]] == [
+        _key(engine.process(ev)) for ev in events[30:]
+    ]
+    estimated = Engine(GEOMETRY, SMALL)
+    last = [estimated.process(ev) for ev in events[:30]][-1]
+    assert last.baseline is not None
+    assert last.baseline.provenance["bridge_ends_method"] == "estimated"
+
+
+@pytest.mark.parametrize("start_m", [-1.0, float("nan"), 500.0])
+def test_a_bad_given_bridge_start_names_the_field(
+    make_event: Callable[..., EventInput], start_m: float
+) -> None:
+    geometry = BridgeGeometry(
+        spans_m=GEOMETRY.spans_m, pier_positions_m=GEOMETRY.pier_positions_m, bridge_start_m=start_m
+    )
+    with pytest.raises(DetectionInputError) as err:
+        engine = Engine(geometry, SMALL)
+        for ev in _events(make_event, 30):  # 500 m lies beyond the 270 m records
+            engine.process(ev)
+    assert err.value.field == "bridge_start_m"
