@@ -52,6 +52,9 @@ class Bridge(Base):
     spans_m: Mapped[list[Any]] = mapped_column(JSON)
     pier_positions_m: Mapped[list[Any]] = mapped_column(JSON)
     baseline_events: Mapped[int] = mapped_column(Integer)
+    #: known distance from the recording start to the bridge start [m] (e.g. from the position
+    #: of the recording trigger); NULL: the engine estimates the bridge ends from the baseline
+    bridge_start_m: Mapped[float | None] = mapped_column(Float, nullable=True)
     #: keyword arguments of ``EngineConfig`` (JSON scalars and lists)
     engine_config: Mapped[dict[str, Any]] = mapped_column(JSON)
     created_at: Mapped[dt.datetime]

@@ -115,8 +115,13 @@ def put_bridge(
     pier_positions_m: list[float],
     baseline_events: int,
     engine_config: dict[str, Any],
+    bridge_start_m: float | None = None,
 ) -> tuple[Bridge, bool]:
-    """Create or update a bridge; returns ``(bridge, created)``."""
+    """Create or update a bridge; returns ``(bridge, created)``.
+
+    ``bridge_start_m`` is the known distance from the recording start to the bridge start [m]
+    (``None``: estimated from the baseline).
+    """
     now = utcnow()
     bridge = session.get(Bridge, bridge_id, with_for_update=True)
     created = bridge is None
@@ -129,6 +134,7 @@ def put_bridge(
     bridge.pier_positions_m = list(pier_positions_m)
     bridge.baseline_events = baseline_events
     bridge.engine_config = dict(engine_config)
+    bridge.bridge_start_m = bridge_start_m
     bridge.updated_at = now
     if created:
         session.flush()

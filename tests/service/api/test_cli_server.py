@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from storage import migrate
+
 EXE = str(Path(sys.executable).parent / "scourwatch")
 
 
@@ -24,7 +26,7 @@ def test_serve_refuses_an_out_of_date_schema(database_url: str) -> None:
 def test_db_upgrade_current_check_and_tokens(database_url: str) -> None:
     assert _run("db", "current", "--db", database_url).returncode == 1
     up = _run("db", "upgrade", "--db", database_url)
-    assert up.returncode == 0 and "0001" in up.stdout
+    assert up.returncode == 0 and f"at revision {migrate.head_revision()}" in up.stdout
     assert "ok" in _run("db", "current", "--db", database_url).stdout
     # no token yet: only loopback
     refused = _run("serve", "--db", database_url, "--host", "0.0.0.0", "--port", "1")
