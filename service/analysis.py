@@ -29,12 +29,18 @@ from service.scoring import score
 
 
 def geometry_from_manifest(manifest: dict[str, Any]) -> BridgeGeometry:
-    """The manifest's bridge as a :class:`BridgeGeometry`."""
+    """The manifest's bridge as a :class:`BridgeGeometry`.
+
+    ``bridge.bridge_start_m`` (optional, [m] from the recording start) is a known bridge start;
+    absent or null, the engine estimates the bridge ends from the baseline.
+    """
     b = manifest["bridge"]
+    start = b.get("bridge_start_m")
     return BridgeGeometry(
         spans_m=tuple(float(s) for s in b["spans_m"]),
         pier_positions_m=tuple(float(p) for p in b["pier_positions_m"]),
         length_m=float(b["length_m"]) if b.get("length_m") is not None else None,
+        bridge_start_m=None if start is None else float(start),
     )
 
 
@@ -145,6 +151,7 @@ def analyze_events(
     result: dict[str, Any] = {
         "bridge_start_m": ends[0] if ends else None,
         "bridge_end_m": ends[1] if ends else None,
+        "bridge_ends_method": "given" if geometry.bridge_start_m is not None else "estimated",
         "events": collector.events,
         "indicator": config.indicator,
         "alarms": collector.alarms,

@@ -14,11 +14,14 @@ from service.progress import progress_bar
 
 
 def _summary(result: dict[str, Any]) -> str:
+    method = result.get("bridge_ends_method", "estimated")
     lines = [
         f"events: {result['events']}",
         f"bridge: {result['bridge_start_m']:.2f} m to {result['bridge_end_m']:.2f} m "
-        "from the recording start"
+        f"from the recording start ({method})"
         if result["bridge_start_m"] is not None
+        else "bridge: start given, baseline incomplete"
+        if method == "given"
         else "bridge: not estimated (baseline incomplete)",
         f"indicator driving the alarms: {result['indicator']}",
     ]
@@ -80,7 +83,15 @@ def analyze(
         typer.echo(f"bad dataset: {exc}", err=True)
         raise typer.Exit(2) from exc
     except DetectionInputError as exc:
-        typer.echo(f"unusable event (field '{exc.field}'): {exc}", err=True)
+        if exc.field == "bridge_start_m":
+            # the manifest's known bridge start, refused when the baseline is complete
+            typer.echo(
+                f"bad dataset: {dataset_dir / 'manifest.json'}, field 'bridge.bridge_start_m': "
+                f"{exc}",
+                err=True,
+            )
+        else:
+            typer.echo(f"unusable event (field '{exc.field}'): {exc}", err=True)
         raise typer.Exit(2) from exc
     if plot is not None:
         onset = None

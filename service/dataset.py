@@ -97,7 +97,22 @@ def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
         )
     if "length_m" in bridge and not (_is_number(bridge["length_m"]) and bridge["length_m"] > 0):
         raise DatasetError("must be a positive number [m]", file=name, field="bridge.length_m")
-    extra_b = set(bridge) - {"id", "name", "length_m", "spans_m", "pier_positions_m"}
+    start = bridge.get("bridge_start_m")
+    if start is not None and not (_is_number(start) and start >= 0):
+        raise DatasetError(
+            "must be a finite number >= 0 (metres from the recording start to the bridge "
+            "start) or null (estimate it)",
+            file=name,
+            field="bridge.bridge_start_m",
+        )
+    extra_b = set(bridge) - {
+        "id",
+        "name",
+        "length_m",
+        "spans_m",
+        "pier_positions_m",
+        "bridge_start_m",
+    }
     if extra_b:
         raise DatasetError(
             f"unknown field(s) {sorted(extra_b)}", file=name, field=f"bridge.{sorted(extra_b)[0]}"

@@ -11,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from scourwatch.cli import build_app
+from service.cli_analyze import _summary
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +67,8 @@ def test_analyze_human_summary(small_dataset: tuple[Path, Path]) -> None:
         build_app(), ["analyze", str(data), "--quiet", "--indicator", "paper"]
     )
     assert result.exit_code == 0, result.output
-    assert "bridge:" in result.stdout and "indicator driving the alarms: paper" in result.stdout
+    assert "bridge:" in result.stdout and "(estimated)" in result.stdout
+    assert "indicator driving the alarms: paper" in result.stdout
 
 
 def test_missing_manifest_exits_2(tmp_path: Path) -> None:
@@ -102,3 +104,53 @@ def test_bad_manifest_field(small_dataset: tuple[Path, Path], tmp_path: Path) ->
     result = CliRunner().invoke(build_app(), ["analyze", str(bad)])
     assert result.exit_code == 2
     assert "baseline_events" in result.output
+
+
+def _with_bridge_start(data: Path, out: Path, start_text: str) -> Path:
+    """A copy of the dataset whose manifest says ``"bridge_start_m": <start_text>`` (raw JSON
+    text, so that NaN and strings can be written)."""
+    out.mkdir()
+    m = json.loads((data / "manifest.json").read_text())
+    m["bridge"]["bridge_start_m"] = "@START@"
+    (out / "manifest.json").write_text(json.dumps(m).replace('"@START@"', start_text))
+    shutil.copy(data / "events.jsonl.gz", out / "events.jsonl.gz")
+    return out
+
+
+@pytest.mark.parametrize("start_text", ["-1.0", '"61.5"', "NaN", "Infinity", "true", "[61.5]"])
+def test_bad_bridge_start_names_the_field(
+    small_dataset: tuple[Path, Path], tmp_path: Path, start_text: str
+) -> None:
+    bad = _with_bridge_start(small_dataset[0], tmp_path / "bad", start_text)
+    result = CliRunner().invoke(build_app(), ["analyze", str(bad), "--json"])
+    assert result.exit_code == 2
+    assert "field 'bridge.bridge_start_m'" in result.output
+    assert "Traceback" not in result.output
+
+
+def test_given_bridge_start_replaces_the_estimate(
+    small_dataset: tuple[Path, Path], tmp_path: Path
+) -> None:
+    data, answer = small_dataset
+    truth = json.loads((answer / "answer.json").read_text())
+    given = _with_bridge_start(data, tmp_path / "given", repr(float(truth["bridge_start_m"])))
+    result = CliRunner().invoke(build_app(), ["analyze", str(given), "--json", "--quiet"])
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.stdout)
+    assert out["bridge_ends_method"] == "given"
+    assert out["provenance"]["bridge_ends_method"] == "given"
+    assert out["bridge_start_m"] == truth["bridge_start_m"]
+    assert out["bridge_end_m"] == pytest.approx(truth["bridge_start_m"] + truth["bridge_length_m"])
+    summary = _summary(out)  # what the command prints without --json
+    assert f"bridge: {truth['bridge_start_m']:.2f} m to" in summary and "(given)" in summary
+
+
+def test_bridge_start_beyond_the_records_names_the_field(
+    small_dataset: tuple[Path, Path], tmp_path: Path
+) -> None:
+    far = _with_bridge_start(small_dataset[0], tmp_path / "far", "5000.0")
+    result = CliRunner().invoke(build_app(), ["analyze", str(far), "--json", "--quiet"])
+    assert result.exit_code == 2
+    assert "field 'bridge.bridge_start_m'" in result.output
+    assert "baseline records cover" in result.output
+    assert "Traceback" not in result.output

@@ -1,0 +1,79 @@
+"""``bridge.bridge_start_m`` of a manifest: the JSON Schema and ``service.dataset`` agree on
+what is valid, and the analysis geometry carries it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import pytest
+
+from service.analysis import geometry_from_manifest
+from service.dataset import DatasetError, read_manifest
+
+SCHEMA = json.loads(
+    (
+        Path(__file__).resolve().parents[2]
+        / "docs"
+        / "schemas"
+        / "scour-events-1.manifest.schema.json"
+    ).read_text()
+)
+MANIFEST: dict[str, Any] = {
+    "format": "scour-events/1",
+    "bridge": {
+        "id": "b1",
+        "name": "Six-span viaduct",
+        "length_m": 120.0,
+        "spans_m": [20.0] * 6,
+        "pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.0],
+    },
+    "baseline_events": 20,
+}
+
+
+def _write(tmp_path: Path, bridge_start: Any, *, present: bool = True) -> Path:
+    m = json.loads(json.dumps(MANIFEST))
+    if present:
+        m["bridge"]["bridge_start_m"] = bridge_start
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    return tmp_path
+
+
+@pytest.mark.parametrize("value", [0, 0.0, 61.5, 1e4, None])
+def test_valid_bridge_start(tmp_path: Path, value: Any) -> None:
+    manifest = read_manifest(_write(tmp_path, value))
+    jsonschema.Draft202012Validator(SCHEMA).validate(manifest)
+    geometry = geometry_from_manifest(manifest)
+    assert geometry.bridge_start_m == (None if value is None else float(value))
+
+
+def test_absent_bridge_start_is_estimated(tmp_path: Path) -> None:
+    manifest = read_manifest(_write(tmp_path, None, present=False))
+    jsonschema.Draft202012Validator(SCHEMA).validate(manifest)
+    assert geometry_from_manifest(manifest).bridge_start_m is None
+
+
+@pytest.mark.parametrize("value", [-0.5, "61.5", True, [61.5], {"m": 1}])
+def test_invalid_bridge_start_is_refused_by_both(tmp_path: Path, value: Any) -> None:
+    with pytest.raises(DatasetError) as info:
+        read_manifest(_write(tmp_path, value))
+    assert info.value.field == "bridge.bridge_start_m"
+    assert "field 'bridge.bridge_start_m'" in str(info.value)
+    m = json.loads(json.dumps(MANIFEST))
+    m["bridge"]["bridge_start_m"] = value
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.Draft202012Validator(SCHEMA).validate(m)
+
+
+@pytest.mark.parametrize("text", ["NaN", "Infinity", "-Infinity"])
+def test_non_finite_bridge_start_is_refused(tmp_path: Path, text: str) -> None:
+    m = json.dumps({**MANIFEST, "bridge": {**MANIFEST["bridge"], "bridge_start_m": 0}})
+    (tmp_path / "manifest.json").write_text(
+        m.replace('"bridge_start_m": 0', f'"bridge_start_m": {text}')
+    )
+    with pytest.raises(DatasetError) as info:
+        read_manifest(tmp_path)
+    assert info.value.field == "bridge.bridge_start_m"
