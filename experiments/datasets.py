@@ -134,6 +134,11 @@ def blind_test() -> Scenario:
     return paper_blind_test()
 
 
+def blind_head() -> Scenario:
+    """The blind test's first 1000 events (onset 906): identical events, 57 % of the cost."""
+    return dataclasses.replace(blind_test(), n_events=1000)
+
+
 def blind_variant() -> Scenario:
     """20 % at the 80 m pier from event 906, 1100 events (same seed as the blind test)."""
     return dataclasses.replace(blind_test(), n_events=1100, severity=0.20, scour_pier_m=80.0)
@@ -167,18 +172,29 @@ def blind_dataset() -> tuple[Path, Path]:
     return dataset(blind_test(), label="blind")
 
 
+def blind_source() -> tuple[Path, Path]:
+    """The full blind test when it is cached, else its first 1000 events (simulated if need be).
+
+    Either holds events 1 … 1000 of the blind test, which the variant and the healthy run share
+    up to event 905.
+    """
+    if is_cached(blind_test(), label="blind"):
+        return blind_dataset()
+    return dataset(blind_head(), label="blind-head")
+
+
 def variant_dataset() -> tuple[Path, Path]:
-    blind, _ = blind_dataset()
+    blind, _ = blind_source()
     return dataset(blind_variant(), label="variant20-80", reuse=(blind, 905))
 
 
 def healthy_dataset() -> tuple[Path, Path]:
-    blind, _ = blind_dataset()
+    blind, _ = blind_source()
     return dataset(healthy_run(), label="healthy", reuse=(blind, 905))
 
 
 def grid_dataset(pier_m: float, severity: float) -> tuple[Path, Path]:
-    blind, _ = blind_dataset()
+    blind, _ = blind_source()
     return dataset(
         grid_scenario(pier_m, severity), label=f"grid-{pier_m:g}-{severity:g}", reuse=(blind, 200)
     )

@@ -20,6 +20,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import pywt
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from experiments import datasets as ds
 from service.analysis import (
@@ -32,7 +34,7 @@ from service.dataset import iter_events, read_manifest
 from service.detection.indicator import (
     paper_profile,
 )
-from service.detection.pipeline import Engine, EngineConfig
+from service.detection.pipeline import BridgeGeometry, Engine, EngineConfig
 from service.detection.wavelet import (
     MorletFilterBank,
     cwt_moduli_exact,
@@ -331,17 +333,17 @@ def blind_section(
 
 
 # ---------------------------------------------------------------------------- §5.3 grid
-def grid_section(fig_dir: Path, *, severities: tuple[float, ...]) -> list[str]:
-    blind, blind_ans = ds.blind_dataset()
-    manifest = read_manifest(blind)
-    geometry = geometry_from_manifest(manifest)
+def _grid_runs(
+    geometry: BridgeGeometry, severities: tuple[float, ...]
+) -> tuple[
+    Engine, dict[tuple[float, float], dict[str, tuple[float, float]]], dict[str, list[float]]
+]:
+    """Baseline = blind-test events 1–200; then each §5.3 case and three healthy batches."""
+    blind, _ = ds.blind_dataset()
     engine = Engine(geometry, EngineConfig(baseline_events=200))
     for ev in _events(blind, last=200):
         engine.process(event_input(ev))
     snap = engine.snapshot()
-    true_start = float(read_answer(blind_ans)["bridge_start_m"])
-    ends = engine.bridge_ends_m
-    assert ends is not None
     out: dict[tuple[float, float], dict[str, tuple[float, float]]] = {}
     healthy_si: dict[str, list[float]] = {"paper": [], "improved": []}
 
@@ -373,65 +375,104 @@ def grid_section(fig_dir: Path, *, severities: tuple[float, ...]) -> list[str]:
         for pier in ds.PIERS_M:
             d, _ = ds.grid_dataset(pier, sev)
             out[(pier, sev)] = last_points(_events(d, first=201, last=400))
-    rows = [
-        "## 6. §5.3: every pier × severity, 200 healthy versus 200 scoured (batches of 200)",
-        "",
-        f"Baseline = blind-test events 1–200 (bridge start estimated {ends[0]:.2f} m, true "
-        f"{true_start:.2f} m: every location below carries that "
-        f"{ends[0] - true_start:+.2f} m offset). "
-        "Scoured batch = 200 other vehicles (events 201–400 of the scenario). Location = argmax of "
-        "the indicator profile, metres from the estimated bridge start.",
-        "",
-    ]
+    return engine, out, healthy_si
+
+
+def _nearest_pier(location_m: float) -> float:
+    return min(ds.PIERS_M, key=lambda q: (abs(q - location_m), q))
+
+
+def _grid_tables(
+    out: dict[tuple[float, float], dict[str, tuple[float, float]]],
+    healthy_si: dict[str, list[float]],
+    severities: tuple[float, ...],
+) -> list[str]:
+    rows: list[str] = []
     for ind in ("paper", "improved"):
         rows += [
-            f"### {ind} indicator: location of the maximum (✓ within 3 m of the pier)",
+            f"#### {ind} indicator: location of the maximum (✓ within 3 m of the pier; "
+            "in brackets the nearest pier when it is the wrong one)",
             "",
             "| severity | " + " | ".join(f"{p:g} m" for p in ds.PIERS_M) + " |",
             "| --- | " + " | ".join("---:" for _ in ds.PIERS_M) + " |",
         ]
-        hits = 0
+        hits = piers_right = 0
         for sev in severities:
             cells = []
             for pier in ds.PIERS_M:
                 _si, loc = out[(pier, sev)][ind]
                 ok = abs(loc - pier) <= 3.0
+                nearest = _nearest_pier(loc)
                 hits += ok
-                cells.append(f"{loc:.1f} m {'✓' if ok else '✗'}")
+                piers_right += nearest == pier
+                note = "" if nearest == pier else f" (pier at {nearest:g} m)"
+                cells.append(f"{loc:.1f} m {'✓' if ok else '✗'}{note}")
             rows.append(f"| {sev:.1%} | " + " | ".join(cells) + " |")
+        n = len(severities) * len(ds.PIERS_M)
         rows += [
             "",
-            f"{ind}: {hits} of {len(severities) * len(ds.PIERS_M)} within 3 m "
-            "(paper's Table 5: 17 of 20).",
+            f"{ind}: {hits} of {n} within 3 m, nearest pier right in {piers_right} of {n} "
+            "(paper's Table 5: 17 of 20 located).",
             "",
         ]
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4))
-    for ax, ind in zip(axes, ("paper", "improved"), strict=True):
-        for i, pier in enumerate(ds.PIERS_M):
-            vals = [out[(pier, s)][ind][0] for s in severities]
-            ax.plot([i + 0.15 * j for j in range(len(severities))], vals, "o", label=None)
-            for j, v in enumerate(vals):
-                ax.annotate(f"{severities[j]:.1%}", (i + 0.15 * j, v), fontsize=6)
-        for h in healthy_si[ind]:
-            ax.axhline(h, color="k", ls=":", lw=0.8)
-        ax.set_xticks(
-            range(len(ds.PIERS_M)), [f"pier {k + 1}\n{p:g} m" for k, p in enumerate(ds.PIERS_M)]
-        )
-        ax.set_yscale("log")
-        ax.set_title(f"Fig. 16 equivalent: {ind} S.I. (dotted: three healthy batches)")
-    fig.tight_layout()
-    fig.savefig(fig_dir / "fig16_grid.png", dpi=100)
-    plt.close(fig)
     rows += [
         "| indicator | healthy S.I. (three batches) | smallest scoured S.I. |",
         "| --- | --- | ---: |",
     ]
     for ind in ("paper", "improved"):
         smallest = min(out[k][ind][0] for k in out)
-        rows.append(
-            f"| {ind} | {', '.join(f'{h:.3g}' for h in healthy_si[ind])} | {smallest:.3g} |"
+        healthy = ", ".join(f"{h:.3g}" for h in healthy_si[ind])
+        rows.append(f"| {ind} | {healthy} | {smallest:.3g} |")
+    rows.append("")
+    return rows
+
+
+def grid_section(fig_dir: Path, *, severities: tuple[float, ...]) -> list[str]:
+    blind, blind_ans = ds.blind_dataset()
+    geometry = geometry_from_manifest(read_manifest(blind))
+    true_start = float(read_answer(blind_ans)["bridge_start_m"])
+    engine, blind_out, blind_healthy = _grid_runs(geometry, severities)
+    ends = engine.bridge_ends_m
+    assert ends is not None
+    given = dataclasses.replace(geometry, bridge_start_m=true_start)
+    _, given_out, given_healthy = _grid_runs(given, severities)
+    rows = [
+        "## 6. §5.3: every pier × severity, 200 healthy versus 200 scoured (batches of 200)",
+        "",
+        "Baseline = blind-test events 1–200; scoured batch = 200 other vehicles (events 201–400 "
+        "of the scenario); three healthy batches = events 201–400, 401–600, 601–800 of the "
+        "healthy run. Location = argmax of the indicator profile, metres from the bridge start. "
+        "The paper's §5.3 was not blind (location and severity were provided), so the grid is run "
+        "twice: with the bridge start **given** (the true one, `bridge_start_m` in the geometry) "
+        f"and **estimated** from the baseline ({ends[0]:.2f} m against the true "
+        f"{true_start:.2f} m: every estimated-start location carries that "
+        f"{ends[0] - true_start:+.2f} m offset, and the bridge grid then stops "
+        f"{true_start + 120.0 - ends[1]:.1f} m short of the true bridge end).",
+        "",
+        "### 6a. Bridge start given",
+        "",
+    ]
+    rows += _grid_tables(given_out, given_healthy, severities)
+    rows += ["### 6b. Bridge start estimated (blind)", ""]
+    rows += _grid_tables(blind_out, blind_healthy, severities)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4))
+    for ax, ind in zip(axes, ("paper", "improved"), strict=True):
+        for i, pier in enumerate(ds.PIERS_M):
+            vals = [given_out[(pier, s)][ind][0] for s in severities]
+            ax.plot([i + 0.15 * j for j in range(len(severities))], vals, "o", label=None)
+            for j, v in enumerate(vals):
+                ax.annotate(f"{severities[j]:.1%}", (i + 0.15 * j, v), fontsize=6)
+        for h in given_healthy[ind]:
+            ax.axhline(h, color="k", ls=":", lw=0.8)
+        ax.set_xticks(
+            range(len(ds.PIERS_M)), [f"pier {k + 1}\n{p:g} m" for k, p in enumerate(ds.PIERS_M)]
         )
-    rows += ["", "![Fig. 16](figures/fig16_grid.png)", ""]
+        ax.set_yscale("log")
+        ax.set_title(f"Fig. 16 equivalent: {ind} S.I., bridge start given (dotted: healthy)")
+    fig.tight_layout()
+    fig.savefig(fig_dir / "fig16_grid.png", dpi=100)
+    plt.close(fig)
+    rows += ["![Fig. 16](figures/fig16_grid.png)", ""]
     return rows
 
 
@@ -444,6 +485,7 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="only the §5.3 severities whose five datasets are already simulated",
     )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     args = parser.parse_args(argv)
     out = Path(args.output)
     fig_dir = out.parent / FIG_DIR_NAME
@@ -458,55 +500,65 @@ def main(argv: list[str] | None = None) -> None:
         "10,000 trains for the whole alarm system). Failures are reported as measured.",
         "",
     ]
-    lines += cwt_section(fig_dir)
-    lines += quarter_car_section(fig_dir)
-    blind, blind_ans = ds.blind_dataset()
-    rows, _blind_sum = blind_section(
-        "blind",
-        blind,
-        blind_ans,
-        fig_dir,
-        "## 3. The blind test (§5.2): 30 % at the 40 m pier from event 906",
-    )
-    lines += rows
-    var, var_ans = ds.variant_dataset()
-    rows, _var_sum = blind_section(
-        "variant",
-        var,
-        var_ans,
-        fig_dir,
-        "## 4. Blind-test variant: 20 % at the 80 m pier from event 906",
-    )
-    lines += rows
-    have_healthy = ds.is_cached(ds.healthy_run(), label="healthy")
-    if have_healthy or not args.cached_grid_only:
-        healthy, healthy_ans = ds.healthy_dataset()
-        rows, _h_sum = blind_section(
-            "healthy",
-            healthy,
-            healthy_ans,
-            fig_dir,
-            "## 5. A healthy run: 1555 events after the baseline",
-        )
-        lines += rows
-        have_healthy = True
-    else:
-        lines += ["## 5. A healthy run", "", "> Not simulated in time for this run.", ""]
-    if not args.skip_grid and have_healthy:
+
+    def blind() -> list[str]:
+        d, a = ds.blind_dataset()
+        head = "## 3. The blind test (§5.2): 30 % at the 40 m pier from event 906"
+        return blind_section("blind", d, a, fig_dir, head)[0]
+
+    def variant() -> list[str]:
+        d, a = ds.variant_dataset()
+        head = "## 4. Blind-test variant: 20 % at the 80 m pier from event 906"
+        return blind_section("variant", d, a, fig_dir, head)[0]
+
+    have_healthy = ds.is_cached(ds.healthy_run(), label="healthy") or not args.cached_grid_only
+
+    def healthy() -> list[str]:
+        if not have_healthy:
+            return ["## 5. A healthy run", "", "> Not simulated in time for this run.", ""]
+        d, a = ds.healthy_dataset()
+        head = "## 5. A healthy run: 1555 events after the baseline"
+        return blind_section("healthy", d, a, fig_dir, head)[0]
+
+    def grid() -> list[str]:
+        if args.skip_grid or not have_healthy:
+            return []
         sev = tuple(
             s
             for s in ds.SEVERITIES
             if not args.cached_grid_only or all(ds.grid_cached(p, s) for p in ds.PIERS_M)
         )
+        rows: list[str] = []
         if sev != ds.SEVERITIES:
-            lines += [
+            rows += [
                 "> §5.3 grid: only severities "
                 + ", ".join(f"{s:.1%}" for s in sev)
-                + " were simulated in time for this run (simulator ≈ 0.6 s per event).",
+                + " were simulated in time for this run.",
                 "",
             ]
-        if sev:
-            lines += grid_section(fig_dir, severities=sev)
+        return rows + (grid_section(fig_dir, severities=sev) if sev else [])
+
+    steps = [
+        ("CWT check", lambda: cwt_section(fig_dir)),
+        ("§4.3 quarter car", lambda: quarter_car_section(fig_dir)),
+        ("blind test", blind),
+        ("20 % variant", variant),
+        ("healthy run", healthy),
+        ("§5.3 grid", grid),
+    ]
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        disable=args.quiet,
+    ) as progress:
+        task = progress.add_task("experiments", total=len(steps))
+        for name, step in steps:
+            progress.update(task, description=f"experiments: {name}")
+            lines += step()
+            progress.advance(task)
     lines += [f"_Generated in {time.perf_counter() - t0:.0f} s._", ""]
     out.write_text("\n".join(lines), encoding="utf-8")
 

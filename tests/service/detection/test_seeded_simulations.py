@@ -25,9 +25,10 @@ from service.scoring import score
 
 pytestmark = pytest.mark.slow
 
-#: Simulating a cold cache takes about an hour here (the carriage model runs at ≈0.6 s per
-#: event on 2 cores, six times the simulator's target), far beyond the test budget; unless
-#: SCOURWATCH_SIMULATE=1, a test whose dataset is not cached yet is skipped loudly.
+#: The blind test's first 1000 events, its 20 % variant (195 more) and the healthy run (850 more)
+#: are simulated here when not cached (≈3 min on 2 cores): they carry the headline claims. The
+#: §5.3 grid (4000 more events) only runs when cached (`make experiments`) or with
+#: SCOURWATCH_SIMULATE=1; otherwise those tests are skipped loudly.
 _SIMULATE = os.environ.get("SCOURWATCH_SIMULATE") == "1"
 
 
@@ -50,14 +51,15 @@ def _analyze(d: Path, indicator: str) -> dict[str, Any]:
 
 _BRIDGE_ENDS_GAP = (
     "known gap: the box-fit bridge-end estimate is 27.5 m early on the blind test "
-    "(61.0 m vs 88.5 m; docs/results.md §3), and every location is measured from it"
+    "(61.0 m vs 88.5 m): on these simulations the bridge adds only 20–30 % of the rail "
+    "profile's own wavelet amplitude in its bands, so the average moduli do not show the "
+    "bridge (docs/algorithms.md, bridge ends); every location is measured from it"
 )
 
 
 @pytest.fixture(scope="session")
 def blind() -> dict[str, Any]:
-    _need(ds.is_cached(ds.blind_test(), label="blind"), "the blind test")
-    d, a = ds.blind_dataset()
+    d, a = ds.blind_source()
     return {
         "answer": read_answer(a),
         "improved": _analyze(d, "improved"),
@@ -67,8 +69,6 @@ def blind() -> dict[str, Any]:
 
 @pytest.fixture(scope="session")
 def variant() -> dict[str, Any]:
-    _need(ds.is_cached(ds.blind_test(), label="blind"), "the blind test")
-    _need(ds.is_cached(ds.blind_variant(), label="variant20-80"), "the 20 % variant")
     d, a = ds.variant_dataset()
     return {
         "answer": read_answer(a),
@@ -79,8 +79,6 @@ def variant() -> dict[str, Any]:
 
 @pytest.fixture(scope="session")
 def healthy() -> dict[str, Any]:
-    _need(ds.is_cached(ds.blind_test(), label="blind"), "the blind test")
-    _need(ds.is_cached(ds.healthy_run(), label="healthy"), "the healthy run")
     d, a = ds.healthy_dataset()
     return {"answer": read_answer(a), "improved": _analyze(d, "improved")}
 
@@ -100,11 +98,38 @@ def test_blind_no_alarm_before_onset_and_detected_by_966(blind: dict[str, Any]) 
     assert sc["detected"] and sc["delay_events"] <= 966 - 906
 
 
+def test_blind_paper_indicator_raises_no_false_alarm(blind: dict[str, Any]) -> None:
+    """Reported beside the improved one: the paper's S.I. stays silent here, before and after."""
+    r = blind["paper"]
+    sc = score(r["alarms"], blind["answer"], bridge_start_m_estimate=r["bridge_start_m"])
+    assert sc["false_alarms_before_onset"] == 0
+
+
 @pytest.mark.xfail(strict=True, reason=_BRIDGE_ENDS_GAP)
 def test_blind_location_within_3_m(blind: dict[str, Any]) -> None:
     r = blind["improved"]
     sc = score(r["alarms"], blind["answer"], bridge_start_m_estimate=r["bridge_start_m"])
     assert sc["location_error_m"] is not None and sc["location_error_m"] <= 3.0
+
+
+def test_blind_location_within_3_m_with_the_bridge_start_given() -> None:
+    """The same blind test with the true bridge start given (as a trigger position would)."""
+    d, a = ds.blind_source()
+    answer = read_answer(a)
+    manifest = read_manifest(d)
+    geometry = dataclasses.replace(
+        geometry_from_manifest(manifest), bridge_start_m=float(answer["bridge_start_m"])
+    )
+    result, _ = analyze_events(
+        (ev for ev in iter_events(d) if ev["sequence"] <= 1000),
+        geometry=geometry,
+        config=EngineConfig(baseline_events=int(manifest["baseline_events"])),
+    )
+    sc = score(result["alarms"], answer, bridge_start_m_estimate=result["bridge_start_m"])
+    assert sc["false_alarms_before_onset"] == 0
+    assert sc["detected"] and sc["delay_events"] <= 966 - 906
+    assert sc["location_error_m"] is not None and sc["location_error_m"] <= 3.0
+    assert all(al["nearest_pier_m"] == 40.0 for al in result["alarms"])
 
 
 def test_variant_detected_within_100_events_without_false_alarm(variant: dict[str, Any]) -> None:
@@ -120,11 +145,13 @@ def test_healthy_run_raises_no_alarm(healthy: dict[str, Any]) -> None:
     assert r["alarms"] == []
 
 
-@pytest.fixture(scope="session")
-def grid_engine_snapshot() -> bytes:
-    _need(ds.is_cached(ds.blind_test(), label="blind"), "the blind test")
-    blind_d, _ = ds.blind_dataset()
-    engine = Engine(geometry_from_manifest(read_manifest(blind_d)), EngineConfig())
+def _grid_snapshot(*, given_start: bool) -> bytes:
+    blind_d, blind_a = ds.blind_source()
+    geometry = geometry_from_manifest(read_manifest(blind_d))
+    if given_start:
+        start = float(read_answer(blind_a)["bridge_start_m"])
+        geometry = dataclasses.replace(geometry, bridge_start_m=start)
+    engine = Engine(geometry, EngineConfig())
     for ev in iter_events(blind_d):
         engine.process(event_input(ev))
         if ev["sequence"] == 200:
@@ -132,45 +159,65 @@ def grid_engine_snapshot() -> bytes:
     return engine.snapshot()
 
 
-def test_grid_detects_every_case(grid_engine_snapshot: bytes) -> None:
-    """§5.3 at 15 % and 30 %, every pier: the improved S.I. of 200 scoured events exceeds that
-    of three healthy batches of 200 (results: healthy 2.8–3.0, smallest scoured 11.6)."""
-    cases = [(p, s) for s in (0.15, 0.30) for p in ds.PIERS_M]
-    for p, s in cases:
-        _need(ds.grid_cached(p, s), f"the §5.3 case {s:.0%} at {p:g} m")
+_GRID = [(p, s) for s in ds.SEVERITIES for p in ds.PIERS_M]
+
+
+@pytest.fixture(scope="session")
+def grid_points() -> dict[str, Any]:
+    """Batch-of-200 points of every §5.3 case and three healthy batches, start given/estimated."""
+    for p, s in _GRID:
+        _need(ds.grid_cached(p, s), f"the §5.3 case {s:.1%} at {p:g} m")
     healthy_d, _ = ds.healthy_dataset()
-    healthy_si = []
-    for k in range(3):
-        engine = Engine.restore(grid_engine_snapshot)
-        res = None
-        for i, ev in enumerate(_events_between(healthy_d, 201 + 200 * k, 400 + 200 * k)):
-            res = engine.process(event_input({**ev, "sequence": 201 + i}))
-        assert res is not None
-        healthy_si.append(_improved_200(res).si)
-    for p, s in cases:
-        pt = _grid_point(grid_engine_snapshot, p, s)
-        assert pt.si > max(healthy_si), (p, s, pt, healthy_si)
+    out: dict[str, Any] = {}
+    for label, given in (("given", True), ("estimated", False)):
+        snap = _grid_snapshot(given_start=given)
+        healthy_pts = []
+        for k in range(3):
+            engine = Engine.restore(snap)
+            res = None
+            for i, ev in enumerate(_events_between(healthy_d, 201 + 200 * k, 400 + 200 * k)):
+                res = engine.process(event_input({**ev, "sequence": 201 + i}))
+            assert res is not None
+            healthy_pts.append(_improved_200(res))
+        out[label] = {
+            "healthy": healthy_pts,
+            "cases": {(p, s): _grid_point(snap, p, s) for p, s in _GRID},
+        }
+    return out
+
+
+@pytest.mark.parametrize("start", ["given", "estimated"])
+def test_grid_detects_every_case(grid_points: dict[str, Any], start: str) -> None:
+    """§5.3, 5 piers × 7.5/15/22.5/30 %: the improved S.I. of 200 scoured events exceeds that of
+    three healthy batches of 200 (measured, start given: healthy 2.7–3.1, smallest scoured 10.3;
+    estimated: healthy 2.8–3.0, smallest 4.0 — the 100 m pier then lies beyond the grid)."""
+    pts = grid_points[start]
+    healthy_max = max(p.si for p in pts["healthy"])
+    for case, pt in pts["cases"].items():
+        assert pt.si > healthy_max, (case, pt, healthy_max)
+
+
+def test_grid_nearest_pier_with_the_bridge_start_given(grid_points: dict[str, Any]) -> None:
+    """Measured: the nearest pier is right in 17 of 20 cases (the 80 m pier at 15–30 % points
+    at 100 m). Held here at no fewer than 17, so a regression fails."""
+    cases = grid_points["given"]["cases"]
+    right = [
+        min(ds.PIERS_M, key=lambda q, pt=pt: (abs(q - pt.location_m), q)) == p
+        for (p, _s), pt in cases.items()
+    ]
+    assert sum(right) >= 17, right
 
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known gap: even with the bridge-start error removed, only 3 of 10 cases are "
-    "located within 3 m (errors 0.5–21.6 m, the maximum mostly beyond the pier in the "
-    "direction of travel; docs/results.md §6)",
+    reason="known gap: with the bridge start given, 9 of 20 cases are located within 3 m "
+    "(the maximum sits 6–10 m beyond the 20 m pier and 21–22 m beyond the 80 m pier, in the "
+    "direction of travel; the trailing bogie crosses a pier when the leading one is 19 m past it, a "
+    "likely cause; docs/results.md §6a)",
 )
-def test_grid_location_within_3_m_given_the_bridge_start_error(grid_engine_snapshot: bytes) -> None:
-    """§5.3 location claim for the improved indicator, in true bridge coordinates."""
-    cases = [(p, s) for s in (0.15, 0.30) for p in ds.PIERS_M]
-    for p, s in cases:
-        _need(ds.grid_cached(p, s), f"the §5.3 case {s:.0%} at {p:g} m")
-    _, blind_a = ds.blind_dataset()
-    engine = Engine.restore(grid_engine_snapshot)
-    ends = engine.bridge_ends_m
-    assert ends is not None
-    offset = ends[0] - read_answer(blind_a)["bridge_start_m"]
-    errors = [
-        abs(_grid_point(grid_engine_snapshot, p, s).location_m + offset - p) for p, s in cases
-    ]
+def test_grid_location_within_3_m_with_the_bridge_start_given(grid_points: dict[str, Any]) -> None:
+    """§5.3 location claim for the improved indicator (target 20 of 20 within 3 m)."""
+    errors = [abs(pt.location_m - p) for (p, _s), pt in grid_points["given"]["cases"].items()]
     assert all(e <= 3.0 for e in errors), errors
 
 
