@@ -18,7 +18,12 @@ import pytest
 from experiments import datasets as ds
 from service.analysis import analyze_events, event_input, geometry_from_manifest, read_answer
 from service.dataset import iter_events, read_manifest
-from service.detection.indicator import paper_profile
+from service.detection.indicator import (
+    fit_speed_model,
+    improved_profile,
+    paper_profile,
+    speed_features,
+)
 from service.detection.pipeline import Engine, EngineConfig
 from service.detection.wavelet import MorletFilterBank, frequency_grid_hz
 from service.scoring import score
@@ -212,8 +217,8 @@ def test_grid_nearest_pier_with_the_bridge_start_given(grid_points: dict[str, An
     strict=True,
     reason="known gap: with the bridge start given, 9 of 20 cases are located within 3 m "
     "(the maximum sits 6–10 m beyond the 20 m pier and 21–22 m beyond the 80 m pier, in the "
-    "direction of travel; the trailing bogie crosses a pier when the leading one is 19 m past it, a "
-    "likely cause; docs/results.md §6a)",
+    "direction of travel; the trailing bogie crosses a pier when the leading one is 19 m past "
+    "it, a likely cause; docs/results.md §6a)",
 )
 def test_grid_location_within_3_m_with_the_bridge_start_given(grid_points: dict[str, Any]) -> None:
     """§5.3 location claim for the improved indicator (target 20 of 20 within 3 m)."""
@@ -245,7 +250,10 @@ def _grid_point(snapshot: bytes, pier_m: float, severity: float) -> Any:
 
 
 @pytest.fixture(scope="session")
-def quarter_car() -> dict[str, np.ndarray]:
+def quarter_car() -> dict[str, Any]:
+    """§4.1–4.3: quarter car (Table 1, §4.1 fleet: mass and speed ±10 %) on eight spans; events
+    1–400 healthy, and events 201–400 again with 30/20/10 % scour at the 60 m pier (the same
+    vehicles as healthy events 201–400: the seed draws each event's vehicle from its sequence)."""
     from simulator.scenario import Scenario
 
     base = Scenario(
@@ -261,40 +269,84 @@ def quarter_car() -> dict[str, np.ndarray]:
     bank = MorletFilterBank(freqs)
     pos = np.arange(0.0, 160.0 + 1e-9, 1.0)
 
-    def mean_matrix(d: Path, first: int, last: int) -> np.ndarray:
-        acc = []
+    def matrices(d: Path, first: int, last: int) -> tuple[np.ndarray, np.ndarray]:
+        acc, speeds = [], []
         for ev in iter_events(d):
             if first <= ev["sequence"] <= last:
                 t = (50.0 + pos) / float(ev["speed_m_s"])
                 acc.append(
                     bank.moduli_at(np.asarray(ev["accel_m_s2"]), sample_rate_hz=400.0, times_s=t)
                 )
-        return np.mean(acc, axis=0)
+                speeds.append(float(ev["speed_m_s"]))
+        return np.array(acc), np.array(speeds)
 
-    out = {"pos": pos, "A": mean_matrix(healthy_d, 1, 200), "B": mean_matrix(healthy_d, 201, 400)}
+    out: dict[str, Any] = {"pos": pos, "healthy": matrices(healthy_d, 1, 400)}
     for sev in (0.30, 0.20, 0.10):
         sc = dataclasses.replace(base, onset_sequence=201, scour_pier_m=60.0, severity=sev)
         d, _ = ds.dataset(sc, label=f"qc-60-{sev:g}", reuse=(healthy_d, 200))
-        out[f"{sev:g}"] = mean_matrix(d, 201, 400)
+        out[f"{sev:g}"] = matrices(d, 201, 400)
     return out
+
+
+def test_quarter_car_paper_s_locates_the_scour_and_grows_with_severity(
+    quarter_car: dict[str, Any],
+) -> None:
+    """Paper's S (Eq. 11), scoured batch against the healthy batch of the same 200 vehicles
+    (measured: peaks at 61 m; S.I. 6.99 > 4.39 > 2.03 for 30/20/10 %)."""
+    pos = quarter_car["pos"]
+    healthy, _ = quarter_car["healthy"]
+    same_vehicles = healthy[200:].mean(axis=0)
+    si = {}
+    for sev in ("0.3", "0.2", "0.1"):
+        s = paper_profile(same_vehicles, quarter_car[sev][0].mean(axis=0))
+        si[sev] = s.max()
+        assert abs(pos[np.argmax(s)] - 60.0) <= 3.0, sev
+    assert si["0.3"] > si["0.2"] > si["0.1"]
+
+
+def test_quarter_car_improved_indicator_against_another_fleet(
+    quarter_car: dict[str, Any],
+) -> None:
+    """Improved indicator, baseline = healthy events 1–200, batches = 200 other vehicles
+    (measured: healthy 2.55; 30 % 17.3 at 63 m, 20 % 9.2 at 63 m, 10 % 3.9 at 44 m)."""
+    pos = quarter_car["pos"]
+    healthy, speeds = quarter_car["healthy"]
+    model = fit_speed_model(healthy[:200], speeds[:200], degree=2)
+
+    def t_profile(mats: np.ndarray, v: np.ndarray) -> np.ndarray:
+        feats = np.array(
+            [
+                speed_features(
+                    float(x), center_m_s=model.center_m_s, scale_m_s=model.scale_m_s, degree=2
+                )
+                for x in v
+            ]
+        )
+        return improved_profile(
+            model, batch_sum=mats.sum(axis=0), feature_sum=feats.sum(axis=0), batch_size=len(v)
+        )
+
+    healthy_si = t_profile(healthy[200:], speeds[200:]).max()
+    si = {}
+    for sev in ("0.3", "0.2", "0.1"):
+        t = t_profile(*quarter_car[sev])
+        si[sev] = t.max()
+        assert si[sev] > healthy_si, sev
+        if sev != "0.1":
+            assert abs(pos[np.argmax(t)] - 60.0) <= 3.0, sev
+    assert si["0.3"] > si["0.2"] > si["0.1"]
 
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known gap: on our quarter-car simulation the paper's S peaks at ~85 m for every "
-    "batch, healthy or scoured (fleet variation between batches exceeds the scour signal; "
-    "docs/results.md §2, Fig. 10 equivalent)",
+    reason="known gap: with a §4.1 fleet (speed ±10 %) two healthy batches of different "
+    "vehicles differ far more than scour changes the paper's S: healthy-vs-healthy S.I. 28.1 "
+    "(peak at 85 m) against 7.0 for 30 % scour with the same vehicles (docs/results.md §2)",
 )
-def test_quarter_car_s_peaks_at_the_pier_and_grows_with_severity(
-    quarter_car: dict[str, np.ndarray],
+def test_quarter_car_two_healthy_batches_differ_by_less_than_10_percent(
+    quarter_car: dict[str, Any],
 ) -> None:
-    pos, m_h = quarter_car["pos"], quarter_car["A"]
-    si = {}
-    for sev in ("0.3", "0.2", "0.1"):
-        s = paper_profile(m_h, quarter_car[sev])
-        si[sev] = s.max()
-        if sev == "0.3":
-            assert abs(pos[np.argmax(s)] - 60.0) <= 3.0
-    assert si["0.3"] > si["0.2"] > si["0.1"]
-    healthy_si = paper_profile(m_h, quarter_car["B"]).max()
-    assert healthy_si < 0.10 * si["0.3"]
+    healthy, _ = quarter_car["healthy"]
+    s_healthy = paper_profile(healthy[:200].mean(axis=0), healthy[200:].mean(axis=0)).max()
+    s_30 = paper_profile(healthy[200:].mean(axis=0), quarter_car["0.3"][0].mean(axis=0)).max()
+    assert s_healthy < 0.10 * s_30
