@@ -32,7 +32,10 @@ from service.analysis import (
 )
 from service.dataset import iter_events, read_manifest
 from service.detection.indicator import (
+    fit_speed_model,
+    improved_profile,
     paper_profile,
+    speed_features,
 )
 from service.detection.pipeline import BridgeGeometry, Engine, EngineConfig
 from service.detection.wavelet import (
@@ -125,50 +128,90 @@ def quarter_car_section(fig_dir: Path) -> list[str]:
     bank = MorletFilterBank(freqs)
     pos = np.arange(0.0, 160.0 + 1e-9, 1.0)
 
-    def matrices(d: Path, first: int, last: int) -> np.ndarray:
-        out = []
+    speeds: dict[str, np.ndarray] = {}
+
+    def matrices(d: Path, first: int, last: int, name: str) -> None:
+        out, v = [], []
         for ev in _events(d, first=first, last=last):
             t = (50.0 + pos) / float(ev["speed_m_s"])
             out.append(
                 bank.moduli_at(np.asarray(ev["accel_m_s2"]), sample_rate_hz=400.0, times_s=t)
             )
-        return np.array(out)
+            v.append(float(ev["speed_m_s"]))
+        mats[name], speeds[name] = np.array(out), np.array(v)
 
-    mats["healthy A"] = matrices(healthy, 1, 200)
-    mats["healthy B"] = matrices(healthy, 201, 400)
+    matrices(healthy, 1, 200, "healthy A")
+    matrices(healthy, 201, 400, "healthy B")
     for sev in (0.30, 0.20, 0.10):
         sc = dataclasses.replace(base, onset_sequence=201, scour_pier_m=60.0, severity=sev)
         d, _ = ds.dataset(sc, label=f"qc-60-{sev:g}", reuse=(healthy, 200))
-        mats[f"{sev:.0%} at 60 m"] = matrices(d, 201, 400)
-    m_h = mats["healthy A"].mean(axis=0)
+        matrices(d, 201, 400, f"{sev:.0%} at 60 m")
+    m_a = mats["healthy A"].mean(axis=0)
+    m_b = mats["healthy B"].mean(axis=0)
+    model = fit_speed_model(mats["healthy A"], speeds["healthy A"], degree=2)
+
+    def improved(name: str) -> np.ndarray:
+        feats = np.array(
+            [
+                speed_features(
+                    float(x), center_m_s=model.center_m_s, scale_m_s=model.scale_m_s, degree=2
+                )
+                for x in speeds[name]
+            ]
+        )
+        return improved_profile(
+            model,
+            batch_sum=mats[name].sum(axis=0),
+            feature_sum=feats.sum(axis=0),
+            batch_size=len(speeds[name]),
+        )
+
     rows = [
         "## 2. §4.3: quarter car, scour at the 60 m pier, batches of 200",
         "",
-        "Eight 20 m spans, 50 m approach (known, as in §4.3), Table 1 vehicle, §4.1 fleet, 5 % "
-        "noise. Healthy batch A (events 1–200) is M_healthy; each scoured batch is 200 other "
-        "vehicles over the scoured bridge; healthy B is 200 other healthy vehicles.",
+        "Eight 20 m spans, 50 m approach (known, as in §4.3), Table 1 vehicle, §4.1 fleet "
+        "(body mass and speed ±10 %), 5 % noise. Healthy A = events 1–200, healthy B = events "
+        "201–400; each scoured batch is events 201–400 again over the scoured bridge, i.e. *the "
+        "same vehicles as healthy B* (the seed draws each event's vehicle from its sequence).",
         "",
-        "| batch | paper S.I. | location [m] | S.I. / healthy-B S.I. |",
-        "| --- | ---: | ---: | ---: |",
+        "| batch | paper S.I. vs B (same vehicles) | at [m] | paper S.I. vs A (other fleet) "
+        "| at [m] | improved S.I. vs A | at [m] |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
-    s_healthy = paper_profile(m_h, mats["healthy B"].mean(axis=0))
     fig, ax = plt.subplots(1, 2, figsize=(13, 4))
-    for name, m in mats.items():
+    for name in mats:
         if name == "healthy A":
             continue
-        s = paper_profile(m_h, m.mean(axis=0))
-        j = int(np.argmax(s))
-        rows.append(f"| {name} | {s[j]:.3g} | {pos[j]:.0f} | {s[j] / s_healthy.max():.2f} |")
-        ax[1].plot(pos, s, label=name)
+        s_b = paper_profile(m_b, mats[name].mean(axis=0))
+        s_a = paper_profile(m_a, mats[name].mean(axis=0))
+        t_a = improved(name)
+        jb, ja, jt = int(np.argmax(s_b)), int(np.argmax(s_a)), int(np.argmax(t_a))
+        same = "— | —" if name == "healthy B" else f"{s_b[jb]:.3g} | {pos[jb]:.0f}"
+        rows.append(
+            f"| {name} | {same} | {s_a[ja]:.3g} | {pos[ja]:.0f} | {t_a[jt]:.3g} | {pos[jt]:.0f} |"
+        )
+        if name == "healthy B":
+            ax[1].plot(pos, s_a, "k--", label="healthy B vs healthy A")
+        else:
+            ax[1].plot(pos, s_b, label=f"{name} vs same vehicles")
+    rows += [
+        "",
+        "Against the same vehicles the paper's S peaks at the scoured pier and grows with "
+        "severity, as in the paper's Fig. 10. Against another fleet it does not: two healthy "
+        "batches of different vehicles differ by more than 30 % scour changes S, so the paper's "
+        '"two healthy batches give less than 10 %" does not reproduce with this fleet. The '
+        "improved indicator (speed model from A) separates every scoured batch from healthy B "
+        "and locates 30 % and 20 % within 3 m.",
+    ]
     ax[1].set_xlabel("position on the bridge [m]")
     ax[1].set_ylabel("S (Eq. 11)")
     ax[1].axvline(60.0, color="k", ls=":")
     ax[1].legend()
     ax[1].set_title("Fig. 10 equivalent: vector S")
-    c = np.abs(m_h - mats["30% at 60 m"].mean(axis=0))
+    c = np.abs(m_b - mats["30% at 60 m"].mean(axis=0))
     im = ax[0].pcolormesh(pos, freqs, c, shading="auto")
     fig.colorbar(im, ax=ax[0])
-    ax[0].set_title("Fig. 9 equivalent: matrix C, 30 % at 60 m")
+    ax[0].set_title("Fig. 9 equivalent: matrix C, 30 % at 60 m (same vehicles)")
     ax[0].set_xlabel("position on the bridge [m]")
     ax[0].set_ylabel("frequency [Hz]")
     fig.tight_layout()
@@ -179,10 +222,15 @@ def quarter_car_section(fig_dir: Path) -> list[str]:
 
 
 # ---------------------------------------------------------------------------- blind tests
-def _run(d: Path, indicator: str) -> tuple[dict[str, Any], Engine]:
+def _run(
+    d: Path, indicator: str, *, bridge_start_m: float | None = None
+) -> tuple[dict[str, Any], Engine]:
     manifest = read_manifest(d)
     cfg = EngineConfig(baseline_events=int(manifest["baseline_events"]), indicator=indicator)
-    return analyze_events(iter_events(d), geometry=geometry_from_manifest(manifest), config=cfg)
+    geometry = geometry_from_manifest(manifest)
+    if bridge_start_m is not None:
+        geometry = dataclasses.replace(geometry, bridge_start_m=bridge_start_m)
+    return analyze_events(iter_events(d), geometry=geometry, config=cfg)
 
 
 def _first_alarms(result: dict[str, Any]) -> dict[tuple[int, str], dict[str, Any]]:
@@ -320,6 +368,15 @@ def blind_section(
         f"paper {json.dumps(summary['paper'])}.",
         "",
     ]
+    if onset is not None:
+        given, _ = _run(d, "improved", bridge_start_m=float(answer["bridge_start_m"]))
+        sc = score(given["alarms"], answer, bridge_start_m_estimate=given["bridge_start_m"])
+        piers = sorted({x["nearest_pier_m"] for x in given["alarms"]})
+        rows += [
+            "With the bridge start **given** (the true one, as a trigger position would give it), "
+            f"improved indicator: {json.dumps(sc)}; nearest pier of its alarms: {piers}.",
+            "",
+        ]
     _fig13(engines["improved"], answer, fig_dir / f"fig13_{label}.png")
     _fig14_15(results, onset, fig_dir / f"fig14_15_{label}.png", heading.lstrip("# "))
     rows += [
