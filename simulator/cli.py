@@ -6,6 +6,7 @@ The composition root (``scourwatch/cli.py``) copies the commands of ``app`` into
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 from pathlib import Path
 from typing import Annotated, Any
@@ -188,6 +189,12 @@ def modes(
         typer.echo(f"mode {i:2d}: {f:8.3f} Hz")
 
 
+def _scenario_options(arguments: dict[str, Any]) -> dict[str, Any]:
+    """The scenario options among a command's arguments (its ``locals()`` on entry)."""
+    names = inspect.signature(build_scenario).parameters
+    return {k: v for k, v in arguments.items() if k in names}
+
+
 def _progress_bar(quiet: bool) -> Any:
     """A rich progress bar on stderr (stdout stays for results), or None with --quiet."""
     if quiet:
@@ -240,27 +247,9 @@ def simulate(
     """Write a scour-events/1 dataset to OUT_DIR and its answer key to --answer-dir."""
     from simulator.dataset import write_dataset
 
+    options = _scenario_options(locals())
     try:
-        sc = build_scenario(
-            preset=preset,
-            model=model,
-            events=events,
-            seed=seed,
-            onset=onset,
-            pier_m=pier_m,
-            severity=severity,
-            sample_rate_hz=sample_rate_hz,
-            spans=spans,
-            span_length_m=span_length_m,
-            noise=noise,
-            approach_m=approach_m,
-            exit_m=exit_m,
-            baseline_events=baseline_events,
-            jitter_s=jitter_s,
-            bridge_id=bridge_id,
-            track=track,
-            condense=condense,
-        )
+        sc = build_scenario(**options)
         progress = _progress_bar(quiet)
         if progress is None:
             write_dataset(sc, out_dir, answer_dir, workers=workers)
@@ -315,27 +304,9 @@ def play(
     """Simulate crossings and post each one to the service as it is recorded."""
     from simulator.player import play as run_play
 
+    options = _scenario_options(locals())
     try:
-        sc = build_scenario(
-            preset=preset,
-            model=model,
-            events=events,
-            seed=seed,
-            onset=onset,
-            pier_m=pier_m,
-            severity=severity,
-            sample_rate_hz=sample_rate_hz,
-            spans=spans,
-            span_length_m=span_length_m,
-            noise=noise,
-            approach_m=approach_m,
-            exit_m=exit_m,
-            baseline_events=baseline_events,
-            jitter_s=jitter_s,
-            bridge_id=bridge_id,
-            track=track,
-            condense=condense,
-        )
+        sc = build_scenario(**options)
         progress = _progress_bar(quiet)
         if progress is None:
             report = run_play(

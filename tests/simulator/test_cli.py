@@ -72,3 +72,14 @@ def test_bad_input_names_the_field(tmp_path: Path, extra: list[str], field: str)
     result = runner.invoke(app, args)
     assert result.exit_code == 2
     assert field in result.output
+
+
+def test_simulate_and_play_take_every_scenario_option() -> None:
+    """Both commands hand their scenario options to ``build_scenario`` by name."""
+    import inspect
+
+    from simulator import cli
+
+    wanted = set(inspect.signature(cli.build_scenario).parameters)
+    for command in (cli.simulate, cli.play):
+        assert wanted <= set(inspect.signature(command).parameters), command.__name__
