@@ -90,6 +90,13 @@ class Scheduler:
                     await asyncio.sleep(self.sweep_interval_s)
                     continue
                 self.metrics.process_seconds.observe(time.perf_counter() - start)
+                if result.halted is not None:
+                    processing_logger.error(
+                        "processing of %s halted: %s",
+                        bridge_id,
+                        result.halted,
+                        extra={"bridge_id": bridge_id, "reason": result.halted},
+                    )
                 if result.alarm_changes:
                     self.notifier.notify()
         finally:
@@ -101,7 +108,11 @@ class Scheduler:
             for bridge in repository.list_bridges(session=session):
                 proc = repository.get_processing(session=session, bridge_id=bridge.id)
                 top = repository.max_sequence(session=session, bridge_id=bridge.id)
-                if proc is not None and top > proc.processed_through_sequence:
+                if (
+                    proc is not None
+                    and proc.last_error is None  # halted until the registration changes
+                    and top > proc.processed_through_sequence
+                ):
                     out.append(bridge.id)
         return out
 

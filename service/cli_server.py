@@ -85,6 +85,8 @@ def bridge_body(manifest: dict[str, Any]) -> dict[str, Any]:
     }
     if b.get("length_m") is not None:
         body["length_m"] = b["length_m"]
+    if b.get("bridge_start_m") is not None:
+        body["bridge_start_m"] = b["bridge_start_m"]
     return body
 
 

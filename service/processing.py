@@ -19,6 +19,12 @@ Processing runs per bridge in ``sequence`` order, each event exactly once:
   the remaining events renumbered without gaps (engine sequence = wire sequence minus the
   skipped sequences before it), and its results are mapped back to wire sequences. Without
   gaps the two numberings coincide, which is what ``scourwatch analyze`` sees.
+* A registered ``bridge_start_m`` that the baseline records do not cover is refused by the
+  engine at the event that completes the baseline. That is the registration's fault, not the
+  event's: nothing of the failing pass's engine state is kept, the events before it are
+  committed, the reason goes into the processing row's ``last_error`` and the bridge's
+  processing halts there (the events stay stored and unprocessed) until the bridge is
+  registered with another ``bridge_start_m``.
 * The engine's CPU work runs in the calling (worker) thread, never on the event loop.
 """
 
@@ -64,6 +70,7 @@ def engine_inputs(bridge: Bridge) -> tuple[BridgeGeometry, EngineConfig]:
         spans_m=tuple(float(s) for s in bridge.spans_m),
         pier_positions_m=tuple(float(p) for p in bridge.pier_positions_m),
         length_m=float(bridge.length_m),
+        bridge_start_m=None if bridge.bridge_start_m is None else float(bridge.bridge_start_m),
     )
     kwargs = {
         k: tuple(v) if isinstance(v, list) else v for k, v in dict(bridge.engine_config).items()
@@ -90,7 +97,13 @@ def engine_config_kwargs(values: dict[str, Any]) -> dict[str, Any]:
 
 def _config_key(bridge: Bridge) -> str:
     blob = json.dumps(
-        [bridge.spans_m, bridge.pier_positions_m, bridge.length_m, bridge.engine_config],
+        [
+            bridge.spans_m,
+            bridge.pier_positions_m,
+            bridge.length_m,
+            bridge.engine_config,
+            bridge.bridge_start_m,
+        ],
         sort_keys=True,
     )
     return hashlib.sha256(blob.encode()).hexdigest()
@@ -189,6 +202,24 @@ class PassResult:
     lost: int
     alarm_changes: int
     backlog: int
+    #: the reason this pass halted the bridge's processing (stored as ``last_error``), else None
+    halted: str | None = None
+
+
+#: the engine refuses these fields at processing time because of the bridge's registration
+#: (not of the event): processing halts instead of skipping the event
+_REGISTRATION_FIELDS = frozenset({"bridge_start_m"})
+
+
+def _same_inputs(engine: Engine, geometry: BridgeGeometry, config: EngineConfig) -> bool:
+    """Whether a restored engine was built with this geometry and configuration."""
+
+    def canonical(value: Any) -> str:
+        return json.dumps(dataclasses.asdict(value), sort_keys=True)
+
+    return canonical(engine.geometry) == canonical(geometry) and canonical(
+        engine.config
+    ) == canonical(config)
 
 
 class Processor:
@@ -260,8 +291,10 @@ class Processor:
     def rebuild(self, bridge: Bridge, processed_through: int, lost: list[int]) -> Engine:
         """Rebuild the engine state after ``processed_through`` from the database.
 
-        The newest checkpoint at or before it (of this engine version), then the stored
-        events after the checkpoint, skipping the lost/refused sequences.
+        The newest checkpoint at or before it (of this engine version and of the bridge's
+        current geometry and settings: ``bridge_start_m`` may change while the baseline is
+        collecting), then the stored events after the checkpoint, skipping the lost/refused
+        sequences.
         """
         if self._on_rebuild is not None:
             self._on_rebuild()
@@ -274,7 +307,10 @@ class Processor:
                 at_most=processed_through,
                 engine_version=Engine.ENGINE_VERSION,
             )
-            engine = Engine.restore(cp.data) if cp is not None else Engine(geometry, config)
+            restored = Engine.restore(cp.data) if cp is not None else None
+        if restored is not None and not _same_inputs(restored, geometry, config):
+            restored = cp = None
+        engine = restored if restored is not None else Engine(geometry, config)
         first = cp.sequence + 1 if cp is not None else 1
         while first <= processed_through:
             last = min(processed_through, first + 49)
@@ -315,12 +351,13 @@ class Processor:
     def _drain(self, bridge_id: str, *, max_events: int | None) -> PassResult:
         processed = lost_total = changes_total = 0
         backlog = 0
+        halted: str | None = None
         while max_events is None or processed + lost_total < max_events:
             with self.db.read() as session:
                 bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
                 proc = repository.get_processing(session=session, bridge_id=bridge_id)
-                if bridge is None or proc is None:
-                    break
+                if bridge is None or proc is None or proc.last_error is not None:
+                    break  # gone, or halted until the registration changes
                 start = proc.processed_through_sequence
                 n = self.chunk_events
                 if max_events is not None:
@@ -366,6 +403,14 @@ class Processor:
                     try:
                         result = engine.process(_input(ev, to_engine(ev.sequence, skipped)))
                     except DetectionInputError as exc:
+                        if exc.field in _REGISTRATION_FIELDS:
+                            halted = (
+                                f"processing halted at sequence {ev.sequence}: {exc.field}: "
+                                f"{exc}; the events are kept: register the bridge with a "
+                                f"{exc.field} that the records cover (or null to estimate the "
+                                "bridge ends) to resume"
+                            )
+                            break
                         outcomes.append(
                             _Outcome(ev.sequence, ev, None, f"refused: {exc.field}: {exc}")
                         )
@@ -374,12 +419,19 @@ class Processor:
                         outcomes.append(
                             _Outcome(ev.sequence, ev, to_wire_result(result, skipped), None)
                         )
-                notes = self._persist(bridge, start, outcomes, engine)
+                if halted is not None:
+                    # the engine is half-way through the refused event: never keep or
+                    # checkpoint it; commit what came before and the reason
+                    self._cache.pop(bridge_id, None)
+                    notes = self._persist(bridge, start, outcomes, None, halted=halted)
+                else:
+                    notes = self._persist(bridge, start, outcomes, engine)
             except BaseException:
                 self._cache.pop(bridge_id, None)
                 raise
             if notes is None:
                 self._cache.pop(bridge_id, None)
+                halted = None  # another worker got there first: it decides
                 break
             committed_at = repository.utcnow()
             n_proc = sum(1 for o in outcomes if o.result is not None)
@@ -389,7 +441,7 @@ class Processor:
             lost_total += n_lost
             changes_total += n_changes
             backlog = max(0, backlog - len(outcomes))
-            if self._on_processed is not None:
+            if self._on_processed is not None and outcomes:
                 self._on_processed(
                     ChunkReport(
                         bridge_id=bridge_id,
@@ -411,17 +463,26 @@ class Processor:
                         processed_through_sequence=outcomes[-1].sequence,
                     )
                 )
-        return PassResult(processed, lost_total, changes_total, backlog)
+            if halted is not None:
+                break
+        return PassResult(processed, lost_total, changes_total, backlog, halted)
 
     def _persist(
-        self, bridge: Bridge, start: int, outcomes: list[_Outcome], engine: Engine
+        self,
+        bridge: Bridge,
+        start: int,
+        outcomes: list[_Outcome],
+        engine: Engine | None,
+        *,
+        halted: str | None = None,
     ) -> list[AlarmNote] | None:
         """Write the outcomes and advance ``processed_through_sequence``, atomically.
 
-        Returns the alarm changes written, or ``None`` when another worker got there first
-        (nothing written).
+        ``engine`` is checkpointed now and then (``None``: never); ``halted`` is stored as the
+        processing row's ``last_error``. Returns the alarm changes written, or ``None`` when
+        another worker got there first (nothing written).
         """
-        last = outcomes[-1].sequence
+        last = outcomes[-1].sequence if outcomes else start
         with self.db.write() as session:
             proc = repository.get_processing(session=session, bridge_id=bridge.id, for_update=True)
             current = repository.get_bridge(session=session, bridge_id=bridge.id)
@@ -429,6 +490,7 @@ class Processor:
                 proc is None
                 or current is None
                 or proc.processed_through_sequence != start
+                or proc.last_error is not None
                 or _config_key(current) != _config_key(bridge)
             ):
                 session.rollback()
@@ -478,7 +540,12 @@ class Processor:
             proc.processed_through_sequence = last
             proc.updated_at = repository.utcnow()
             proc.lease_until = repository.utcnow() + dt.timedelta(seconds=self.lease_s)
-            if last // self.checkpoint_every_events > start // self.checkpoint_every_events:
+            if halted is not None:
+                proc.last_error = halted
+            if (
+                engine is not None
+                and last // self.checkpoint_every_events > start // self.checkpoint_every_events
+            ):
                 repository.save_checkpoint(
                     session=session,
                     bridge_id=bridge.id,

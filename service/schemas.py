@@ -96,6 +96,14 @@ class BridgeIn(BaseModel):
     baseline_events: int = Field(
         ge=1, le=100_000, description="The first N events are known to be healthy."
     )
+    bridge_start_m: float | None = Field(
+        default=None,
+        ge=0,
+        allow_inf_nan=False,
+        strict=True,
+        description="Known distance from the recording start to the bridge start, e.g. from "
+        "the position of the recording trigger; null: estimated from the baseline. [m]",
+    )
     batch_sizes: list[Annotated[int, Field(ge=1, le=100_000)]] | None = Field(
         default=None, min_length=1, max_length=16, description="Moving-batch sizes. [events]"
     )
@@ -146,10 +154,13 @@ class BridgeIn(BaseModel):
 
 
 class BridgeEnds(BaseModel):
-    """Bridge ends estimated from the baseline, from the recording start. [m]"""
+    """The bridge ends the engine uses, from the recording start. [m]"""
 
-    bridge_start_m: float
-    bridge_end_m: float
+    bridge_start_m: float = Field(description="Bridge start from the recording start. [m]")
+    bridge_end_m: float = Field(description="Bridge end from the recording start. [m]")
+    method: Literal["given", "estimated"] = Field(
+        description="given: the registered bridge_start_m; estimated: from the baseline."
+    )
 
 
 class LatestIndicator(BaseModel):
@@ -195,6 +206,13 @@ class BridgeOut(BaseModel):
     spans_m: list[float]
     pier_positions_m: list[float]
     baseline_events: int
+    bridge_start_m: float | None = Field(
+        description="The registered bridge start from the recording start, null: estimated. [m]"
+    )
+    bridge_ends_method: Literal["given", "estimated"] = Field(
+        description="How the engine finds the bridge ends: the registered bridge_start_m "
+        "(given) or from the baseline (estimated)."
+    )
     engine_config: dict[str, Any]
     events_stored: int
     processed_through_sequence: int
@@ -207,7 +225,10 @@ class BridgeOut(BaseModel):
     bridge_ends: BridgeEnds | None
     latest: list[LatestIndicator]
     open_alarms: list[AlarmOut]
-    last_error: str | None
+    last_error: str | None = Field(
+        description="Why processing of this bridge is halted (e.g. a bridge_start_m the "
+        "baseline records do not cover), else null."
+    )
 
 
 class BridgeList(BaseModel):

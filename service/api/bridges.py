@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import anyio.to_thread
 import numpy as np
@@ -38,7 +38,7 @@ from service.schemas import (
 )
 from storage import repository
 from storage.db import Database
-from storage.models import Bridge
+from storage.models import Baseline, Bridge
 
 router = APIRouter(prefix="/v1/bridges", tags=["bridges"])
 logger = logging.getLogger("scourwatch.ingest")
@@ -80,6 +80,22 @@ def _db(request: Request) -> Database:
     return db
 
 
+def ends_method(bridge: Bridge) -> Literal["given", "estimated"]:
+    """How the engine finds this bridge's ends: its registered start or the baseline estimate
+    (fixed once the baseline is established, so it also says how the stored ends were made)."""
+    return "given" if bridge.bridge_start_m is not None else "estimated"
+
+
+def _ends(bridge: Bridge, baseline: Baseline | None) -> BridgeEnds | None:
+    if baseline is None:
+        return None
+    return BridgeEnds(
+        bridge_start_m=baseline.bridge_start_m,
+        bridge_end_m=baseline.bridge_end_m,
+        method=ends_method(bridge),
+    )
+
+
 def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
     """The status of one bridge."""
     proc = repository.get_processing(session=session, bridge_id=bridge.id)
@@ -100,6 +116,8 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
         spans_m=list(bridge.spans_m),
         pier_positions_m=list(bridge.pier_positions_m),
         baseline_events=bridge.baseline_events,
+        bridge_start_m=bridge.bridge_start_m,
+        bridge_ends_method=ends_method(bridge),
         engine_config=dict(bridge.engine_config),
         events_stored=repository.count_events(session=session, bridge_id=bridge.id),
         processed_through_sequence=processed,
@@ -110,9 +128,7 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
         ],
         waiting_for_sequence=waiting,
         baseline_state="established" if baseline is not None else "collecting",
-        bridge_ends=None
-        if baseline is None
-        else BridgeEnds(bridge_start_m=baseline.bridge_start_m, bridge_end_m=baseline.bridge_end_m),
+        bridge_ends=_ends(bridge, baseline),
         latest=[
             LatestIndicator(
                 batch_size=p.batch_size,
@@ -161,20 +177,28 @@ def _put_bridge(db: Database, bridge_id: str, body: BridgeIn) -> tuple[BridgeOut
         ) from None
     with db.write() as session:
         existing = repository.get_bridge(session=session, bridge_id=bridge_id)
+        proc = repository.get_processing(session=session, bridge_id=bridge_id)
+        changed = False
         if existing is not None:
-            proc = repository.get_processing(session=session, bridge_id=bridge_id)
             started = (proc.processed_through_sequence if proc else 0) > 0
-            same = (
+            same_but_start = (
                 list(existing.spans_m) == list(body.spans_m)
                 and list(existing.pier_positions_m) == list(body.pier_positions_m)
                 and existing.length_m == body.bridge_length_m()
                 and dict(existing.engine_config) == config
             )
-            if started and not same:
+            changed = not same_but_start or existing.bridge_start_m != body.bridge_start_m
+            # nothing derived depends on bridge_start_m before the baseline is complete, so it
+            # may still change then (e.g. to resume processing halted by a start beyond the
+            # records); everything else is fixed once processing has started
+            collecting = repository.get_baseline(session=session, bridge_id=bridge_id) is None
+            if started and changed and not (same_but_start and collecting):
+                fixed = "bridge_start_m" if same_but_start else "body"
                 raise ConflictError(
                     f"bridge '{bridge_id}' has processed events; its geometry and engine "
-                    "settings can no longer change (register a new bridge id)",
-                    errors=[{"field": "body", "message": "settings differ from the stored ones"}],
+                    "settings can no longer change (bridge_start_m only while the baseline "
+                    "is collecting; register a new bridge id)",
+                    errors=[{"field": fixed, "message": "settings differ from the stored ones"}],
                 )
         bridge, created = repository.put_bridge(
             session=session,
@@ -185,7 +209,11 @@ def _put_bridge(db: Database, bridge_id: str, body: BridgeIn) -> tuple[BridgeOut
             pier_positions_m=list(body.pier_positions_m),
             baseline_events=body.baseline_events,
             engine_config=config,
+            bridge_start_m=body.bridge_start_m,
         )
+        if changed and proc is not None and proc.last_error is not None:
+            proc.last_error = None  # a new registration: processing resumes
+            proc.updated_at = repository.utcnow()
         doc = bridge_document(session, bridge)
     return doc, created
 
@@ -544,7 +572,7 @@ def _baseline(db: Database, bridge_id: str) -> BaselineOut:
             state="established",
             baseline_events=bridge.baseline_events,
             sequence=b.sequence,
-            bridge_ends=BridgeEnds(bridge_start_m=b.bridge_start_m, bridge_end_m=b.bridge_end_m),
+            bridge_ends=_ends(bridge, b),
             n_frequencies=b.n_frequencies,
             n_positions=b.n_positions,
             frequency_range_hz=[float(f.min()), float(f.max())] if f.size else None,
