@@ -139,6 +139,7 @@ def baseline_moduli(db: Database, bridge_id: str, cache: FigureCache) -> dict[st
                 "mean_moduli": _round(m),
                 "bridge_start_m": float(baseline.bridge_start_m),
                 "bridge_end_m": float(baseline.bridge_end_m),
+                "bridge_ends_method": "given" if bridge.bridge_start_m is not None else "estimated",
                 "length_m": float(bridge.length_m),
                 "pier_positions_m": [float(p) for p in bridge.pier_positions_m],
             }

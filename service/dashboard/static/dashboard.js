@@ -9,7 +9,7 @@
   const PAGE = body.dataset.page;
   const REFRESH_MS = 4000;
   const charts = {};          // name -> uPlot (exposed for tests)
-  window.scourwatch = { charts: charts };
+  window.scourwatch = { charts: charts, bridgeStateText: bridgeStateText };
 
   // ------------------------------------------------------------------ helpers
   async function api(path, opts) {
@@ -54,6 +54,26 @@
     if (x === null || x === undefined) return "–";
     const i = piers.findIndex(p => Math.abs(p - x) < 1e-6);
     return i >= 0 ? "pier " + (i + 1) + " (" + fmt(x, 0) + " m)" : fmt(x, 0) + " m";
+  }
+
+  // The one-line state of a bridge from its status document: counts, where the bridge lies in
+  // the records and whether that was given (registered bridge_start_m) or estimated from the
+  // baseline, lost sequences, and why processing is halted.
+  function bridgeStateText(doc) {
+    let text = doc.events_stored + " events stored, " + doc.processed_through_sequence +
+      " processed";
+    const ends = doc.bridge_ends;
+    if (ends) {
+      text += "; bridge " + (ends.method === "given" ? "given" : "estimated") + " from " +
+        fmt(ends.bridge_start_m, 1) + " m to " + fmt(ends.bridge_end_m, 1) +
+        " m after the recording start";
+    } else if (doc.bridge_start_m !== null && doc.bridge_start_m !== undefined) {
+      text += "; bridge start given at " + fmt(doc.bridge_start_m, 1) +
+        " m after the recording start";
+    }
+    if (doc.lost_sequences.length) text += "; " + doc.lost_sequences.length + " sequences lost";
+    if (doc.last_error) text += "; " + doc.last_error;
+    return text;
   }
 
   document.getElementById("logout").addEventListener("click", async () => {
@@ -475,6 +495,9 @@
         v.textContent = "Scour suspected near " + pierName(state.piers, first.nearest_pier_m) +
           " since event " + first.raised_at_sequence + " (" + open.length + " open alarm" +
           (open.length > 1 ? "s" : "") + ")";
+      } else if (doc.last_error) {
+        v.className = "verdict waiting";
+        v.textContent = "Processing halted: " + doc.last_error;
       } else if (doc.baseline_state !== "established") {
         v.className = "verdict waiting";
         v.textContent = "Collecting the healthy baseline: " +
@@ -484,12 +507,7 @@
         v.className = "verdict";
         v.textContent = "No open alarm: every chart is in control";
       }
-      document.getElementById("bridge-state").textContent =
-        doc.events_stored + " events stored, " + doc.processed_through_sequence +
-        " processed" + (doc.bridge_ends ? "; bridge estimated from " +
-        fmt(doc.bridge_ends.bridge_start_m, 1) + " m to " + fmt(doc.bridge_ends.bridge_end_m, 1) +
-        " m after the recording start" : "") + (doc.lost_sequences.length ? "; " +
-        doc.lost_sequences.length + " sequences lost" : "");
+      document.getElementById("bridge-state").textContent = bridgeStateText(doc);
     }
 
     let baselineDone = false;
@@ -509,7 +527,8 @@
           xLabel: "distance from the recording start [m]", yLabel: "frequency [Hz]",
           zLabel: "mean |W|", vlines: vl });
         document.getElementById("baseline-note").textContent = "Mean of the " +
-          d.baseline_events + " baseline events; dashed: the piers at the estimated positions.";
+          d.baseline_events + " baseline events; dashed: the piers at the " +
+          (d.bridge_ends_method === "given" ? "given" : "estimated") + " positions.";
         baselineDone = true;
       } catch (e) {
         if (e.status !== 409) throw e;

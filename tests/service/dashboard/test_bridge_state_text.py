@@ -1,0 +1,96 @@
+"""The dashboard's one-line bridge state says whether the bridge ends were given (a registered
+``bridge_start_m``) or estimated, and why processing is halted. ``dashboard.js`` runs in Node
+with a stub DOM (no browser needed) on documents shaped like ``GET /v1/bridges/{id}``."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+JS = Path(__file__).resolve().parents[3] / "service" / "dashboard" / "static" / "dashboard.js"
+NODE = shutil.which("node")
+
+#: dashboard.js in a sandbox whose DOM is stubs (no page: nothing starts but the helpers)
+RUNNER = r"""
+const vm = require("vm");
+const fs = require("fs");
+const stub = () => ({ addEventListener() {}, dataset: {}, textContent: "" });
+const sandbox = { document: { body: { dataset: {} }, getElementById: stub },
+                  window: {}, console: console, location: {}, fetch: async () => null };
+vm.createContext(sandbox);
+vm.runInContext(fs.readFileSync(process.argv[process.argv.length - 1], "utf8"), sandbox);
+const docs = JSON.parse(fs.readFileSync(0, "utf8"));
+process.stdout.write(JSON.stringify(docs.map(d => sandbox.window.scourwatch.bridgeStateText(d))));
+"""
+
+
+def bridge_state_texts(docs: list[dict[str, Any]]) -> list[str]:
+    """``bridgeStateText(doc)`` of dashboard.js for each bridge status document."""
+    if NODE is None:
+        pytest.skip("node is not installed: the dashboard's text helpers are not tested")
+    proc = subprocess.run(
+        [NODE, "-e", RUNNER, str(JS)],
+        input=json.dumps(docs),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    texts: list[str] = json.loads(proc.stdout)
+    return texts
+
+
+def _doc(**changes: Any) -> dict[str, Any]:
+    doc: dict[str, Any] = {
+        "events_stored": 30,
+        "processed_through_sequence": 30,
+        "bridge_start_m": None,
+        "bridge_ends_method": "estimated",
+        "bridge_ends": None,
+        "lost_sequences": [],
+        "last_error": None,
+    }
+    doc.update(changes)
+    return doc
+
+
+def test_given_and_estimated_bridge_ends() -> None:
+    given, estimated, pending, collecting, halted = bridge_state_texts(
+        [
+            _doc(
+                bridge_start_m=60.0,
+                bridge_ends_method="given",
+                bridge_ends={"bridge_start_m": 60.0, "bridge_end_m": 180.0, "method": "given"},
+            ),
+            _doc(
+                bridge_ends={
+                    "bridge_start_m": 62.52,
+                    "bridge_end_m": 182.52,
+                    "method": "estimated",
+                },
+                lost_sequences=[{"sequence": 3, "reason": "gap timeout"}],
+            ),
+            _doc(processed_through_sequence=4, bridge_start_m=60.0, bridge_ends_method="given"),
+            _doc(processed_through_sequence=4),
+            _doc(bridge_start_m=900.0, last_error="processing halted at sequence 10: …"),
+        ]
+    )
+    assert given == (
+        "30 events stored, 30 processed; bridge given from 60.0 m to 180.0 m after the "
+        "recording start"
+    )
+    assert estimated == (
+        "30 events stored, 30 processed; bridge estimated from 62.5 m to 182.5 m after the "
+        "recording start; 1 sequences lost"
+    )
+    assert pending == (
+        "30 events stored, 4 processed; bridge start given at 60.0 m after the recording start"
+    )
+    assert collecting == "30 events stored, 4 processed"
+    assert halted.endswith("; processing halted at sequence 10: …")
