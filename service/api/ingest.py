@@ -62,6 +62,19 @@ class Outcome:
     reason: str = ""
 
 
+def _conflict(
+    event_id: str, sequence: int, message: str, *, field: str, detail: str, reason: str
+) -> Outcome:
+    """A 409 outcome naming the conflicting field."""
+    return Outcome(
+        409,
+        event_id,
+        sequence,
+        error=ConflictError(message, errors=[{"field": field, "message": detail}]),
+        reason=reason,
+    )
+
+
 def rejection_reason(error: ServiceError) -> tuple[str, str | None]:
     """The metrics ``reason`` of a refused event and its first offending field (or None)."""
     field = error.errors[0]["field"] if error.errors else None
@@ -284,44 +297,37 @@ def _store_once(
                     outcomes.append(Outcome(200, ev.event_id, ev.sequence, n, sha))
                 else:
                     outcomes.append(
-                        Outcome(
-                            409,
+                        _conflict(
                             ev.event_id,
                             ev.sequence,
-                            error=ConflictError(
-                                f"event_id '{ev.event_id}' is already stored with different "
-                                "content",
-                                errors=[{"field": "event_id", "message": "stored differently"}],
-                            ),
+                            f"event_id '{ev.event_id}' is already stored with different content",
+                            field="event_id",
+                            detail="stored differently",
                             reason="event_id_conflict",
                         )
                     )
                 continue
             if ev.sequence in by_seq:
                 outcomes.append(
-                    Outcome(
-                        409,
+                    _conflict(
                         ev.event_id,
                         ev.sequence,
-                        error=ConflictError(
-                            f"sequence {ev.sequence} already holds event '{by_seq[ev.sequence]}'",
-                            errors=[{"field": "sequence", "message": "repeated sequence"}],
-                        ),
+                        f"sequence {ev.sequence} already holds event '{by_seq[ev.sequence]}'",
+                        field="sequence",
+                        detail="repeated sequence",
                         reason="sequence_taken",
                     )
                 )
                 continue
             if ev.sequence in lost:
                 outcomes.append(
-                    Outcome(
-                        409,
+                    _conflict(
                         ev.event_id,
                         ev.sequence,
-                        error=ConflictError(
-                            f"sequence {ev.sequence} was declared lost (gap timeout) and "
-                            "skipped; it can no longer be accepted",
-                            errors=[{"field": "sequence", "message": "declared lost"}],
-                        ),
+                        f"sequence {ev.sequence} was declared lost (gap timeout) and skipped; "
+                        "it can no longer be accepted",
+                        field="sequence",
+                        detail="declared lost",
                         reason="sequence_lost",
                     )
                 )
