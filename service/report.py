@@ -3,7 +3,7 @@
 The same four pictures as the dashboard, after the paper's figures:
 
 * Fig. 13 — the baseline's mean CWT moduli against distance from the recording start, with
-  the estimated bridge ends;
+  the bridge ends (given in the geometry, or estimated from the baseline);
 * Fig. 14 — the S.I. against event number for each batch size, with the control limit and the
   alarms;
 * Fig. 15 — the location of the maximum against event number, with the piers;
@@ -316,6 +316,7 @@ def report_data_from_dataset(
             "mean_moduli": m,
             "bridge_start_m": ends[0],
             "bridge_end_m": ends[1],
+            "bridge_ends_method": "given" if geometry.bridge_start_m is not None else "estimated",
         }
         positions = position_grid_m(
             start_m=0.0, length_m=geometry.total_length_m, step_m=config.position_step_m
@@ -471,7 +472,7 @@ def _heat(ax: Any, x: Any, f: Any, z: Any, label: str, *, cax: Any = None) -> An
 
 
 def figure_baseline(data: ReportData) -> Figure | None:
-    """Fig. 13: baseline mean moduli over distance, estimated bridge ends as white lines."""
+    """Fig. 13: baseline mean moduli over distance, the bridge ends as white lines."""
     if data.baseline is None:
         return None
     plt = _pyplot()
@@ -494,8 +495,9 @@ def figure_baseline(data: ReportData) -> Figure | None:
     for p in data.pier_positions_m:
         ax.axvline(start + p, color="white", lw=0.8, ls="--", alpha=0.6)
     ax.set_xlabel("distance from the recording start [m]")
+    method = d.get("bridge_ends_method", "estimated")
     ax.set_title(
-        f"Baseline mean CWT moduli of {data.baseline_events} events and the estimated bridge "
+        f"Baseline mean CWT moduli of {data.baseline_events} events and the {method} bridge "
         "ends (cf. Fig. 13)",
         fontsize=11,
     )
