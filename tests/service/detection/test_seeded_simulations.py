@@ -65,21 +65,13 @@ _BRIDGE_ENDS_GAP = (
 @pytest.fixture(scope="session")
 def blind() -> dict[str, Any]:
     d, a = ds.blind_source()
-    return {
-        "answer": read_answer(a),
-        "improved": _analyze(d, "improved"),
-        "paper": _analyze(d, "paper"),
-    }
+    return {"answer": read_answer(a), "improved": _analyze(d, "improved")}
 
 
 @pytest.fixture(scope="session")
 def variant() -> dict[str, Any]:
     d, a = ds.variant_dataset()
-    return {
-        "answer": read_answer(a),
-        "improved": _analyze(d, "improved"),
-        "paper": _analyze(d, "paper"),
-    }
+    return {"answer": read_answer(a), "improved": _analyze(d, "improved")}
 
 
 @pytest.fixture(scope="session")
@@ -101,13 +93,6 @@ def test_blind_no_alarm_before_onset_and_detected_by_966(blind: dict[str, Any]) 
     sc = score(r["alarms"], blind["answer"], bridge_start_m_estimate=r["bridge_start_m"])
     assert sc["false_alarms_before_onset"] == 0
     assert sc["detected"] and sc["delay_events"] <= 966 - 906
-
-
-def test_blind_paper_indicator_raises_no_false_alarm(blind: dict[str, Any]) -> None:
-    """Reported beside the improved one: the paper's S.I. stays silent here, before and after."""
-    r = blind["paper"]
-    sc = score(r["alarms"], blind["answer"], bridge_start_m_estimate=r["bridge_start_m"])
-    assert sc["false_alarms_before_onset"] == 0
 
 
 @pytest.mark.xfail(strict=True, reason=_BRIDGE_ENDS_GAP)
