@@ -243,22 +243,12 @@ def _alarms(url: str, token: str, bridge_id: str) -> list[tuple[Any, ...]]:
 # --- the tests ----------------------------------------------------------------------------
 
 
-@pytest.mark.slow
-def test_replay_over_http_equals_scourwatch_analyze(
-    dataset: tuple[Path, Path], server_factory: Any, tmp_path: Path, database_url: str
+def assert_service_equals_offline(
+    url: str, token: str, bridge_id: str, offline: dict[str, Any]
 ) -> None:
-    data, _answer = dataset
-    server, token = server_factory(database_url)
-    stats = replay(data, url=server.url, token=token, concurrency=2, batch_events=20)
-    assert stats.stored == 240 and not stats.rejected
-    status = _wait_processed(server.url, token, "qc", 240)
-    assert status["lost_sequences"] == [] and status["baseline_state"] == "established"
-
-    offline = json.loads(
-        _run("analyze", str(_float32_copy(data, tmp_path / "f32")), "--json", "--quiet")
-    )
+    """The service's S.I. series and alarms equal ``analyze --json``'s, bit for bit."""
     batch_sizes = sorted({s["batch_size"] for s in offline["series"].values()})
-    online = _series(server.url, token, "qc", batch_sizes)
+    online = _series(url, token, bridge_id, batch_sizes)
     assert set(online) == set(offline["series"])
     for key, s in offline["series"].items():
         assert online[key]["sequence"] == s["sequence"], key
@@ -276,7 +266,24 @@ def test_replay_over_http_equals_scourwatch_analyze(
         )
         for a in offline["alarms"]
     )
-    assert _alarms(server.url, token, "qc") == expected
+    assert _alarms(url, token, bridge_id) == expected
+
+
+@pytest.mark.slow
+def test_replay_over_http_equals_scourwatch_analyze(
+    dataset: tuple[Path, Path], server_factory: Any, tmp_path: Path, database_url: str
+) -> None:
+    data, _answer = dataset
+    server, token = server_factory(database_url)
+    stats = replay(data, url=server.url, token=token, concurrency=2, batch_events=20)
+    assert stats.stored == 240 and not stats.rejected
+    status = _wait_processed(server.url, token, "qc", 240)
+    assert status["lost_sequences"] == [] and status["baseline_state"] == "established"
+
+    offline = json.loads(
+        _run("analyze", str(_float32_copy(data, tmp_path / "f32")), "--json", "--quiet")
+    )
+    assert_service_equals_offline(server.url, token, "qc", offline)
     assert status["bridge_ends"]["bridge_start_m"] == offline["bridge_start_m"]
     # resumable: a second replay stores nothing new
     again = replay(data, url=server.url, token=token, concurrency=2, batch_events=50)

@@ -13,7 +13,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_e2e import _alarms, _float32_copy, _run, _series, _wait_processed, server_factory
+from test_e2e import (
+    _float32_copy,
+    _run,
+    _wait_processed,
+    assert_service_equals_offline,
+    server_factory,
+)
 
 from service.cli_server import replay
 from tests.service.api.api_support import make_event
@@ -71,25 +77,7 @@ def test_replay_with_a_given_bridge_start_equals_analyze(
     assert offline["bridge_ends_method"] == "given"
     assert offline["bridge_start_m"] == status["bridge_ends"]["bridge_start_m"]
     assert offline["bridge_end_m"] == status["bridge_ends"]["bridge_end_m"]
-    batch_sizes = sorted({s["batch_size"] for s in offline["series"].values()})
-    online = _series(server.url, token, "gs", batch_sizes)
-    assert set(online) == set(offline["series"])
-    for key, s in offline["series"].items():
-        assert online[key]["sequence"] == s["sequence"], key
-        assert online[key]["si"] == s["si"], key  # bit-identical
-        assert online[key]["location_m"] == s["location_m"], key
-    expected = sorted(
-        (
-            a["batch_size"],
-            a["chart"],
-            a["indicator"],
-            a["raised_at_sequence"],
-            a["cleared_at_sequence"],
-            a["si"],
-            a["limit"],
-        )
-        for a in offline["alarms"]
-    )
-    assert expected and _alarms(server.url, token, "gs") == expected
+    assert offline["alarms"]
+    assert_service_equals_offline(server.url, token, "gs", offline)
     # located from the given start: the 6.5 Hz lies 70–90 m from it
     assert all(60.0 <= a["location_m"] <= 100.0 for a in offline["alarms"])
