@@ -31,6 +31,7 @@ from service.analysis import (
     read_answer,
 )
 from service.dataset import iter_events, read_manifest
+from service.detection.bridge_ends import estimate_bridge_ends
 from service.detection.indicator import (
     fit_speed_model,
     improved_profile,
@@ -247,20 +248,36 @@ def _fig13(engine: Engine, answer: dict[str, Any], path: Path) -> None:
         return
     x, m = rec
     ends = engine.bridge_ends_m
-    fig, ax = plt.subplots(figsize=(12, 4))
+    line = engine.track_line
+    truth = (answer["bridge_start_m"], answer["bridge_start_m"] + answer["bridge_length_m"])
+    fig, axes = plt.subplots(2 if line else 1, 1, figsize=(12, 7 if line else 4), squeeze=False)
+    ax = axes[0][0]
     norm = m / m.max(axis=1, keepdims=True)
     ax.pcolormesh(x, engine.frequencies_hz, norm, shading="auto")
-    for e in (answer["bridge_start_m"], answer["bridge_start_m"] + answer["bridge_length_m"]):
+    for e in truth:
         ax.axvline(e, color="w", ls="--", lw=1.2)
     if ends:
         for e in ends:
             ax.axvline(e, color="r", lw=1.2)
-    ax.set_xlabel("distance from the recording start [m]")
     ax.set_ylabel("frequency [Hz]")
     ax.set_title(
         "Fig. 13 equivalent: baseline mean moduli (row-normalised); "
         "white dashed = true ends, red = estimate"
     )
+    if line:
+        ax = axes[1][0]
+        ax.plot(line.positions_m, line.line_amplitude_m_s2, lw=0.8, color="C0")
+        for e in truth:
+            ax.axvline(e, color="k", ls="--", lw=1.2)
+        for e in (line.start_m, line.end_m):
+            ax.axvline(e, color="r", lw=1.2)
+        ax.set_xlim(x[0], x[-1])
+        ax.set_ylabel("line amplitude [m/s²]")
+        ax.set_title(
+            f"sleeper-passing line at {line.line_cycles_per_m:.4f} cycles/m along the track "
+            f"(R² of the box {line.fit_r2:.2f}); black dashed = true ends, red = estimate"
+        )
+    axes[-1][0].set_xlabel("distance from the recording start [m]")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -331,7 +348,8 @@ def blind_section(
         f"indicator) in {wall:.0f} s.",
         "",
         f"Bridge ends: estimated {r0['bridge_start_m']:.2f} m – {r0['bridge_end_m']:.2f} m, error "
-        f"{r0['bridge_start_m'] - answer['bridge_start_m']:+.2f} m (target ±1 m).",
+        f"{r0['bridge_start_m'] - answer['bridge_start_m']:+.2f} m (target ±1 m; estimator "
+        f"{(r0.get('provenance') or {}).get('bridge_ends_estimator', '?')}).",
         "",
         "| indicator | chart | batch | first alarm (event) | delay | S.I. / limit "
         "| location [m] | nearest pier | false alarms before onset |",
@@ -387,6 +405,68 @@ def blind_section(
     ]
     summary["results"] = results
     return rows, summary
+
+
+# ---------------------------------------------------------------------------- other lines
+def lines_section() -> list[str]:
+    """Bridge-end estimates on eight more lines (random approach lengths), both estimators."""
+    from experiments.lines import JITTER_SEEDS_S, SEEDS, line_dataset
+
+    rows = [
+        "## 7. Bridge ends on eight more lines (random approach lengths)",
+        "",
+        "The blind test's bridge, vehicles and noise with other seeds: another rail profile, "
+        "approach (60–140 m) and exit; 200 healthy events each. Error = estimate − truth of the "
+        "bridge start [m]; the end is the start + 120 m. Seed 5 adds a trigger jitter of "
+        "±0.02 s per record.",
+        "",
+        "| seed | true start [m] | sleeper line: error [m] | line [cycles/m] | R² "
+        "| moduli box: error [m] |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    errors: list[float] = []
+    for seed in SEEDS:
+        d, a = line_dataset(seed)
+        answer = read_answer(a)
+        manifest = read_manifest(d)
+        geometry = geometry_from_manifest(manifest)
+        engine = Engine(geometry, EngineConfig(baseline_events=200))
+        for ev in iter_events(d):
+            engine.process(event_input(ev))
+        truth = float(answer["bridge_start_m"])
+        rec = engine.baseline_record_mean
+        ends = engine.bridge_ends_m
+        line = engine.track_line
+        assert rec is not None and ends is not None
+        bank = MorletFilterBank(engine.frequencies_hz, engine.config.wavelet)
+        box = estimate_bridge_ends(
+            rec[1],
+            positions_m=rec[0],
+            frequencies_hz=engine.frequencies_hz,
+            length_m=geometry.total_length_m,
+            mean_speed_m_s=float(np.mean([ev["speed_m_s"] for ev in iter_events(d)])),
+            f_b=bank.f_b,
+            f_c=bank.f_c,
+        )
+        name = f"{seed} (jitter)" if seed in JITTER_SEEDS_S else str(seed)
+        if line is not None:
+            errors.append(line.start_m - truth)
+            rows.append(
+                f"| {name} | {truth:.2f} | {line.start_m - truth:+.2f} | "
+                f"{line.line_cycles_per_m:.4f} | {line.fit_r2:.2f} | {box.start_m - truth:+.2f} |"
+            )
+        else:
+            err = box.start_m - truth
+            rows.append(f"| {name} | {truth:.2f} | none found | – | – | {err:+.2f} |")
+    if errors:
+        abs_err = np.abs(errors)
+        rows += [
+            "",
+            f"Sleeper line: {int(np.sum(abs_err <= 1.0))} of {len(SEEDS)} within 1 m, median "
+            f"|error| {np.median(abs_err):.2f} m, largest {abs_err.max():.2f} m.",
+            "",
+        ]
+    return rows
 
 
 # ---------------------------------------------------------------------------- §5.3 grid
@@ -542,6 +622,7 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="only the §5.3 severities whose five datasets are already simulated",
     )
+    parser.add_argument("--skip-lines", action="store_true", help="no §7 (eight more lines)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     args = parser.parse_args(argv)
     out = Path(args.output)
@@ -602,6 +683,7 @@ def main(argv: list[str] | None = None) -> None:
         ("20 % variant", variant),
         ("healthy run", healthy),
         ("§5.3 grid", grid),
+        ("other lines", lambda: [] if args.skip_lines else lines_section()),
     ]
     with Progress(
         TextColumn("{task.description}"),

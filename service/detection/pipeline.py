@@ -4,9 +4,10 @@
 
 1. events 1 … N_b (the baseline): CWT moduli against distance from the recording start,
    accumulated on a fine grid (``record_step_m``); the raw records are kept;
-2. at event N_b: bridge ends (:mod:`bridge_ends`), per-event matrices on the bridge grid
-   (``position_step_m``) for every baseline event, ``M_healthy`` (Eq. 9), the speed model of
-   the improved indicator, the moving batches filled with the baseline;
+2. at event N_b: bridge ends (given, else :mod:`track_line`, else :mod:`bridge_ends`),
+   per-event matrices on the bridge grid (``position_step_m``) for every baseline event,
+   ``M_healthy`` (Eq. 9), the speed model of the improved indicator, the moving batches
+   filled with the baseline;
 3. after the optional calibration window (``calibration_events`` more healthy events, which
    join the bootstrap pool), the control limits (:mod:`control_chart`); the event that
    completes this emits the :class:`BaselineResult`;
@@ -46,6 +47,7 @@ from service.detection.indicator import (
     speed_features,
 )
 from service.detection.positioning import position_grid_m, record_length_m
+from service.detection.track_line import TrackLineEnds, estimate_bridge_ends_track_line
 from service.detection.wavelet import MorletFilterBank, frequency_grid_hz
 
 INDICATORS = ("paper", "improved")
@@ -240,6 +242,7 @@ class Engine:
         }
         self._provenance_extra: dict[str, object] = {}
         self._fine_mean: NDArray[np.float64] | None = None
+        self._track_line: TrackLineEnds | None = None
 
     # ------------------------------------------------------------------ public API
     @property
@@ -263,6 +266,11 @@ class Engine:
             return None
         step = self.config.record_step_m
         return step * np.arange(self._fine_mean.shape[1], dtype=np.float64), self._fine_mean
+
+    @property
+    def track_line(self) -> TrackLineEnds | None:
+        """The sleeper-passing line's fit when it gave the bridge ends (not in snapshots)."""
+        return self._track_line
 
     def process(self, event: EventInput) -> EventResult:
         """Feed the next event (``sequence == next_sequence``); see the module notes."""
@@ -379,18 +387,27 @@ class Engine:
             self._bridge_end_m = float(known) + self.geometry.total_length_m
             self._provenance_extra["bridge_ends_method"] = "given"
         else:
-            ends = estimate_bridge_ends(
-                mean,
-                positions_m=grid,
-                frequencies_hz=self.frequencies_hz,
-                length_m=self.geometry.total_length_m,
-                mean_speed_m_s=float(speeds.mean()),
-                f_b=f_b,
-                f_c=f_c,
-            )
-            self._bridge_start_m, self._bridge_end_m = ends.start_m, ends.end_m
             self._provenance_extra["bridge_ends_method"] = "estimated"
-            self._provenance_extra["bridge_end_rows_used"] = ends.rows_used
+            line = estimate_bridge_ends_track_line(self._raw, length_m=self.geometry.total_length_m)
+            if line is not None:
+                self._track_line = line
+                self._bridge_start_m, self._bridge_end_m = line.start_m, line.end_m
+                self._provenance_extra["bridge_ends_estimator"] = "track-line"
+                self._provenance_extra["track_line_cycles_per_m"] = round(line.line_cycles_per_m, 6)
+                self._provenance_extra["track_line_fit_r2"] = round(line.fit_r2, 4)
+            else:
+                ends = estimate_bridge_ends(
+                    mean,
+                    positions_m=grid,
+                    frequencies_hz=self.frequencies_hz,
+                    length_m=self.geometry.total_length_m,
+                    mean_speed_m_s=float(speeds.mean()),
+                    f_b=f_b,
+                    f_c=f_c,
+                )
+                self._bridge_start_m, self._bridge_end_m = ends.start_m, ends.end_m
+                self._provenance_extra["bridge_ends_estimator"] = "moduli-box"
+                self._provenance_extra["bridge_end_rows_used"] = ends.rows_used
         mats = np.empty((n_b, self.frequencies_hz.size, self._positions_m.size), dtype=np.float32)
         for i, (fs, v, x) in enumerate(self._raw):
             mats[i] = self._bridge_matrix(x, fs, v)

@@ -54,14 +54,6 @@ def _analyze(d: Path, indicator: str) -> dict[str, Any]:
     return result
 
 
-_BRIDGE_ENDS_GAP = (
-    "known gap: the box-fit bridge-end estimate is 27.5 m early on the blind test "
-    "(61.0 m vs 88.5 m): on these simulations the bridge adds only 20–30 % of the rail "
-    "profile's own wavelet amplitude in its bands, so the average moduli do not show the "
-    "bridge (docs/algorithms.md, bridge ends); every location is measured from it"
-)
-
-
 @pytest.fixture(scope="session")
 def blind() -> dict[str, Any]:
     d, a = ds.blind_source()
@@ -80,10 +72,11 @@ def healthy() -> dict[str, Any]:
     return {"answer": read_answer(a), "improved": _analyze(d, "improved")}
 
 
-@pytest.mark.xfail(strict=True, reason=_BRIDGE_ENDS_GAP)
 def test_blind_bridge_ends_within_1_m(blind: dict[str, Any]) -> None:
+    """Estimated from the track's sleeper-passing line (measured: 0.02 m early)."""
     ans = blind["answer"]
     r = blind["improved"]
+    assert r["provenance"]["bridge_ends_estimator"] == "track-line"
     assert abs(r["bridge_start_m"] - ans["bridge_start_m"]) <= 1.0
     assert abs(r["bridge_end_m"] - (ans["bridge_start_m"] + ans["bridge_length_m"])) <= 1.0
 
@@ -95,11 +88,12 @@ def test_blind_no_alarm_before_onset_and_detected_by_966(blind: dict[str, Any]) 
     assert sc["detected"] and sc["delay_events"] <= 966 - 906
 
 
-@pytest.mark.xfail(strict=True, reason=_BRIDGE_ENDS_GAP)
 def test_blind_location_within_3_m(blind: dict[str, Any]) -> None:
+    """Measured: 2.0 m (38 m), every alarm names the 40 m pier."""
     r = blind["improved"]
     sc = score(r["alarms"], blind["answer"], bridge_start_m_estimate=r["bridge_start_m"])
     assert sc["location_error_m"] is not None and sc["location_error_m"] <= 3.0
+    assert r["alarms"] and all(al["nearest_pier_m"] == 40.0 for al in r["alarms"])
 
 
 def test_blind_location_within_3_m_with_the_bridge_start_given() -> None:

@@ -1,0 +1,42 @@
+"""Healthy baselines on other lines: the bridge-end estimate against random approach lengths.
+
+Each "line" is the blind test's bridge, vehicles and noise with another seed, so another rail
+profile and another approach length (drawn in 60-140 m) and exit length; 200 healthy events,
+the size of a baseline. Seed 5 adds a trigger jitter of ±0.02 s (±0.6 m at 29 m/s, one
+sleeper spacing) per record.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from experiments import datasets as ds
+from simulator.scenario import Scenario
+
+SEEDS = (1, 2, 3, 4, 5, 6, 7, 8)
+JITTER_SEEDS_S = {5: 0.02}
+
+
+def line_scenario(seed: int) -> Scenario:
+    return dataclasses.replace(
+        ds.blind_test(),
+        seed=seed,
+        n_events=200,
+        onset_sequence=None,
+        scour_pier_m=None,
+        severity=0.0,
+        trigger_jitter_s=JITTER_SEEDS_S.get(seed, 0.0),
+    )
+
+
+def line_label(seed: int) -> str:
+    return f"seed{seed}-jitter" if seed in JITTER_SEEDS_S else f"seed{seed}"
+
+
+def line_cached(seed: int) -> bool:
+    return ds.is_cached(line_scenario(seed), label=line_label(seed))
+
+
+def line_dataset(seed: int) -> tuple[Path, Path]:
+    return ds.dataset(line_scenario(seed), label=line_label(seed))

@@ -1,0 +1,251 @@
+"""Bridge ends from the track's sleeper-passing line (a second estimator for §5.2.2).
+
+Why: on our simulations the bridge adds only 20-30 % of the rail profile's own wavelet
+amplitude in the bands the paper reads Fig. 13 from, and the profile is the same on every
+crossing, so the box fit on the average moduli (:mod:`bridge_ends`) is off by metres to tens of
+metres (docs/algorithms.md §3). The track, however, changes where the bridge starts: a rail on
+sleepers at a regular spacing ``L_s`` excites the wheels at the spatial frequency ``1/L_s`` (the
+rail is stiffer over a sleeper than between two), and on the deck the sleepers rest on other
+support (here the under-sleeper pad on the deck instead of the subgrade, paper Table 4), which
+changes the amplitude and the phase of that line in the bogie's acceleration from the first
+sleeper on the deck on. The line lies above the rail profile's shortest wavelength, where the
+records are otherwise at the noise floor, so nothing else masks it.
+
+Algorithm (all from the baseline records, no frequency given by hand):
+
+1. **Find the line.** Each record resampled to position (``x = v t``) over the length every
+   record covers; the mean power spectrum over the events ``P(k)`` [k in cycles/m]. The noise
+   floor is the median of ``P`` over the upper half of the usable band (up to 0.8 of the
+   slowest record's spatial Nyquist ``fs / 2v``); candidate lines are local maxima where the
+   running median of ``P`` (±0.1 cycles/m) is below twice the floor (outside the profile's band)
+   ranked by their contrast with the spectrum on either side.
+2. **The line along the track.** For a candidate ``k0``, each event's record is demodulated,
+   ``z(t) = x(t) exp(-2πi k0 v t)``, smoothed by a Gaussian of ``smoothing_m`` in position and
+   sampled every ``step_m`` metres: ``z_e(x)``. The line's complex amplitude along the track
+   ``s(x)`` is the leading eigenvector of the events' covariance ``(1/N) Σ_e z_e z_eᴴ`` (scaled by
+   the root of its eigenvalue): a shift of one record by a trigger error rotates all its
+   ``z_e`` by the same phase, which this estimate ignores, whereas a plain mean would cancel.
+3. **Box of the bridge's length.** ``s(x)`` modelled as three complex constants: approach,
+   ``[x0, x0 + L]``, exit. ``R²(x0) = 1 - SSE(x0) / SST`` over positions at least
+   ``4 smoothing_m`` from the record ends; the start maximises ``R²`` (0.5 m grid refined by a
+   parabola). The FFT bin (1 / record length) is too coarse for the line's frequency: a
+   demodulation 0.002 cycles/m off turns its phase by 1.5 rad over 120 m. Demodulating at
+   ``k0 + δ`` multiplies ``s`` by ``exp(-2πi δ x)``, so ``δ`` within ±1 bin (21 values) is
+   chosen with the fit. The candidate line with the highest ``R²`` wins.
+
+It returns None (the caller falls back to the moduli box) when no candidate reaches
+``min_fit_r2``: no track, a track whose support does not change on the deck, or records too
+short. Measured on six of our simulated lines (200 healthy carriage events each, random
+approach lengths): errors within about a metre (docs/algorithms.md §3, docs/results.md).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import eigh
+from scipy.ndimage import gaussian_filter1d, median_filter
+
+from service.detection.errors import DetectionInputError
+
+#: One baseline record: (sample_rate_hz, speed_m_s, acceleration samples [m/s²]).
+Record = tuple[float, float, NDArray[np.float64]]
+
+
+@dataclass(frozen=True)
+class TrackLineEnds:
+    """Bridge ends from the sleeper-passing line, with what the fit saw (for reports)."""
+
+    start_m: float
+    end_m: float
+    line_cycles_per_m: float
+    line_contrast: float
+    fit_r2: float
+    positions_m: NDArray[np.float64]
+    line_amplitude_m_s2: NDArray[np.float64]
+    candidates_m: NDArray[np.float64]
+    score: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    k_cycles_per_m: float
+    contrast: float
+
+
+def common_length_m(records: Sequence[Record]) -> float:
+    """Distance every record covers from the recording start [m]."""
+    return min(v * (x.size - 1) / fs for fs, v, x in records)
+
+
+def mean_position_spectrum(
+    records: Sequence[Record],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``(k [cycles/m], mean power)`` of the records resampled to position (Hann window)."""
+    length = common_length_m(records)
+    dx = 0.5 * min(v / fs for fs, v, _ in records)
+    n = int(length / dx)
+    grid = dx * np.arange(n)
+    window = np.hanning(n)
+    power = np.zeros(n // 2 + 1)
+    for fs, v, x in records:
+        y = np.interp(grid, v * np.arange(x.size) / fs, x)
+        power += np.abs(np.fft.rfft((y - y.mean()) * window)) ** 2
+    k = np.asarray(np.fft.rfftfreq(n, dx), dtype=np.float64)
+    return k, power / len(records)
+
+
+def line_candidates(
+    records: Sequence[Record],
+    k: NDArray[np.float64],
+    power: NDArray[np.float64],
+    *,
+    n_lines: int,
+    min_contrast: float,
+) -> list[_Candidate]:
+    """Narrow lines above the noise floor outside the band the profile fills (step 1)."""
+    k_max = 0.8 * min(fs / (2.0 * v) for fs, v, _ in records)
+    dk = float(k[1] - k[0])
+    usable = k < k_max
+    upper = usable & (k > k_max / 2)
+    if not np.any(upper):
+        return []
+    floor = float(np.median(power[upper]))
+    w = max(3, round(0.1 / dk))
+    smooth = median_filter(power, size=2 * w + 1, mode="nearest")
+    local = median_filter(power, size=w, mode="nearest")
+    h = w // 2 + 3
+    left = np.concatenate([np.full(h, np.inf), local[:-h]])
+    right = np.concatenate([local[h:], np.full(h, np.inf)])
+    contrast = power / np.maximum(np.maximum(left, right), floor)
+    eligible = usable & (smooth < 2.0 * floor) & (k > 10 * dk) & (contrast >= min_contrast)
+    inner = eligible[1:-1] & (power[1:-1] >= power[:-2]) & (power[1:-1] >= power[2:])
+    peaks = np.flatnonzero(inner) + 1
+    peaks = peaks[np.argsort(-contrast[peaks], kind="stable")][:n_lines]
+    return [_Candidate(float(k[i]), float(contrast[i])) for i in peaks]
+
+
+def line_along_track(
+    records: Sequence[Record], k0: float, *, smoothing_m: float, step_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.complex128]]:
+    """``(positions [m], s(x))``: the line's complex amplitude along the track (step 2)."""
+    length = common_length_m(records)
+    xs = step_m * np.arange(math.floor(length / step_m) + 1)
+    z_all = np.empty((len(records), xs.size), dtype=np.complex128)
+    for i, (fs, v, x) in enumerate(records):
+        t = np.arange(x.size) / fs
+        z = (x - x.mean()) * np.exp(-2j * np.pi * k0 * v * t)
+        sigma = smoothing_m * fs / v
+        re = gaussian_filter1d(z.real, sigma, mode="nearest")
+        im = gaussian_filter1d(z.imag, sigma, mode="nearest")
+        pos = v * t
+        z_all[i] = np.interp(xs, pos, re) + 1j * np.interp(xs, pos, im)
+    cov = (z_all.conj().T @ z_all) / len(records)
+    n = cov.shape[0]
+    lam, vec = eigh(cov, subset_by_index=[n - 1, n - 1])
+    s = vec[:, 0] * math.sqrt(max(float(lam[0]), 0.0))
+    # fix the arbitrary phase (reports plot |s|; the fit is phase-invariant)
+    s = s * np.exp(-1j * np.angle(s[np.argmax(np.abs(s))]))
+    return np.asarray(xs, dtype=np.float64), np.asarray(s, dtype=np.complex128)
+
+
+def fit_three_levels(
+    xs: NDArray[np.float64],
+    s: NDArray[np.complex128],
+    *,
+    length_m: float,
+    margin_m: float,
+) -> tuple[float, float, NDArray[np.float64], NDArray[np.float64]]:
+    """``(start, R², candidates, R² curve)``: approach / bridge / exit as constants (step 3)."""
+    keep = (xs >= margin_m) & (xs <= xs[-1] - margin_m)
+    x, y = xs[keep], s[keep]
+    step = float(xs[1] - xs[0])
+    cand = np.arange(x[0] + 2.0, x[-1] - length_m - 2.0 + 1e-9, step) if x.size else x
+    if cand.size < 3:
+        return math.nan, -math.inf, cand, np.zeros(0)
+    csum = np.concatenate([[0.0], np.cumsum(y)])
+    csq = np.concatenate([[0.0], np.cumsum(np.abs(y) ** 2)])
+    sst = float(csq[-1] - abs(csum[-1]) ** 2 / y.size)
+    a = np.searchsorted(x, cand)
+    b = np.searchsorted(x, cand + length_m)
+    n_total = y.size
+
+    def sse(lo: NDArray[np.intp], hi: NDArray[np.intp]) -> NDArray[np.float64]:
+        n = np.maximum(hi - lo, 1)
+        return (csq[hi] - csq[lo]) - np.abs(csum[hi] - csum[lo]) ** 2 / n
+
+    total = sse(np.zeros_like(a), a) + sse(a, b) + sse(b, np.full_like(a, n_total))
+    score = 1.0 - total / sst if sst > 0 else np.zeros(cand.size)
+    j = int(np.argmax(score))
+    start = float(cand[j])
+    if 0 < j < score.size - 1:
+        y0, y1, y2 = score[j - 1], score[j], score[j + 1]
+        den = y0 - 2.0 * y1 + y2
+        if den < 0:
+            start += 0.5 * (y0 - y2) / den * step
+    return start, float(score[j]), cand, np.asarray(score, dtype=np.float64)
+
+
+def estimate_bridge_ends_track_line(
+    records: Sequence[Record],
+    *,
+    length_m: float,
+    smoothing_m: float = 2.0,
+    step_m: float = 0.5,
+    n_lines: int = 3,
+    min_contrast: float = 1.5,
+    min_fit_r2: float = 0.3,
+) -> TrackLineEnds | None:
+    """Bridge (start, end) from the sleeper-passing line, or None (see the module notes).
+
+    Parameters
+    ----------
+    records : sequence of (sample_rate_hz, speed_m_s, accel_m_s2)
+        The baseline events, each recorded from the same nominal start.
+    length_m : float
+        Bridge length [m].
+    smoothing_m : float
+        Gaussian standard deviation of the line's envelope along the track [m].
+    min_fit_r2 : float
+        Smallest fraction of the line's variance the box must explain to be trusted.
+    """
+    if not records:
+        raise DetectionInputError("no baseline records", field="baseline_events")
+    if not (math.isfinite(length_m) and length_m > 0):
+        raise DetectionInputError("bridge length must be positive", field="length_m")
+    margin = 4.0 * smoothing_m
+    if common_length_m(records) < length_m + 2 * margin + 4.0:
+        return None
+    k, power = mean_position_spectrum(records)
+    best: TrackLineEnds | None = None
+    dk = float(k[1] - k[0])
+    for c in line_candidates(records, k, power, n_lines=n_lines, min_contrast=min_contrast):
+        xs, s0 = line_along_track(records, c.k_cycles_per_m, smoothing_m=smoothing_m, step_m=step_m)
+        # the FFT bin is coarse: 0.002 cycles/m off the line turns its phase by 1.5 rad over a
+        # 120 m bridge, which constant levels cannot follow; demodulating at k0 + δ is s0
+        # times exp(-2πi δ x), so δ is searched within ±1 bin with the fit.
+        fits = []
+        for delta in np.linspace(-dk, dk, 21):
+            s = s0 * np.exp(-2j * np.pi * delta * xs)
+            fits.append((fit_three_levels(xs, s, length_m=length_m, margin_m=margin), delta, s))
+        (start, r2, cand, score), delta, s = max(fits, key=lambda f: f[0][1])
+        k0 = c.k_cycles_per_m + float(delta)
+        if not math.isfinite(start) or r2 < min_fit_r2:
+            continue
+        if best is None or r2 > best.fit_r2:
+            best = TrackLineEnds(
+                start_m=start,
+                end_m=start + length_m,
+                line_cycles_per_m=k0,
+                line_contrast=c.contrast,
+                fit_r2=r2,
+                positions_m=xs,
+                line_amplitude_m_s2=np.abs(s),
+                candidates_m=cand,
+                score=score,
+            )
+    return best

@@ -1,0 +1,118 @@
+"""Bridge ends from the sleeper-passing line (service/detection/track_line.py), known answers.
+
+Synthetic records: a fixed "rail profile" response at long wavelengths (> 1.6 m, as the FRA
+profile), a line at 1/0.6 cycles/m whose amplitude and phase change on a 120 m bridge, random
+speeds, a random trigger shift per record (so a plain mean over the records would cancel the
+line) and white noise.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.detection.errors import DetectionInputError
+from service.detection.pipeline import BridgeGeometry, Engine, EngineConfig, EventInput
+from service.detection.track_line import estimate_bridge_ends_track_line
+from tests.service.detection.conftest import synthetic_event
+
+_X = np.arange(0.0, 600.0, 0.02)
+_PROFILE = np.convolve(
+    np.random.default_rng(11).standard_normal(_X.size), np.hanning(160) / 80, mode="same"
+)
+SPACING_M = 0.6
+
+
+def _record(
+    rng: np.random.Generator,
+    *,
+    approach_m: float,
+    length_m: float = 120.0,
+    exit_m: float = 60.0,
+    line: bool = True,
+    jitter_m: float = 0.5,
+) -> tuple[float, float, np.ndarray]:
+    fs = 400.0
+    v = float(rng.normal(29.2, 1.1))
+    shift = float(rng.uniform(-jitter_m, jitter_m))  # trigger error: the record starts here
+    t = np.arange(int((approach_m + length_m + exit_m) / v * fs)) / fs
+    x = v * t + shift
+    a = 3.0 * np.interp(x, _X, _PROFILE) / np.std(_PROFILE)
+    if line:
+        on = (x >= approach_m) & (x < approach_m + length_m)
+        amp = np.where(on, 0.10 * np.exp(1.0j), 0.05)
+        a = a + np.real(amp * np.exp(2j * np.pi * x / SPACING_M))
+    a = a + 0.05 * np.std(a) * rng.standard_normal(t.size)
+    return fs, v, a
+
+
+@pytest.mark.parametrize("approach_m", [73.4, 118.9])
+def test_the_bridge_ends_come_from_the_line_within_half_a_metre(approach_m: float) -> None:
+    rng = np.random.default_rng(int(approach_m))
+    records = [_record(rng, approach_m=approach_m) for _ in range(120)]
+    ends = estimate_bridge_ends_track_line(records, length_m=120.0)
+    assert ends is not None
+    assert abs(ends.line_cycles_per_m - 1 / SPACING_M) < 0.005
+    assert abs(ends.start_m - approach_m) < 0.5
+    assert abs(ends.end_m - (approach_m + 120.0)) < 0.5
+    assert ends.fit_r2 > 0.5
+    # the amplitude along the track shows the step (0.05 outside, 0.10 inside, halved by rfft)
+    inside = ends.line_amplitude_m_s2[
+        (ends.positions_m > approach_m + 10) & (ends.positions_m < approach_m + 110)
+    ]
+    outside = ends.line_amplitude_m_s2[
+        (ends.positions_m > 15) & (ends.positions_m < approach_m - 10)
+    ]
+    assert np.median(inside) > 1.6 * np.median(outside)
+
+
+def test_no_line_means_no_estimate() -> None:
+    rng = np.random.default_rng(3)
+    records = [_record(rng, approach_m=90.0, line=False) for _ in range(120)]
+    assert estimate_bridge_ends_track_line(records, length_m=120.0) is None
+
+
+def test_records_shorter_than_the_bridge_give_no_estimate() -> None:
+    rng = np.random.default_rng(4)
+    records = [_record(rng, approach_m=10.0, length_m=50.0, exit_m=5.0) for _ in range(20)]
+    assert estimate_bridge_ends_track_line(records, length_m=120.0) is None
+
+
+def test_bad_inputs_name_the_field() -> None:
+    with pytest.raises(DetectionInputError) as e:
+        estimate_bridge_ends_track_line([], length_m=120.0)
+    assert e.value.field == "baseline_events"
+    rng = np.random.default_rng(5)
+    with pytest.raises(DetectionInputError) as e:
+        estimate_bridge_ends_track_line([_record(rng, approach_m=90.0)], length_m=-1.0)
+    assert e.value.field == "length_m"
+
+
+def _geometry() -> BridgeGeometry:
+    return BridgeGeometry(spans_m=(20.0,) * 6, pier_positions_m=(20.0, 40.0, 60.0, 80.0, 100.0))
+
+
+def test_the_engine_uses_the_line_and_says_so() -> None:
+    rng = np.random.default_rng(8)
+    engine = Engine(_geometry(), EngineConfig(baseline_events=60))
+    result = None
+    for seq in range(1, 61):
+        fs, v, a = _record(rng, approach_m=95.0)
+        result = engine.process(EventInput(seq, fs, v, a))
+    assert result is not None and result.baseline is not None
+    start, end = engine.bridge_ends_m or (np.nan, np.nan)
+    assert abs(start - 95.0) < 0.5 and abs(end - 215.0) < 0.5
+    prov = result.baseline.provenance
+    assert prov["bridge_ends_method"] == "estimated"
+    assert prov["bridge_ends_estimator"] == "track-line"
+    assert abs(float(prov["track_line_cycles_per_m"]) - 1 / SPACING_M) < 0.005
+
+
+def test_without_a_line_the_engine_falls_back_to_the_moduli_box() -> None:
+    rng = np.random.default_rng(9)
+    engine = Engine(_geometry(), EngineConfig(baseline_events=60))
+    result = None
+    for seq in range(1, 61):
+        result = engine.process(synthetic_event(seq, rng, profile_gain=0.3))
+    assert result is not None and result.baseline is not None
+    assert result.baseline.provenance["bridge_ends_estimator"] == "moduli-box"
