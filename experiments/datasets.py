@@ -7,17 +7,26 @@ their healthy events: the simulator draws the line and each event's vehicle from
 the sequence only, so event k of two scenarios with the same seed is identical as long as
 neither bridge is scoured at k. ``reuse`` copies those events instead of simulating them again;
 the first reused event is re-simulated and compared byte for byte, so a wrong reuse fails.
+
+The cache is safe across processes (``pytest -n 2``, a test run beside ``make experiments``): a
+dataset is simulated under an exclusive lock on ``<cache>/<label>-<key>.lock``, a process that
+waited for the lock reuses what the first wrote, and every file is written under a unique
+temporary name and moved into place with ``os.replace`` (``events.jsonl.gz`` last, so a
+dataset is complete once that file exists).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import gzip
 import hashlib
 import io
 import json
 import multiprocessing
 import os
+import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -41,6 +50,37 @@ def scenario_key(sc: Scenario) -> str:
     fields = {k: v for k, v in sc.to_dict().items() if k not in _KEY_EXCLUDED}
     text = json.dumps(fields, sort_keys=True, default=list)
     return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+@contextlib.contextmanager
+def cache_lock(path: Path) -> Iterator[None]:
+    """Hold an exclusive lock on the file ``path`` (created if need be) across processes.
+
+    The lock file is never removed: removing it would let a late waiter lock a file that a new
+    process no longer sees.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+b") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def temporary_name(path: Path) -> Path:
+    """A name next to ``path`` that no other process or call uses (for ``os.replace``)."""
+    return path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:12]}.partial")
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = temporary_name(path)
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _complete(out: Path, ans: Path) -> bool:
+    return (out / "events.jsonl.gz").is_file() and (ans / "answer.json").is_file()
 
 
 def _init(sc: Scenario) -> None:
@@ -89,8 +129,24 @@ def dataset(
     """
     root = cache_root() / f"{label}-{scenario_key(sc)}"
     out, ans = root / "data", root / "answer"
-    if (out / "events.jsonl.gz").is_file() and (ans / "answer.json").is_file():
+    if _complete(out, ans):
         return out, ans
+    with cache_lock(root.with_name(root.name + ".lock")):
+        if not _complete(out, ans):  # else another process simulated it while this one waited
+            _simulate_into(sc, out, ans, label=label, reuse=reuse, workers=workers)
+    return out, ans
+
+
+def _simulate_into(
+    sc: Scenario,
+    out: Path,
+    ans: Path,
+    *,
+    label: str,
+    reuse: tuple[Path, int] | None,
+    workers: int | None,
+) -> None:
+    """Simulate ``sc`` into ``out`` and ``ans`` (the caller holds the dataset's lock)."""
     out.mkdir(parents=True, exist_ok=True)
     ans.mkdir(parents=True, exist_ok=True)
     n_workers = (os.cpu_count() or 1) if workers is None else workers
@@ -112,19 +168,18 @@ def dataset(
     for line, truth in _simulate(sc, list(range(start, sc.n_events + 1)), n_workers):
         lines.append(line)
         truths.append(truth)
-    tmp = out / "events.jsonl.gz.partial"
+    tmp = temporary_name(out / "events.jsonl.gz")
     with open(tmp, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as gz:
         text = io.TextIOWrapper(gz, encoding="utf-8", newline="\n")
         for line in lines:
             text.write(line + "\n")
         text.flush()
         text.detach()
-    (out / "manifest.json").write_text(json.dumps(manifest(sc), indent=2) + "\n")
-    (ans / "answer.json").write_text(
-        json.dumps(answer_key(sc, line_setup(sc), truths), indent=1) + "\n"
+    _write_text_atomic(out / "manifest.json", json.dumps(manifest(sc), indent=2) + "\n")
+    _write_text_atomic(
+        ans / "answer.json", json.dumps(answer_key(sc, line_setup(sc), truths), indent=1) + "\n"
     )
-    tmp.replace(out / "events.jsonl.gz")
-    return out, ans
+    os.replace(tmp, out / "events.jsonl.gz")
 
 
 # ---------------------------------------------------------------------------- the scenarios
@@ -159,9 +214,7 @@ def grid_scenario(pier_m: float, severity: float) -> Scenario:
 def is_cached(sc: Scenario, *, label: str) -> bool:
     """Whether the dataset of ``sc`` is already in the cache."""
     root = cache_root() / f"{label}-{scenario_key(sc)}"
-    return (root / "data" / "events.jsonl.gz").is_file() and (
-        root / "answer" / "answer.json"
-    ).is_file()
+    return _complete(root / "data", root / "answer")
 
 
 def grid_cached(pier_m: float, severity: float) -> bool:

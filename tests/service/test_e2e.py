@@ -10,11 +10,13 @@ from __future__ import annotations
 import gzip
 import json
 import os
+import shutil
 import signal
 import socket
 import sqlite3
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -46,6 +48,7 @@ SMALL_ENGINE = {
 def dataset() -> tuple[Path, Path]:
     """A small simulated blind test (quarter car, 240 events, baseline 80, scour from 161),
     cached between runs (the simulator is byte-identical for the same scenario)."""
+    from experiments.datasets import cache_lock
     from simulator.dataset import write_dataset
     from simulator.scenario import Scenario
 
@@ -61,8 +64,19 @@ def dataset() -> tuple[Path, Path]:
     )
     out = CACHE / "e2e-qc-240"
     data, answer = out / "data", out / "answer"
-    if not (data / "events.jsonl.gz").is_file() or not (answer / "answer.json").is_file():
-        write_dataset(sc, data, answer, workers=2)
+
+    def complete() -> bool:
+        return (data / "events.jsonl.gz").is_file() and (answer / "answer.json").is_file()
+
+    if not complete():
+        # two xdist workers may both need it: one simulates, the other waits and reuses it
+        with cache_lock(CACHE / "e2e-qc-240.lock"):
+            if not complete():
+                tmp = Path(tempfile.mkdtemp(prefix=".e2e-qc-240-", dir=CACHE))
+                tmp.chmod(0o755)  # as a plain mkdir would (mkdtemp gives 0700)
+                write_dataset(sc, tmp / "data", tmp / "answer", workers=2)
+                shutil.rmtree(out, ignore_errors=True)  # what a killed run left
+                os.replace(tmp, out)
     return data, answer
 
 
