@@ -15,6 +15,9 @@ from service.progress import progress_bar
 
 def _summary(result: dict[str, Any]) -> str:
     method = result.get("bridge_ends_method", "estimated")
+    estimator = (result.get("provenance") or {}).get("bridge_ends_estimator")
+    if method == "estimated" and estimator:
+        method = f"estimated: {estimator}"
     lines = [
         f"events: {result['events']}",
         f"bridge: {result['bridge_start_m']:.2f} m to {result['bridge_end_m']:.2f} m "

@@ -317,6 +317,11 @@ def report_data_from_dataset(
             "bridge_start_m": ends[0],
             "bridge_end_m": ends[1],
             "bridge_ends_method": "given" if geometry.bridge_start_m is not None else "estimated",
+            "bridge_ends_estimator": None
+            if geometry.bridge_start_m is not None
+            else "track-line"
+            if engine.track_line is not None
+            else "moduli-box",
         }
         positions = position_grid_m(
             start_m=0.0, length_m=geometry.total_length_m, step_m=config.position_step_m
@@ -496,6 +501,10 @@ def figure_baseline(data: ReportData) -> Figure | None:
         ax.axvline(start + p, color="white", lw=0.8, ls="--", alpha=0.6)
     ax.set_xlabel("distance from the recording start [m]")
     method = d.get("bridge_ends_method", "estimated")
+    if d.get("bridge_ends_estimator") == "track-line":
+        method = "estimated (sleeper-passing line)"
+    elif d.get("bridge_ends_estimator") == "moduli-box":
+        method = "estimated (box fit to these moduli)"
     ax.set_title(
         f"Baseline mean CWT moduli of {data.baseline_events} events and the {method} bridge "
         "ends (cf. Fig. 13)",

@@ -116,6 +116,45 @@ def test_blind_location_within_3_m_with_the_bridge_start_given() -> None:
     assert all(al["nearest_pier_m"] == 40.0 for al in result["alarms"])
 
 
+@pytest.fixture(scope="session")
+def line_start_errors() -> dict[int, float]:
+    """Bridge-start error [m] of the track-line estimate on eight more lines (200 events each)."""
+    from experiments.lines import SEEDS, line_cached, line_dataset
+    from service.detection.track_line import estimate_bridge_ends_track_line
+
+    for seed in SEEDS:
+        _need(line_cached(seed), f"the healthy line of seed {seed}")
+    errors: dict[int, float] = {}
+    for seed in SEEDS:
+        d, a = line_dataset(seed)
+        records = [
+            (float(ev["sample_rate_hz"]), float(ev["speed_m_s"]), np.asarray(ev["accel_m_s2"]))
+            for ev in iter_events(d)
+        ]
+        answer = read_answer(a)
+        ends = estimate_bridge_ends_track_line(records, length_m=answer["bridge_length_m"])
+        assert ends is not None, seed
+        errors[seed] = ends.start_m - float(answer["bridge_start_m"])
+    return errors
+
+
+def test_bridge_ends_on_eight_more_lines(line_start_errors: dict[int, float]) -> None:
+    """Measured: 6 of 8 within 1 m (+0.02, −0.07, +0.08, +1.41, −0.80 with trigger jitter,
+    +2.15, +0.24, +0.84 m; median |error| 0.52 m). Held at median ≤ 1 m and every line within
+    2.5 m so a regression fails (the moduli box was off by 8–66 m on such lines)."""
+    errs = np.abs(list(line_start_errors.values()))
+    assert np.median(errs) <= 1.0 and errs.max() <= 2.5, line_start_errors
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known gap: two of eight lines are 1.4 and 2.2 m off (the sleeper line's envelope "
+    "is modulated by the profile-driven wheel load; docs/algorithms.md §3)",
+)
+def test_bridge_ends_within_1_m_on_every_line(line_start_errors: dict[int, float]) -> None:
+    assert all(abs(e) <= 1.0 for e in line_start_errors.values()), line_start_errors
+
+
 def test_variant_detected_within_100_events_without_false_alarm(variant: dict[str, Any]) -> None:
     r = variant["improved"]
     sc = score(r["alarms"], variant["answer"], bridge_start_m_estimate=r["bridge_start_m"])
