@@ -21,22 +21,23 @@ Algorithm (all from the baseline records, no frequency given by hand):
    ranked by their contrast with the spectrum on either side.
 2. **The line along the track.** For a candidate ``k0``, each event's record is demodulated,
    ``z(t) = x(t) exp(-2πi k0 v t)``, smoothed by a Gaussian of ``smoothing_m`` in position and
-   sampled every ``step_m`` metres: ``z_e(x)``. The line's complex amplitude along the track
-   ``s(x)`` is the leading eigenvector of the events' covariance ``(1/N) Σ_e z_e z_eᴴ`` (scaled by
-   the root of its eigenvalue): a shift of one record by a trigger error rotates all its
-   ``z_e`` by the same phase, which this estimate ignores, whereas a plain mean would cancel.
+   sampled every ``step_m`` metres from ``4 smoothing_m`` after the record start to as far
+   before its end (the records' end transients would dominate the eigenvector): ``z_e(x)``.
+   The line's complex amplitude along the track ``s(x)`` is the leading eigenvector of the
+   events' covariance ``(1/N) Σ_e z_e z_eᴴ`` (scaled by the root of its eigenvalue): a shift
+   of one record by a trigger error rotates all its ``z_e`` by the same phase, which this
+   estimate ignores, whereas a plain mean would cancel.
 3. **Box of the bridge's length.** ``s(x)`` modelled as three complex constants: approach,
-   ``[x0, x0 + L]``, exit. ``R²(x0) = 1 - SSE(x0) / SST`` over positions at least
-   ``4 smoothing_m`` from the record ends; the start maximises ``R²`` (0.5 m grid refined by a
-   parabola). The FFT bin (1 / record length) is too coarse for the line's frequency: a
-   demodulation 0.002 cycles/m off turns its phase by 1.5 rad over 120 m. Demodulating at
-   ``k0 + δ`` multiplies ``s`` by ``exp(-2πi δ x)``, so ``δ`` within ±1 bin (21 values) is
-   chosen with the fit. The candidate line with the highest ``R²`` wins.
+   ``[x0, x0 + L]``, exit. ``R²(x0) = 1 - SSE(x0) / SST``; the start maximises ``R²``
+   (0.5 m grid refined by a parabola). The FFT bin (1 / record length) is too coarse for the
+   line's frequency: a demodulation 0.002 cycles/m off turns its phase by 1.5 rad over 120 m.
+   Demodulating at ``k0 + δ`` multiplies ``s`` by ``exp(-2πi δ x)``, so ``δ`` within ±1 bin
+   (21 values) is chosen with the fit. The candidate line with the highest ``R²`` wins.
 
 It returns None (the caller falls back to the moduli box) when no candidate reaches
 ``min_fit_r2``: no track, a track whose support does not change on the deck, or records too
-short. Measured on six of our simulated lines (200 healthy carriage events each, random
-approach lengths): errors within about a metre (docs/algorithms.md §3, docs/results.md).
+short. Measured on nine of our simulated lines (200 healthy carriage events each, random
+approach lengths): eight within 1 m, one 2.6 m off (docs/algorithms.md §3, docs/results.md).
 """
 
 from __future__ import annotations
@@ -125,16 +126,32 @@ def line_candidates(
     eligible = usable & (smooth < 2.0 * floor) & (k > 10 * dk) & (contrast >= min_contrast)
     inner = eligible[1:-1] & (power[1:-1] >= power[:-2]) & (power[1:-1] >= power[2:])
     peaks = np.flatnonzero(inner) + 1
-    peaks = peaks[np.argsort(-contrast[peaks], kind="stable")][:n_lines]
-    return [_Candidate(float(k[i]), float(contrast[i])) for i in peaks]
+    chosen: list[int] = []
+    for i in peaks[np.argsort(-contrast[peaks], kind="stable")]:
+        # one candidate per line: the side lobes of a stronger peak within 0.1 cycles/m are not
+        if all(abs(int(i) - j) > w for j in chosen):
+            chosen.append(int(i))
+        if len(chosen) == n_lines:
+            break
+    return [_Candidate(float(k[i]), float(contrast[i])) for i in chosen]
 
 
 def line_along_track(
-    records: Sequence[Record], k0: float, *, smoothing_m: float, step_m: float
+    records: Sequence[Record],
+    k0: float,
+    *,
+    smoothing_m: float,
+    step_m: float,
+    margin_m: float = 0.0,
 ) -> tuple[NDArray[np.float64], NDArray[np.complex128]]:
-    """``(positions [m], s(x))``: the line's complex amplitude along the track (step 2)."""
+    """``(positions [m], s(x))``: the line's complex amplitude along the track (step 2).
+
+    Positions closer than ``margin_m`` to either record end are left out before the
+    eigenvector is taken: the records' end transients would otherwise dominate it.
+    """
     length = common_length_m(records)
     xs = step_m * np.arange(math.floor(length / step_m) + 1)
+    xs = xs[(xs >= margin_m) & (xs <= length - margin_m)]
     z_all = np.empty((len(records), xs.size), dtype=np.complex128)
     for i, (fs, v, x) in enumerate(records):
         t = np.arange(x.size) / fs
@@ -224,14 +241,16 @@ def estimate_bridge_ends_track_line(
     best: TrackLineEnds | None = None
     dk = float(k[1] - k[0])
     for c in line_candidates(records, k, power, n_lines=n_lines, min_contrast=min_contrast):
-        xs, s0 = line_along_track(records, c.k_cycles_per_m, smoothing_m=smoothing_m, step_m=step_m)
+        xs, s0 = line_along_track(
+            records, c.k_cycles_per_m, smoothing_m=smoothing_m, step_m=step_m, margin_m=margin
+        )
         # the FFT bin is coarse: 0.002 cycles/m off the line turns its phase by 1.5 rad over a
         # 120 m bridge, which constant levels cannot follow; demodulating at k0 + δ is s0
         # times exp(-2πi δ x), so δ is searched within ±1 bin with the fit.
         fits = []
         for delta in np.linspace(-dk, dk, 21):
             s = s0 * np.exp(-2j * np.pi * delta * xs)
-            fits.append((fit_three_levels(xs, s, length_m=length_m, margin_m=margin), delta, s))
+            fits.append((fit_three_levels(xs, s, length_m=length_m, margin_m=0.0), delta, s))
         (start, r2, cand, score), delta, s = max(fits, key=lambda f: f[0][1])
         k0 = c.k_cycles_per_m + float(delta)
         if not math.isfinite(start) or r2 < min_fit_r2:
