@@ -4,6 +4,8 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 PYTEST_ARGS ?=
+## pytest-xdist: one worker per core; tests/conftest.py groups and orders the work
+XDIST ?= -n auto --dist loadgroup --no-loadscope-reorder
 
 .PHONY: all install demo test test-fast bench lint experiments clean browser
 
@@ -36,13 +38,13 @@ browser:
 
 ## The whole pytest suite, SQLite and PostgreSQL.
 test: $(STAMP) browser
-	@$(PY) -m pytest $(PYTEST_ARGS); rc=$$?; \
+	@$(PY) -m pytest $(XDIST) $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests, which counts as a failure" >&2; exit 1; fi; \
 	exit $$rc
 
 ## Skip the long seeded simulations (for quick local iterations only; CI runs `make test`).
 test-fast: $(STAMP)
-	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+	$(PY) -m pytest $(XDIST) -m "not slow" $(PYTEST_ARGS)
 
 ## Benchmarks: writes BENCHMARKS.md with the machine, the command and median figures.
 bench: $(STAMP)

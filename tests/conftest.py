@@ -91,3 +91,66 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
     if _unreachable:
         terminalreporter.section("PostgreSQL NOT TESTED", sep="!", red=True, bold=True)
         terminalreporter.line(_unreachable[0], red=True)
+
+
+# --------------------------------------------------------------- scheduling under pytest-xdist
+# ``make test`` runs ``pytest -n auto --dist loadgroup --no-loadscope-reorder``: every test is a
+# unit of work on its own except those given an ``xdist_group`` below, and the units are handed
+# out in collection order, which is rearranged here so that the longest chains start first.
+
+_SEEDED = "tests/service/detection/test_seeded_simulations.py"
+
+#: the seeded simulations' session fixtures, in the order their groups start: the blind test's
+#: first 1000 events, which the healthy run and the variant reuse (their simulation waits for it
+#: on the cache's lock), the quarter car's datasets, then those only run when cached (the other
+#: lines, the §5.3 grid). Each fixture's tests form one group, so that it is computed once; a
+#: fixture of that file not listed here gets its own group after these, and the tests that use
+#: none (they read the blind test) join the blind test's.
+_SEEDED_CHAINS = ("blind", "healthy", "variant", "quarter_car", "line_start_errors", "grid_points")
+
+#: test files whose module-scoped fixtures simulate a dataset or start a server: each stays on
+#: one worker, so that its fixtures are built once
+_ONE_WORKER_FILES = (
+    "tests/service/dashboard/test_browser.py",
+    "tests/service/api/test_live_ops.py",
+    "tests/service/test_analyze_cli.py",
+    "tests/service/test_cli_output.py",
+    "tests/service/test_report.py",
+)
+
+
+def _path(item: pytest.Item) -> str:
+    return item.nodeid.split("::", 1)[0]
+
+
+def _seeded_chain(item: pytest.Item) -> str:
+    """The first fixture of the seeded file's own that ``item`` uses, in ``_SEEDED_CHAINS``
+    order, else alphabetically; ``blind`` when it uses none."""
+    own = vars(getattr(item, "module", None) or object())
+    uses = [name for name in getattr(item, "fixturenames", ()) if name in own]
+    ranked = sorted(uses, key=lambda n: (_chain_rank(n), n))
+    return ranked[0] if ranked else "blind"
+
+
+def _chain_rank(fixture: str) -> int:
+    return _SEEDED_CHAINS.index(fixture) if fixture in _SEEDED_CHAINS else len(_SEEDED_CHAINS)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    slow_files = {_path(item) for item in items if item.get_closest_marker("slow")}
+
+    def rank(item: pytest.Item) -> tuple[int, int]:
+        """The seeded chains in their order, then files with slow tests, then the rest; the
+        sort is stable, so every file keeps its own order."""
+        path = _path(item)
+        if path == _SEEDED:
+            return (0, _chain_rank(_seeded_chain(item)))
+        return (1 if path in slow_files else 2, 0)
+
+    items.sort(key=rank)
+    for item in items:
+        path = _path(item)
+        if path == _SEEDED:
+            item.add_marker(pytest.mark.xdist_group(f"seeded-{_seeded_chain(item)}"))
+        elif path in _ONE_WORKER_FILES:
+            item.add_marker(pytest.mark.xdist_group(path))
