@@ -67,7 +67,8 @@ def test_analyze_human_summary(small_dataset: tuple[Path, Path]) -> None:
         build_app(), ["analyze", str(data), "--quiet", "--indicator", "paper"]
     )
     assert result.exit_code == 0, result.output
-    assert "bridge:" in result.stdout and "(estimated)" in result.stdout
+    assert "bridge:" in result.stdout
+    assert "(estimated: track-line)" in result.stdout or "(estimated: moduli-box)" in result.stdout
     assert "indicator driving the alarms: paper" in result.stdout
 
 
