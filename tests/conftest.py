@@ -16,11 +16,11 @@ import psycopg
 import pytest
 
 # One BLAS thread per process, set before anything imports numpy (the subprocesses the tests
-# start inherit it). Measured on 2 cores: ``scourwatch analyze`` of 24 events takes 10 s with one
-# OpenBLAS thread and 26 s with two, 8 s against 43 s when the cores are busy (the control-limit
-# calibration solves some 2000 systems of 151 unknowns, too small for threads to pay); the
-# output is the same bytes either way, and so are simulated events. Under ``pytest -n`` every
-# xdist worker is one process, and one thread each keeps them from oversubscribing the cores.
+# start inherit it). The control-limit calibration solves some 2000 systems of 151 unknowns, too
+# small for a second OpenBLAS thread to pay: measured on 2 cores, ``scourwatch analyze`` of 24
+# events takes 10 s either way on an idle machine but twice the CPU time (17 s against 9 s, the
+# second thread spins), and 43 s against 8 s on a busy machine (other jobs), as every core is
+# under ``pytest -n auto``. The output is the same bytes either way, and so are simulated events.
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
