@@ -4,6 +4,10 @@ Each "line" is the blind test's bridge, vehicles and noise with another seed, so
 profile and another approach length (drawn in 60-140 m) and exit length; 200 healthy events,
 the size of a baseline. Seed 5 adds a trigger jitter of ±0.02 s (±0.6 m at 29 m/s, one
 sleeper spacing) per record.
+
+Seeds 1-8 are the lines the sleeper-line estimator was developed on; seeds 9-24
+(``HELD_OUT_SEEDS``) were simulated only after it was fixed (commit of 2026-12-15) and measure
+it without that bias.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from experiments import datasets as ds
 from simulator.scenario import Scenario
 
 SEEDS = (1, 2, 3, 4, 5, 6, 7, 8)
+HELD_OUT_SEEDS = tuple(range(9, 25))
 JITTER_SEEDS_S = {5: 0.02}
 
 

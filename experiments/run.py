@@ -409,64 +409,83 @@ def blind_section(
 
 # ---------------------------------------------------------------------------- other lines
 def lines_section() -> list[str]:
-    """Bridge-end estimates on eight more lines (random approach lengths), both estimators."""
-    from experiments.lines import JITTER_SEEDS_S, SEEDS, line_dataset
+    """Bridge-end estimates on 24 more lines (random approach lengths), both estimators."""
+    from experiments.lines import HELD_OUT_SEEDS, JITTER_SEEDS_S, SEEDS
 
     rows = [
-        "## 7. Bridge ends on eight more lines (random approach lengths)",
+        "## 7. Bridge ends on 24 more lines (random approach lengths)",
         "",
         "The blind test's bridge, vehicles and noise with other seeds: another rail profile, "
         "approach (60–140 m) and exit; 200 healthy events each. Error = estimate − truth of the "
         "bridge start [m]; the end is the start + 120 m. Seed 5 adds a trigger jitter of "
-        "±0.02 s per record.",
+        "±0.02 s per record. Seeds 1–8 are the lines the sleeper-line estimator was developed "
+        "on; seeds 9–24 were simulated after it was fixed, so they measure it without that "
+        "bias.",
         "",
-        "| seed | true start [m] | sleeper line: error [m] | line [cycles/m] | R² "
-        "| moduli box: error [m] |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
-    errors: list[float] = []
-    for seed in SEEDS:
-        d, a = line_dataset(seed)
-        answer = read_answer(a)
-        manifest = read_manifest(d)
-        geometry = geometry_from_manifest(manifest)
-        engine = Engine(geometry, EngineConfig(baseline_events=200))
-        for ev in iter_events(d):
-            engine.process(event_input(ev))
-        truth = float(answer["bridge_start_m"])
-        rec = engine.baseline_record_mean
-        ends = engine.bridge_ends_m
-        line = engine.track_line
-        assert rec is not None and ends is not None
-        bank = MorletFilterBank(engine.frequencies_hz, engine.config.wavelet)
-        box = estimate_bridge_ends(
-            rec[1],
-            positions_m=rec[0],
-            frequencies_hz=engine.frequencies_hz,
-            length_m=geometry.total_length_m,
-            mean_speed_m_s=float(np.mean([ev["speed_m_s"] for ev in iter_events(d)])),
-            f_b=bank.f_b,
-            f_c=bank.f_c,
-        )
-        name = f"{seed} (jitter)" if seed in JITTER_SEEDS_S else str(seed)
-        if line is not None:
-            errors.append(line.start_m - truth)
-            rows.append(
-                f"| {name} | {truth:.2f} | {line.start_m - truth:+.2f} | "
-                f"{line.line_cycles_per_m:.4f} | {line.fit_r2:.2f} | {box.start_m - truth:+.2f} |"
-            )
-        else:
-            err = box.start_m - truth
-            rows.append(f"| {name} | {truth:.2f} | none found | – | – | {err:+.2f} |")
-    if errors:
-        abs_err = np.abs(errors)
+    for title, seeds in (
+        ("Development lines (seeds 1–8)", SEEDS),
+        ("Held-out lines (seeds 9–24)", HELD_OUT_SEEDS),
+    ):
         rows += [
+            f"### {title}",
             "",
-            f"Sleeper line: {int(np.sum(abs_err <= 1.0))} of {len(SEEDS)} within 1 m, median "
-            f"|error| {np.median(abs_err):.2f} m, largest {abs_err.max():.2f} m.",
-            "",
+            "| seed | true start [m] | sleeper line: error [m] | line [cycles/m] | R² "
+            "| moduli box: error [m] |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
+        errors: list[float] = []
+        for seed in seeds:
+            row, err = _line_row(seed, jitter=seed in JITTER_SEEDS_S)
+            rows.append(row)
+            if err is not None:
+                errors.append(err)
+        rows.append("")
+        if errors:
+            abs_err = np.abs(errors)
+            line = (
+                f"{title}: sleeper line {int(np.sum(abs_err <= 1.0))} of {len(seeds)} within "
+                f"1 m, {int(np.sum(abs_err <= 3.0))} within 3 m, median |error| "
+                f"{np.median(abs_err):.2f} m, largest {abs_err.max():.2f} m."
+            )
+            rows += [line, ""]
     return rows
+
+
+def _line_row(seed: int, *, jitter: bool) -> tuple[str, float | None]:
+    from experiments.lines import line_dataset
+
+    d, a = line_dataset(seed)
+    answer = read_answer(a)
+    manifest = read_manifest(d)
+    geometry = geometry_from_manifest(manifest)
+    engine = Engine(geometry, EngineConfig(baseline_events=200))
+    for ev in iter_events(d):
+        engine.process(event_input(ev))
+    truth = float(answer["bridge_start_m"])
+    rec = engine.baseline_record_mean
+    ends = engine.bridge_ends_m
+    line = engine.track_line
+    assert rec is not None and ends is not None
+    bank = MorletFilterBank(engine.frequencies_hz, engine.config.wavelet)
+    box = estimate_bridge_ends(
+        rec[1],
+        positions_m=rec[0],
+        frequencies_hz=engine.frequencies_hz,
+        length_m=geometry.total_length_m,
+        mean_speed_m_s=float(np.mean([ev["speed_m_s"] for ev in iter_events(d)])),
+        f_b=bank.f_b,
+        f_c=bank.f_c,
+    )
+    name = f"{seed} (jitter)" if jitter else str(seed)
+    if line is None:
+        return f"| {name} | {truth:.2f} | none found | – | – | {box.start_m - truth:+.2f} |", None
+    err = line.start_m - truth
+    return (
+        f"| {name} | {truth:.2f} | {err:+.2f} | {line.line_cycles_per_m:.4f} | "
+        f"{line.fit_r2:.2f} | {box.start_m - truth:+.2f} |",
+        err,
+    )
 
 
 # ---------------------------------------------------------------------------- §5.3 grid

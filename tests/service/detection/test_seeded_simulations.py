@@ -116,16 +116,15 @@ def test_blind_location_within_3_m_with_the_bridge_start_given() -> None:
     assert all(al["nearest_pier_m"] == 40.0 for al in result["alarms"])
 
 
-@pytest.fixture(scope="session")
-def line_start_errors() -> dict[int, float]:
-    """Bridge-start error [m] of the track-line estimate on eight more lines (200 events each)."""
-    from experiments.lines import SEEDS, line_cached, line_dataset
+def _line_start_errors(seeds: tuple[int, ...]) -> dict[int, float]:
+    """Bridge-start error [m] of the track-line estimate on other lines (200 events each)."""
+    from experiments.lines import line_cached, line_dataset
     from service.detection.track_line import estimate_bridge_ends_track_line
 
-    for seed in SEEDS:
+    for seed in seeds:
         _need(line_cached(seed), f"the healthy line of seed {seed}")
     errors: dict[int, float] = {}
-    for seed in SEEDS:
+    for seed in seeds:
         d, a = line_dataset(seed)
         records = [
             (float(ev["sample_rate_hz"]), float(ev["speed_m_s"]), np.asarray(ev["accel_m_s2"]))
@@ -138,21 +137,50 @@ def line_start_errors() -> dict[int, float]:
     return errors
 
 
-def test_bridge_ends_on_eight_more_lines(line_start_errors: dict[int, float]) -> None:
+@pytest.fixture(scope="session")
+def line_start_errors() -> dict[str, dict[int, float]]:
+    """``development``: the eight lines the estimator was developed on (seeds 1–8);
+    ``held_out``: sixteen lines simulated after it was fixed (seeds 9–24)."""
+    from experiments.lines import HELD_OUT_SEEDS, SEEDS
+
+    return {
+        "development": _line_start_errors(SEEDS),
+        "held_out": _line_start_errors(HELD_OUT_SEEDS),
+    }
+
+
+def test_bridge_ends_on_eight_more_lines(line_start_errors: dict[str, dict[int, float]]) -> None:
     """Measured: 7 of 8 within 1 m (+0.28, +0.01, −0.20, +0.73, −0.18 with trigger jitter,
     +2.58, −0.18, +0.52 m; median |error| 0.24 m). Held at median ≤ 1 m and every line within
     3 m so a regression fails (the moduli box was off by 8–66 m on such lines)."""
-    errs = np.abs(list(line_start_errors.values()))
-    assert np.median(errs) <= 1.0 and errs.max() <= 3.0, line_start_errors
+    dev = line_start_errors["development"]
+    errs = np.abs(list(dev.values()))
+    assert np.median(errs) <= 1.0 and errs.max() <= 3.0, dev
+
+
+def test_bridge_ends_on_sixteen_held_out_lines(
+    line_start_errors: dict[str, dict[int, float]],
+) -> None:
+    """Measured on lines the estimator never saw: 7 of 16 within 1 m, 14 within 3 m, median
+    |error| 1.03 m, largest 6.77 m (seed 13). Held at median ≤ 1.5 m and 13 of 16 within
+    3 m so a regression fails."""
+    held_out = line_start_errors["held_out"]
+    errs = np.abs(list(held_out.values()))
+    assert np.median(errs) <= 1.5, held_out
+    assert np.sum(errs <= 3.0) >= 13, held_out
 
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known gap: one of eight lines (seed 6) is 2.6 m off (the sleeper line's envelope "
-    "is modulated by the profile-driven wheel load; docs/algorithms.md §3)",
+    reason="known gap: 7 of 8 development lines and 7 of 16 held-out lines are within 1 m "
+    "(worst 2.6 m and 6.8 m): the line's amplitude varies along the deck as much as it steps "
+    "at the ends, so the box fit's R² is flat over metres (docs/algorithms.md §3a)",
 )
-def test_bridge_ends_within_1_m_on_every_line(line_start_errors: dict[int, float]) -> None:
-    assert all(abs(e) <= 1.0 for e in line_start_errors.values()), line_start_errors
+def test_bridge_ends_within_1_m_on_every_line(
+    line_start_errors: dict[str, dict[int, float]],
+) -> None:
+    errors = {**line_start_errors["development"], **line_start_errors["held_out"]}
+    assert all(abs(e) <= 1.0 for e in errors.values()), errors
 
 
 def test_variant_detected_within_100_events_without_false_alarm(variant: dict[str, Any]) -> None:
