@@ -204,6 +204,26 @@ def quarter_car_section(fig_dir: Path) -> list[str]:
         "improved indicator (speed model from A) separates every scoured batch from healthy B "
         "and locates 30 % and 20 % within 3 m.",
     ]
+    # the sampling floor of the paper's S.I. between two independent batches of 200
+    a_m, b_m = mats["healthy A"], mats["healthy B"]
+    sd = np.sqrt(a_m.var(axis=0, ddof=1) / len(a_m) + b_m.var(axis=0, ddof=1) / len(b_m))
+    floor = (np.sqrt(2.0 / np.pi) * sd).sum(axis=0)
+    s_ab = paper_profile(m_a, m_b)
+    j_ab = int(np.argmax(s_ab))
+    dv = float(speeds["healthy A"].mean() - speeds["healthy B"].mean())
+    rows += [
+        "",
+        "Why: with this fleet the paper's S.I. between two independent healthy batches has a "
+        "sampling floor. If each cell's batch means differ only by chance, E|M_A − M_B| = "
+        "√(2/π)·√(σ_A²/200 + σ_B²/200), and the sum over the 146 frequencies at the healthy "
+        f"peak ({pos[j_ab]:.0f} m) is {floor[j_ab]:.1f} (largest over the bridge "
+        f"{floor.max():.1f}) against the measured {s_ab[j_ab]:.1f}: the moduli there follow "
+        "the speed (speed ±10 %; the two batches' mean speeds differ by "
+        f"{abs(dv):.2f} m/s), so chance alone puts two healthy batches of 200 above what 30 % "
+        "scour does to the same vehicles. The paper's criterion can only hold for batches of "
+        "(nearly) the same vehicles; the improved indicator meets the weaker reading — healthy "
+        "below the 10 % case (table) — because its speed model removes most of that spread.",
+    ]
     ax[1].set_xlabel("position on the bridge [m]")
     ax[1].set_ylabel("S (Eq. 11)")
     ax[1].axvline(60.0, color="k", ls=":")
@@ -490,11 +510,14 @@ def _line_row(seed: int, *, jitter: bool) -> tuple[str, float | None]:
 
 # ---------------------------------------------------------------------------- §5.3 grid
 def _grid_runs(
-    geometry: BridgeGeometry, severities: tuple[float, ...]
+    geometry: BridgeGeometry,
+    severities: tuple[float, ...],
+    z_maps: dict[tuple[float, float], np.ndarray] | None = None,
 ) -> tuple[
     Engine, dict[tuple[float, float], dict[str, tuple[float, float]]], dict[str, list[float]]
 ]:
-    """Baseline = blind-test events 1–200; then each §5.3 case and three healthy batches."""
+    """Baseline = blind-test events 1–200; then each §5.3 case and three healthy batches
+    (``z_maps``, when given, receives each case's improved z map of the batch of 200)."""
     blind, _ = ds.blind_dataset()
     engine = Engine(geometry, EngineConfig(baseline_events=200))
     for ev in _events(blind, last=200):
@@ -503,7 +526,9 @@ def _grid_runs(
     out: dict[tuple[float, float], dict[str, tuple[float, float]]] = {}
     healthy_si: dict[str, list[float]] = {"paper": [], "improved": []}
 
-    def last_points(events: Iterator[dict[str, Any]]) -> dict[str, tuple[float, float]]:
+    def last_points(
+        events: Iterator[dict[str, Any]], case: tuple[float, float] | None = None
+    ) -> dict[str, tuple[float, float]]:
         eng = Engine.restore(snap)
         res = None
         for ev in events:
@@ -513,6 +538,10 @@ def _grid_runs(
         for p in res.points:
             if p.batch_size == 200 and p.chart == "moving":
                 got[p.indicator] = (p.si, p.location_m)
+        if z_maps is not None and case is not None:
+            z = eng.improved_scores(200)
+            assert z is not None
+            z_maps[case] = z.astype(np.float32)
         return got
 
     healthy_d, _ = ds.healthy_dataset()
@@ -530,7 +559,7 @@ def _grid_runs(
     for sev in severities:
         for pier in ds.PIERS_M:
             d, _ = ds.grid_dataset(pier, sev)
-            out[(pier, sev)] = last_points(_events(d, first=201, last=400))
+            out[(pier, sev)] = last_points(_events(d, first=201, last=400), (pier, sev))
     return engine, out, healthy_si
 
 
@@ -591,7 +620,8 @@ def grid_section(fig_dir: Path, *, severities: tuple[float, ...]) -> list[str]:
     ends = engine.bridge_ends_m
     assert ends is not None
     given = dataclasses.replace(geometry, bridge_start_m=true_start)
-    _, given_out, given_healthy = _grid_runs(given, severities)
+    z_maps: dict[tuple[float, float], np.ndarray] = {}
+    given_engine, given_out, given_healthy = _grid_runs(given, severities, z_maps)
     rows = [
         "## 6. §5.3: every pier × severity, 200 healthy versus 200 scoured (batches of 200)",
         "",
@@ -629,6 +659,83 @@ def grid_section(fig_dir: Path, *, severities: tuple[float, ...]) -> list[str]:
     fig.savefig(fig_dir / "fig16_grid.png", dpi=100)
     plt.close(fig)
     rows += ["![Fig. 16](figures/fig16_grid.png)", ""]
+    rows += _grid_signature(fig_dir, given_engine, z_maps, severities)
+    return rows
+
+
+def _grid_signature(
+    fig_dir: Path,
+    engine: Engine,
+    z_maps: dict[tuple[float, float], np.ndarray],
+    severities: tuple[float, ...],
+) -> list[str]:
+    """Where the scour changes the bogie's response: the improved z maps of every case."""
+    pos = engine.positions_m
+    freqs = engine.frequencies_hz
+    fig, axes = plt.subplots(
+        len(ds.PIERS_M),
+        len(severities),
+        figsize=(3.4 * len(severities), 2.3 * len(ds.PIERS_M)),
+        squeeze=False,
+        sharex=True,
+        sharey=True,
+    )
+    offsets: dict[float, list[float]] = {p: [] for p in ds.PIERS_M}
+    for j, sev in enumerate(severities):
+        for i, pier in enumerate(ds.PIERS_M):
+            z2 = np.minimum(z_maps[(pier, sev)].astype(np.float64) ** 2, 100.0)
+            ax = axes[i, j]
+            ax.pcolormesh(pos, freqs, z2, shading="auto", vmin=0.0, vmax=100.0, cmap="viridis")
+            for q in ds.PIERS_M:
+                ax.axvline(q, color="w", lw=0.5, ls=":")
+            ax.axvline(pier, color="r", lw=1.0)
+            t = z2.mean(axis=0)
+            ax.axvline(float(pos[int(np.argmax(t))]), color="w", lw=1.0)
+            ax.set_title(f"{sev:.1%} at {pier:g} m", fontsize=8)
+            offsets[pier].append(float(pos[int(np.argmax(t))]) - pier)
+    for ax in axes[-1]:
+        ax.set_xlabel("position on the bridge [m]")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("frequency [Hz]")
+    fig.suptitle(
+        "Improved indicator, bridge start given: min(z², 100) per cell for 200 scoured events "
+        "(red: the scoured pier, white: the S.I.'s location, dotted: the other piers)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(fig_dir / "fig16b_grid_z_maps.png", dpi=80)
+    plt.close(fig)
+    rows = [
+        "### 6c. Where scour changes the response",
+        "",
+        "Each case's standardised residuals z (frequency × position) for the batch of 200 "
+        "scoured events, the map whose mean over frequencies is the improved S.I. profile. The "
+        "change is not a peak at the pier: it covers the spans on either side and beyond, "
+        "mostly at 5–15 Hz (the bogie's bounce and pitch and the bridge's higher modes), and "
+        "its strongest part sits at a pier-dependent offset in the direction of travel. "
+        "Offset of the S.I.'s location from the pier, by severity "
+        + ", ".join(f"{s:.1%}" for s in severities)
+        + ":",
+        "",
+        "| pier | offsets [m] |",
+        "| --- | --- |",
+    ]
+    for pier in ds.PIERS_M:
+        rows.append(f"| {pier:g} m | {', '.join(f'{o:+.0f}' for o in offsets[pier])} |")
+    rows += [
+        "",
+        "For the 80 m pier the strongest change is where the *trailing* bogie (19 m behind the "
+        "instrumented one) crosses the pier. Averaging the profile at x and x + 19 m (the "
+        "bogie spacing, which the wire format does not carry; candidates up to 101 m) moved the "
+        "80 m cases to −12, +5, +4, +4 m but the 20 m ones to −13, −10, −10, −10 m (10 of 20 "
+        "within 3 m). Over about fifty variants (frequency bands, no clip, per-row maxima, "
+        "signed or unstandardised residuals, two-bogie combinations) the best reached 14 or 15 "
+        "of 20, each chosen by looking at these same 20 cases, so none is adopted: the engine "
+        "keeps the plain argmax, and the nearest pier it names is right in 17 of 20.",
+        "",
+        "![z maps](figures/fig16b_grid_z_maps.png)",
+        "",
+    ]
     return rows
 
 
@@ -641,7 +748,7 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="only the §5.3 severities whose five datasets are already simulated",
     )
-    parser.add_argument("--skip-lines", action="store_true", help="no §7 (eight more lines)")
+    parser.add_argument("--skip-lines", action="store_true", help="no §7 (the other lines)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     args = parser.parse_args(argv)
     out = Path(args.output)

@@ -144,14 +144,14 @@ def fit_speed_model(
     )
 
 
-def improved_profile(
+def improved_scores(
     model: SpeedModel,
     *,
     batch_sum: NDArray[np.float64],
     feature_sum: NDArray[np.float64],
     batch_size: int,
 ) -> NDArray[np.float64]:
-    """The vector T_x of the improved indicator (see module notes).
+    """The standardised batch residuals ``z_fx`` of the improved indicator (module notes).
 
     Parameters
     ----------
@@ -163,13 +163,33 @@ def improved_profile(
 
     Returns
     -------
-    ndarray, shape (n_positions,)
+    ndarray, shape (n_frequencies, n_positions)
+        Dimensionless; ≈ N(0, 1) per cell for an in-control batch of new events.
     """
     phi_bar = feature_sum / batch_size
     pred = np.tensordot(phi_bar, model.beta, axes=(0, 0))
     resid = batch_sum / batch_size - pred
     lev = float(phi_bar @ model.gram_inv @ phi_bar)
-    z = resid / (model.sigma * np.sqrt(1.0 / batch_size + lev))
+    z: NDArray[np.float64] = resid / (model.sigma * np.sqrt(1.0 / batch_size + lev))
+    return z
+
+
+def improved_profile(
+    model: SpeedModel,
+    *,
+    batch_sum: NDArray[np.float64],
+    feature_sum: NDArray[np.float64],
+    batch_size: int,
+) -> NDArray[np.float64]:
+    """The vector T_x of the improved indicator (see module notes).
+
+    Parameters are those of :func:`improved_scores`.
+
+    Returns
+    -------
+    ndarray, shape (n_positions,)
+    """
+    z = improved_scores(model, batch_sum=batch_sum, feature_sum=feature_sum, batch_size=batch_size)
     return np.mean(np.minimum(z * z, Z2_CLIP), axis=0)
 
 

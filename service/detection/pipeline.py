@@ -42,6 +42,7 @@ from service.detection.indicator import (
     SpeedModel,
     fit_speed_model,
     improved_profile,
+    improved_scores,
     paper_profile,
     peak,
     speed_features,
@@ -250,6 +251,11 @@ class Engine:
         return self._next
 
     @property
+    def positions_m(self) -> NDArray[np.float64]:
+        """The bridge grid [m from the bridge start] of every profile and matrix."""
+        return self._positions_m.copy()
+
+    @property
     def bridge_ends_m(self) -> tuple[float, float] | None:
         """Estimated bridge (start, end) from the recording start [m], once known."""
         if self._bridge_start_m is None or self._bridge_end_m is None:
@@ -271,6 +277,26 @@ class Engine:
     def track_line(self) -> TrackLineEnds | None:
         """The sleeper-passing line's fit when it gave the bridge ends (not in snapshots)."""
         return self._track_line
+
+    def improved_scores(self, batch_size: int) -> NDArray[np.float64] | None:
+        """The improved indicator's standardised residuals ``z`` of the current moving batch of
+        ``batch_size`` events, shape (frequencies, positions) — the map whose mean square over
+        frequencies is the S.I. profile; None until that batch is full."""
+        if batch_size not in self.config.batch_sizes:
+            raise DetectionInputError(
+                f"batch_size must be one of {self.config.batch_sizes}", field="batch_size"
+            )
+        if self._batches is None or self._model is None:
+            return None
+        i = self.config.batch_sizes.index(batch_size)
+        if not self._batches.available(i):
+            return None
+        return improved_scores(
+            self._model,
+            batch_sum=self._batches.sums[i],
+            feature_sum=self._batches.feature_sums[i],
+            batch_size=batch_size,
+        )
 
     def process(self, event: EventInput) -> EventResult:
         """Feed the next event (``sequence == next_sequence``); see the module notes."""

@@ -198,3 +198,33 @@ def test_a_bad_given_bridge_start_names_the_field(
         for ev in _events(make_event, 30):  # 500 m lies beyond the 270 m records
             engine.process(ev)
     assert err.value.field == "bridge_start_m"
+
+
+def test_improved_scores_give_the_improved_profile_of_each_point(
+    make_event: Callable[..., EventInput],
+) -> None:
+    """The z map is the one the S.I. comes from: max_x mean_f min(z², 100) is the improved
+    point's S.I. and its argmax the location; none before the batch is full; a batch size the
+    engine does not keep is refused by name."""
+    events = _events(make_event, 45, scour_from=36)
+    engine = Engine(GEOMETRY, SMALL)
+    assert engine.improved_scores(5) is None
+    for ev in events[:29]:
+        engine.process(ev)
+    assert engine.improved_scores(10) is None
+    for ev in events[29:]:
+        res = engine.process(ev)
+    for b in (5, 10):
+        z = engine.improved_scores(b)
+        assert z is not None and z.shape == (engine.frequencies_hz.size, 61)
+        t = np.mean(np.minimum(z * z, 100.0), axis=0)
+        pt = next(
+            p
+            for p in res.points
+            if p.batch_size == b and p.indicator == "improved" and p.chart == "moving"
+        )
+        assert t.max() == pytest.approx(pt.si, rel=1e-12)
+        assert 2.0 * float(np.argmax(t)) == pt.location_m
+    with pytest.raises(DetectionInputError) as err:
+        engine.improved_scores(7)
+    assert err.value.field == "batch_size"

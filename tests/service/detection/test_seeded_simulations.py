@@ -261,10 +261,11 @@ def test_grid_nearest_pier_with_the_bridge_start_given(grid_points: dict[str, An
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known gap: with the bridge start given, 9 of 20 cases are located within 3 m "
-    "(the maximum sits 6–10 m beyond the 20 m pier and 21–22 m beyond the 80 m pier, in the "
-    "direction of travel; the trailing bogie crosses a pier when the leading one is 19 m past "
-    "it, a likely cause; docs/results.md §6a)",
+    reason="known gap: with the bridge start given, 9 of 20 cases are located within 3 m: "
+    "scour changes the response over the spans on either side and beyond, strongest at a "
+    "pier-dependent offset in the direction of travel (+5…+10 m at the 20 m pier, +21…+22 m "
+    "at the 80 m pier, where the trailing bogie 19 m behind crosses it); no estimator tried "
+    "placed all 20 within 3 m without being chosen on these cases (docs/results.md §6c)",
 )
 def test_grid_location_within_3_m_with_the_bridge_start_given(grid_points: dict[str, Any]) -> None:
     """§5.3 location claim for the improved indicator (target 20 of 20 within 3 m)."""
@@ -387,7 +388,8 @@ def test_quarter_car_improved_indicator_against_another_fleet(
     strict=True,
     reason="known gap: with a §4.1 fleet (speed ±10 %) two healthy batches of different "
     "vehicles differ far more than scour changes the paper's S: healthy-vs-healthy S.I. 28.1 "
-    "(peak at 85 m) against 7.0 for 30 % scour with the same vehicles (docs/results.md §2)",
+    "(peak at 85 m) against 7.0 for 30 % scour with the same vehicles; chance alone (the "
+    "sampling floor of two batches of 200) is 18.5 there (docs/results.md §2)",
 )
 def test_quarter_car_two_healthy_batches_differ_by_less_than_10_percent(
     quarter_car: dict[str, Any],
@@ -396,3 +398,21 @@ def test_quarter_car_two_healthy_batches_differ_by_less_than_10_percent(
     s_healthy = paper_profile(healthy[:200].mean(axis=0), healthy[200:].mean(axis=0)).max()
     s_30 = paper_profile(healthy[200:].mean(axis=0), quarter_car["0.3"][0].mean(axis=0)).max()
     assert s_healthy < 0.10 * s_30
+
+
+def test_quarter_car_healthy_batches_differ_by_their_sampling_floor(
+    quarter_car: dict[str, Any],
+) -> None:
+    """Why the paper's healthy-vs-healthy S.I. is large: at its peak it is of the order of
+    what chance gives two independent batches of 200, Σ_f √(2/π)·√(σ_A²/200 + σ_B²/200)
+    (measured 28.1 against a floor of 18.5 at 85 m), and that floor alone exceeds the 30 %
+    scour's S.I. against the same vehicles (7.0)."""
+    healthy, _ = quarter_car["healthy"]
+    a, b = healthy[:200], healthy[200:]
+    s_ab = paper_profile(a.mean(axis=0), b.mean(axis=0))
+    j = int(np.argmax(s_ab))
+    sd = np.sqrt(a[:, :, j].var(axis=0, ddof=1) / 200 + b[:, :, j].var(axis=0, ddof=1) / 200)
+    floor = float((np.sqrt(2.0 / np.pi) * sd).sum())
+    assert floor < s_ab[j] < 2.0 * floor, (s_ab[j], floor)
+    s_30 = paper_profile(b.mean(axis=0), quarter_car["0.3"][0].mean(axis=0)).max()
+    assert floor > s_30, (floor, s_30)
