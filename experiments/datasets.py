@@ -253,6 +253,31 @@ def grid_dataset(pier_m: float, severity: float) -> tuple[Path, Path]:
     )
 
 
+#: The second §5.3 grid runs on the healthy line of this seed (experiments/lines.py): another
+#: rail profile and approach, to check on cases nothing was tuned on.
+SECOND_GRID_SEED = 2
+
+
+def second_grid_scenario(pier_m: float, severity: float) -> Scenario:
+    """§5.3 on another line: 200 healthy events (the line of ``SECOND_GRID_SEED``), 200 scoured."""
+    return dataclasses.replace(grid_scenario(pier_m, severity), seed=SECOND_GRID_SEED)
+
+
+def second_grid_cached(pier_m: float, severity: float) -> bool:
+    return is_cached(second_grid_scenario(pier_m, severity), label=f"grid2-{pier_m:g}-{severity:g}")
+
+
+def second_grid_dataset(pier_m: float, severity: float) -> tuple[Path, Path]:
+    from experiments.lines import line_dataset
+
+    base, _ = line_dataset(SECOND_GRID_SEED)
+    return dataset(
+        second_grid_scenario(pier_m, severity),
+        label=f"grid2-{pier_m:g}-{severity:g}",
+        reuse=(base, 200),
+    )
+
+
 PIERS_M = (20.0, 40.0, 60.0, 80.0, 100.0)
 SEVERITIES = (0.075, 0.15, 0.225, 0.30)
 
@@ -269,6 +294,10 @@ def main() -> None:
         for p in PIERS_M:
             grid_dataset(p, sev)
             print("grid", p, sev, flush=True)
+    for sev in SEVERITIES:
+        for p in PIERS_M:
+            second_grid_dataset(p, sev)
+            print("second grid", p, sev, flush=True)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ import argparse
 import dataclasses
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -34,8 +34,11 @@ from service.dataset import iter_events, read_manifest
 from service.detection.bridge_ends import estimate_bridge_ends
 from service.detection.indicator import (
     fit_speed_model,
-    improved_profile,
+    improved_scores,
+    location_from_scores,
+    location_rows,
     paper_profile,
+    profile_from_scores,
     speed_features,
 )
 from service.detection.pipeline import BridgeGeometry, Engine, EngineConfig
@@ -151,7 +154,10 @@ def quarter_car_section(fig_dir: Path) -> list[str]:
     m_b = mats["healthy B"].mean(axis=0)
     model = fit_speed_model(mats["healthy A"], speeds["healthy A"], degree=2)
 
-    def improved(name: str) -> np.ndarray:
+    rows_short = location_rows(freqs, f_b=bank.f_b, f_c=bank.f_c, speed_m_s=model.center_m_s)
+
+    def improved(name: str) -> tuple[np.ndarray, float]:
+        """(T profile, the engine's location: the short-row median)."""
         feats = np.array(
             [
                 speed_features(
@@ -160,12 +166,13 @@ def quarter_car_section(fig_dir: Path) -> list[str]:
                 for x in speeds[name]
             ]
         )
-        return improved_profile(
+        z = improved_scores(
             model,
             batch_sum=mats[name].sum(axis=0),
             feature_sum=feats.sum(axis=0),
             batch_size=len(speeds[name]),
         )
+        return profile_from_scores(z), location_from_scores(z, pos, rows_short)
 
     rows = [
         "## 2. §4.3: quarter car, scour at the 60 m pier, batches of 200",
@@ -176,8 +183,8 @@ def quarter_car_section(fig_dir: Path) -> list[str]:
         "same vehicles as healthy B* (the seed draws each event's vehicle from its sequence).",
         "",
         "| batch | paper S.I. vs B (same vehicles) | at [m] | paper S.I. vs A (other fleet) "
-        "| at [m] | improved S.I. vs A | at [m] |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| at [m] | improved S.I. vs A | argmax of T [m] | located at [m] |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     fig, ax = plt.subplots(1, 2, figsize=(13, 4))
     for name in mats:
@@ -185,11 +192,12 @@ def quarter_car_section(fig_dir: Path) -> list[str]:
             continue
         s_b = paper_profile(m_b, mats[name].mean(axis=0))
         s_a = paper_profile(m_a, mats[name].mean(axis=0))
-        t_a = improved(name)
+        t_a, loc_a = improved(name)
         jb, ja, jt = int(np.argmax(s_b)), int(np.argmax(s_a)), int(np.argmax(t_a))
         same = "— | —" if name == "healthy B" else f"{s_b[jb]:.3g} | {pos[jb]:.0f}"
         rows.append(
-            f"| {name} | {same} | {s_a[ja]:.3g} | {pos[ja]:.0f} | {t_a[jt]:.3g} | {pos[jt]:.0f} |"
+            f"| {name} | {same} | {s_a[ja]:.3g} | {pos[ja]:.0f} | {t_a[jt]:.3g} | "
+            f"{pos[jt]:.0f} | {loc_a:.0f} |"
         )
         if name == "healthy B":
             ax[1].plot(pos, s_a, "k--", label="healthy B vs healthy A")
@@ -201,8 +209,9 @@ def quarter_car_section(fig_dir: Path) -> list[str]:
         "severity, as in the paper's Fig. 10. Against another fleet it does not: two healthy "
         "batches of different vehicles differ by more than 30 % scour changes S, so the paper's "
         '"two healthy batches give less than 10 %" does not reproduce with this fleet. The '
-        "improved indicator (speed model from A) separates every scoured batch from healthy B "
-        "and locates 30 % and 20 % within 3 m.",
+        "improved indicator (speed model from A) separates every scoured batch from healthy B; "
+        "the argmax of its profile T is within 3 m for 30 % and 20 % only, the location the "
+        "engine reports (the median over its short rows, §6c) for all three.",
     ]
     # the sampling floor of the paper's S.I. between two independent batches of 200
     a_m, b_m = mats["healthy A"], mats["healthy B"]
@@ -513,14 +522,20 @@ def _grid_runs(
     geometry: BridgeGeometry,
     severities: tuple[float, ...],
     z_maps: dict[tuple[float, float], np.ndarray] | None = None,
+    *,
+    baseline: Path | None = None,
+    case_dataset: Callable[[float, float], tuple[Path, Path]] = ds.grid_dataset,
+    healthy: bool = True,
 ) -> tuple[
     Engine, dict[tuple[float, float], dict[str, tuple[float, float]]], dict[str, list[float]]
 ]:
-    """Baseline = blind-test events 1–200; then each §5.3 case and three healthy batches
-    (``z_maps``, when given, receives each case's improved z map of the batch of 200)."""
-    blind, _ = ds.blind_dataset()
+    """Baseline = events 1–200 of ``baseline`` (the blind test); then each §5.3 case and,
+    with ``healthy``, three healthy batches (``z_maps``, when given, receives each case's
+    improved z map of the batch of 200)."""
+    if baseline is None:
+        baseline, _ = ds.blind_dataset()
     engine = Engine(geometry, EngineConfig(baseline_events=200))
-    for ev in _events(blind, last=200):
+    for ev in _events(baseline, last=200):
         engine.process(event_input(ev))
     snap = engine.snapshot()
     out: dict[tuple[float, float], dict[str, tuple[float, float]]] = {}
@@ -544,27 +559,34 @@ def _grid_runs(
             z_maps[case] = z.astype(np.float32)
         return got
 
-    healthy_d, _ = ds.healthy_dataset()
-    for k in range(3):
-        # three healthy cases: events 201–400, 401–600, 601–800 of the healthy run, each as
-        # the only batch after the baseline (the batch holds exactly 200 healthy events)
-        evs = list(_events(healthy_d, first=201 + 200 * k, last=400 + 200 * k))
-        for i, ev in enumerate(evs):
-            ev = dict(ev)
-            ev["sequence"] = 201 + i
-            evs[i] = ev
-        got = last_points(iter(evs))
-        for ind in ("paper", "improved"):
-            healthy_si[ind].append(got[ind][0])
+    if healthy:
+        healthy_d, _ = ds.healthy_dataset()
+        for k in range(3):
+            # three healthy cases: events 201–400, 401–600, 601–800 of the healthy run, each as
+            # the only batch after the baseline (the batch holds exactly 200 healthy events)
+            evs = list(_events(healthy_d, first=201 + 200 * k, last=400 + 200 * k))
+            for i, ev in enumerate(evs):
+                ev = dict(ev)
+                ev["sequence"] = 201 + i
+                evs[i] = ev
+            got = last_points(iter(evs))
+            for ind in ("paper", "improved"):
+                healthy_si[ind].append(got[ind][0])
     for sev in severities:
         for pier in ds.PIERS_M:
-            d, _ = ds.grid_dataset(pier, sev)
+            d, _ = case_dataset(pier, sev)
             out[(pier, sev)] = last_points(_events(d, first=201, last=400), (pier, sev))
     return engine, out, healthy_si
 
 
 def _nearest_pier(location_m: float) -> float:
     return min(ds.PIERS_M, key=lambda q: (abs(q - location_m), q))
+
+
+_LOCATION_RULE = {
+    "paper": "location = argmax of S",
+    "improved": "location = median of the short rows' peaks (§6c)",
+}
 
 
 def _grid_tables(
@@ -575,7 +597,7 @@ def _grid_tables(
     rows: list[str] = []
     for ind in ("paper", "improved"):
         rows += [
-            f"#### {ind} indicator: location of the maximum (✓ within 3 m of the pier; "
+            f"#### {ind} indicator: {_LOCATION_RULE[ind]} (✓ within 3 m of the pier; "
             "in brackets the nearest pier when it is the wrong one)",
             "",
             "| severity | " + " | ".join(f"{p:g} m" for p in ds.PIERS_M) + " |",
@@ -606,7 +628,7 @@ def _grid_tables(
     ]
     for ind in ("paper", "improved"):
         smallest = min(out[k][ind][0] for k in out)
-        healthy = ", ".join(f"{h:.3g}" for h in healthy_si[ind])
+        healthy = ", ".join(f"{h:.3g}" for h in healthy_si[ind]) or "–"
         rows.append(f"| {ind} | {healthy} | {smallest:.3g} |")
     rows.append("")
     return rows
@@ -659,14 +681,41 @@ def grid_section(fig_dir: Path, *, severities: tuple[float, ...]) -> list[str]:
     fig.savefig(fig_dir / "fig16_grid.png", dpi=100)
     plt.close(fig)
     rows += ["![Fig. 16](figures/fig16_grid.png)", ""]
-    rows += _grid_signature(fig_dir, given_engine, z_maps, severities)
+    reported_m = {case: pts["improved"][1] for case, pts in given_out.items()}
+    rows += _grid_signature(fig_dir, given_engine, z_maps, reported_m, severities)
+    rows += _second_grid(severities)
     return rows
+
+
+def _second_grid(severities: tuple[float, ...]) -> list[str]:
+    """§6d: the same grid on another line, with its own baseline and the bridge start given."""
+    from experiments.lines import line_dataset
+
+    seed = ds.SECOND_GRID_SEED
+    base, base_ans = line_dataset(seed)
+    geometry = dataclasses.replace(
+        geometry_from_manifest(read_manifest(base)),
+        bridge_start_m=float(read_answer(base_ans)["bridge_start_m"]),
+    )
+    _, out, healthy = _grid_runs(
+        geometry, severities, baseline=base, case_dataset=ds.second_grid_dataset, healthy=False
+    )
+    rows = [
+        f"### 6d. The same grid on another line (seed {seed}), bridge start given",
+        "",
+        f"The line of seed {seed} (§7): another rail profile and approach; baseline = its 200 "
+        "healthy events, each case 200 scoured events after them. Nothing in the engine was "
+        "tuned on this line before the five location variants of §6c were run on it.",
+        "",
+    ]
+    return rows + _grid_tables(out, healthy, severities)
 
 
 def _grid_signature(
     fig_dir: Path,
     engine: Engine,
     z_maps: dict[tuple[float, float], np.ndarray],
+    reported_m: dict[tuple[float, float], float],
     severities: tuple[float, ...],
 ) -> list[str]:
     """Where the scour changes the bogie's response: the improved z maps of every case."""
@@ -681,6 +730,7 @@ def _grid_signature(
         sharey=True,
     )
     offsets: dict[float, list[float]] = {p: [] for p in ds.PIERS_M}
+    reported: dict[float, list[float]] = {p: [] for p in ds.PIERS_M}
     for j, sev in enumerate(severities):
         for i, pier in enumerate(ds.PIERS_M):
             z2 = np.minimum(z_maps[(pier, sev)].astype(np.float64) ** 2, 100.0)
@@ -690,48 +740,57 @@ def _grid_signature(
                 ax.axvline(q, color="w", lw=0.5, ls=":")
             ax.axvline(pier, color="r", lw=1.0)
             t = z2.mean(axis=0)
-            ax.axvline(float(pos[int(np.argmax(t))]), color="w", lw=1.0)
+            loc = reported_m[(pier, sev)]
+            ax.axvline(loc, color="w", lw=1.0)
             ax.set_title(f"{sev:.1%} at {pier:g} m", fontsize=8)
             offsets[pier].append(float(pos[int(np.argmax(t))]) - pier)
+            reported[pier].append(loc - pier)
     for ax in axes[-1]:
         ax.set_xlabel("position on the bridge [m]")
     for ax in axes[:, 0]:
         ax.set_ylabel("frequency [Hz]")
     fig.suptitle(
         "Improved indicator, bridge start given: min(z², 100) per cell for 200 scoured events "
-        "(red: the scoured pier, white: the S.I.'s location, dotted: the other piers)",
+        "(red: the scoured pier, white: the reported location, dotted: the other piers)",
         fontsize=9,
     )
     fig.tight_layout()
     fig.savefig(fig_dir / "fig16b_grid_z_maps.png", dpi=80)
     plt.close(fig)
     rows = [
-        "### 6c. Where scour changes the response",
+        "### 6c. Where scour changes the response, and how the location is read",
         "",
         "Each case's standardised residuals z (frequency × position) for the batch of 200 "
-        "scoured events, the map whose mean over frequencies is the improved S.I. profile. The "
-        "change is not a peak at the pier: it covers the spans on either side and beyond, "
+        "scoured events, the map whose mean over frequencies is the improved S.I. profile T. "
+        "The change is not a peak at the pier: it covers the spans on either side and beyond, "
         "mostly at 5–15 Hz (the bogie's bounce and pitch and the bridge's higher modes), and "
-        "its strongest part sits at a pier-dependent offset in the direction of travel. "
-        "Offset of the S.I.'s location from the pier, by severity "
-        + ", ".join(f"{s:.1%}" for s in severities)
-        + ":",
+        "the rows below about 5 Hz, whose wavelets are 6–20 m long along the track, smear it "
+        "further. Offset from the pier of the argmax of T (the location up to engine 1.0) "
+        "against the location the engine now reports — the median over the rows whose "
+        "wavelet envelope is at most 5 m long (standard deviation at the baseline's mean "
+        "speed; from 6.2 Hz at 29 m/s) of the position where each row's z² peaks "
+        "(docs/algorithms.md §6) — by severity " + ", ".join(f"{s:.1%}" for s in severities) + ":",
         "",
-        "| pier | offsets [m] |",
-        "| --- | --- |",
+        "| pier | argmax of T [m] | short-row median [m] |",
+        "| --- | --- | --- |",
     ]
     for pier in ds.PIERS_M:
-        rows.append(f"| {pier:g} m | {', '.join(f'{o:+.0f}' for o in offsets[pier])} |")
+        rows.append(
+            f"| {pier:g} m | {', '.join(f'{o:+.0f}' for o in offsets[pier])} | "
+            f"{', '.join(f'{o:+.0f}' for o in reported[pier])} |"
+        )
     rows += [
         "",
-        "For the 80 m pier the strongest change is where the *trailing* bogie (19 m behind the "
-        "instrumented one) crosses the pier. Averaging the profile at x and x + 19 m (the "
-        "bogie spacing, which the wire format does not carry; candidates up to 101 m) moved the "
-        "80 m cases to −12, +5, +4, +4 m but the 20 m ones to −13, −10, −10, −10 m (10 of 20 "
-        "within 3 m). Over about fifty variants (frequency bands, no clip, per-row maxima, "
-        "signed or unstandardised residuals, two-bogie combinations) the best reached 14 or 15 "
-        "of 20, each chosen by looking at these same 20 cases, so none is adopted: the engine "
-        "keeps the plain argmax, and the nearest pier it names is right in 17 of 20.",
+        "How the rule was chosen, so its numbers can be weighed: about fifty variants "
+        "(frequency bands, no clip, per-row maxima, signed or unstandardised residuals, "
+        "combinations of the profile at x and x + 19 m for the trailing bogie) were tried on "
+        "this grid; five were then run unchanged on a second grid on another line (§6d), where "
+        "the two-bogie combination fell to 5 of 20 and the row median from 5 Hz reached 14; "
+        "stating the row limit as a wavelet length (5 m) instead of a frequency was settled "
+        "with §6d and the §4.3 quarter car in view (4–6 m give 13–14 of 20 here, 15–19 there, "
+        "59 m for all three §4.3 severities). The 80 m cases stay wrong here: there the "
+        "strongest change sits where the *trailing* bogie, 19 m behind the instrumented one, "
+        "crosses the pier.",
         "",
         "![z maps](figures/fig16b_grid_z_maps.png)",
         "",

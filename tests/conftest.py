@@ -106,7 +106,15 @@ _SEEDED = "tests/service/detection/test_seeded_simulations.py"
 #: lines, the §5.3 grid). Each fixture's tests form one group, so that it is computed once; a
 #: fixture of that file not listed here gets its own group after these, and the tests that use
 #: none (they read the blind test) join the blind test's.
-_SEEDED_CHAINS = ("blind", "healthy", "variant", "quarter_car", "line_start_errors", "grid_points")
+_SEEDED_CHAINS = (
+    "blind",
+    "healthy",
+    "variant",
+    "quarter_car",
+    "line_start_errors",
+    "grid_points",
+    "second_grid_points",
+)
 
 #: test files whose module-scoped fixtures simulate a dataset or start a server: each stays on
 #: one worker, so that its fixtures are built once

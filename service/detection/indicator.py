@@ -15,7 +15,14 @@ Improved
         ē_fx = M̄_fx - β_fxᵀ φ̄
         z_fx = ē_fx / (σ_fx · sqrt(1/B + φ̄ᵀ (ΦᵀΦ)⁻¹ φ̄))   # the batch's and the fit's noise
         T_x  = (1/N_s) Σ_f min(z_fx², 100)
-        S.I. = max_x T_x,  location = argmax_x T_x
+        S.I. = max_x T_x
+        location = median over the rows f with footprint(f) <= 5 m of argmax_x z_fx²
+                   (argmax_x T_x when no cell of those rows reaches z² = 25)
+
+    The location reads only the rows whose wavelet is short along the track: the envelope's
+    standard deviation is ``v̄ (F_c / f) sqrt(F_b / 2)`` (v̄ the baseline's mean speed), 10.6 m
+    at 3 Hz and 29 m/s but 3.1 m at 10 Hz. Each row places the change where its own z² peaks,
+    and the median over those rows ignores the rows that carry none (docs/algorithms.md §6).
 
     For an in-control batch of new events E[z²] ≈ 1, so T ≈ 1 whatever the cell's scale, speed
     mix or frequency; the √scale growth of the moduli and the speed mix no longer weight the sum.
@@ -23,6 +30,7 @@ Improved
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +38,12 @@ from numpy.typing import NDArray
 
 #: Floor on the residual standard deviation, relative to the median over cells.
 SIGMA_FLOOR = 1e-3
+#: Rows of the z map whose wavelet envelope is longer than this along the track (standard
+#: deviation, at the baseline's mean speed) are left out of the location estimate. [m]
+LOCATION_FOOTPRINT_M = 5.0
+#: The short rows give the location only when one of their cells reaches this z² (5 σ: of
+#: 10⁴ independent healthy cells, one exceeds it with probability 0.6 %).
+LOCATION_MIN_Z2 = 25.0
 #: Each cell's z² is clipped here (10 σ): no single cell (e.g. a cancellation point of the
 #: moduli, where the residuals are far from normal) can dominate the sum over frequencies.
 Z2_CLIP = 100.0
@@ -190,7 +204,53 @@ def improved_profile(
     ndarray, shape (n_positions,)
     """
     z = improved_scores(model, batch_sum=batch_sum, feature_sum=feature_sum, batch_size=batch_size)
+    return profile_from_scores(z)
+
+
+def profile_from_scores(z: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``T_x = mean_f min(z_fx², 100)`` from a z map of shape (n_frequencies, n_positions)."""
     return np.mean(np.minimum(z * z, Z2_CLIP), axis=0)
+
+
+def wavelet_footprint_m(
+    frequencies_hz: NDArray[np.float64], *, f_b: float, f_c: float, speed_m_s: float
+) -> NDArray[np.float64]:
+    """Standard deviation of the complex Morlet's envelope along the track [m], per frequency.
+
+    ``ψ(t/s) ∝ exp(-(t/s)²/F_b)`` has standard deviation ``s sqrt(F_b/2)`` in time, with
+    ``s = F_c/f`` seconds; at ``speed_m_s`` that is ``v (F_c/f) sqrt(F_b/2)`` metres.
+    """
+    f = np.asarray(frequencies_hz, dtype=np.float64)
+    out: NDArray[np.float64] = speed_m_s * (f_c / f) * math.sqrt(f_b / 2.0)
+    return out
+
+
+def location_rows(
+    frequencies_hz: NDArray[np.float64],
+    *,
+    f_b: float,
+    f_c: float,
+    speed_m_s: float,
+    footprint_m: float = LOCATION_FOOTPRINT_M,
+) -> NDArray[np.bool_]:
+    """The rows whose footprint is at most ``footprint_m`` (all rows if none is)."""
+    rows = wavelet_footprint_m(frequencies_hz, f_b=f_b, f_c=f_c, speed_m_s=speed_m_s)
+    keep: NDArray[np.bool_] = rows <= footprint_m
+    return keep if keep.any() else np.ones(rows.shape, dtype=bool)
+
+
+def location_from_scores(
+    z: NDArray[np.float64], positions_m: NDArray[np.float64], rows: NDArray[np.bool_]
+) -> float:
+    """The improved indicator's location [m]: the median over the selected rows of the
+    position where each row's z² peaks, when at least one cell of those rows reaches
+    ``LOCATION_MIN_Z2`` (a 5 σ change); else the argmax of ``T_x`` over all rows (the change,
+    if any, is only in the long rows)."""
+    short = z[rows]
+    if not short.size or float(np.max(short * short)) < LOCATION_MIN_Z2:
+        return float(positions_m[int(np.argmax(profile_from_scores(z)))])
+    peaks = np.argmax(np.abs(short), axis=1)
+    return float(np.median(positions_m[peaks]))
 
 
 def peak(profile: NDArray[np.float64], positions_m: NDArray[np.float64]) -> tuple[float, float]:

@@ -41,10 +41,12 @@ from service.detection.errors import DetectionInputError, DetectionStateError
 from service.detection.indicator import (
     SpeedModel,
     fit_speed_model,
-    improved_profile,
     improved_scores,
+    location_from_scores,
+    location_rows,
     paper_profile,
     peak,
+    profile_from_scores,
     speed_features,
 )
 from service.detection.positioning import position_grid_m, record_length_m
@@ -92,6 +94,9 @@ class EngineConfig:
     calibration_stream_events: int = 300  # bootstrap stream length per replicate
     calibration_replicates: int = 12
     working_rate_factor: float = 2.5  # working rate >= factor x band edge (see wavelet.py)
+    #: improved indicator's location: rows whose wavelet envelope (standard deviation along the
+    #: track at the baseline's mean speed) is at most this long [m] (indicator.py)
+    location_footprint_m: float = 5.0
 
 
 @dataclass(frozen=True)
@@ -163,6 +168,7 @@ def engine_provenance(config: EngineConfig) -> dict[str, object]:
         "seed": config.seed,
         "speed_degree": config.speed_degree,
         "ewma_lambda": config.ewma_lambda,
+        "location_footprint_m": config.location_footprint_m,
     }
 
 
@@ -182,6 +188,10 @@ def validate_config(config: EngineConfig) -> None:
         raise DetectionInputError("calibration_events must be >= 0", field="calibration_events")
     if config.position_step_m <= 0 or config.record_step_m <= 0:
         raise DetectionInputError("grid steps must be positive", field="position_step_m")
+    if not (math.isfinite(config.location_footprint_m) and config.location_footprint_m > 0):
+        raise DetectionInputError(
+            "location_footprint_m must be a positive length", field="location_footprint_m"
+        )
     if not 0 < config.ewma_lambda <= 1:
         raise DetectionInputError("ewma_lambda must be in (0, 1]", field="ewma_lambda")
 
@@ -197,7 +207,7 @@ class _Alarm:
 class Engine:
     """Incremental scour detection for one bridge (see the module notes)."""
 
-    ENGINE_VERSION = "scourwatch-detection/1.0"
+    ENGINE_VERSION = "scourwatch-detection/1.1"
 
     def __init__(self, geometry: BridgeGeometry, config: EngineConfig) -> None:
         validate_config(config)
@@ -512,18 +522,33 @@ class Engine:
         cal = self._calibration
         points: list[IndicatorPoint] = []
         changes: list[AlarmChange] = []
+        rows = location_rows(
+            self.frequencies_hz,
+            f_b=self._bank.f_b,
+            f_c=self._bank.f_c,
+            speed_m_s=self._model.center_m_s,
+            footprint_m=cfg.location_footprint_m,
+        )
         for i, b in enumerate(cfg.batch_sizes):
             if not batches.available(i):
                 continue
-            s_paper = paper_profile(self._mean_healthy, batches.mean(i))
-            s_imp = improved_profile(
+            z_map = improved_scores(
                 self._model,
                 batch_sum=batches.sums[i],
                 feature_sum=batches.feature_sums[i],
                 batch_size=b,
             )
-            for ind, prof in (("paper", s_paper), ("improved", s_imp)):
-                si, loc = peak(prof, self._positions_m)
+            t_imp = profile_from_scores(z_map)
+            located = {
+                "paper": peak(
+                    paper_profile(self._mean_healthy, batches.mean(i)), self._positions_m
+                ),
+                "improved": (
+                    float(t_imp.max()),
+                    location_from_scores(z_map, self._positions_m, rows),
+                ),
+            }
+            for ind, (si, loc) in located.items():
                 lim = cal.limits[(b, ind, "moving")] if cal is not None else None
                 pt = IndicatorPoint(seq, b, ind, "moving", si, loc, lim)
                 points.append(pt)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 
 from service.detection.bridge_ends import estimate_bridge_ends
 from service.detection.errors import DetectionInputError, DetectionStateError
+from service.detection.indicator import location_from_scores, location_rows
 from service.detection.pipeline import (
     BridgeGeometry,
     Engine,
@@ -204,8 +206,8 @@ def test_improved_scores_give_the_improved_profile_of_each_point(
     make_event: Callable[..., EventInput],
 ) -> None:
     """The z map is the one the S.I. comes from: max_x mean_f min(z², 100) is the improved
-    point's S.I. and its argmax the location; none before the batch is full; a batch size the
-    engine does not keep is refused by name."""
+    point's S.I. and its location follows from the same map (indicator.location_from_scores);
+    none before the baseline; a batch size the engine does not keep is refused by name."""
     events = _events(make_event, 45, scour_from=36)
     engine = Engine(GEOMETRY, SMALL)
     assert engine.improved_scores(5) is None
@@ -214,6 +216,12 @@ def test_improved_scores_give_the_improved_profile_of_each_point(
     assert engine.improved_scores(10) is None
     for ev in events[29:]:
         res = engine.process(ev)
+    rows = location_rows(
+        engine.frequencies_hz,
+        f_b=1.0,
+        f_c=1.5,
+        speed_m_s=float(np.mean([e.speed_m_s for e in events[:30]])),
+    )
     for b in (5, 10):
         z = engine.improved_scores(b)
         assert z is not None and z.shape == (engine.frequencies_hz.size, 61)
@@ -224,7 +232,13 @@ def test_improved_scores_give_the_improved_profile_of_each_point(
             if p.batch_size == b and p.indicator == "improved" and p.chart == "moving"
         )
         assert t.max() == pytest.approx(pt.si, rel=1e-12)
-        assert 2.0 * float(np.argmax(t)) == pt.location_m
+        assert location_from_scores(z, engine.positions_m, rows) == pt.location_m
     with pytest.raises(DetectionInputError) as err:
         engine.improved_scores(7)
     assert err.value.field == "batch_size"
+
+
+def test_a_bad_location_footprint_names_the_field() -> None:
+    with pytest.raises(DetectionInputError) as err:
+        Engine(GEOMETRY, dataclasses.replace(SMALL, location_footprint_m=0.0))
+    assert err.value.field == "location_footprint_m"

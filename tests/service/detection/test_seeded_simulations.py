@@ -20,8 +20,11 @@ from service.analysis import analyze_events, event_input, geometry_from_manifest
 from service.dataset import iter_events, read_manifest
 from service.detection.indicator import (
     fit_speed_model,
-    improved_profile,
+    improved_scores,
+    location_from_scores,
+    location_rows,
     paper_profile,
+    profile_from_scores,
     speed_features,
 )
 from service.detection.pipeline import Engine, EngineConfig
@@ -232,7 +235,7 @@ def grid_points() -> dict[str, Any]:
             healthy_pts.append(_improved_200(res))
         out[label] = {
             "healthy": healthy_pts,
-            "cases": {(p, s): _grid_point(snap, p, s) for p, s in _GRID},
+            "cases": {(p, s): _grid_point(snap, ds.grid_dataset(p, s)[0]) for p, s in _GRID},
         }
     return out
 
@@ -249,28 +252,67 @@ def test_grid_detects_every_case(grid_points: dict[str, Any], start: str) -> Non
 
 
 def test_grid_nearest_pier_with_the_bridge_start_given(grid_points: dict[str, Any]) -> None:
-    """Measured: the nearest pier is right in 17 of 20 cases (the 80 m pier at 15–30 % points
-    at 100 m). Held here at no fewer than 17, so a regression fails."""
+    """Measured: the nearest pier is right in 18 of 20 cases (the 80 m pier at 22.5 and 30 %
+    points at 99–101 m). Held here at no fewer than 18, so a regression fails."""
     cases = grid_points["given"]["cases"]
     right = [
         min(ds.PIERS_M, key=lambda q, pt=pt: (abs(q - pt.location_m), q)) == p
         for (p, _s), pt in cases.items()
     ]
-    assert sum(right) >= 17, right
+    assert sum(right) >= 18, right
+
+
+def test_grid_location_with_the_bridge_start_given(grid_points: dict[str, Any]) -> None:
+    """Measured: 13 of 20 within 3 m (the argmax of T gave 9); the misses are the 20 m pier
+    at +5…+6 m and the 80 m pier at 15–30 % (+8, +19, +21 m). Held at 13."""
+    errors = [abs(pt.location_m - p) for (p, _s), pt in grid_points["given"]["cases"].items()]
+    assert sum(e <= 3.0 for e in errors) >= 13, errors
 
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known gap: with the bridge start given, 9 of 20 cases are located within 3 m: "
-    "scour changes the response over the spans on either side and beyond, strongest at a "
-    "pier-dependent offset in the direction of travel (+5…+10 m at the 20 m pier, +21…+22 m "
-    "at the 80 m pier, where the trailing bogie 19 m behind crosses it); no estimator tried "
-    "placed all 20 within 3 m without being chosen on these cases (docs/results.md §6c)",
+    reason="known gap: with the bridge start given, 13 of 20 cases are located within 3 m on "
+    "the blind test's line (19 of 20 on a second line): at the 20 m pier the change peaks "
+    "5–6 m past it, at the 80 m pier up to 21 m past it, where the trailing bogie 19 m behind "
+    "the instrumented one crosses the pier (docs/results.md §6c)",
 )
 def test_grid_location_within_3_m_with_the_bridge_start_given(grid_points: dict[str, Any]) -> None:
     """§5.3 location claim for the improved indicator (target 20 of 20 within 3 m)."""
     errors = [abs(pt.location_m - p) for (p, _s), pt in grid_points["given"]["cases"].items()]
     assert all(e <= 3.0 for e in errors), errors
+
+
+@pytest.fixture(scope="session")
+def second_grid_points() -> dict[tuple[float, float], Any]:
+    """The §5.3 grid on another line (seed 2): its 200 healthy events as the baseline, the
+    bridge start given; the improved batch-of-200 point of each case."""
+    from experiments.lines import line_dataset
+
+    for p, s in _GRID:
+        _need(ds.second_grid_cached(p, s), f"the second grid's case {s:.1%} at {p:g} m")
+    base, base_ans = line_dataset(ds.SECOND_GRID_SEED)
+    geometry = dataclasses.replace(
+        geometry_from_manifest(read_manifest(base)),
+        bridge_start_m=float(read_answer(base_ans)["bridge_start_m"]),
+    )
+    engine = Engine(geometry, EngineConfig())
+    for ev in iter_events(base):
+        engine.process(event_input(ev))
+    snap = engine.snapshot()
+    return {(p, s): _grid_point(snap, ds.second_grid_dataset(p, s)[0]) for p, s in _GRID}
+
+
+def test_second_grid_locates_the_scour(second_grid_points: dict[tuple[float, float], Any]) -> None:
+    """Cases nothing was tuned on before the location rule's variants were run on them
+    (docs/results.md §6d). Measured: 19 of 20 within 3 m (30 % at 20 m: +6 m), nearest pier
+    right in 20 of 20; held at 18 and 20."""
+    errors = {case: pt.location_m - case[0] for case, pt in second_grid_points.items()}
+    assert sum(abs(e) <= 3.0 for e in errors.values()) >= 18, errors
+    nearest = {
+        case: min(ds.PIERS_M, key=lambda q, pt=pt: (abs(q - pt.location_m), q))
+        for case, pt in second_grid_points.items()
+    }
+    assert all(nearest[case] == case[0] for case in nearest), nearest
 
 
 def _events_between(d: Path, first: int, last: int) -> list[dict[str, Any]]:
@@ -285,8 +327,8 @@ def _improved_200(res: Any) -> Any:
     )
 
 
-def _grid_point(snapshot: bytes, pier_m: float, severity: float) -> Any:
-    d, _ = ds.grid_dataset(pier_m, severity)
+def _grid_point(snapshot: bytes, d: Path) -> Any:
+    """The improved batch-of-200 point after events 201… of the case dataset ``d``."""
     engine = Engine.restore(snapshot)
     res = None
     for ev in iter_events(d):
@@ -355,12 +397,15 @@ def test_quarter_car_improved_indicator_against_another_fleet(
     quarter_car: dict[str, Any],
 ) -> None:
     """Improved indicator, baseline = healthy events 1–200, batches = 200 other vehicles
-    (measured: healthy 2.55; 30 % 17.3 at 63 m, 20 % 9.2 at 63 m, 10 % 3.9 at 44 m)."""
+    (measured: healthy 2.55; 30 % 17.3, 20 % 9.2, 10 % 3.9; located from the short rows at
+    59 m all three — the argmax of T said 63, 63 and 44 m)."""
     pos = quarter_car["pos"]
     healthy, speeds = quarter_car["healthy"]
     model = fit_speed_model(healthy[:200], speeds[:200], degree=2)
+    freqs = frequency_grid_hz(f_min_hz=0.5, f_max_hz=15.0, f_step_hz=0.1)
+    rows = location_rows(freqs, f_b=1.0, f_c=1.5, speed_m_s=model.center_m_s)
 
-    def t_profile(mats: np.ndarray, v: np.ndarray) -> np.ndarray:
+    def z_map(mats: np.ndarray, v: np.ndarray) -> np.ndarray:
         feats = np.array(
             [
                 speed_features(
@@ -369,18 +414,17 @@ def test_quarter_car_improved_indicator_against_another_fleet(
                 for x in v
             ]
         )
-        return improved_profile(
+        return improved_scores(
             model, batch_sum=mats.sum(axis=0), feature_sum=feats.sum(axis=0), batch_size=len(v)
         )
 
-    healthy_si = t_profile(healthy[200:], speeds[200:]).max()
+    healthy_si = profile_from_scores(z_map(healthy[200:], speeds[200:])).max()
     si = {}
     for sev in ("0.3", "0.2", "0.1"):
-        t = t_profile(*quarter_car[sev])
-        si[sev] = t.max()
+        z = z_map(*quarter_car[sev])
+        si[sev] = profile_from_scores(z).max()
         assert si[sev] > healthy_si, sev
-        if sev != "0.1":
-            assert abs(pos[np.argmax(t)] - 60.0) <= 3.0, sev
+        assert abs(location_from_scores(z, pos, rows) - 60.0) <= 3.0, sev
     assert si["0.3"] > si["0.2"] > si["0.1"]
 
 
