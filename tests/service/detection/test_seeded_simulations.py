@@ -120,12 +120,11 @@ def test_blind_location_within_3_m_with_the_bridge_start_given() -> None:
 
 
 def _line_start_errors(seeds: tuple[int, ...]) -> dict[int, float]:
-    """Bridge-start error [m] of the track-line estimate on other lines (200 events each)."""
-    from experiments.lines import line_cached, line_dataset
+    """Bridge-start error [m] of the track-line estimate on other lines (200 events each;
+    simulated into the cache when missing)."""
+    from experiments.lines import line_dataset
     from service.detection.track_line import estimate_bridge_ends_track_line
 
-    for seed in seeds:
-        _need(line_cached(seed), f"the healthy line of seed {seed}")
     errors: dict[int, float] = {}
     for seed in seeds:
         d, a = line_dataset(seed)
@@ -141,33 +140,41 @@ def _line_start_errors(seeds: tuple[int, ...]) -> dict[int, float]:
 
 
 @pytest.fixture(scope="session")
-def line_start_errors() -> dict[str, dict[int, float]]:
-    """``development``: the eight lines the estimator was developed on (seeds 1–8);
-    ``held_out``: sixteen lines simulated after it was fixed (seeds 9–24)."""
-    from experiments.lines import HELD_OUT_SEEDS, SEEDS
+def line_start_errors() -> dict[str, dict[int, float] | None]:
+    """``development``: the eight lines the estimator was developed on (seeds 1–8; 1600 events,
+    simulated here when not cached, about 1.5 min on 2 cores); ``held_out``: sixteen lines
+    simulated after it was fixed (seeds 9–24), only when cached (``make experiments``) or with
+    ``SCOURWATCH_SIMULATE=1``, else None."""
+    from experiments.lines import HELD_OUT_SEEDS, SEEDS, line_cached
 
+    held_out = all(line_cached(s) for s in HELD_OUT_SEEDS) or _SIMULATE
     return {
         "development": _line_start_errors(SEEDS),
-        "held_out": _line_start_errors(HELD_OUT_SEEDS),
+        "held_out": _line_start_errors(HELD_OUT_SEEDS) if held_out else None,
     }
 
 
-def test_bridge_ends_on_eight_more_lines(line_start_errors: dict[str, dict[int, float]]) -> None:
+def test_bridge_ends_on_eight_more_lines(
+    line_start_errors: dict[str, dict[int, float] | None],
+) -> None:
     """Measured: 7 of 8 within 1 m (+0.28, +0.01, −0.20, +0.73, −0.18 with trigger jitter,
     +2.58, −0.18, +0.52 m; median |error| 0.24 m). Held at median ≤ 1 m and every line within
     3 m so a regression fails (the moduli box was off by 8–66 m on such lines)."""
     dev = line_start_errors["development"]
+    assert dev is not None
     errs = np.abs(list(dev.values()))
     assert np.median(errs) <= 1.0 and errs.max() <= 3.0, dev
 
 
 def test_bridge_ends_on_sixteen_held_out_lines(
-    line_start_errors: dict[str, dict[int, float]],
+    line_start_errors: dict[str, dict[int, float] | None],
 ) -> None:
     """Measured on lines the estimator never saw: 7 of 16 within 1 m, 14 within 3 m, median
     |error| 1.03 m, largest 6.77 m (seed 13). Held at median ≤ 1.5 m and 13 of 16 within
     3 m so a regression fails."""
     held_out = line_start_errors["held_out"]
+    _need(held_out is not None, "the set of held-out lines (seeds 9–24)")
+    assert held_out is not None
     errs = np.abs(list(held_out.values()))
     assert np.median(errs) <= 1.5, held_out
     assert np.sum(errs <= 3.0) >= 13, held_out
@@ -180,9 +187,9 @@ def test_bridge_ends_on_sixteen_held_out_lines(
     "at the ends, so the box fit's R² is flat over metres (docs/algorithms.md §3a)",
 )
 def test_bridge_ends_within_1_m_on_every_line(
-    line_start_errors: dict[str, dict[int, float]],
+    line_start_errors: dict[str, dict[int, float] | None],
 ) -> None:
-    errors = {**line_start_errors["development"], **line_start_errors["held_out"]}
+    errors = {**(line_start_errors["development"] or {}), **(line_start_errors["held_out"] or {})}
     assert all(abs(e) <= 1.0 for e in errors.values()), errors
 
 
