@@ -1,7 +1,8 @@
 """Cached simulated datasets for the tests and the experiments.
 
-Simulating is expensive (the carriage model costs ≈0.6 s of wall time per event on 2 cores
-here), so datasets are written once into a cache directory (``SCOURWATCH_SIM_CACHE``, default
+Simulating costs time (the carriage model 0.1–0.18 CPU s per event, BENCHMARKS.md; everything
+`make experiments` needs, about 17,000 events, took about 20 min on 2 cores), so datasets are
+written once into a cache directory (``SCOURWATCH_SIM_CACHE``, default
 ``/tmp/scourwatch-sim-cache``) keyed by the scenario, and scenarios that share a seed share
 their healthy events: the simulator draws the line and each event's vehicle from the seed and
 the sequence only, so event k of two scenarios with the same seed is identical as long as
