@@ -489,8 +489,10 @@ def _line_row(seed: int, *, jitter: bool) -> tuple[str, float | None]:
     manifest = read_manifest(d)
     geometry = geometry_from_manifest(manifest)
     engine = Engine(geometry, EngineConfig(baseline_events=200))
+    speeds_m_s = []
     for ev in iter_events(d):
         engine.process(event_input(ev))
+        speeds_m_s.append(float(ev["speed_m_s"]))
     truth = float(answer["bridge_start_m"])
     rec = engine.baseline_record_mean
     ends = engine.bridge_ends_m
@@ -502,7 +504,7 @@ def _line_row(seed: int, *, jitter: bool) -> tuple[str, float | None]:
         positions_m=rec[0],
         frequencies_hz=engine.frequencies_hz,
         length_m=geometry.total_length_m,
-        mean_speed_m_s=float(np.mean([ev["speed_m_s"] for ev in iter_events(d)])),
+        mean_speed_m_s=float(np.mean(speeds_m_s)),
         f_b=bank.f_b,
         f_c=bank.f_c,
     )

@@ -30,11 +30,12 @@ Improved
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from service.detection.wavelet import coi_half_width_s
 
 #: Floor on the residual standard deviation, relative to the median over cells.
 SIGMA_FLOOR = 1e-3
@@ -188,25 +189,6 @@ def improved_scores(
     return z
 
 
-def improved_profile(
-    model: SpeedModel,
-    *,
-    batch_sum: NDArray[np.float64],
-    feature_sum: NDArray[np.float64],
-    batch_size: int,
-) -> NDArray[np.float64]:
-    """The vector T_x of the improved indicator (see module notes).
-
-    Parameters are those of :func:`improved_scores`.
-
-    Returns
-    -------
-    ndarray, shape (n_positions,)
-    """
-    z = improved_scores(model, batch_sum=batch_sum, feature_sum=feature_sum, batch_size=batch_size)
-    return profile_from_scores(z)
-
-
 def profile_from_scores(z: NDArray[np.float64]) -> NDArray[np.float64]:
     """``T_x = mean_f min(z_fx², 100)`` from a z map of shape (n_frequencies, n_positions)."""
     return np.mean(np.minimum(z * z, Z2_CLIP), axis=0)
@@ -217,11 +199,12 @@ def wavelet_footprint_m(
 ) -> NDArray[np.float64]:
     """Standard deviation of the complex Morlet's envelope along the track [m], per frequency.
 
-    ``ψ(t/s) ∝ exp(-(t/s)²/F_b)`` has standard deviation ``s sqrt(F_b/2)`` in time, with
-    ``s = F_c/f`` seconds; at ``speed_m_s`` that is ``v (F_c/f) sqrt(F_b/2)`` metres.
+    ``ψ(t/s) ∝ exp(-(t/s)²/F_b)`` has standard deviation ``s sqrt(F_b/2)`` in time (``s = F_c/f``
+    seconds), half the e⁻² half-width of :func:`wavelet.coi_half_width_s`; at ``speed_m_s``
+    that is ``v (F_c/f) sqrt(F_b/2)`` metres.
     """
-    f = np.asarray(frequencies_hz, dtype=np.float64)
-    out: NDArray[np.float64] = speed_m_s * (f_c / f) * math.sqrt(f_b / 2.0)
+    half_width_s = coi_half_width_s(frequencies_hz, f_b=f_b, f_c=f_c)
+    out: NDArray[np.float64] = 0.5 * speed_m_s * half_width_s
     return out
 
 
@@ -246,11 +229,10 @@ def location_from_scores(
     position where each row's z² peaks, when at least one cell of those rows reaches
     ``LOCATION_MIN_Z2`` (a 5 σ change); else the argmax of ``T_x`` over all rows (the change,
     if any, is only in the long rows)."""
-    short = z[rows]
-    if not short.size or float(np.max(short * short)) < LOCATION_MIN_Z2:
+    short_z2 = z[rows] ** 2
+    if not short_z2.size or float(short_z2.max()) < LOCATION_MIN_Z2:
         return float(positions_m[int(np.argmax(profile_from_scores(z)))])
-    peaks = np.argmax(np.abs(short), axis=1)
-    return float(np.median(positions_m[peaks]))
+    return float(np.median(positions_m[np.argmax(short_z2, axis=1)]))
 
 
 def peak(profile: NDArray[np.float64], positions_m: NDArray[np.float64]) -> tuple[float, float]:

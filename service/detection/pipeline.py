@@ -254,6 +254,7 @@ class Engine:
         self._provenance_extra: dict[str, object] = {}
         self._fine_mean: NDArray[np.float64] | None = None
         self._track_line: TrackLineEnds | None = None
+        self._location_rows: NDArray[np.bool_] | None = None  # derived from the speed model
 
     # ------------------------------------------------------------------ public API
     @property
@@ -299,14 +300,30 @@ class Engine:
         if self._batches is None or self._model is None:
             return None
         i = self.config.batch_sizes.index(batch_size)
-        if not self._batches.available(i):
-            return None
+        return self._batch_scores(i) if self._batches.available(i) else None
+
+    def _batch_scores(self, i: int) -> NDArray[np.float64]:
+        """z map of the full moving batch ``batch_sizes[i]`` (the engine is past its baseline)."""
+        assert self._batches is not None and self._model is not None
         return improved_scores(
             self._model,
             batch_sum=self._batches.sums[i],
             feature_sum=self._batches.feature_sums[i],
-            batch_size=batch_size,
+            batch_size=self.config.batch_sizes[i],
         )
+
+    def _short_rows(self) -> NDArray[np.bool_]:
+        """Rows of the z map the improved location reads; fixed once the speed model is."""
+        assert self._model is not None
+        if self._location_rows is None:
+            self._location_rows = location_rows(
+                self.frequencies_hz,
+                f_b=self._bank.f_b,
+                f_c=self._bank.f_c,
+                speed_m_s=self._model.center_m_s,
+                footprint_m=self.config.location_footprint_m,
+            )
+        return self._location_rows
 
     def process(self, event: EventInput) -> EventResult:
         """Feed the next event (``sequence == next_sequence``); see the module notes."""
@@ -522,22 +539,11 @@ class Engine:
         cal = self._calibration
         points: list[IndicatorPoint] = []
         changes: list[AlarmChange] = []
-        rows = location_rows(
-            self.frequencies_hz,
-            f_b=self._bank.f_b,
-            f_c=self._bank.f_c,
-            speed_m_s=self._model.center_m_s,
-            footprint_m=cfg.location_footprint_m,
-        )
+        rows = self._short_rows()
         for i, b in enumerate(cfg.batch_sizes):
             if not batches.available(i):
                 continue
-            z_map = improved_scores(
-                self._model,
-                batch_sum=batches.sums[i],
-                feature_sum=batches.feature_sums[i],
-                batch_size=b,
-            )
+            z_map = self._batch_scores(i)
             t_imp = profile_from_scores(z_map)
             located = {
                 "paper": peak(
