@@ -3,11 +3,13 @@
 Each "line" is the blind test's bridge, vehicles and noise with another seed, so another rail
 profile and another approach length (drawn in 60-140 m) and exit length; 200 healthy events,
 the size of a baseline. Seed 5 adds a trigger jitter of ±0.02 s (±0.6 m at 29 m/s, one
-sleeper spacing) per record.
+sleeper spacing) per record, seed 33 one of ±0.01 s.
 
 Seeds 1-8 are the lines the sleeper-line estimator was developed on; seeds 9-24
 (``HELD_OUT_SEEDS``) were simulated only after it was fixed (commit of 2026-12-15) and measure
-it without that bias.
+it without that bias. Seeds 25-40 (``SECOND_HELD_OUT_SEEDS``) were simulated before anyone
+looked at them, to judge a change chosen on seeds 1-24 (a phase-aligned mean in place of the
+eigenvector; it did worse on them and was not adopted), so they measure the estimator afresh.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ from simulator.scenario import Scenario
 
 SEEDS = (1, 2, 3, 4, 5, 6, 7, 8)
 HELD_OUT_SEEDS = tuple(range(9, 25))
-JITTER_SEEDS_S = {5: 0.02}
+SECOND_HELD_OUT_SEEDS = tuple(range(25, 41))
+JITTER_SEEDS_S = {5: 0.02, 33: 0.01}
 
 
 def line_scenario(seed: int) -> Scenario:

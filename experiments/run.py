@@ -438,23 +438,26 @@ def blind_section(
 
 # ---------------------------------------------------------------------------- other lines
 def lines_section() -> list[str]:
-    """Bridge-end estimates on 24 more lines (random approach lengths), both estimators."""
-    from experiments.lines import HELD_OUT_SEEDS, JITTER_SEEDS_S, SEEDS
+    """Bridge-end estimates on 40 more lines (random approach lengths), both estimators."""
+    from experiments.lines import HELD_OUT_SEEDS, JITTER_SEEDS_S, SECOND_HELD_OUT_SEEDS, SEEDS
 
     rows = [
-        "## 7. Bridge ends on 24 more lines (random approach lengths)",
+        "## 7. Bridge ends on 40 more lines (random approach lengths)",
         "",
         "The blind test's bridge, vehicles and noise with other seeds: another rail profile, "
         "approach (60–140 m) and exit; 200 healthy events each. Error = estimate − truth of the "
         "bridge start [m]; the end is the start + 120 m. Seed 5 adds a trigger jitter of "
-        "±0.02 s per record. Seeds 1–8 are the lines the sleeper-line estimator was developed "
-        "on; seeds 9–24 were simulated after it was fixed, so they measure it without that "
-        "bias.",
+        "±0.02 s per record, seed 33 one of ±0.01 s. Seeds 1–8 are the lines the sleeper-line "
+        "estimator was developed on; seeds 9–24 were simulated after it was fixed, so they "
+        "measure it without that bias; seeds 25–40 were simulated and first looked at to judge "
+        "a change to it (a phase-aligned mean instead of the eigenvector, chosen on seeds 1–24, "
+        "which did worse on them and was not adopted: docs/algorithms.md §3a).",
         "",
     ]
     for title, seeds in (
         ("Development lines (seeds 1–8)", SEEDS),
         ("Held-out lines (seeds 9–24)", HELD_OUT_SEEDS),
+        ("Second held-out lines (seeds 25–40)", SECOND_HELD_OUT_SEEDS),
     ):
         rows += [
             f"### {title}",

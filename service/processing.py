@@ -564,6 +564,11 @@ class Processor:
         if existing is not None:
             session.delete(existing)
             session.flush()
+        # the baseline's own provenance: the engine settings plus how its ends and limits were
+        # found (estimator, the line's frequency and fit, the start's standard error, calibration)
+        data = dict(b.provenance)
+        data.setdefault("engine_version", Engine.ENGINE_VERSION)
+        prov_id = repository.provenance_id(session=session, data=data)
         repository.put_baseline(
             session=session,
             baseline=Baseline(

@@ -107,8 +107,16 @@ def line_candidates(
     *,
     n_lines: int,
     min_contrast: float,
+    clear_contrast: float = 100.0,
 ) -> list[_Candidate]:
-    """Narrow lines above the noise floor outside the band the profile fills (step 1)."""
+    """Narrow lines above the noise floor outside the band the profile fills (step 1).
+
+    A line standing ``clear_contrast`` times above both sides is a candidate wherever it lies:
+    on quiet records (little measurement noise) the floor is so low that the rail profile's
+    mixing products with the sleepers fill more than twice it around the line itself (measured
+    without noise: the line 800-1400 times above its sides; with the paper's 5 % noise no peak
+    stands more than 13 times above them).
+    """
     k_max = 0.8 * min(fs / (2.0 * v) for fs, v, _ in records)
     dk = float(k[1] - k[0])
     usable = k < k_max
@@ -123,7 +131,8 @@ def line_candidates(
     left = np.concatenate([np.full(h, np.inf), local[:-h]])
     right = np.concatenate([local[h:], np.full(h, np.inf)])
     contrast = power / np.maximum(np.maximum(left, right), floor)
-    eligible = usable & (smooth < 2.0 * floor) & (k > 10 * dk) & (contrast >= min_contrast)
+    quiet = (smooth < 2.0 * floor) | (contrast >= clear_contrast)
+    eligible = usable & quiet & (k > 10 * dk) & (contrast >= min_contrast)
     inner = eligible[1:-1] & (power[1:-1] >= power[:-2]) & (power[1:-1] >= power[2:])
     peaks = np.flatnonzero(inner) + 1
     chosen: list[int] = []
@@ -161,7 +170,10 @@ def line_along_track(
         im = gaussian_filter1d(z.imag, sigma, mode="nearest")
         pos = v * t
         z_all[i] = np.interp(xs, pos, re) + 1j * np.interp(xs, pos, im)
-    cov = (z_all.conj().T @ z_all) / len(records)
+    # cov[i, j] = mean over events of z(x_i) conj(z(x_j)): its leading eigenvector is s itself
+    # (the transposed product's is conj(s), whose δ shift below would run the wrong way and make
+    # the reported frequency k0 - δ instead of k0 + δ; the fit is the same either way)
+    cov = (z_all.T @ z_all.conj()) / len(records)
     n = cov.shape[0]
     lam, vec = eigh(cov, subset_by_index=[n - 1, n - 1])
     s = vec[:, 0] * math.sqrt(max(float(lam[0]), 0.0))

@@ -143,14 +143,17 @@ def _line_start_errors(seeds: tuple[int, ...]) -> dict[int, float]:
 def line_start_errors() -> dict[str, dict[int, float] | None]:
     """``development``: the eight lines the estimator was developed on (seeds 1–8; 1600 events,
     simulated here when not cached, about 1.5 min on 2 cores); ``held_out``: sixteen lines
-    simulated after it was fixed (seeds 9–24), only when cached (``make experiments``) or with
-    ``SCOURWATCH_SIMULATE=1``, else None."""
-    from experiments.lines import HELD_OUT_SEEDS, SEEDS, line_cached
+    simulated after it was fixed (seeds 9–24) and ``second_held_out`` (seeds 25–40), each only
+    when cached (``make experiments``) or with ``SCOURWATCH_SIMULATE=1``, else None."""
+    from experiments.lines import HELD_OUT_SEEDS, SECOND_HELD_OUT_SEEDS, SEEDS, line_cached
 
-    held_out = all(line_cached(s) for s in HELD_OUT_SEEDS) or _SIMULATE
+    def cached(seeds: tuple[int, ...]) -> dict[int, float] | None:
+        return _line_start_errors(seeds) if all(map(line_cached, seeds)) or _SIMULATE else None
+
     return {
         "development": _line_start_errors(SEEDS),
-        "held_out": _line_start_errors(HELD_OUT_SEEDS) if held_out else None,
+        "held_out": cached(HELD_OUT_SEEDS),
+        "second_held_out": cached(SECOND_HELD_OUT_SEEDS),
     }
 
 
@@ -180,16 +183,61 @@ def test_bridge_ends_on_sixteen_held_out_lines(
     assert np.sum(errs <= 3.0) >= 13, held_out
 
 
+def test_bridge_ends_on_sixteen_more_held_out_lines(
+    line_start_errors: dict[str, dict[int, float] | None],
+) -> None:
+    """Measured on a second set of unseen lines (seeds 25–40, seed 33 with ±0.01 s trigger
+    jitter): 12 of 16 within 1 m, all 16 within 3 m, median |error| 0.44 m, largest 2.32 m
+    (seed 37). Held at median ≤ 0.75 m and every line within 3 m so a regression fails."""
+    second = line_start_errors["second_held_out"]
+    _need(second is not None, "the second set of held-out lines (seeds 25–40)")
+    assert second is not None
+    errs = np.abs(list(second.values()))
+    assert np.median(errs) <= 0.75, second
+    assert errs.max() <= 3.0, second
+
+
+def test_without_measurement_noise_the_line_gives_the_start_within_half_a_metre() -> None:
+    """Why the estimate misses by metres on some lines: the paper's measurement noise (Eq. 7,
+    5 % of each record's standard deviation, white), not the track. The first 30 crossings of
+    seed 13's line (the held-out line 6.8 m off) simulated without noise: the sleeper line is a
+    clean box, the start within 0.5 m (measured +0.21 m, R² 0.97); the same records with the
+    paper's noise added: R² 0.40 and the start 18 m off."""
+    from experiments.lines import line_scenario
+    from simulator.dataset import EventSimulator
+    from service.detection.track_line import estimate_bridge_ends_track_line
+
+    sc = dataclasses.replace(line_scenario(13), noise_level=0.0)
+    sim = EventSimulator(sc)
+    records = []
+    for seq in range(1, 31):
+        ev, _ = sim.simulate(seq)
+        records.append((ev["sample_rate_hz"], ev["speed_m_s"], np.asarray(ev["accel_m_s2"])))
+    truth = sim.line.approach_m
+    clean = estimate_bridge_ends_track_line(records, length_m=sc.bridge_length_m)
+    assert clean is not None
+    assert abs(clean.start_m - truth) <= 0.5 and clean.fit_r2 >= 0.9, (clean.start_m, truth)
+    rng = np.random.default_rng(0)
+    noisy = [(fs, v, x + 0.05 * x.std() * rng.standard_normal(x.size)) for fs, v, x in records]
+    with_noise = estimate_bridge_ends_track_line(noisy, length_m=sc.bridge_length_m)
+    assert with_noise is None or with_noise.fit_r2 < clean.fit_r2 - 0.3
+
+
 @pytest.mark.xfail(
     strict=True,
-    reason="known gap: 7 of 8 development lines and 7 of 16 held-out lines are within 1 m "
-    "(worst 2.6 m and 6.8 m): the line's amplitude varies along the deck as much as it steps "
-    "at the ends, so the box fit's R² is flat over metres (docs/algorithms.md §3a)",
+    reason="known gap: 7 of 8 development lines and 19 of 32 held-out lines are within 1 m "
+    "(worst 2.6 m and 6.8 m): with 200 baseline events and the paper's 5 % noise the estimate "
+    "is noise-limited (noise-free records of the same lines give 0.2-0.35 m; "
+    "docs/algorithms.md §3a)",
 )
 def test_bridge_ends_within_1_m_on_every_line(
     line_start_errors: dict[str, dict[int, float] | None],
 ) -> None:
-    errors = {**(line_start_errors["development"] or {}), **(line_start_errors["held_out"] or {})}
+    errors = {
+        **(line_start_errors["development"] or {}),
+        **(line_start_errors["held_out"] or {}),
+        **(line_start_errors["second_held_out"] or {}),
+    }
     assert all(abs(e) <= 1.0 for e in errors.values()), errors
 
 
