@@ -9,7 +9,8 @@ rail is stiffer over a sleeper than between two), and on the deck the sleepers r
 support (here the under-sleeper pad on the deck instead of the subgrade, paper Table 4), which
 changes the amplitude and the phase of that line in the bogie's acceleration from the first
 sleeper on the deck on. The line lies above the rail profile's shortest wavelength, where the
-records are otherwise at the noise floor, so nothing else masks it.
+records hold only the measurement noise and weak products of the profile's response with the
+sleepers' period, so nothing fixed masks it.
 
 Algorithm (all from the baseline records, no frequency given by hand):
 
@@ -36,8 +37,10 @@ Algorithm (all from the baseline records, no frequency given by hand):
 
 It returns None (the caller falls back to the moduli box) when no candidate reaches
 ``min_fit_r2``: no track, a track whose support does not change on the deck, or records too
-short. Measured on nine of our simulated lines (200 healthy carriage events each, random
-approach lengths): eight within 1 m, one 2.6 m off (docs/algorithms.md §3, docs/results.md).
+short. Measured on our simulated lines (200 healthy carriage events each, random approach
+lengths): the blind test's 0.11 m off; 7 of the 8 development lines and 19 of 32 held-out lines
+within 1 m, 30 of the 32 within 3 m. The misses come from the measurement noise (the paper's
+5 %): noise-free records of the same lines give 0.26-0.40 m (docs/algorithms.md §3a).
 """
 
 from __future__ import annotations
@@ -111,11 +114,13 @@ def line_candidates(
 ) -> list[_Candidate]:
     """Narrow lines above the noise floor outside the band the profile fills (step 1).
 
-    A line standing ``clear_contrast`` times above both sides is a candidate wherever it lies:
-    on quiet records (little measurement noise) the floor is so low that the rail profile's
-    mixing products with the sleepers fill more than twice it around the line itself (measured
-    without noise: the line 800-1400 times above its sides; with the paper's 5 % noise no peak
-    stands more than 13 times above them).
+    A line standing ``clear_contrast`` times above both sides beyond the wavenumber below which
+    99 % of the records' power lies (the profile's response) is a candidate too: on quiet
+    records (little measurement noise) the floor is so low that the rail profile's mixing
+    products with the sleepers fill more than twice it around the line itself (measured without
+    noise: the line 800-1400 times above its sides, 99 % of the power below 0.49 cycles/m; with
+    the paper's 5 % noise no peak stands more than 13 times above them). Below that wavenumber a
+    narrow line is the profile's or the bridge's response, not the track's period.
     """
     k_max = 0.8 * min(fs / (2.0 * v) for fs, v, _ in records)
     dk = float(k[1] - k[0])
@@ -131,7 +136,9 @@ def line_candidates(
     left = np.concatenate([np.full(h, np.inf), local[:-h]])
     right = np.concatenate([local[h:], np.full(h, np.inf)])
     contrast = power / np.maximum(np.maximum(left, right), floor)
-    quiet = (smooth < 2.0 * floor) | (contrast >= clear_contrast)
+    cumulative = np.cumsum(np.where(usable, power, 0.0))
+    k_bulk = float(k[np.searchsorted(cumulative, 0.99 * cumulative[-1])])
+    quiet = (smooth < 2.0 * floor) | ((contrast >= clear_contrast) & (k > k_bulk))
     eligible = usable & quiet & (k > 10 * dk) & (contrast >= min_contrast)
     inner = eligible[1:-1] & (power[1:-1] >= power[:-2]) & (power[1:-1] >= power[2:])
     peaks = np.flatnonzero(inner) + 1

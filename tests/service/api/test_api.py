@@ -110,6 +110,11 @@ async def test_processing_gives_the_engine_results_on_stored_samples(api: Api) -
     base = (await api.client.get("/v1/bridges/b1/baseline", headers=api.auth("read"))).json()
     assert base["state"] == "established" and base["n_frequencies"] > 10
     assert base["provenance"]["wavelet"] == "cmor1.0-1.5"
+    # the baseline's provenance says how its ends and limits were found (the engine's own)
+    assert base["provenance"]["bridge_ends_method"] == "estimated"
+    assert base["provenance"]["bridge_ends_estimator"] in ("track-line", "moduli-box")
+    assert base["provenance"]["engine_version"] == Engine.ENGINE_VERSION
+    assert "calibration" in base["provenance"]
     # settings can no longer change once events are processed
     changed = {**BRIDGE, "batch_sizes": [5, 20]}
     r = await api.client.put("/v1/bridges/b1", json=changed, headers=api.auth())

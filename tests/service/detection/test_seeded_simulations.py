@@ -201,11 +201,11 @@ def test_without_measurement_noise_the_line_gives_the_start_within_half_a_metre(
     """Why the estimate misses by metres on some lines: the paper's measurement noise (Eq. 7,
     5 % of each record's standard deviation, white), not the track. The first 30 crossings of
     seed 13's line (the held-out line 6.8 m off) simulated without noise: the sleeper line is a
-    clean box, the start within 0.5 m (measured +0.21 m, R² 0.97); the same records with the
-    paper's noise added: R² 0.40 and the start 18 m off."""
+    clean box, the start within 0.5 m (measured +0.28 m, R² 0.97); the same records with the
+    paper's noise added: R² 0.46 and the start 1.4 m off."""
     from experiments.lines import line_scenario
-    from simulator.dataset import EventSimulator
     from service.detection.track_line import estimate_bridge_ends_track_line
+    from simulator.dataset import EventSimulator
 
     sc = dataclasses.replace(line_scenario(13), noise_level=0.0)
     sim = EventSimulator(sc)
@@ -227,7 +227,7 @@ def test_without_measurement_noise_the_line_gives_the_start_within_half_a_metre(
     strict=True,
     reason="known gap: 7 of 8 development lines and 19 of 32 held-out lines are within 1 m "
     "(worst 2.6 m and 6.8 m): with 200 baseline events and the paper's 5 % noise the estimate "
-    "is noise-limited (noise-free records of the same lines give 0.2-0.35 m; "
+    "is noise-limited (noise-free records of the same lines give 0.26-0.40 m; "
     "docs/algorithms.md §3a)",
 )
 def test_bridge_ends_within_1_m_on_every_line(
