@@ -52,7 +52,9 @@ def test_the_bridge_ends_come_from_the_line_within_half_a_metre(approach_m: floa
     records = [_record(rng, approach_m=approach_m) for _ in range(120)]
     ends = estimate_bridge_ends_track_line(records, length_m=120.0)
     assert ends is not None
-    assert abs(ends.line_cycles_per_m - 1 / SPACING_M) < 0.005
+    # the reported frequency is the one the fit used, to within one δ step (a tenth of a bin):
+    # measured 0.7e-4 and 1.2e-4 cycles/m (the conjugate eigenvector's gave 7-8e-4)
+    assert abs(ends.line_cycles_per_m - 1 / SPACING_M) < 3e-4
     assert abs(ends.start_m - approach_m) < 0.5
     assert abs(ends.end_m - (approach_m + 120.0)) < 0.5
     assert ends.fit_r2 > 0.5
