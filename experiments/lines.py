@@ -38,6 +38,17 @@ def line_scenario(seed: int) -> Scenario:
     )
 
 
+#: Lines simulated again without measurement noise (``noise_free_dataset``): what the noise
+#: costs the bridge-start estimate (docs/results.md §7b).
+NOISE_FREE_SEEDS = (6, 13, 20, 22)
+
+
+def noise_free_dataset(seed: int) -> tuple[Path, Path]:
+    """The same line, vehicles and events without the paper's measurement noise (E_p = 0)."""
+    sc = dataclasses.replace(line_scenario(seed), noise_level=0.0)
+    return ds.dataset(sc, label=f"{line_label(seed)}-noise-free")
+
+
 def line_label(seed: int) -> str:
     return f"seed{seed}-jitter" if seed in JITTER_SEEDS_S else f"seed{seed}"
 

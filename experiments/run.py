@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -522,6 +523,60 @@ def _line_row(seed: int, *, jitter: bool) -> tuple[str, float | None]:
     )
 
 
+NOISE_LEVELS = (0.0, 0.01, 0.02, 0.05)
+NOISE_DRAWS = 5
+
+
+def noise_section() -> list[str]:
+    """§7b: the bridge-start error against the measurement noise, on noise-free records."""
+    from experiments.lines import NOISE_FREE_SEEDS, noise_free_dataset
+    from service.detection.track_line import estimate_bridge_ends_track_line
+
+    rng = np.random.default_rng(2026)
+    errors: dict[float, list[float]] = {lvl: [] for lvl in NOISE_LEVELS}
+    clean_rows = []
+    for seed in NOISE_FREE_SEEDS:
+        d, a = noise_free_dataset(seed)
+        answer = read_answer(a)
+        truth = float(answer["bridge_start_m"])
+        length = float(answer["bridge_length_m"])
+        records = [
+            (float(ev["sample_rate_hz"]), float(ev["speed_m_s"]), np.asarray(ev["accel_m_s2"]))
+            for ev in iter_events(d)
+        ]
+        for lvl in NOISE_LEVELS:
+            for _ in range(1 if lvl == 0 else NOISE_DRAWS):
+                # Eq. 7: white, E_p times each record's standard deviation
+                noisy = [
+                    (fs, v, x + lvl * float(np.std(x)) * rng.standard_normal(x.size))
+                    for fs, v, x in records
+                ]
+                ends = estimate_bridge_ends_track_line(noisy, length_m=length)
+                err = math.inf if ends is None else ends.start_m - truth
+                errors[lvl].append(err)
+                if lvl == 0:
+                    assert ends is not None
+                    clean_rows.append(f"{seed}: {err:+.2f} m (R² {ends.fit_r2:.2f})")
+    rows = [
+        "### 7b. What the sensor's noise costs",
+        "",
+        f"Seeds {', '.join(map(str, NOISE_FREE_SEEDS))} simulated again without measurement "
+        "noise (the same vehicles and speeds), then fresh white noise at `E_p` of Eq. 7 "
+        f"added, {NOISE_DRAWS} draws per line and level; 200 events each, the sleeper-line "
+        "estimate of the start. Without noise: " + "; ".join(clean_rows) + ".",
+        "",
+        "| noise `E_p` | estimates | RMS error [m] | within 1 m | largest [m] |",
+        "| ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for lvl, errs in errors.items():
+        e = np.abs(errs)
+        rows.append(
+            f"| {lvl:.0%} | {e.size} | {math.sqrt(float(np.mean(e**2))):.2f} | "
+            f"{int(np.sum(e <= 1.0))} of {e.size} | {e.max():.2f} |"
+        )
+    return [*rows, ""]
+
+
 # ---------------------------------------------------------------------------- §5.3 grid
 def _grid_runs(
     geometry: BridgeGeometry,
@@ -874,6 +929,7 @@ def main(argv: list[str] | None = None) -> None:
         ("healthy run", healthy),
         ("§5.3 grid", grid),
         ("other lines", lambda: [] if args.skip_lines else lines_section()),
+        ("noise", lambda: [] if args.skip_lines else noise_section()),
     ]
     with Progress(
         TextColumn("{task.description}"),
