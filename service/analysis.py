@@ -9,7 +9,6 @@ so the results are bit-identical to a replay), and collects the alarms and the S
 from __future__ import annotations
 
 import json
-import statistics
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ from service.detection.pipeline import (
     EngineConfig,
     EventInput,
     EventResult,
+    OpenAlarm,
 )
 from service.scoring import score
 
@@ -64,7 +64,6 @@ class ResultCollector:
         self.series: dict[str, dict[str, Any]] = {}
         self.alarms: list[dict[str, Any]] = []
         self._open: dict[tuple[int, str], dict[str, Any]] = {}
-        self._open_locs: dict[tuple[int, str], list[float]] = {}
 
     def add(self, result: EventResult) -> None:
         self.events += 1
@@ -89,8 +88,6 @@ class ResultCollector:
             s["location_m"].append(p.location_m)
             if p.limit is not None:
                 s["limit"] = p.limit
-            if p.indicator == self.indicator and (p.batch_size, p.chart) in self._open:
-                self._open_locs[(p.batch_size, p.chart)].append(p.location_m)
         for c in result.alarm_changes:
             self._change(c)
 
@@ -110,21 +107,21 @@ class ResultCollector:
             }
             self.alarms.append(entry)
             self._open[key] = entry
-            self._open_locs[key] = []
         else:
             entry = self._open.pop(key)
-            self._open_locs.pop(key, None)
             entry["cleared_at_sequence"] = c.sequence
             entry["location_m"] = c.location_m
             entry["nearest_pier_m"] = c.nearest_pier_m
 
-    def finish(self, nearest_pier: Callable[[float], float | None]) -> None:
-        """Give still-open alarms the robust location over their points so far."""
-        for key, entry in self._open.items():
-            locs = self._open_locs.get(key) or [entry["location_m"]]
-            loc = float(statistics.median(locs))
-            entry["location_m"] = loc
-            entry["nearest_pier_m"] = nearest_pier(loc)
+    def finish(self, open_alarms: Iterable[OpenAlarm]) -> None:
+        """Give still-open alarms the engine's robust location: the median over their
+        out-of-control batches since the raise (what the live service stores, and what a
+        clearing reports)."""
+        for a in open_alarms:
+            entry = self._open.get((a.batch_size, a.chart))
+            if entry is not None and entry["raised_at_sequence"] == a.raised_at_sequence:
+                entry["location_m"] = a.location_m
+                entry["nearest_pier_m"] = a.nearest_pier_m
 
 
 def analyze_events(
@@ -142,11 +139,7 @@ def analyze_events(
         if progress is not None:
             progress(1)
 
-    def nearest(loc: float) -> float | None:
-        piers = geometry.pier_positions_m
-        return float(min(piers, key=lambda p: (abs(p - loc), p))) if piers else None
-
-    collector.finish(nearest)
+    collector.finish(engine.open_alarms())
     ends = engine.bridge_ends_m
     result: dict[str, Any] = {
         "bridge_start_m": ends[0] if ends else None,

@@ -37,7 +37,7 @@ import json
 import threading
 import uuid
 from bisect import bisect_right
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,6 +51,7 @@ from service.detection.pipeline import (
     EngineConfig,
     EventInput,
     EventResult,
+    OpenAlarm,
     engine_provenance,
     validate_config,
 )
@@ -425,7 +426,13 @@ class Processor:
                     self._cache.pop(bridge_id, None)
                     notes = self._persist(bridge, start, outcomes, None, halted=halted)
                 else:
-                    notes = self._persist(bridge, start, outcomes, engine)
+                    open_now = [
+                        dataclasses.replace(
+                            a, raised_at_sequence=to_wire(a.raised_at_sequence, skipped)
+                        )
+                        for a in engine.open_alarms()
+                    ]
+                    notes = self._persist(bridge, start, outcomes, engine, open_alarms=open_now)
             except BaseException:
                 self._cache.pop(bridge_id, None)
                 raise
@@ -475,12 +482,15 @@ class Processor:
         engine: Engine | None,
         *,
         halted: str | None = None,
+        open_alarms: Sequence[OpenAlarm] = (),
     ) -> list[AlarmNote] | None:
         """Write the outcomes and advance ``processed_through_sequence``, atomically.
 
         ``engine`` is checkpointed now and then (``None``: never); ``halted`` is stored as the
-        processing row's ``last_error``. Returns the alarm changes written, or ``None`` when
-        another worker got there first (nothing written).
+        processing row's ``last_error``; each of ``open_alarms`` (wire sequences) moves its
+        stored alarm to the robust location over the batches since it was raised. Returns the
+        alarm changes written, or ``None`` when another worker got there first (nothing
+        written).
         """
         last = outcomes[-1].sequence if outcomes else start
         with self.db.write() as session:
@@ -537,6 +547,8 @@ class Processor:
                     note = self._store_change(session, bridge, change, event, prov_id, cursor + i)
                     if note is not None:
                         notes.append(note)
+            for a in open_alarms:
+                self._relocate(session, bridge, a)
             proc.processed_through_sequence = last
             proc.updated_at = repository.utcnow()
             proc.lease_until = repository.utcnow() + dt.timedelta(seconds=self.lease_s)
@@ -591,14 +603,33 @@ class Processor:
         )
 
     @staticmethod
+    def _relocate(session: Any, bridge: Bridge, a: OpenAlarm) -> None:
+        """An active alarm's location follows the batches since it was raised (no feed change:
+        the feed's snapshots keep the location each change reported)."""
+        alarm = repository.find_episode(
+            session=session,
+            bridge_id=bridge.id,
+            batch_size=a.batch_size,
+            indicator=a.indicator,
+            chart=a.chart,
+            raised_at_sequence=a.raised_at_sequence,
+        )
+        if alarm is None or alarm.engine_state != "active" or alarm.location_m == a.location_m:
+            return
+        alarm.location_m = float(a.location_m)
+        alarm.nearest_pier_m = None if a.nearest_pier_m is None else float(a.nearest_pier_m)
+        alarm.annotations = {
+            **alarm.annotations,
+            "summary": f"Possible scour on {bridge.name}: {_where(a.location_m, a.nearest_pier_m)}",
+        }
+
+    @staticmethod
     def _store_change(
         session: Any, bridge: Bridge, change: Any, event: Event, prov_id: int, cursor: int
     ) -> AlarmNote | None:
         if change.kind == "raised":
             pier = None if change.nearest_pier_m is None else float(change.nearest_pier_m)
-            where = f"{float(change.location_m):.1f} m from the bridge start"
-            if pier is not None:
-                where += f", nearest pier at {pier:g} m"
+            where = _where(change.location_m, pier)
             alarm = Alarm(
                 bridge_id=bridge.id,
                 fingerprint=fingerprint(
@@ -671,6 +702,13 @@ class Processor:
             location_m=float(alarm.location_m),
             nearest_pier_m=alarm.nearest_pier_m,
         )
+
+
+def _where(location_m: float, nearest_pier_m: float | None) -> str:
+    where = f"{float(location_m):.1f} m from the bridge start"
+    if nearest_pier_m is not None:
+        where += f", nearest pier at {float(nearest_pier_m):g} m"
+    return where
 
 
 def to_engine(sequence: int, skipped: list[int]) -> int:

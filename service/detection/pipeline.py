@@ -144,6 +144,18 @@ class AlarmChange:
 
 
 @dataclass(frozen=True)
+class OpenAlarm:
+    """A chart out of control now: its robust location over the batches since it was raised."""
+
+    batch_size: int
+    indicator: str
+    chart: str
+    raised_at_sequence: int
+    location_m: float
+    nearest_pier_m: float | None
+
+
+@dataclass(frozen=True)
 class EventResult:
     sequence: int
     baseline: BaselineResult | None
@@ -260,6 +272,26 @@ class Engine:
     @property
     def next_sequence(self) -> int:
         return self._next
+
+    def open_alarms(self) -> list[OpenAlarm]:
+        """Every chart out of control now, located as its clearing will be: the median of the
+        locations of its out-of-control batches since it was raised (the issue's "robust over
+        the batches since the alarm began"); the raise itself reports the first batch only."""
+        out = []
+        for (b, chart), st in sorted(self._alarms.items()):
+            if st.active and st.locations:
+                loc = float(statistics.median(st.locations))
+                out.append(
+                    OpenAlarm(
+                        batch_size=b,
+                        indicator=self.config.indicator,
+                        chart=chart,
+                        raised_at_sequence=st.raised_at,
+                        location_m=loc,
+                        nearest_pier_m=self._nearest_pier(loc),
+                    )
+                )
+        return out
 
     @property
     def positions_m(self) -> NDArray[np.float64]:

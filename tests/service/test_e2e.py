@@ -231,7 +231,9 @@ def _series(url: str, token: str, bridge_id: str, batch_sizes: list[int]) -> dic
 
 
 def _alarms(url: str, token: str, bridge_id: str) -> list[tuple[Any, ...]]:
-    """Alarm episodes from the feed: (batch, chart, indicator, raised, cleared, si, limit)."""
+    """Alarm episodes from the feed: (batch, chart, indicator, raised, cleared, si, limit,
+    location, nearest pier), the location as the alarm holds it now (an open alarm's follows
+    its out-of-control batches)."""
     h = {"Authorization": f"Bearer {token}"}
     feed = httpx.get(
         f"{url}/v1/alarms?bridge_id={bridge_id}&limit=1000", headers=h, timeout=30
@@ -239,7 +241,12 @@ def _alarms(url: str, token: str, bridge_id: str) -> list[tuple[Any, ...]]:
     episodes: dict[int, dict[str, Any]] = {}
     for c in feed["changes"]:
         a = c["alarm"]
-        episodes[a["id"]] = a
+        now = httpx.get(f"{url}/v1/alarms/{a['id']}", headers=h, timeout=30).json()
+        episodes[a["id"]] = {
+            **a,
+            "location_m": now["location_m"],
+            "nearest_pier_m": now["nearest_pier_m"],
+        }
     return sorted(
         (
             int(a["labels"]["batch_size"]),
@@ -249,6 +256,8 @@ def _alarms(url: str, token: str, bridge_id: str) -> list[tuple[Any, ...]]:
             a["cleared_at_sequence"],
             a["si"],
             a["limit"],
+            a["location_m"],
+            a["nearest_pier_m"],
         )
         for a in episodes.values()
     )
@@ -277,6 +286,8 @@ def assert_service_equals_offline(
             a["cleared_at_sequence"],
             a["si"],
             a["limit"],
+            a["location_m"],
+            a["nearest_pier_m"],
         )
         for a in offline["alarms"]
     )
@@ -354,6 +365,8 @@ def _compare(url: str, token: str, bridge_id: str, reference: dict[str, Any]) ->
             a["cleared_at_sequence"],
             a["si"],
             a["limit"],
+            a["location_m"],
+            a["nearest_pier_m"],
         )
         for a in reference["alarms"]
     )

@@ -242,3 +242,42 @@ def test_a_bad_location_footprint_names_the_field() -> None:
     with pytest.raises(DetectionInputError) as err:
         Engine(GEOMETRY, dataclasses.replace(SMALL, location_footprint_m=0.0))
     assert err.value.field == "location_footprint_m"
+
+
+def test_an_open_alarm_is_located_at_the_median_of_its_out_of_control_batches(
+    make_event: Callable[..., EventInput],
+) -> None:
+    """``Engine.open_alarms()``: every chart out of control now, at the median location of its
+    batches above the limit since the raise (what a clearing would report, what the service
+    stores on the open alarm)."""
+    rng = np.random.default_rng(11)
+    events = [make_event(k, rng, scour=1.0 if k >= 45 else 0.0) for k in range(1, 101)]
+    eng = Engine(GEOMETRY, SMALL)
+    raised: dict[tuple[int, str], int] = {}
+    above: dict[tuple[int, str], list[float]] = {}
+    for e in events:
+        r = eng.process(e)
+        for c in r.alarm_changes:
+            key = (c.batch_size, c.chart)
+            if c.kind == "raised":
+                raised[key] = c.raised_at_sequence
+                above[key] = []
+            else:
+                raised.pop(key)
+        for p in r.points:
+            key = (p.batch_size, p.chart)
+            if p.indicator == SMALL.indicator and key in raised and p.limit is not None:
+                if p.si > p.limit:
+                    above[key].append(p.location_m)
+    opened = eng.open_alarms()
+    assert opened, "the synthetic scour raises alarms that stay open"
+    assert {(a.batch_size, a.chart) for a in opened} == set(raised)
+    for a in opened:
+        key = (a.batch_size, a.chart)
+        assert a.raised_at_sequence == raised[key]
+        assert a.indicator == SMALL.indicator
+        assert a.location_m == pytest.approx(float(np.median(above[key])))
+        assert a.nearest_pier_m == min(
+            GEOMETRY.pier_positions_m, key=lambda q: abs(q - a.location_m)
+        )
+    assert Engine.restore(eng.snapshot()).open_alarms() == opened
