@@ -57,8 +57,7 @@ def event_input(event: dict[str, Any]) -> EventInput:
 class ResultCollector:
     """Accumulates EventResults into the ``--json`` dict (alarm episodes and S.I. series)."""
 
-    def __init__(self, *, indicator: str) -> None:
-        self.indicator = indicator
+    def __init__(self) -> None:
         self.events = 0
         self.baseline: Any = None
         self.series: dict[str, dict[str, Any]] = {}
@@ -133,7 +132,7 @@ def analyze_events(
 ) -> tuple[dict[str, Any], Engine]:
     """Run the engine over wire events; return the result dict (without score) and the engine."""
     engine = Engine(geometry, config)
-    collector = ResultCollector(indicator=config.indicator)
+    collector = ResultCollector()
     for ev in events:
         collector.add(engine.process(event_input(ev)))
         if progress is not None:

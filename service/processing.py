@@ -46,6 +46,7 @@ from numpy.typing import NDArray
 
 from service.detection.errors import DetectionInputError
 from service.detection.pipeline import (
+    AlarmChange,
     BridgeGeometry,
     Engine,
     EngineConfig,
@@ -606,22 +607,10 @@ class Processor:
     def _relocate(session: Any, bridge: Bridge, a: OpenAlarm) -> None:
         """An active alarm's location follows the batches since it was raised (no feed change:
         the feed's snapshots keep the location each change reported)."""
-        alarm = repository.find_episode(
-            session=session,
-            bridge_id=bridge.id,
-            batch_size=a.batch_size,
-            indicator=a.indicator,
-            chart=a.chart,
-            raised_at_sequence=a.raised_at_sequence,
-        )
+        alarm = _episode(session, bridge, a)
         if alarm is None or alarm.engine_state != "active" or alarm.location_m == a.location_m:
             return
-        alarm.location_m = float(a.location_m)
-        alarm.nearest_pier_m = None if a.nearest_pier_m is None else float(a.nearest_pier_m)
-        alarm.annotations = {
-            **alarm.annotations,
-            "summary": f"Possible scour on {bridge.name}: {_where(a.location_m, a.nearest_pier_m)}",
-        }
+        _locate(alarm, bridge, a.location_m, a.nearest_pier_m)
 
     @staticmethod
     def _store_change(
@@ -629,7 +618,6 @@ class Processor:
     ) -> AlarmNote | None:
         if change.kind == "raised":
             pier = None if change.nearest_pier_m is None else float(change.nearest_pier_m)
-            where = _where(change.location_m, pier)
             alarm = Alarm(
                 bridge_id=bridge.id,
                 fingerprint=fingerprint(
@@ -652,7 +640,7 @@ class Processor:
                 location_m=float(change.location_m),
                 nearest_pier_m=pier,
                 annotations={
-                    "summary": f"Possible scour on {bridge.name}: {where}",
+                    "summary": _summary(bridge, change.location_m, pier),
                     "description": (
                         f"{change.indicator} scour indicator ({change.chart} chart, batches of "
                         f"{change.batch_size} events) {float(change.si):.4g} above its control "
@@ -665,24 +653,14 @@ class Processor:
             session.add(alarm)
             session.flush()
         else:
-            found = repository.find_episode(
-                session=session,
-                bridge_id=bridge.id,
-                batch_size=change.batch_size,
-                indicator=change.indicator,
-                chart=change.chart,
-                raised_at_sequence=change.raised_at_sequence,
-            )
+            found = _episode(session, bridge, change)
             if found is None:
                 return None
             alarm = found
             alarm.engine_state = "cleared"
             alarm.cleared_at_sequence = change.sequence
             # the robust location over the whole episode (as ``scourwatch analyze`` reports)
-            alarm.location_m = float(change.location_m)
-            alarm.nearest_pier_m = (
-                None if change.nearest_pier_m is None else float(change.nearest_pier_m)
-            )
+            _locate(alarm, bridge, change.location_m, change.nearest_pier_m)
             session.flush()
         repository.add_alarm_change(
             session=session,
@@ -704,11 +682,34 @@ class Processor:
         )
 
 
-def _where(location_m: float, nearest_pier_m: float | None) -> str:
+def _summary(bridge: Bridge, location_m: float, nearest_pier_m: float | None) -> str:
+    """An alarm's one-line summary; the location [m from the bridge start], the pier [m]."""
     where = f"{float(location_m):.1f} m from the bridge start"
     if nearest_pier_m is not None:
         where += f", nearest pier at {float(nearest_pier_m):g} m"
-    return where
+    return f"Possible scour on {bridge.name}: {where}"
+
+
+def _episode(session: Any, bridge: Bridge, key: AlarmChange | OpenAlarm) -> Alarm | None:
+    """The stored alarm of one engine episode (chart, batch size, raised-at sequence)."""
+    return repository.find_episode(
+        session=session,
+        bridge_id=bridge.id,
+        batch_size=key.batch_size,
+        indicator=key.indicator,
+        chart=key.chart,
+        raised_at_sequence=key.raised_at_sequence,
+    )
+
+
+def _locate(alarm: Alarm, bridge: Bridge, location_m: float, nearest_pier_m: float | None) -> None:
+    """Move an alarm to a location [m from the bridge start], its summary with it."""
+    alarm.location_m = float(location_m)
+    alarm.nearest_pier_m = None if nearest_pier_m is None else float(nearest_pier_m)
+    alarm.annotations = {
+        **alarm.annotations,
+        "summary": _summary(bridge, location_m, nearest_pier_m),
+    }
 
 
 def to_engine(sequence: int, skipped: list[int]) -> int:

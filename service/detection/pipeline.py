@@ -280,7 +280,7 @@ class Engine:
         out = []
         for (b, chart), st in sorted(self._alarms.items()):
             if st.active and st.locations:
-                loc = float(statistics.median(st.locations))
+                loc = self._robust_location_m(st, st.locations[0])
                 out.append(
                     OpenAlarm(
                         batch_size=b,
@@ -612,8 +612,13 @@ class Engine:
             return None
         return float(min(piers, key=lambda p: (abs(p - location_m), p)))
 
+    @staticmethod
+    def _robust_location_m(state: _Alarm, fallback_m: float) -> float:
+        """Median location [m from the bridge start] of an episode's out-of-control batches."""
+        return float(statistics.median(state.locations)) if state.locations else fallback_m
+
     def _change(self, kind: str, pt: IndicatorPoint, state: _Alarm) -> AlarmChange:
-        loc = float(statistics.median(state.locations)) if state.locations else pt.location_m
+        loc = self._robust_location_m(state, pt.location_m)
         assert pt.limit is not None
         return AlarmChange(
             kind=kind,
