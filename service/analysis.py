@@ -45,12 +45,13 @@ def geometry_from_manifest(manifest: dict[str, Any]) -> BridgeGeometry:
 
 
 def event_input(event: dict[str, Any]) -> EventInput:
-    """A wire event dict as an :class:`EventInput`."""
+    """A wire event dict as an :class:`EventInput`, its samples at the precision the service
+    stores them (float32, widened to float64), so that the offline result is the service's."""
     return EventInput(
         sequence=int(event["sequence"]),
         sample_rate_hz=float(event["sample_rate_hz"]),
         speed_m_s=float(event["speed_m_s"]),
-        accel_m_s2=np.asarray(event["accel_m_s2"], dtype=np.float64),
+        accel_m_s2=np.asarray(event["accel_m_s2"], dtype=np.float32).astype(np.float64),
     )
 
 

@@ -7,6 +7,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -155,3 +156,15 @@ def test_bridge_start_beyond_the_records_names_the_field(
     assert "field 'bridge.bridge_start_m'" in result.output
     assert "baseline records cover" in result.output
     assert "Traceback" not in result.output
+
+
+def test_offline_reads_samples_at_the_precision_the_service_stores() -> None:
+    """``analyze`` gives the service's result on the same dataset: it reads every sample as the
+    service stores it (float32, widened to float64), not at the dataset's printed precision."""
+    from service.analysis import event_input
+
+    x = [0.1234567891, -1.0 / 3.0, 2.5e-8]
+    got = event_input({"sequence": 1, "sample_rate_hz": 400.0, "speed_m_s": 29.0, "accel_m_s2": x})
+    assert got.accel_m_s2.dtype == np.float64
+    assert got.accel_m_s2.tolist() == [float(np.float32(v)) for v in x]
+    assert got.accel_m_s2.tolist() != x

@@ -85,18 +85,6 @@ def _events(data: Path) -> list[dict[str, Any]]:
         return [json.loads(line) for line in fh if line.strip()]
 
 
-def _float32_copy(data: Path, out: Path) -> Path:
-    """The dataset as the service stores it: every sample rounded to float32."""
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "manifest.json").write_bytes((data / "manifest.json").read_bytes())
-    with gzip.open(out / "events.jsonl.gz", "wt", encoding="utf-8") as fh:
-        for ev in _events(data):
-            x = np.asarray(ev["accel_m_s2"], dtype=np.float32).astype(np.float64)
-            ev["accel_m_s2"] = [float(v) for v in x]
-            fh.write(json.dumps(ev) + "\n")
-    return out
-
-
 # --- a real server ------------------------------------------------------------------------
 
 
@@ -305,9 +293,7 @@ def test_replay_over_http_equals_scourwatch_analyze(
     status = _wait_processed(server.url, token, "qc", 240)
     assert status["lost_sequences"] == [] and status["baseline_state"] == "established"
 
-    offline = json.loads(
-        _run("analyze", str(_float32_copy(data, tmp_path / "f32")), "--json", "--quiet")
-    )
+    offline = json.loads(_run("analyze", str(data), "--json", "--quiet"))
     assert_service_equals_offline(server.url, token, "qc", offline)
     assert status["bridge_ends"]["bridge_start_m"] == offline["bridge_start_m"]
     # resumable: a second replay stores nothing new
@@ -316,20 +302,16 @@ def test_replay_over_http_equals_scourwatch_analyze(
 
 
 def _reference(events: list[dict[str, Any]], manifest: dict[str, Any]) -> dict[str, Any]:
-    """An uninterrupted in-process run of the same engine on the float32-rounded samples."""
+    """An uninterrupted in-process run of the same engine (offline, as ``analyze`` reads)."""
     from service.analysis import analyze_events, geometry_from_manifest
     from service.detection.pipeline import EngineConfig
 
-    rounded = []
-    for ev in events:
-        x = np.asarray(ev["accel_m_s2"], dtype=np.float32).astype(np.float64)
-        rounded.append({**ev, "accel_m_s2": x})
     config = EngineConfig(
         baseline_events=SMALL_ENGINE["baseline_events"],
         batch_sizes=tuple(SMALL_ENGINE["batch_sizes"]),
         **SMALL_ENGINE["engine_options"],
     )
-    result, _ = analyze_events(rounded, geometry=geometry_from_manifest(manifest), config=config)
+    result, _ = analyze_events(events, geometry=geometry_from_manifest(manifest), config=config)
     return result
 
 

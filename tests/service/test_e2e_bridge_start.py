@@ -1,6 +1,6 @@
 """End to end with a known bridge start: a dataset whose manifest gives ``bridge.bridge_start_m``
 replayed into ``scourwatch serve`` (real uvicorn, SQLite) gives exactly what ``scourwatch
-analyze`` gives offline on the stored (float32) samples, and both use the given start.
+analyze`` gives offline on the same dataset, and both use the given start.
 
 A small synthetic dataset keeps it short (the simulated blind test without a given start is
 ``test_e2e.test_replay_over_http_equals_scourwatch_analyze``, whose helpers this reuses)."""
@@ -14,7 +14,6 @@ from typing import Any
 
 import pytest
 from test_e2e import (
-    _float32_copy,
     _run,
     _wait_processed,
     assert_service_equals_offline,
@@ -71,9 +70,7 @@ def test_replay_with_a_given_bridge_start_equals_analyze(
         "method": "given",
     }
 
-    offline = json.loads(
-        _run("analyze", str(_float32_copy(data, tmp_path / "f32")), "--json", "--quiet")
-    )
+    offline = json.loads(_run("analyze", str(data), "--json", "--quiet"))
     assert offline["bridge_ends_method"] == "given"
     assert offline["bridge_start_m"] == status["bridge_ends"]["bridge_start_m"]
     assert offline["bridge_end_m"] == status["bridge_ends"]["bridge_end_m"]
