@@ -13,6 +13,7 @@ import anyio.to_thread
 from fastapi import APIRouter, Depends, Header, Path, Query, Request
 from fastapi.responses import StreamingResponse
 
+from service.api.body import optional_json_body
 from service.auth import Principal, require_admin, require_read
 from service.errors import ConflictError, NotFoundError
 from service.processing import alarm_document
@@ -39,6 +40,11 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
         409: "Not possible in this state",
         422: "Invalid parameters",
     }.items()
+}
+_ACTION_ERRORS: dict[int | str, dict[str, Any]] = {
+    **_ERRORS,
+    400: {"description": "Malformed JSON", "content": {"application/problem+json": {}}},
+    415: {"description": "Wrong Content-Type", "content": {"application/problem+json": {}}},
 }
 
 
@@ -251,13 +257,14 @@ AlarmId = Annotated[int, Path(ge=1, le=2**62, description="Alarm id.")]
 @router.post(
     "/{alarm_id}/ack",
     response_model=AlarmOut,
-    responses=_ERRORS,
+    responses=_ACTION_ERRORS,
     summary="Acknowledge an alarm (admin)",
 )
 async def ack_alarm(
     alarm_id: AlarmId,
     request: Request,
     principal: Annotated[Principal, Depends(require_admin)],
+    _json: Annotated[None, Depends(optional_json_body)],
     body: AlarmAction | None = None,
 ) -> AlarmOut:
     """Acknowledge: someone is looking. The alarm stays open."""
@@ -270,13 +277,14 @@ async def ack_alarm(
 @router.post(
     "/{alarm_id}/resolve",
     response_model=AlarmOut,
-    responses=_ERRORS,
+    responses=_ACTION_ERRORS,
     summary="Resolve an alarm (admin)",
 )
 async def resolve_alarm(
     alarm_id: AlarmId,
     request: Request,
     principal: Annotated[Principal, Depends(require_admin)],
+    _json: Annotated[None, Depends(optional_json_body)],
     body: AlarmAction | None = None,
 ) -> AlarmOut:
     """Resolve: a person checked the bridge. Scour does not heal itself, so only this ends an

@@ -26,6 +26,22 @@ def require_media_type(request: Request, allowed: tuple[str, ...]) -> str:
     )
 
 
+async def json_body(request: Request) -> None:
+    """Dependency of the routes whose body is JSON: 415 for any other (or no) Content-Type.
+
+    Declare it after the route's auth dependency, so that 401/403 come first; FastAPI calls it
+    before it validates the body, so a JSON body sent as ``text/plain`` is a 415, not a 422.
+    """
+    require_media_type(request, JSON_TYPES)
+
+
+async def optional_json_body(request: Request) -> None:
+    """Like :func:`json_body` for routes whose body is optional: a request without a body needs
+    no Content-Type; one with a body must declare it as JSON."""
+    if await request.body():
+        require_media_type(request, JSON_TYPES)
+
+
 async def read_limited(request: Request, *, limit_bytes: int) -> bytes:
     """The whole body, or 413 as soon as it exceeds ``limit_bytes`` (Content-Length or not)."""
     declared = request.headers.get("content-length")

@@ -11,7 +11,13 @@ from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from sqlalchemy.orm import Session
 
 from service.api import ingest
-from service.api.body import JSON_TYPES, NDJSON_TYPES, read_limited, require_media_type
+from service.api.body import (
+    JSON_TYPES,
+    NDJSON_TYPES,
+    json_body,
+    read_limited,
+    require_media_type,
+)
 from service.auth import Principal, require_admin, require_ingest, require_read
 from service.errors import (
     ConflictError,
@@ -231,6 +237,7 @@ async def put_bridge(
     request: Request,
     response: Response,
     _p: Annotated[Principal, Depends(require_admin)],
+    _json: Annotated[None, Depends(json_body)],
 ) -> BridgeOut:
     """Register a bridge or update it (geometry and engine settings are fixed once processing
     has started)."""
@@ -637,6 +644,7 @@ async def score_bridge(
     answer: dict[str, Any],
     request: Request,
     _p: Annotated[Principal, Depends(require_read)],
+    _json: Annotated[None, Depends(json_body)],
 ) -> dict[str, Any]:
     """``scourwatch analyze --answer-dir`` semantics (``service.scoring.score``) over the
     alarms this service raised: detected, delay, location error, false alarms, bridge-start

@@ -171,6 +171,57 @@ async def test_wrong_content_type(seeded: Api) -> None:
     await _expect_problem(seeded, r, 415, "Content-Type", before)
 
 
+#: every route with a JSON body but the event routes (tested above), with a valid body
+JSON_BODY_ROUTES: list[tuple[str, str, dict[str, Any]]] = [
+    ("PUT", "/v1/bridges/b2", {"name": "Six-span viaduct", "spans_m": [20.0] * 6,
+                               "pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.0],
+                               "baseline_events": 10}),
+    ("POST", "/v1/alarms/1/ack", {"by": "inspector"}),
+    ("POST", "/v1/alarms/1/resolve", {"by": "inspector"}),
+    ("POST", "/v1/bridges/b1/score", {"format": "scour-events-answer/1"}),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("content_type", ["text/plain", "application/x-www-form-urlencoded", None])
+async def test_wrong_content_type_on_every_json_route(seeded: Api, content_type: str | None) -> None:
+    """A JSON body under another (or no) Content-Type is a 415, as on the event routes."""
+    failures = []
+    for method, path, body in JSON_BODY_ROUTES:
+        before = seeded.stored_state()
+        headers = seeded.auth()
+        if content_type is not None:
+            headers["Content-Type"] = content_type
+        r = await seeded.client.request(
+            method, path, content=json.dumps(body).encode(), headers=headers
+        )
+        try:
+            await _expect_problem(seeded, r, 415, "Content-Type", before)
+        except AssertionError as exc:
+            failures.append(f"{method} {path}: {exc}")
+    assert failures == []
+
+
+async def test_json_routes_take_json_and_ack_needs_no_body(seeded: Api) -> None:
+    """The check lets JSON (also +json) through, and ack/resolve without a body need no
+    Content-Type (the unknown alarm is a 404, so the check passed)."""
+    r = await seeded.client.request(
+        "PUT",
+        "/v1/bridges/b2",
+        content=json.dumps(JSON_BODY_ROUTES[0][2]).encode(),
+        headers={**seeded.auth(), "Content-Type": "application/json; charset=utf-8"},
+    )
+    assert r.status_code == 201, r.text
+    for action in ("ack", "resolve"):
+        r = await seeded.client.post(f"/v1/alarms/1/{action}", headers=seeded.auth())
+        assert r.status_code == 404, r.text
+        r = await seeded.client.post(
+            f"/v1/alarms/1/{action}",
+            content=b'{"by": "inspector"}',
+            headers={**seeded.auth(), "Content-Type": "application/merge-patch+json"},
+        )
+        assert r.status_code == 404, r.text
+
+
 async def test_unknown_bridge(seeded: Api) -> None:
     before = seeded.stored_state()
     r = await seeded.client.post(
