@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import gzip
 import json
 import math
@@ -14,10 +15,11 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
+from service.schemas import recorded_at_datetime
+
 FORMAT = "scour-events/1"
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _EVENT_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:-]*$")
-_TIME_RE = re.compile(r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?Z$")
 _EVENT_KEYS = {"event_id", "sequence", "recorded_at", "sample_rate_hz", "speed_m_s", "accel_m_s2"}
 
 
@@ -167,10 +169,17 @@ def check_event(
             line=line,
             field="sequence",
         )
-    if not isinstance(event["recorded_at"], str) or not _TIME_RE.match(event["recorded_at"]):
+    if not isinstance(event["recorded_at"], str) or len(event["recorded_at"]) > 40:
         raise DatasetError(
-            "must be ISO-8601 UTC ending in Z", file=file, line=line, field="recorded_at"
+            "must be an RFC 3339 UTC date-time string ending in Z",
+            file=file,
+            line=line,
+            field="recorded_at",
         )
+    try:
+        recorded_at_datetime(event["recorded_at"])
+    except ValueError as exc:
+        raise DatasetError(str(exc), file=file, line=line, field="recorded_at") from None
     for key in ("sample_rate_hz", "speed_m_s"):
         if not (_is_number(event[key]) and event[key] > 0):
             raise DatasetError("must be a positive number", file=file, line=line, field=key)
@@ -197,7 +206,7 @@ def iter_events(dataset_dir: str | Path) -> Iterator[dict[str, Any]]:
     d = Path(dataset_dir)
     fh, name = _open_events(d)
     expected = 1
-    last_time = ""
+    last_time: dt.datetime | None = None
     with fh:
         lineno = 0
         while True:
@@ -215,11 +224,13 @@ def iter_events(dataset_dir: str | Path) -> Iterator[dict[str, Any]]:
             except json.JSONDecodeError as exc:
                 raise DatasetError(f"not valid JSON ({exc.msg})", file=name, line=lineno) from exc
             ev = check_event(obj, file=name, line=lineno, expected_sequence=expected)
-            if ev["recorded_at"] < last_time:
+            # as times, not strings ("…:00.5Z" sorts before "…:00Z")
+            recorded = recorded_at_datetime(ev["recorded_at"])
+            if last_time is not None and recorded < last_time:
                 raise DatasetError(
-                    "must increase with sequence", file=name, line=lineno, field="recorded_at"
+                    "must not decrease with sequence", file=name, line=lineno, field="recorded_at"
                 )
-            last_time = ev["recorded_at"]
+            last_time = recorded
             expected += 1
             yield ev
     if expected == 1:

@@ -5,8 +5,10 @@ Units are in every physical name and in the Field descriptions.
 
 from __future__ import annotations
 
+import datetime as dt
 import itertools
 import math
+import re
 from typing import Annotated, Any, Literal
 
 from pydantic import (
@@ -43,8 +45,39 @@ PositiveLength = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 BRIDGE_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"
 EVENT_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:-]*$"
 RECORDED_AT_PATTERN = r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?Z$"
+#: RECORDED_AT_PATTERN with groups: year, month, day, hour, minute, second, fraction
+_RECORDED_AT = re.compile(r"^(\d{4})-(\d{2})-(\d{2})T(\d{2}):(\d{2}):(\d{2})(\.\d+)?Z$")
 MAX_SEQUENCE = 2_147_483_647
 Role = Literal["ingest", "read", "admin"]
+
+
+def recorded_at_datetime(value: str) -> dt.datetime:
+    """The UTC time of a ``recorded_at`` string: an RFC 3339 date-time ending in ``Z``
+    (``YYYY-MM-DDTHH:MM:SS[.fraction]Z``) that names a real calendar date and time of day.
+
+    Seconds are 00-59 (no leap second ``:60``: the times are used as ordinary UTC times), and
+    the fraction is kept to the microsecond.
+
+    Raises
+    ------
+    ValueError
+        Saying what is wrong (the shape, or the day, hour, minute or second out of range).
+    """
+    m = _RECORDED_AT.match(value)
+    if m is None:
+        raise ValueError("must be an RFC 3339 UTC date-time ending in Z, e.g. 2026-01-01T06:00:00Z")
+    year, month, day, hour, minute, second = (int(g) for g in m.groups()[:6])
+    fraction = m.group(7)
+    micro = int((fraction[1:] + "000000")[:6]) if fraction else 0
+    try:
+        return dt.datetime(year, month, day, hour, minute, second, micro, tzinfo=dt.UTC)
+    except ValueError as exc:
+        raise ValueError(f"not a real date and time ({exc})") from None
+
+
+def _real_recorded_at(value: str) -> str:
+    recorded_at_datetime(value)
+    return value  # stored and echoed as received
 
 
 class WireEvent(BaseModel):
@@ -61,10 +94,11 @@ class WireEvent(BaseModel):
     sequence: int = Field(
         ge=1, le=MAX_SEQUENCE, description="1-based arrival order on this bridge, no gaps."
     )
-    recorded_at: str = Field(
+    recorded_at: Annotated[str, AfterValidator(_real_recorded_at)] = Field(
         pattern=RECORDED_AT_PATTERN,
         max_length=40,
-        description="UTC time of the recording start, ISO-8601 with a trailing Z.",
+        description="UTC time of the recording start, an RFC 3339 date-time with a trailing Z "
+        "(a real date; seconds 00-59). Stored and echoed as received; its order is not checked.",
     )
     sample_rate_hz: float = Field(
         gt=0, allow_inf_nan=False, description="Sampling rate of accel_m_s2. [Hz]"

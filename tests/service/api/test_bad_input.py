@@ -79,6 +79,13 @@ CASES: list[tuple[str, Callable[[dict[str, Any]], bytes], int, str | None]] = [
     ("unknown field", _with(temperature_c=21.0), 422, "temperature_c"),
     ("wrong format field", _with(format="scour-events/2"), 422, "format"),
     ("recorded_at not ISO-8601 Z", _with(recorded_at="2026-01-01 06:00"), 422, "recorded_at"),
+    ("recorded_at 30 February", _with(recorded_at="2026-02-30T00:00:00Z"), 422, "recorded_at"),
+    ("recorded_at 29 February 2026", _with(recorded_at="2026-02-29T06:00:00Z"), 422, "recorded_at"),
+    ("recorded_at 25:61:99", _with(recorded_at="2026-01-01T25:61:99Z"), 422, "recorded_at"),
+    ("recorded_at minute 60", _with(recorded_at="2026-01-01T06:60:00Z"), 422, "recorded_at"),
+    ("recorded_at month 13", _with(recorded_at="2026-13-01T06:00:00Z"), 422, "recorded_at"),
+    ("recorded_at day 00", _with(recorded_at="2026-01-00T06:00:00Z"), 422, "recorded_at"),
+    ("recorded_at year 0", _with(recorded_at="0000-01-01T06:00:00Z"), 422, "recorded_at"),
     ("missing event_id", _with(event_id=_DROP), 422, "event_id"),
     ("bad event_id", _with(event_id="../etc/passwd"), 422, "event_id"),
     ("sequence zero", _with(sequence=0), 422, "sequence"),
@@ -134,7 +141,7 @@ async def test_bad_events_are_refused_and_nothing_changes(seeded: Api) -> None:
         except AssertionError as exc:
             failures.append(f"{name}: {exc}")
     assert failures == []
-    assert len(CASES) >= 25
+    assert len(CASES) >= 32
 
 
 async def test_repeated_sequence_is_a_conflict(seeded: Api) -> None:
@@ -159,6 +166,22 @@ async def test_exact_duplicate_is_200_and_changes_nothing(seeded: Api) -> None:
     )
     assert r.status_code == 200 and r.json()["status"] == "duplicate"
     assert seeded.stored_state() == before
+
+
+async def test_real_recorded_at_is_stored_as_received(seeded: Api) -> None:
+    """A real date-time (a leap day, a fraction of a second) is stored and echoed as sent, and
+    its order against other events is not checked (an earlier time than event 2's is fine)."""
+    for seq, recorded_at in ((3, "2024-02-29T23:59:59.123456789Z"), (4, "2026-01-01T05:00:00Z")):
+        event = {**make_event(seq), "recorded_at": recorded_at}
+        r = await seeded.client.post("/v1/bridges/b1/events", json=event, headers=seeded.auth("ingest"))
+        assert r.status_code == 201, r.text
+        with seeded.db.read() as session:
+            from storage import repository
+
+            stored = repository.find_event_by_event_id(
+                session=session, bridge_id="b1", event_id=event["event_id"]
+            )
+            assert stored is not None and stored.recorded_at == recorded_at
 
 
 async def test_wrong_content_type(seeded: Api) -> None:

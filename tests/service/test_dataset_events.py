@@ -1,0 +1,52 @@
+"""``recorded_at`` of a dataset's events: a real RFC 3339 date-time, not decreasing with
+``sequence`` (compared as times), the same rule as the service's ``WireEvent``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from service.dataset import DatasetError, check_event, iter_events
+
+
+def _event(sequence: int, recorded_at: str) -> dict[str, Any]:
+    return {
+        "event_id": f"b1-{sequence:06d}",
+        "sequence": sequence,
+        "recorded_at": recorded_at,
+        "sample_rate_hz": 400.0,
+        "speed_m_s": 30.0,
+        "accel_m_s2": [0.0, 0.1],
+    }
+
+
+@pytest.mark.parametrize(
+    "recorded_at",
+    ["2026-02-30T00:00:00Z", "2026-01-01T25:61:99Z", "2026-01-01T06:00:60Z", "2026-01-01 06:00"],
+)
+def test_unreal_recorded_at_is_refused(recorded_at: str) -> None:
+    with pytest.raises(DatasetError) as info:
+        check_event(_event(1, recorded_at), file="events.jsonl", line=1, expected_sequence=1)
+    assert info.value.field == "recorded_at"
+
+
+def _write(tmp_path: Path, times: list[str]) -> Path:
+    lines = [json.dumps(_event(i + 1, t)) for i, t in enumerate(times)]
+    (tmp_path / "events.jsonl").write_text("\n".join(lines) + "\n")
+    return tmp_path
+
+
+def test_order_is_compared_as_times(tmp_path: Path) -> None:
+    """"06:00:00.5Z" is after "06:00:00Z" although it sorts before it as a string."""
+    times = ["2026-01-01T06:00:00Z", "2026-01-01T06:00:00.5Z", "2026-01-01T06:00:00.5Z"]
+    assert [e["recorded_at"] for e in iter_events(_write(tmp_path, times))] == times
+
+
+def test_a_decreasing_time_is_refused(tmp_path: Path) -> None:
+    times = ["2026-01-01T06:00:01Z", "2026-01-01T06:00:00.9Z"]
+    with pytest.raises(DatasetError) as info:
+        list(iter_events(_write(tmp_path, times)))
+    assert (info.value.field, info.value.line) == ("recorded_at", 2)
