@@ -15,7 +15,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
-from service.schemas import recorded_at_datetime
+from service.schemas import geometry_problems, recorded_at_datetime
 
 FORMAT = "scour-events/1"
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -99,6 +99,14 @@ def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
         )
     if "length_m" in bridge and not (_is_number(bridge["length_m"]) and bridge["length_m"] > 0):
         raise DatasetError("must be a positive number [m]", file=name, field="bridge.length_m")
+    problems = geometry_problems(
+        spans_m=[float(x) for x in spans],
+        pier_positions_m=[float(x) for x in piers],
+        length_m=None if bridge.get("length_m") is None else float(bridge["length_m"]),
+    )
+    if problems:
+        field, message = problems[0]
+        raise DatasetError(message, file=name, field=f"bridge.{field}")
     start = bridge.get("bridge_start_m")
     if start is not None and not (_is_number(start) and start >= 0):
         raise DatasetError(

@@ -16,9 +16,11 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    ValidationError,
     field_validator,
     model_validator,
 )
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 
 def _no_nul(value: Any) -> Any:
@@ -49,6 +51,70 @@ RECORDED_AT_PATTERN = r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?Z$"
 _RECORDED_AT = re.compile(r"^(\d{4})-(\d{2})-(\d{2})T(\d{2}):(\d{2}):(\d{2})(\.\d+)?Z$")
 MAX_SEQUENCE = 2_147_483_647
 Role = Literal["ingest", "read", "admin"]
+
+
+#: how far a pier may lie from its span boundary, and length_m from the sum of the spans [m]
+GEOMETRY_TOLERANCE_M = 1e-6
+
+
+def geometry_problems(
+    *, spans_m: list[float], pier_positions_m: list[float], length_m: float | None
+) -> list[tuple[str, str]]:
+    """What contradicts itself in a bridge's geometry, as ``(field, message)`` pairs.
+
+    The wire format's rule (docs/wire-format.md; the simulator writes exactly this): the piers
+    are the interior span boundaries, i.e. the running sums of ``spans_m`` without the last,
+    strictly increasing and inside (0, length); ``length_m``, when given, is the sum of the
+    spans. Both within :data:`GEOMETRY_TOLERANCE_M`.
+
+    Parameters
+    ----------
+    spans_m : list of float
+        Span lengths in the direction of travel, each > 0. [m]
+    pier_positions_m : list of float
+        Internal piers from the bridge start. [m]
+    length_m : float or None
+        Total bridge length, None: the sum of the spans. [m]
+    """
+    problems: list[tuple[str, str]] = []
+    total = math.fsum(spans_m)
+    if length_m is not None and abs(length_m - total) > GEOMETRY_TOLERANCE_M:
+        problems.append(("length_m", f"{length_m:g} m is not the sum of spans_m ({total:g} m)"))
+    bounds = list(itertools.accumulate(spans_m))[:-1]
+    if any(b <= a for a, b in itertools.pairwise(pier_positions_m)):
+        problems.append(("pier_positions_m", "pier positions must be strictly increasing"))
+    elif any(not 0 < p < total for p in pier_positions_m):
+        problems.append(
+            ("pier_positions_m", f"pier positions must lie inside the bridge (0, {total:g}) m")
+        )
+    elif len(pier_positions_m) != len(bounds) or any(
+        abs(p - b) > GEOMETRY_TOLERANCE_M for p, b in zip(pier_positions_m, bounds, strict=False)
+    ):
+        expected = ", ".join(f"{b:g}" for b in bounds)
+        problems.append(
+            (
+                "pier_positions_m",
+                f"must be the interior span boundaries of spans_m, [{expected}] m "
+                f"({len(bounds)} piers between {len(spans_m)} spans)",
+            )
+        )
+    return problems
+
+
+def _field_errors(title: str, problems: list[tuple[str, str, Any]]) -> ValidationError:
+    """A ValidationError whose errors name the given fields (raised in a model validator,
+    pydantic keeps their locations, so FastAPI's 422 names ``length_m`` and not ``body``)."""
+    return ValidationError.from_exception_data(
+        title,
+        [
+            InitErrorDetails(
+                type=PydanticCustomError("value_error", "{reason}", {"reason": message}),
+                loc=tuple(field.split(".")),
+                input=value,
+            )
+            for field, message, value in problems
+        ],
+    )
 
 
 def recorded_at_datetime(value: str) -> dt.datetime:
@@ -119,13 +185,15 @@ class BridgeIn(BaseModel):
 
     name: Text = Field(min_length=1, max_length=200, description="Human-readable name.")
     length_m: PositiveLength | None = Field(
-        default=None, description="Total bridge length; default the sum of spans_m. [m]"
+        default=None, description="Total bridge length, the sum of spans_m (its default). [m]"
     )
     spans_m: list[PositiveLength] = Field(
         min_length=1, max_length=200, description="Span lengths in the direction of travel. [m]"
     )
     pier_positions_m: list[PositiveLength] = Field(
-        max_length=200, description="Internal piers, from the bridge start. [m]"
+        max_length=200,
+        description="Internal piers from the bridge start: the interior span boundaries "
+        "(running sums of spans_m without the last). [m]",
     )
     baseline_events: int = Field(
         ge=1, le=100_000, description="The first N events are known to be healthy."
@@ -162,24 +230,19 @@ class BridgeIn(BaseModel):
         description="Further EngineConfig fields (JSON scalars or lists), by name.",
     )
 
-    @field_validator("pier_positions_m")
-    @classmethod
-    def _sorted(cls, value: list[float]) -> list[float]:
-        if any(b <= a for a, b in itertools.pairwise(value)):
-            raise ValueError("pier positions must be strictly increasing")
-        return value
-
     @model_validator(mode="after")
     def _consistent(self) -> BridgeIn:
-        length = self.bridge_length_m()
-        if not math.isclose(length, sum(self.spans_m), rel_tol=1e-6) and self.length_m is not None:
-            if length < sum(self.spans_m) * (1 - 1e-6):
-                raise ValueError("length_m is shorter than the sum of spans_m")
-        if self.pier_positions_m and self.pier_positions_m[-1] >= length:
-            raise ValueError("pier_positions_m must lie inside the bridge (< length_m)")
+        problems = [
+            (field, message, getattr(self, field))
+            for field, message in geometry_problems(
+                spans_m=self.spans_m, pier_positions_m=self.pier_positions_m, length_m=self.length_m
+            )
+        ]
         if self.f_min_hz is not None and self.f_max_hz is not None:
             if self.f_min_hz >= self.f_max_hz:
-                raise ValueError("f_min_hz must be below f_max_hz")
+                problems.append(("f_max_hz", "f_min_hz must be below f_max_hz", self.f_max_hz))
+        if problems:
+            raise _field_errors(type(self).__name__, problems)
         return self
 
     def bridge_length_m(self) -> float:

@@ -77,3 +77,37 @@ def test_non_finite_bridge_start_is_refused(tmp_path: Path, text: str) -> None:
     with pytest.raises(DatasetError) as info:
         read_manifest(tmp_path)
     assert info.value.field == "bridge.bridge_start_m"
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"pier_positions_m": [25.0, 40.0, 60.0, 80.0, 100.0]}, "bridge.pier_positions_m"),
+        ({"pier_positions_m": [20.0, 40.0]}, "bridge.pier_positions_m"),
+        ({"pier_positions_m": [40.0, 20.0, 60.0, 80.0, 100.0]}, "bridge.pier_positions_m"),
+        ({"pier_positions_m": [20.0, 40.0, 60.0, 80.0, 120.0]}, "bridge.pier_positions_m"),
+        ({"length_m": 130.0}, "bridge.length_m"),
+    ],
+)
+def test_contradicting_geometry_is_refused(
+    tmp_path: Path, change: dict[str, Any], field: str
+) -> None:
+    """The same rule as ``PUT /v1/bridges``: the piers are the interior span boundaries (as the
+    simulator writes them) and ``length_m`` is the sum of the spans."""
+    m = json.loads(json.dumps(MANIFEST))
+    m["bridge"].update(change)
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DatasetError) as info:
+        read_manifest(tmp_path)
+    assert info.value.field == field
+
+
+def test_simulated_geometry_is_consistent(tmp_path: Path) -> None:
+    """Spans that do not add up exactly in floating point (the simulator's running sums)."""
+    m = json.loads(json.dumps(MANIFEST))
+    spans = [0.1, 0.2, 0.3, 0.7]
+    m["bridge"].update(
+        spans_m=spans, pier_positions_m=[0.1, 0.1 + 0.2, 0.1 + 0.2 + 0.3], length_m=sum(spans)
+    )
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    assert read_manifest(tmp_path)["bridge"]["spans_m"] == spans

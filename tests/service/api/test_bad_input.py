@@ -312,6 +312,17 @@ BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
     ({"spans_m": [20.0, -1.0]}, "spans_m[1]"),
     ({"baseline_events": 0}, "baseline_events"),
     ({"pier_positions_m": [40.0, 20.0]}, "pier_positions_m"),
+    # geometry that contradicts itself: the piers are the interior span boundaries, and
+    # length_m is the sum of the spans
+    ({"pier_positions_m": [25.0, 40.0, 60.0, 80.0, 100.0]}, "pier_positions_m"),
+    ({"pier_positions_m": [20.0, 40.0]}, "pier_positions_m"),
+    ({"pier_positions_m": []}, "pier_positions_m"),
+    ({"pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.0, 110.0]}, "pier_positions_m"),
+    ({"pier_positions_m": [20.0, 40.0, 60.0, 80.0, 120.0]}, "pier_positions_m"),
+    ({"pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.00001]}, "pier_positions_m"),
+    ({"length_m": 130.0}, "length_m"),
+    ({"length_m": 110.0}, "length_m"),
+    ({"f_min_hz": 5.0, "f_max_hz": 4.0}, "f_max_hz"),
     ({"engine_options": {"no_such_setting": 1}}, "engine_options.no_such_setting"),
     ({"batch_sizes": [5, 5]}, "batch_sizes"),
     ({"colour": "red"}, "colour"),
@@ -332,6 +343,22 @@ async def test_bad_bridges_are_refused(api: Api) -> None:
         except AssertionError as exc:
             failures.append(f"{change}: {exc}")
     assert failures == []
+
+
+@pytest.mark.parametrize(
+    "geometry",
+    [
+        {"spans_m": [20.0] * 6, "pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.0]},
+        {"spans_m": [20.0] * 6, "pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.0000001],
+         "length_m": 120.0000001},
+        {"spans_m": [0.1] * 3, "pier_positions_m": [0.1, 0.2]},  # 0.1 + 0.1 + 0.1 != 0.3
+        {"spans_m": [35.5], "pier_positions_m": [], "length_m": 35.5},
+    ],
+)  # fmt: skip
+async def test_consistent_geometry_is_accepted(api: Api, geometry: dict[str, Any]) -> None:
+    r = await api.client.put("/v1/bridges/b2", json={**_bridge(), **geometry}, headers=api.auth())
+    assert r.status_code == 201, r.text
+    assert r.json()["pier_positions_m"] == geometry["pier_positions_m"]
 
 
 async def test_alarm_actions_refuse_nul(api: Api) -> None:
