@@ -5,10 +5,12 @@ Units are in every physical name and in the Field descriptions.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import itertools
 import math
 import re
+import typing
 from typing import Annotated, Any, Literal
 
 from pydantic import (
@@ -17,10 +19,13 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationError,
+    create_model,
     field_validator,
     model_validator,
 )
 from pydantic_core import InitErrorDetails, PydanticCustomError
+
+from service.detection.pipeline import EngineConfig
 
 
 def _no_nul(value: Any) -> Any:
@@ -178,10 +183,39 @@ class WireEvent(BaseModel):
     )
 
 
-class BridgeIn(BaseModel):
-    """``PUT /v1/bridges/{bridge_id}``: the bridge as the analyst knows it and engine settings."""
+def _json_type(annotation: Any) -> Any:
+    """The strict JSON type of an EngineConfig annotation: a tuple is a JSON list, a float a
+    finite number (an integer is one too)."""
+    if typing.get_origin(annotation) is tuple:
+        item, *_ = typing.get_args(annotation)
+        return list[_json_type(item)]  # type: ignore[misc]
+    if annotation is float:
+        return FiniteFloat
+    return annotation
 
-    model_config = ConfigDict(extra="forbid")
+
+def _engine_options_model() -> type[BaseModel]:
+    """A strict model of the EngineConfig fields, built from the dataclass's annotations, that
+    checks the JSON type of each given option (the engine's ``validate_config`` checks ranges)."""
+    hints = typing.get_type_hints(EngineConfig)
+    fields: dict[str, Any] = {
+        f.name: (_json_type(hints[f.name]), None) for f in dataclasses.fields(EngineConfig)
+    }
+    return create_model(  # type: ignore[call-overload,no-any-return]
+        "EngineOptions", __config__=ConfigDict(strict=True, extra="ignore"), **fields
+    )
+
+
+_ENGINE_OPTIONS = _engine_options_model()
+
+
+class BridgeIn(BaseModel):
+    """``PUT /v1/bridges/{bridge_id}``: the bridge as the analyst knows it and engine settings.
+
+    Strict JSON types, as for events: no strings for numbers, no booleans for numbers, no
+    floats for integers (an integer is a valid float)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     name: Text = Field(min_length=1, max_length=200, description="Human-readable name.")
     length_m: PositiveLength | None = Field(
@@ -227,8 +261,22 @@ class BridgeIn(BaseModel):
     seed: int | None = Field(default=None, ge=0, le=2**31 - 1, description="Bootstrap seed.")
     engine_options: Annotated[dict[str, Any], AfterValidator(_no_nul)] = Field(
         default_factory=dict,
-        description="Further EngineConfig fields (JSON scalars or lists), by name.",
+        description="Further EngineConfig fields (JSON scalars or lists of the field's type), "
+        "by name; not those with a field of their own above (baseline_events, batch_sizes, ...).",
     )
+
+    @field_validator("engine_options")
+    @classmethod
+    def _options(cls, value: dict[str, Any]) -> dict[str, Any]:
+        own = [name for name in value if name in cls.model_fields]
+        if own:
+            raise _field_errors(
+                "EngineOptions",
+                [(name, "use the top-level field of that name", value[name]) for name in own],
+            )
+        # unknown names are refused when the settings are built (engine_config_kwargs)
+        _ENGINE_OPTIONS.model_validate(value)
+        return value  # stored as given
 
     @model_validator(mode="after")
     def _consistent(self) -> BridgeIn:

@@ -326,6 +326,29 @@ BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
     ({"engine_options": {"no_such_setting": 1}}, "engine_options.no_such_setting"),
     ({"batch_sizes": [5, 5]}, "batch_sizes"),
     ({"colour": "red"}, "colour"),
+    # strict JSON types, as for events: no strings or booleans for numbers, no floats for ints
+    ({"baseline_events": "20"}, "baseline_events"),
+    ({"baseline_events": True}, "baseline_events"),
+    ({"baseline_events": 20.0}, "baseline_events"),
+    ({"spans_m": ["20"] * 6}, "spans_m[0]"),
+    ({"seed": "5"}, "seed"),
+    ({"f_max_hz": "15"}, "f_max_hz"),
+    ({"f_max_hz": True}, "f_max_hz"),
+    ({"batch_sizes": ["20"]}, "batch_sizes[0]"),
+    ({"batch_sizes": [20.0]}, "batch_sizes[0]"),
+    ({"length_m": "120"}, "length_m"),
+    ({"name": 5}, "name"),
+    # engine_options: each given EngineConfig field has its JSON type, named by its path
+    ({"engine_options": {"ewma_lambda": "x"}}, "engine_options.ewma_lambda"),
+    ({"engine_options": {"ewma_lambda": True}}, "engine_options.ewma_lambda"),
+    ({"engine_options": {"ewma_lambda": None}}, "engine_options.ewma_lambda"),
+    ({"engine_options": {"speed_degree": 2.0}}, "engine_options.speed_degree"),
+    ({"engine_options": {"calibration_replicates": "1"}}, "engine_options.calibration_replicates"),
+    ({"engine_options": {"record_step_m": [0.25]}}, "engine_options.record_step_m"),
+    # ... and none that has a top-level field of its own, whether or not that is given
+    ({"engine_options": {"baseline_events": 10}}, "engine_options.baseline_events"),
+    ({"batch_sizes": None, "engine_options": {"batch_sizes": [5, 10]}}, "engine_options.batch_sizes"),
+    ({"engine_options": {"seed": 1}}, "engine_options.seed"),
     # PostgreSQL cannot store U+0000 in text or JSON (a 500 there before it was refused)
     ({"name": "Six-span\x00viaduct"}, "name"),
     ({"wavelet": "cmor1.0-1.5\x00"}, "wavelet"),
@@ -359,6 +382,25 @@ async def test_consistent_geometry_is_accepted(api: Api, geometry: dict[str, Any
     r = await api.client.put("/v1/bridges/b2", json={**_bridge(), **geometry}, headers=api.auth())
     assert r.status_code == 201, r.text
     assert r.json()["pier_positions_m"] == geometry["pier_positions_m"]
+
+
+async def test_engine_option_type_errors_are_plain(api: Api) -> None:
+    """A type error in engine_options names the option, without a Python message."""
+    bridge = {**_bridge(), "engine_options": {"ewma_lambda": "x"}}
+    r = await api.client.put("/v1/bridges/b2", json=bridge, headers=api.auth())
+    assert r.status_code == 422, r.text
+    [error] = r.json()["errors"]
+    assert error == {"field": "engine_options.ewma_lambda", "message": "Input should be a valid number"}
+
+
+async def test_numbers_of_the_right_type_are_accepted(api: Api) -> None:
+    """An integer is a valid float, top-level and in engine_options; stored as sent."""
+    bridge = {**_bridge(), "f_max_hz": 15, "length_m": 120, "spans_m": [20] * 6,
+              "engine_options": {**_bridge()["engine_options"], "ewma_lambda": 1}}  # fmt: skip
+    r = await api.client.put("/v1/bridges/b2", json=bridge, headers=api.auth())
+    assert r.status_code == 201, r.text
+    assert r.json()["engine_config"]["f_max_hz"] == 15.0
+    assert r.json()["engine_config"]["ewma_lambda"] == 1
 
 
 async def test_alarm_actions_refuse_nul(api: Api) -> None:
