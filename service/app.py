@@ -17,7 +17,7 @@ from fastapi import FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import __version__
-from service.api import alarms, bridges, health
+from service.api import alarms, bridges, events, health
 from service.api.alarms import FeedNotifier
 from service.config import Settings
 from service.dashboard import mount_dashboard
@@ -306,6 +306,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.metrics = Metrics()
     install_handlers(app)
     app.include_router(bridges.router)
+    app.include_router(events.router)
     app.include_router(alarms.router)
     app.include_router(health.router)
     mount_dashboard(app, settings)

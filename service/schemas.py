@@ -393,6 +393,26 @@ class EventStored(BaseModel):
     content_sha256: str
 
 
+class EventOut(BaseModel):
+    """``GET /v1/bridges/{bridge_id}/events/{event_id}``: a stored event without its samples."""
+
+    bridge_id: str
+    event_id: str
+    sequence: int
+    recorded_at: str = Field(description="As received (UTC).")
+    received_at: str = Field(description="When the service stored it (UTC).")
+    sample_rate_hz: float = Field(description="Sampling rate of the samples. [Hz]")
+    speed_m_s: float = Field(description="Train speed. [m/s]")
+    n_samples: int = Field(description="Number of stored samples.")
+    content_sha256: str = Field(description="SHA-256 of the canonical received content.")
+    processing: Literal["pending", "processed", "lost"] = Field(
+        description="pending: not processed yet (waiting for earlier sequences, or processing "
+        "is halted, see the bridge's last_error); processed: the engine has used it; lost: "
+        "skipped, see lost_reason."
+    )
+    lost_reason: str | None = Field(description="Why it was skipped (lost only), else null.")
+
+
 class BulkItem(BaseModel):
     """The result of one event of a bulk POST."""
 

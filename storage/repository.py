@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from sqlalchemy import delete, func, insert, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, defer
 
 from storage.models import (
     Alarm,
@@ -190,6 +190,16 @@ def find_event_by_event_id(*, session: Session, bridge_id: str, event_id: str) -
     )
 
 
+def event_metadata(*, session: Session, bridge_id: str, event_id: str) -> Event | None:
+    """The stored event with this ``event_id``, without loading its samples (``accel_f32``
+    is loaded only if read)."""
+    return session.scalar(
+        select(Event)
+        .options(defer(Event.accel_f32))
+        .where(Event.bridge_id == bridge_id, Event.event_id == event_id)
+    )
+
+
 def find_events_by_event_ids(
     *, session: Session, bridge_id: str, event_ids: Sequence[str]
 ) -> dict[str, tuple[int, str]]:
@@ -313,6 +323,11 @@ def add_lost_sequence(*, session: Session, bridge_id: str, sequence: int, reason
     session.add(
         LostSequence(bridge_id=bridge_id, sequence=sequence, reason=reason, declared_at=utcnow())
     )
+
+
+def get_lost_sequence(*, session: Session, bridge_id: str, sequence: int) -> LostSequence | None:
+    """The record of a skipped sequence, if it was skipped."""
+    return session.get(LostSequence, (bridge_id, sequence))
 
 
 def lost_sequences(*, session: Session, bridge_id: str) -> Sequence[LostSequence]:

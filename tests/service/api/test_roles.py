@@ -54,6 +54,7 @@ def _routes(api: Api) -> list[tuple[str, str, APIRoute]]:
 def _concrete(path: str) -> str:
     if path.endswith("/stream"):
         return path + "?close_after_s=0.2"
+    path = re.sub(r"\{event_id\}", "b1-000001", path)
     return re.sub(r"\{alarm_id\}", "1", re.sub(r"\{bridge_id\}", "b1", path))
 
 
@@ -107,6 +108,7 @@ async def test_expected_roles(api: Api) -> None:
         ("POST", "/v1/bridges/{bridge_id}/events:bulk"): {"admin", "ingest"},
         ("GET", "/v1/bridges"): {"admin", "read"},
         ("GET", "/v1/bridges/{bridge_id}/indicator"): {"admin", "read"},
+        ("GET", "/v1/bridges/{bridge_id}/events/{event_id}"): {"admin", "read"},
         ("GET", "/v1/alarms"): {"admin", "read"},
         ("POST", "/v1/alarms/{alarm_id}/ack"): {"admin"},
         ("POST", "/v1/alarms/{alarm_id}/resolve"): {"admin"},
