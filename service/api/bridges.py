@@ -18,6 +18,7 @@ from service.api.body import (
     read_limited,
     require_media_type,
 )
+from service.api.queries import Chart, computed_batch_size
 from service.auth import Principal, require_admin, require_ingest, require_read
 from service.errors import (
     ConflictError,
@@ -539,10 +540,10 @@ async def get_indicator(
     bridge_id: BridgeId,
     request: Request,
     _p: Annotated[Principal, Depends(require_read)],
-    batch_size: Annotated[int, Query(ge=1, le=100_000, description="Batch size. [events]")] = 200,
+    batch_size: Annotated[int, Depends(computed_batch_size)],
     after_sequence: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
     indicator: Annotated[str | None, Query(pattern=r"^(improved|paper)$")] = None,
-    chart: Annotated[str | None, Query(pattern=r"^[a-z]{1,16}$")] = None,
+    chart: Annotated[Chart | None, Query()] = None,
     limit: Annotated[int, Query(ge=1, le=100_000)] = 10_000,
 ) -> IndicatorSeries:
     """(sequence, S.I., location, limit) points after ``after_sequence``, for plots/clients."""

@@ -22,6 +22,7 @@ from starlette.routing import Route
 
 from service import auth
 from service.api.bridges import BridgeId
+from service.api.queries import computed_batch_size
 from service.auth import Authorizer, Principal
 from service.config import Settings
 from service.dashboard import data
@@ -108,17 +109,42 @@ async def index_page(
 @router.get(
     "/bridges/{bridge_id}",
     response_class=HTMLResponse,
+    responses={
+        404: {
+            "description": "Unknown bridge: an HTML page for a browser, else a problem document",
+            "content": {"text/html": {}, "application/problem+json": {}},
+        }
+    },
     summary="Dashboard: one bridge's figures (read)",
 )
 async def bridge_page(
     bridge_id: BridgeId, request: Request, principal: Annotated[Principal, Depends(page_read)]
 ) -> HTMLResponse:
-    """S.I. (Fig. 14), location (Fig. 15), baseline moduli (Fig. 13), |ΔM| (Fig. 9), alarms."""
+    """S.I. (Fig. 14), location (Fig. 15), baseline moduli (Fig. 13), |ΔM| (Fig. 9), alarms.
+
+    An unknown bridge is a 404: an HTML page for a browser (``Accept: text/html``), the usual
+    problem document for other clients."""
+    if not await anyio.to_thread.run_sync(_bridge_exists, _db(request), bridge_id):
+        if "text/html" not in request.headers.get("accept", ""):
+            raise NotFoundError(f"unknown bridge '{bridge_id}'")
+        return templates.TemplateResponse(
+            request,
+            "not_found.html",
+            _context(
+                request, principal, title="Not found", message=f"unknown bridge '{bridge_id}'"
+            ),
+            status_code=404,
+        )
     return templates.TemplateResponse(
         request,
         "bridge.html",
         _context(request, principal, title=bridge_id, bridge_id=bridge_id),
     )
+
+
+def _bridge_exists(db: Database, bridge_id: str) -> bool:
+    with db.read() as session:
+        return repository.get_bridge(session=session, bridge_id=bridge_id) is not None
 
 
 @router.get("/dashboard/static/{name}", summary="Dashboard scripts and styles (read)")
@@ -247,9 +273,7 @@ async def get_delta_moduli(
     bridge_id: BridgeId,
     request: Request,
     _p: Annotated[Principal, Depends(auth.require_read)],
-    batch_size: Annotated[
-        int | None, Query(ge=1, le=100_000, description="Batch size; default the largest. [events]")
-    ] = None,
+    batch_size: Annotated[int, Depends(computed_batch_size)],
 ) -> dict[str, Any]:
     """Fig. 9: ``delta_moduli[f][x]`` = C of Eq. 10 for the newest ``batch_size`` processed
     events, ``positions_m`` from the bridge start [m], and ``profile`` = S of Eq. 11."""

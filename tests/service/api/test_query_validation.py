@@ -1,0 +1,86 @@
+"""Query parameters name what they are wrong about (422), whatever the route: a batch size the
+bridge does not compute, an unknown chart; and the dashboard page of an unknown bridge is a
+404, not a page that stays on "loading…"."""
+
+from __future__ import annotations
+
+from typing import get_args
+
+import pytest
+from api_support import BRIDGE, Api
+
+from service.api.queries import Chart
+from service.detection.pipeline import CHARTS
+
+pytestmark = pytest.mark.anyio
+
+PROBLEM = "application/problem+json"
+
+
+async def _expect_422(api: Api, path: str, field: str) -> None:
+    r = await api.client.get(path, headers=api.auth("read"))
+    assert r.status_code == 422, (path, r.text)
+    assert r.headers["content-type"].startswith(PROBLEM)
+    assert field in [e["field"] for e in r.json()["errors"]], r.json()
+
+
+@pytest.mark.parametrize(
+    ("query", "field"),
+    [
+        ("batch_size=7", "batch_size"),
+        ("batch_size=200", "batch_size"),  # the old default; b1 computes 5 and 10
+        ("chart=bogus", "chart"),
+        ("chart=", "chart"),
+        ("indicator=bogus", "indicator"),
+        ("batch_size=0", "batch_size"),
+    ],
+)
+async def test_indicator_refuses_what_the_bridge_does_not_compute(
+    api: Api, query: str, field: str
+) -> None:
+    await _expect_422(api, f"/v1/bridges/b1/indicator?{query}", field)
+
+
+async def test_delta_moduli_and_indicator_agree_on_batch_size(api: Api) -> None:
+    # delta-moduli answers 409 before the baseline; the batch size is checked first
+    await _expect_422(api, "/v1/bridges/b1/delta-moduli?batch_size=7", "batch_size")
+    await _expect_422(api, "/v1/bridges/b1/indicator?batch_size=7", "batch_size")
+
+
+async def test_default_engine_batch_sizes_are_checked_too(api: Api) -> None:
+    """A bridge registered without batch_sizes computes the engine's defaults."""
+    bridge = {k: v for k, v in BRIDGE.items() if k != "batch_sizes"}
+    assert (await api.client.put("/v1/bridges/b2", json=bridge, headers=api.auth())).status_code
+    await _expect_422(api, "/v1/bridges/b2/indicator?batch_size=7", "batch_size")
+    for query in ("batch_size=20", "batch_size=200", ""):
+        r = await api.client.get(f"/v1/bridges/b2/indicator?{query}", headers=api.auth("read"))
+        assert r.status_code == 200, r.text
+
+
+async def test_valid_queries_and_the_default_batch_size(api: Api) -> None:
+    r = await api.client.get("/v1/bridges/b1/indicator", headers=api.auth("read"))
+    assert r.status_code == 200, r.text
+    assert r.json()["batch_size"] == 10  # the largest that b1 computes
+    for chart in CHARTS:
+        r = await api.client.get(
+            f"/v1/bridges/b1/indicator?batch_size=5&chart={chart}", headers=api.auth("read")
+        )
+        assert r.status_code == 200, r.text
+    r = await api.client.get("/v1/bridges/nope/indicator?batch_size=5", headers=api.auth("read"))
+    assert r.status_code == 404
+
+
+def test_the_chart_parameter_lists_the_engine_charts() -> None:
+    assert set(get_args(Chart)) == set(CHARTS)
+
+
+async def test_dashboard_page_of_an_unknown_bridge_is_404(api: Api) -> None:
+    html = {**api.auth("read"), "Accept": "text/html"}
+    r = await api.client.get("/bridges/nope", headers=html)
+    assert r.status_code == 404
+    assert r.headers["content-type"].startswith("text/html")
+    assert "unknown bridge" in r.text and "loading…" not in r.text
+    r = await api.client.get("/bridges/nope", headers=api.auth("read"))
+    assert r.status_code == 404 and r.headers["content-type"].startswith(PROBLEM)
+    r = await api.client.get("/bridges/b1", headers=html)
+    assert r.status_code == 200 and 'data-bridge-id="b1"' in r.text
