@@ -201,7 +201,7 @@ def _engine_options_model() -> type[BaseModel]:
     fields: dict[str, Any] = {
         f.name: (_json_type(hints[f.name]), None) for f in dataclasses.fields(EngineConfig)
     }
-    return create_model(  # type: ignore[call-overload,no-any-return]
+    return create_model(
         "EngineOptions", __config__=ConfigDict(strict=True, extra="ignore"), **fields
     )
 

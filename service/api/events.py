@@ -45,7 +45,11 @@ def _event(db: Database, bridge_id: str, event_id: str) -> EventOut:
         proc = repository.get_processing(session=session, bridge_id=bridge_id)
         processed = proc.processed_through_sequence if proc else 0
         state: Literal["pending", "processed", "lost"] = (
-            "lost" if lost is not None else "processed" if event.sequence <= processed else "pending"
+            "lost"
+            if lost is not None
+            else "processed"
+            if event.sequence <= processed
+            else "pending"
         )
         return EventOut(
             bridge_id=bridge_id,

@@ -40,7 +40,7 @@ def _write(tmp_path: Path, times: list[str]) -> Path:
 
 
 def test_order_is_compared_as_times(tmp_path: Path) -> None:
-    """"06:00:00.5Z" is after "06:00:00Z" although it sorts before it as a string."""
+    """ "06:00:00.5Z" is after "06:00:00Z" although it sorts before it as a string."""
     times = ["2026-01-01T06:00:00Z", "2026-01-01T06:00:00.5Z", "2026-01-01T06:00:00.5Z"]
     assert [e["recorded_at"] for e in iter_events(_write(tmp_path, times))] == times
 

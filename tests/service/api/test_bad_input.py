@@ -173,7 +173,9 @@ async def test_real_recorded_at_is_stored_as_received(seeded: Api) -> None:
     its order against other events is not checked (an earlier time than event 2's is fine)."""
     for seq, recorded_at in ((3, "2024-02-29T23:59:59.123456789Z"), (4, "2026-01-01T05:00:00Z")):
         event = {**make_event(seq), "recorded_at": recorded_at}
-        r = await seeded.client.post("/v1/bridges/b1/events", json=event, headers=seeded.auth("ingest"))
+        r = await seeded.client.post(
+            "/v1/bridges/b1/events", json=event, headers=seeded.auth("ingest")
+        )
         assert r.status_code == 201, r.text
         with seeded.db.read() as session:
             from storage import repository
@@ -206,7 +208,9 @@ JSON_BODY_ROUTES: list[tuple[str, str, dict[str, Any]]] = [
 
 
 @pytest.mark.parametrize("content_type", ["text/plain", "application/x-www-form-urlencoded", None])
-async def test_wrong_content_type_on_every_json_route(seeded: Api, content_type: str | None) -> None:
+async def test_wrong_content_type_on_every_json_route(
+    seeded: Api, content_type: str | None
+) -> None:
     """A JSON body under another (or no) Content-Type is a 415, as on the event routes."""
     failures = []
     for method, path, body in JSON_BODY_ROUTES:
@@ -347,7 +351,10 @@ BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
     ({"engine_options": {"record_step_m": [0.25]}}, "engine_options.record_step_m"),
     # ... and none that has a top-level field of its own, whether or not that is given
     ({"engine_options": {"baseline_events": 10}}, "engine_options.baseline_events"),
-    ({"batch_sizes": None, "engine_options": {"batch_sizes": [5, 10]}}, "engine_options.batch_sizes"),
+    (
+        {"batch_sizes": None, "engine_options": {"batch_sizes": [5, 10]}},
+        "engine_options.batch_sizes",
+    ),
     ({"engine_options": {"seed": 1}}, "engine_options.seed"),
     # PostgreSQL cannot store U+0000 in text or JSON (a 500 there before it was refused)
     ({"name": "Six-span\x00viaduct"}, "name"),
@@ -390,7 +397,10 @@ async def test_engine_option_type_errors_are_plain(api: Api) -> None:
     r = await api.client.put("/v1/bridges/b2", json=bridge, headers=api.auth())
     assert r.status_code == 422, r.text
     [error] = r.json()["errors"]
-    assert error == {"field": "engine_options.ewma_lambda", "message": "Input should be a valid number"}
+    assert error == {
+        "field": "engine_options.ewma_lambda",
+        "message": "Input should be a valid number",
+    }
 
 
 async def test_numbers_of_the_right_type_are_accepted(api: Api) -> None:
