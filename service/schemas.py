@@ -82,10 +82,12 @@ def geometry_problems(
         Total bridge length, None: the sum of the spans. [m]
     """
     problems: list[tuple[str, str]] = []
-    total = math.fsum(spans_m)
+    bounds = list(itertools.accumulate(spans_m))
+    total = bounds.pop() if bounds else 0.0  # the same running sum as the piers'
+    if not math.isfinite(total):
+        return [("spans_m", "the spans add up to more than the largest finite number")]
     if length_m is not None and abs(length_m - total) > GEOMETRY_TOLERANCE_M:
         problems.append(("length_m", f"{length_m:g} m is not the sum of spans_m ({total:g} m)"))
-    bounds = list(itertools.accumulate(spans_m))[:-1]
     if any(b <= a for a, b in itertools.pairwise(pier_positions_m)):
         problems.append(("pier_positions_m", "pier positions must be strictly increasing"))
     elif any(not 0 < p < total for p in pier_positions_m):

@@ -324,6 +324,7 @@ BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
     ({"pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.0, 110.0]}, "pier_positions_m"),
     ({"pier_positions_m": [20.0, 40.0, 60.0, 80.0, 120.0]}, "pier_positions_m"),
     ({"pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.00001]}, "pier_positions_m"),
+    ({"spans_m": [1e308, 1e308], "pier_positions_m": [1e308]}, "spans_m"),  # sum overflows
     ({"length_m": 130.0}, "length_m"),
     ({"length_m": 110.0}, "length_m"),
     ({"f_min_hz": 5.0, "f_max_hz": 4.0}, "f_max_hz"),
