@@ -5,8 +5,12 @@ Units are in every physical name and in the Field descriptions.
 
 from __future__ import annotations
 
+import dataclasses
+import datetime as dt
 import itertools
 import math
+import re
+import typing
 from typing import Annotated, Any, Literal
 
 from pydantic import (
@@ -14,9 +18,14 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    ValidationError,
+    create_model,
     field_validator,
     model_validator,
 )
+from pydantic_core import InitErrorDetails, PydanticCustomError
+
+from service.detection.pipeline import EngineConfig
 
 
 def _no_nul(value: Any) -> Any:
@@ -43,8 +52,105 @@ PositiveLength = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 BRIDGE_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"
 EVENT_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:-]*$"
 RECORDED_AT_PATTERN = r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?Z$"
+#: RECORDED_AT_PATTERN with groups: year, month, day, hour, minute, second, fraction
+_RECORDED_AT = re.compile(r"^(\d{4})-(\d{2})-(\d{2})T(\d{2}):(\d{2}):(\d{2})(\.\d+)?Z$")
 MAX_SEQUENCE = 2_147_483_647
 Role = Literal["ingest", "read", "admin"]
+
+
+#: how far a pier may lie from its span boundary, and length_m from the sum of the spans [m]
+GEOMETRY_TOLERANCE_M = 1e-6
+
+
+def geometry_problems(
+    *, spans_m: list[float], pier_positions_m: list[float], length_m: float | None
+) -> list[tuple[str, str]]:
+    """What contradicts itself in a bridge's geometry, as ``(field, message)`` pairs.
+
+    The wire format's rule (docs/wire-format.md; the simulator writes exactly this): the piers
+    are the interior span boundaries, i.e. the running sums of ``spans_m`` without the last,
+    strictly increasing and inside (0, length); ``length_m``, when given, is the sum of the
+    spans. Both within :data:`GEOMETRY_TOLERANCE_M`.
+
+    Parameters
+    ----------
+    spans_m : list of float
+        Span lengths in the direction of travel, each > 0. [m]
+    pier_positions_m : list of float
+        Internal piers from the bridge start. [m]
+    length_m : float or None
+        Total bridge length, None: the sum of the spans. [m]
+    """
+    problems: list[tuple[str, str]] = []
+    bounds = list(itertools.accumulate(spans_m))
+    total = bounds.pop() if bounds else 0.0  # the same running sum as the piers'
+    if not math.isfinite(total):
+        return [("spans_m", "the spans add up to more than the largest finite number")]
+    if length_m is not None and abs(length_m - total) > GEOMETRY_TOLERANCE_M:
+        problems.append(("length_m", f"{length_m:g} m is not the sum of spans_m ({total:g} m)"))
+    if any(b <= a for a, b in itertools.pairwise(pier_positions_m)):
+        problems.append(("pier_positions_m", "pier positions must be strictly increasing"))
+    elif any(not 0 < p < total for p in pier_positions_m):
+        problems.append(
+            ("pier_positions_m", f"pier positions must lie inside the bridge (0, {total:g}) m")
+        )
+    elif len(pier_positions_m) != len(bounds) or any(
+        abs(p - b) > GEOMETRY_TOLERANCE_M for p, b in zip(pier_positions_m, bounds, strict=False)
+    ):
+        expected = ", ".join(f"{b:g}" for b in bounds)
+        problems.append(
+            (
+                "pier_positions_m",
+                f"must be the interior span boundaries of spans_m, [{expected}] m "
+                f"({len(bounds)} piers between {len(spans_m)} spans)",
+            )
+        )
+    return problems
+
+
+def _field_errors(title: str, problems: list[tuple[str, str, Any]]) -> ValidationError:
+    """A ValidationError whose errors name the given fields (raised in a model validator,
+    pydantic keeps their locations, so FastAPI's 422 names ``length_m`` and not ``body``)."""
+    return ValidationError.from_exception_data(
+        title,
+        [
+            InitErrorDetails(
+                type=PydanticCustomError("value_error", "{reason}", {"reason": message}),
+                loc=tuple(field.split(".")),
+                input=value,
+            )
+            for field, message, value in problems
+        ],
+    )
+
+
+def recorded_at_datetime(value: str) -> dt.datetime:
+    """The UTC time of a ``recorded_at`` string: an RFC 3339 date-time ending in ``Z``
+    (``YYYY-MM-DDTHH:MM:SS[.fraction]Z``) that names a real calendar date and time of day.
+
+    Seconds are 00-59 (no leap second ``:60``: the times are used as ordinary UTC times), and
+    the fraction is kept to the microsecond.
+
+    Raises
+    ------
+    ValueError
+        Saying what is wrong (the shape, or the day, hour, minute or second out of range).
+    """
+    m = _RECORDED_AT.match(value)
+    if m is None:
+        raise ValueError("must be an RFC 3339 UTC date-time ending in Z, e.g. 2026-01-01T06:00:00Z")
+    year, month, day, hour, minute, second = (int(g) for g in m.groups()[:6])
+    fraction = m.group(7)
+    micro = int((fraction[1:] + "000000")[:6]) if fraction else 0
+    try:
+        return dt.datetime(year, month, day, hour, minute, second, micro, tzinfo=dt.UTC)
+    except ValueError as exc:
+        raise ValueError(f"not a real date and time ({exc})") from None
+
+
+def _real_recorded_at(value: str) -> str:
+    recorded_at_datetime(value)
+    return value  # stored and echoed as received
 
 
 class WireEvent(BaseModel):
@@ -61,10 +167,11 @@ class WireEvent(BaseModel):
     sequence: int = Field(
         ge=1, le=MAX_SEQUENCE, description="1-based arrival order on this bridge, no gaps."
     )
-    recorded_at: str = Field(
+    recorded_at: Annotated[str, AfterValidator(_real_recorded_at)] = Field(
         pattern=RECORDED_AT_PATTERN,
         max_length=40,
-        description="UTC time of the recording start, ISO-8601 with a trailing Z.",
+        description="UTC time of the recording start, an RFC 3339 date-time with a trailing Z "
+        "(a real date; seconds 00-59). Stored and echoed as received; its order is not checked.",
     )
     sample_rate_hz: float = Field(
         gt=0, allow_inf_nan=False, description="Sampling rate of accel_m_s2. [Hz]"
@@ -78,20 +185,51 @@ class WireEvent(BaseModel):
     )
 
 
-class BridgeIn(BaseModel):
-    """``PUT /v1/bridges/{bridge_id}``: the bridge as the analyst knows it and engine settings."""
+def _json_type(annotation: Any) -> Any:
+    """The strict JSON type of an EngineConfig annotation: a tuple is a JSON list, a float a
+    finite number (an integer is one too)."""
+    if typing.get_origin(annotation) is tuple:
+        item, *_ = typing.get_args(annotation)
+        return list[_json_type(item)]  # type: ignore[misc]
+    if annotation is float:
+        return FiniteFloat
+    return annotation
 
-    model_config = ConfigDict(extra="forbid")
+
+def _engine_options_model() -> type[BaseModel]:
+    """A strict model of the EngineConfig fields, built from the dataclass's annotations, that
+    checks the JSON type of each given option (the engine's ``validate_config`` checks ranges)."""
+    hints = typing.get_type_hints(EngineConfig)
+    fields: dict[str, Any] = {
+        f.name: (_json_type(hints[f.name]), None) for f in dataclasses.fields(EngineConfig)
+    }
+    return create_model(
+        "EngineOptions", __config__=ConfigDict(strict=True, extra="ignore"), **fields
+    )
+
+
+_ENGINE_OPTIONS = _engine_options_model()
+
+
+class BridgeIn(BaseModel):
+    """``PUT /v1/bridges/{bridge_id}``: the bridge as the analyst knows it and engine settings.
+
+    Strict JSON types, as for events: no strings for numbers, no booleans for numbers, no
+    floats for integers (an integer is a valid float)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     name: Text = Field(min_length=1, max_length=200, description="Human-readable name.")
     length_m: PositiveLength | None = Field(
-        default=None, description="Total bridge length; default the sum of spans_m. [m]"
+        default=None, description="Total bridge length, the sum of spans_m (its default). [m]"
     )
     spans_m: list[PositiveLength] = Field(
         min_length=1, max_length=200, description="Span lengths in the direction of travel. [m]"
     )
     pier_positions_m: list[PositiveLength] = Field(
-        max_length=200, description="Internal piers, from the bridge start. [m]"
+        max_length=200,
+        description="Internal piers from the bridge start: the interior span boundaries "
+        "(running sums of spans_m without the last). [m]",
     )
     baseline_events: int = Field(
         ge=1, le=100_000, description="The first N events are known to be healthy."
@@ -125,27 +263,36 @@ class BridgeIn(BaseModel):
     seed: int | None = Field(default=None, ge=0, le=2**31 - 1, description="Bootstrap seed.")
     engine_options: Annotated[dict[str, Any], AfterValidator(_no_nul)] = Field(
         default_factory=dict,
-        description="Further EngineConfig fields (JSON scalars or lists), by name.",
+        description="Further EngineConfig fields (JSON scalars or lists of the field's type), "
+        "by name; not those with a field of their own above (baseline_events, batch_sizes, ...).",
     )
 
-    @field_validator("pier_positions_m")
+    @field_validator("engine_options")
     @classmethod
-    def _sorted(cls, value: list[float]) -> list[float]:
-        if any(b <= a for a, b in itertools.pairwise(value)):
-            raise ValueError("pier positions must be strictly increasing")
-        return value
+    def _options(cls, value: dict[str, Any]) -> dict[str, Any]:
+        own = [name for name in value if name in cls.model_fields]
+        if own:
+            raise _field_errors(
+                "EngineOptions",
+                [(name, "use the top-level field of that name", value[name]) for name in own],
+            )
+        # unknown names are refused when the settings are built (engine_config_kwargs)
+        _ENGINE_OPTIONS.model_validate(value)
+        return value  # stored as given
 
     @model_validator(mode="after")
     def _consistent(self) -> BridgeIn:
-        length = self.bridge_length_m()
-        if not math.isclose(length, sum(self.spans_m), rel_tol=1e-6) and self.length_m is not None:
-            if length < sum(self.spans_m) * (1 - 1e-6):
-                raise ValueError("length_m is shorter than the sum of spans_m")
-        if self.pier_positions_m and self.pier_positions_m[-1] >= length:
-            raise ValueError("pier_positions_m must lie inside the bridge (< length_m)")
+        problems = [
+            (field, message, getattr(self, field))
+            for field, message in geometry_problems(
+                spans_m=self.spans_m, pier_positions_m=self.pier_positions_m, length_m=self.length_m
+            )
+        ]
         if self.f_min_hz is not None and self.f_max_hz is not None:
             if self.f_min_hz >= self.f_max_hz:
-                raise ValueError("f_min_hz must be below f_max_hz")
+                problems.append(("f_max_hz", "f_min_hz must be below f_max_hz", self.f_max_hz))
+        if problems:
+            raise _field_errors(type(self).__name__, problems)
         return self
 
     def bridge_length_m(self) -> float:
@@ -246,6 +393,26 @@ class EventStored(BaseModel):
     status: Literal["stored", "duplicate"]
     n_samples: int
     content_sha256: str
+
+
+class EventOut(BaseModel):
+    """``GET /v1/bridges/{bridge_id}/events/{event_id}``: a stored event without its samples."""
+
+    bridge_id: str
+    event_id: str
+    sequence: int
+    recorded_at: str = Field(description="As received (UTC).")
+    received_at: str = Field(description="When the service stored it (UTC).")
+    sample_rate_hz: float = Field(description="Sampling rate of the samples. [Hz]")
+    speed_m_s: float = Field(description="Train speed. [m/s]")
+    n_samples: int = Field(description="Number of stored samples.")
+    content_sha256: str = Field(description="SHA-256 of the canonical received content.")
+    processing: Literal["pending", "processed", "lost"] = Field(
+        description="pending: not processed yet (waiting for earlier sequences, or processing "
+        "is halted, see the bridge's last_error); processed: the engine has used it; lost: "
+        "skipped, see lost_reason."
+    )
+    lost_reason: str | None = Field(description="Why it was skipped (lost only), else null.")
 
 
 class BulkItem(BaseModel):

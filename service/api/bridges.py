@@ -11,7 +11,14 @@ from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from sqlalchemy.orm import Session
 
 from service.api import ingest
-from service.api.body import JSON_TYPES, NDJSON_TYPES, read_limited, require_media_type
+from service.api.body import (
+    JSON_TYPES,
+    NDJSON_TYPES,
+    json_body,
+    read_limited,
+    require_media_type,
+)
+from service.api.queries import Chart, computed_batch_size
 from service.auth import Principal, require_admin, require_ingest, require_read
 from service.errors import (
     ConflictError,
@@ -231,6 +238,7 @@ async def put_bridge(
     request: Request,
     response: Response,
     _p: Annotated[Principal, Depends(require_admin)],
+    _json: Annotated[None, Depends(json_body)],
 ) -> BridgeOut:
     """Register a bridge or update it (geometry and engine settings are fixed once processing
     has started)."""
@@ -532,10 +540,10 @@ async def get_indicator(
     bridge_id: BridgeId,
     request: Request,
     _p: Annotated[Principal, Depends(require_read)],
-    batch_size: Annotated[int, Query(ge=1, le=100_000, description="Batch size. [events]")] = 200,
+    batch_size: Annotated[int, Depends(computed_batch_size)],
     after_sequence: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
     indicator: Annotated[str | None, Query(pattern=r"^(improved|paper)$")] = None,
-    chart: Annotated[str | None, Query(pattern=r"^[a-z]{1,16}$")] = None,
+    chart: Annotated[Chart | None, Query()] = None,
     limit: Annotated[int, Query(ge=1, le=100_000)] = 10_000,
 ) -> IndicatorSeries:
     """(sequence, S.I., location, limit) points after ``after_sequence``, for plots/clients."""
@@ -637,6 +645,7 @@ async def score_bridge(
     answer: dict[str, Any],
     request: Request,
     _p: Annotated[Principal, Depends(require_read)],
+    _json: Annotated[None, Depends(json_body)],
 ) -> dict[str, Any]:
     """``scourwatch analyze --answer-dir`` semantics (``service.scoring.score``) over the
     alarms this service raised: detected, delay, location error, false alarms, bridge-start

@@ -79,6 +79,13 @@ CASES: list[tuple[str, Callable[[dict[str, Any]], bytes], int, str | None]] = [
     ("unknown field", _with(temperature_c=21.0), 422, "temperature_c"),
     ("wrong format field", _with(format="scour-events/2"), 422, "format"),
     ("recorded_at not ISO-8601 Z", _with(recorded_at="2026-01-01 06:00"), 422, "recorded_at"),
+    ("recorded_at 30 February", _with(recorded_at="2026-02-30T00:00:00Z"), 422, "recorded_at"),
+    ("recorded_at 29 February 2026", _with(recorded_at="2026-02-29T06:00:00Z"), 422, "recorded_at"),
+    ("recorded_at 25:61:99", _with(recorded_at="2026-01-01T25:61:99Z"), 422, "recorded_at"),
+    ("recorded_at minute 60", _with(recorded_at="2026-01-01T06:60:00Z"), 422, "recorded_at"),
+    ("recorded_at month 13", _with(recorded_at="2026-13-01T06:00:00Z"), 422, "recorded_at"),
+    ("recorded_at day 00", _with(recorded_at="2026-01-00T06:00:00Z"), 422, "recorded_at"),
+    ("recorded_at year 0", _with(recorded_at="0000-01-01T06:00:00Z"), 422, "recorded_at"),
     ("missing event_id", _with(event_id=_DROP), 422, "event_id"),
     ("bad event_id", _with(event_id="../etc/passwd"), 422, "event_id"),
     ("sequence zero", _with(sequence=0), 422, "sequence"),
@@ -134,7 +141,7 @@ async def test_bad_events_are_refused_and_nothing_changes(seeded: Api) -> None:
         except AssertionError as exc:
             failures.append(f"{name}: {exc}")
     assert failures == []
-    assert len(CASES) >= 25
+    assert len(CASES) >= 32
 
 
 async def test_repeated_sequence_is_a_conflict(seeded: Api) -> None:
@@ -161,6 +168,24 @@ async def test_exact_duplicate_is_200_and_changes_nothing(seeded: Api) -> None:
     assert seeded.stored_state() == before
 
 
+async def test_real_recorded_at_is_stored_as_received(seeded: Api) -> None:
+    """A real date-time (a leap day, a fraction of a second) is stored and echoed as sent, and
+    its order against other events is not checked (an earlier time than event 2's is fine)."""
+    for seq, recorded_at in ((3, "2024-02-29T23:59:59.123456789Z"), (4, "2026-01-01T05:00:00Z")):
+        event = {**make_event(seq), "recorded_at": recorded_at}
+        r = await seeded.client.post(
+            "/v1/bridges/b1/events", json=event, headers=seeded.auth("ingest")
+        )
+        assert r.status_code == 201, r.text
+        with seeded.db.read() as session:
+            from storage import repository
+
+            stored = repository.find_event_by_event_id(
+                session=session, bridge_id="b1", event_id=event["event_id"]
+            )
+            assert stored is not None and stored.recorded_at == recorded_at
+
+
 async def test_wrong_content_type(seeded: Api) -> None:
     before = seeded.stored_state()
     r = await seeded.client.post(
@@ -169,6 +194,59 @@ async def test_wrong_content_type(seeded: Api) -> None:
         headers={**seeded.auth("ingest"), "Content-Type": "text/plain"},
     )
     await _expect_problem(seeded, r, 415, "Content-Type", before)
+
+
+#: every route with a JSON body but the event routes (tested above), with a valid body
+JSON_BODY_ROUTES: list[tuple[str, str, dict[str, Any]]] = [
+    ("PUT", "/v1/bridges/b2", {"name": "Six-span viaduct", "spans_m": [20.0] * 6,
+                               "pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.0],
+                               "baseline_events": 10}),
+    ("POST", "/v1/alarms/1/ack", {"by": "inspector"}),
+    ("POST", "/v1/alarms/1/resolve", {"by": "inspector"}),
+    ("POST", "/v1/bridges/b1/score", {"format": "scour-events-answer/1"}),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("content_type", ["text/plain", "application/x-www-form-urlencoded", None])
+async def test_wrong_content_type_on_every_json_route(
+    seeded: Api, content_type: str | None
+) -> None:
+    """A JSON body under another (or no) Content-Type is a 415, as on the event routes."""
+    failures = []
+    for method, path, body in JSON_BODY_ROUTES:
+        before = seeded.stored_state()
+        headers = seeded.auth()
+        if content_type is not None:
+            headers["Content-Type"] = content_type
+        r = await seeded.client.request(
+            method, path, content=json.dumps(body).encode(), headers=headers
+        )
+        try:
+            await _expect_problem(seeded, r, 415, "Content-Type", before)
+        except AssertionError as exc:
+            failures.append(f"{method} {path}: {exc}")
+    assert failures == []
+
+
+async def test_json_routes_take_json_and_ack_needs_no_body(seeded: Api) -> None:
+    """The check lets JSON (also +json) through, and ack/resolve without a body need no
+    Content-Type (the unknown alarm is a 404, so the check passed)."""
+    r = await seeded.client.request(
+        "PUT",
+        "/v1/bridges/b2",
+        content=json.dumps(JSON_BODY_ROUTES[0][2]).encode(),
+        headers={**seeded.auth(), "Content-Type": "application/json; charset=utf-8"},
+    )
+    assert r.status_code == 201, r.text
+    for action in ("ack", "resolve"):
+        r = await seeded.client.post(f"/v1/alarms/1/{action}", headers=seeded.auth())
+        assert r.status_code == 404, r.text
+        r = await seeded.client.post(
+            f"/v1/alarms/1/{action}",
+            content=b'{"by": "inspector"}',
+            headers={**seeded.auth(), "Content-Type": "application/merge-patch+json"},
+        )
+        assert r.status_code == 404, r.text
 
 
 async def test_unknown_bridge(seeded: Api) -> None:
@@ -238,9 +316,47 @@ BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
     ({"spans_m": [20.0, -1.0]}, "spans_m[1]"),
     ({"baseline_events": 0}, "baseline_events"),
     ({"pier_positions_m": [40.0, 20.0]}, "pier_positions_m"),
+    # geometry that contradicts itself: the piers are the interior span boundaries, and
+    # length_m is the sum of the spans
+    ({"pier_positions_m": [25.0, 40.0, 60.0, 80.0, 100.0]}, "pier_positions_m"),
+    ({"pier_positions_m": [20.0, 40.0]}, "pier_positions_m"),
+    ({"pier_positions_m": []}, "pier_positions_m"),
+    ({"pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.0, 110.0]}, "pier_positions_m"),
+    ({"pier_positions_m": [20.0, 40.0, 60.0, 80.0, 120.0]}, "pier_positions_m"),
+    ({"pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.00001]}, "pier_positions_m"),
+    ({"spans_m": [1e308, 1e308], "pier_positions_m": [1e308]}, "spans_m"),  # sum overflows
+    ({"length_m": 130.0}, "length_m"),
+    ({"length_m": 110.0}, "length_m"),
+    ({"f_min_hz": 5.0, "f_max_hz": 4.0}, "f_max_hz"),
     ({"engine_options": {"no_such_setting": 1}}, "engine_options.no_such_setting"),
     ({"batch_sizes": [5, 5]}, "batch_sizes"),
     ({"colour": "red"}, "colour"),
+    # strict JSON types, as for events: no strings or booleans for numbers, no floats for ints
+    ({"baseline_events": "20"}, "baseline_events"),
+    ({"baseline_events": True}, "baseline_events"),
+    ({"baseline_events": 20.0}, "baseline_events"),
+    ({"spans_m": ["20"] * 6}, "spans_m[0]"),
+    ({"seed": "5"}, "seed"),
+    ({"f_max_hz": "15"}, "f_max_hz"),
+    ({"f_max_hz": True}, "f_max_hz"),
+    ({"batch_sizes": ["20"]}, "batch_sizes[0]"),
+    ({"batch_sizes": [20.0]}, "batch_sizes[0]"),
+    ({"length_m": "120"}, "length_m"),
+    ({"name": 5}, "name"),
+    # engine_options: each given EngineConfig field has its JSON type, named by its path
+    ({"engine_options": {"ewma_lambda": "x"}}, "engine_options.ewma_lambda"),
+    ({"engine_options": {"ewma_lambda": True}}, "engine_options.ewma_lambda"),
+    ({"engine_options": {"ewma_lambda": None}}, "engine_options.ewma_lambda"),
+    ({"engine_options": {"speed_degree": 2.0}}, "engine_options.speed_degree"),
+    ({"engine_options": {"calibration_replicates": "1"}}, "engine_options.calibration_replicates"),
+    ({"engine_options": {"record_step_m": [0.25]}}, "engine_options.record_step_m"),
+    # ... and none that has a top-level field of its own, whether or not that is given
+    ({"engine_options": {"baseline_events": 10}}, "engine_options.baseline_events"),
+    (
+        {"batch_sizes": None, "engine_options": {"batch_sizes": [5, 10]}},
+        "engine_options.batch_sizes",
+    ),
+    ({"engine_options": {"seed": 1}}, "engine_options.seed"),
     # PostgreSQL cannot store U+0000 in text or JSON (a 500 there before it was refused)
     ({"name": "Six-span\x00viaduct"}, "name"),
     ({"wavelet": "cmor1.0-1.5\x00"}, "wavelet"),
@@ -258,6 +374,44 @@ async def test_bad_bridges_are_refused(api: Api) -> None:
         except AssertionError as exc:
             failures.append(f"{change}: {exc}")
     assert failures == []
+
+
+@pytest.mark.parametrize(
+    "geometry",
+    [
+        {"spans_m": [20.0] * 6, "pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.0]},
+        {"spans_m": [20.0] * 6, "pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.0000001],
+         "length_m": 120.0000001},
+        {"spans_m": [0.1] * 3, "pier_positions_m": [0.1, 0.2]},  # 0.1 + 0.1 + 0.1 != 0.3
+        {"spans_m": [35.5], "pier_positions_m": [], "length_m": 35.5},
+    ],
+)  # fmt: skip
+async def test_consistent_geometry_is_accepted(api: Api, geometry: dict[str, Any]) -> None:
+    r = await api.client.put("/v1/bridges/b2", json={**_bridge(), **geometry}, headers=api.auth())
+    assert r.status_code == 201, r.text
+    assert r.json()["pier_positions_m"] == geometry["pier_positions_m"]
+
+
+async def test_engine_option_type_errors_are_plain(api: Api) -> None:
+    """A type error in engine_options names the option, without a Python message."""
+    bridge = {**_bridge(), "engine_options": {"ewma_lambda": "x"}}
+    r = await api.client.put("/v1/bridges/b2", json=bridge, headers=api.auth())
+    assert r.status_code == 422, r.text
+    [error] = r.json()["errors"]
+    assert error == {
+        "field": "engine_options.ewma_lambda",
+        "message": "Input should be a valid number",
+    }
+
+
+async def test_numbers_of_the_right_type_are_accepted(api: Api) -> None:
+    """An integer is a valid float, top-level and in engine_options; stored as sent."""
+    bridge = {**_bridge(), "f_max_hz": 15, "length_m": 120, "spans_m": [20] * 6,
+              "engine_options": {**_bridge()["engine_options"], "ewma_lambda": 1}}  # fmt: skip
+    r = await api.client.put("/v1/bridges/b2", json=bridge, headers=api.auth())
+    assert r.status_code == 201, r.text
+    assert r.json()["engine_config"]["f_max_hz"] == 15.0
+    assert r.json()["engine_config"]["ewma_lambda"] == 1
 
 
 async def test_alarm_actions_refuse_nul(api: Api) -> None:
