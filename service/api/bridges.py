@@ -172,6 +172,8 @@ def _put_bridge(db: Database, bridge_id: str, body: BridgeIn) -> tuple[BridgeOut
         ) from None
     except (TypeError, ValueError) as exc:
         field = getattr(exc, "field", None) or "engine_options"
+        if field in body.engine_options:
+            field = f"engine_options.{field}"  # where the client put it
         raise InvalidContentError(
             f"engine settings refused: {exc}", errors=[{"field": field, "message": str(exc)}]
         ) from None

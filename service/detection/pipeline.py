@@ -51,7 +51,7 @@ from service.detection.indicator import (
 )
 from service.detection.positioning import position_grid_m, record_length_m
 from service.detection.track_line import TrackLineEnds, estimate_bridge_ends_track_line
-from service.detection.wavelet import MorletFilterBank, frequency_grid_hz
+from service.detection.wavelet import MorletFilterBank, frequency_grid_hz, morlet_parameters
 
 INDICATORS = ("paper", "improved")
 CHARTS = ("moving", "ewma")
@@ -184,28 +184,97 @@ def engine_provenance(config: EngineConfig) -> dict[str, object]:
     }
 
 
-def validate_config(config: EngineConfig) -> None:
-    """Raise :class:`DetectionInputError` naming the bad field."""
-    if config.baseline_events < 3:
-        raise DetectionInputError("baseline_events must be at least 3", field="baseline_events")
-    if not config.batch_sizes or any(b < 1 for b in config.batch_sizes):
-        raise DetectionInputError("batch_sizes must be positive integers", field="batch_sizes")
-    if len(set(config.batch_sizes)) != len(config.batch_sizes):
-        raise DetectionInputError("batch_sizes must be distinct", field="batch_sizes")
-    if config.indicator not in INDICATORS:
-        raise DetectionInputError(f"indicator must be one of {INDICATORS}", field="indicator")
-    if config.target_arl_trains <= 1:
-        raise DetectionInputError("target_arl_trains must exceed 1", field="target_arl_trains")
-    if config.calibration_events < 0:
-        raise DetectionInputError("calibration_events must be >= 0", field="calibration_events")
-    if config.position_step_m <= 0 or config.record_step_m <= 0:
-        raise DetectionInputError("grid steps must be positive", field="position_step_m")
-    if not (math.isfinite(config.location_footprint_m) and config.location_footprint_m > 0):
+#: Highest polynomial degree of the speed model: a monomial basis in the standardised speed is
+#: ill-conditioned beyond it (the calibration works in float32), and the paper's speed effect
+#: is smooth.
+MAX_SPEED_DEGREE = 5
+
+
+def _is_integer(value: object) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+
+
+def _is_real(value: object) -> bool:
+    return (
+        isinstance(value, int | float | np.integer | np.floating)
+        and not isinstance(value, bool | np.bool_)
+        and math.isfinite(value)
+    )
+
+
+def _integer(value: object, name: str, *, low: int, high: int | None = None) -> None:
+    """Refuse anything but an integer in ``[low, high]`` (booleans are not integers here)."""
+    span = f">= {low}" if high is None else f"from {low} to {high}"
+    if not _is_integer(value):
+        raise DetectionInputError(f"{name} must be an integer {span}, got {value!r}", field=name)
+    assert isinstance(value, int | np.integer)
+    if value < low or (high is not None and value > high):
+        raise DetectionInputError(f"{name} must be an integer {span}, got {value}", field=name)
+
+
+def _positive(value: object, name: str, unit: str) -> None:
+    """Refuse anything but a finite number > 0 (booleans are not numbers here)."""
+    if not (_is_real(value) and value > 0):  # type: ignore[operator]
         raise DetectionInputError(
-            "location_footprint_m must be a positive length", field="location_footprint_m"
+            f"{name} must be a finite number > 0 [{unit}], got {value!r}", field=name
         )
-    if not 0 < config.ewma_lambda <= 1:
-        raise DetectionInputError("ewma_lambda must be in (0, 1]", field="ewma_lambda")
+
+
+def validate_config(config: EngineConfig) -> None:
+    """Check every setting the engine uses; raise :class:`DetectionInputError` naming the
+    first bad field.
+
+    Types are checked too (the settings may come from JSON): integers where the engine counts,
+    finite numbers where it measures, booleans nowhere.
+    """
+    _integer(config.baseline_events, "baseline_events", low=3)
+    sizes = config.batch_sizes
+    if (
+        not isinstance(sizes, tuple | list)
+        or not sizes
+        or not all(_is_integer(b) and b >= 1 for b in sizes)
+    ):
+        raise DetectionInputError(
+            f"batch_sizes must be a non-empty list of positive integers, got {sizes!r}",
+            field="batch_sizes",
+        )
+    if len(set(sizes)) != len(sizes):
+        raise DetectionInputError("batch_sizes must be distinct", field="batch_sizes")
+    for name in ("f_min_hz", "f_max_hz", "f_step_hz"):
+        _positive(getattr(config, name), name, "Hz")
+    if config.f_min_hz > config.f_max_hz:
+        raise DetectionInputError(
+            f"f_min_hz ({config.f_min_hz:g} Hz) must not exceed f_max_hz ({config.f_max_hz:g} Hz)",
+            field="f_min_hz",
+        )
+    morlet_parameters(config.wavelet)  # a complex Morlet with positive B and C
+    _positive(config.position_step_m, "position_step_m", "m")
+    _positive(config.record_step_m, "record_step_m", "m")
+    if not isinstance(config.indicator, str) or config.indicator not in INDICATORS:
+        raise DetectionInputError(f"indicator must be one of {INDICATORS}", field="indicator")
+    if not (_is_real(config.target_arl_trains) and config.target_arl_trains > 1):
+        raise DetectionInputError(
+            f"target_arl_trains must be a finite number > 1 [trains], got "
+            f"{config.target_arl_trains!r}",
+            field="target_arl_trains",
+        )
+    _integer(config.calibration_events, "calibration_events", low=0)
+    _integer(config.seed, "seed", low=0)
+    _integer(config.speed_degree, "speed_degree", low=0, high=MAX_SPEED_DEGREE)
+    if not (_is_real(config.ewma_lambda) and 0 < config.ewma_lambda <= 1):
+        raise DetectionInputError(
+            f"ewma_lambda must be a number in (0, 1], got {config.ewma_lambda!r}",
+            field="ewma_lambda",
+        )
+    _integer(config.calibration_stream_events, "calibration_stream_events", low=1)
+    _integer(config.calibration_replicates, "calibration_replicates", low=1)
+    if not (_is_real(config.working_rate_factor) and config.working_rate_factor >= 2.0):
+        raise DetectionInputError(
+            "working_rate_factor must be a finite number >= 2 (the working rate may not fall "
+            f"below the Nyquist rate of the band edge), got {config.working_rate_factor!r}",
+            field="working_rate_factor",
+        )
+    _positive(config.location_footprint_m, "location_footprint_m", "m")
 
 
 @dataclass

@@ -57,13 +57,32 @@ def frequency_grid_hz(*, f_min_hz: float, f_max_hz: float, f_step_hz: float) -> 
 
 
 def morlet_parameters(wavelet: str) -> tuple[float, float]:
-    """``"cmorB-C"`` -> ``(F_b, F_c)`` (bandwidth and centre frequency of Eq. 8)."""
-    m = re.fullmatch(r"cmor(\d+(?:\.\d*)?)-(\d+(?:\.\d*)?)", wavelet)
+    """``"cmorB-C"`` -> ``(F_b, F_c)`` (bandwidth and centre frequency of Eq. 8).
+
+    Raises
+    ------
+    DetectionInputError
+        (field ``wavelet``) for anything but a complex Morlet with finite ``B > 0`` and
+        ``C > 0`` (the filters' Gaussian widths and the band edge divide by both).
+    """
+    m = (
+        re.fullmatch(r"cmor(\d+(?:\.\d*)?)-(\d+(?:\.\d*)?)", wavelet)
+        if isinstance(wavelet, str)
+        else None
+    )
     if m is None:
         raise DetectionInputError(
-            f"wavelet must be a complex Morlet 'cmorB-C', got {wavelet!r}", field="wavelet"
+            f"wavelet must be a complex Morlet 'cmorB-C' (e.g. 'cmor1.0-1.5'), got {wavelet!r}",
+            field="wavelet",
         )
-    return float(m.group(1)), float(m.group(2))
+    f_b, f_c = float(m.group(1)), float(m.group(2))
+    if not (math.isfinite(f_b) and math.isfinite(f_c) and f_b > 0 and f_c > 0):
+        raise DetectionInputError(
+            f"wavelet {wavelet!r}: the bandwidth B and the centre frequency C of 'cmorB-C' "
+            "must be finite and > 0",
+            field="wavelet",
+        )
+    return f_b, f_c
 
 
 def scales_for(

@@ -245,6 +245,17 @@ BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
     ({"name": "Six-span\x00viaduct"}, "name"),
     ({"wavelet": "cmor1.0-1.5\x00"}, "wavelet"),
     ({"engine_options": {"calibration_replicates": 1, "note": ["\x00"]}}, "engine_options"),
+    # engine settings the engine cannot run with: refused here, not accepted and then the
+    # bridge silently never processed
+    ({"wavelet": "haar", "batch_sizes": [5]}, "wavelet"),
+    ({"wavelet": "cmorx-y"}, "wavelet"),
+    ({"wavelet": "cmor0-1.5"}, "wavelet"),
+    ({"engine_options": {"speed_degree": -1}}, "engine_options.speed_degree"),
+    ({"engine_options": {"speed_degree": 50}}, "engine_options.speed_degree"),
+    ({"engine_options": {"working_rate_factor": 0}}, "engine_options.working_rate_factor"),
+    ({"engine_options": {"ewma_lambda": True}}, "engine_options.ewma_lambda"),
+    ({"engine_options": {"record_step_m": "0.25"}}, "engine_options.record_step_m"),
+    ({"engine_options": {"calibration_replicates": 0}}, "engine_options.calibration_replicates"),
 ]
 
 
