@@ -37,6 +37,10 @@ _INGEST_PATH = re.compile(r"^/v1/bridges/[^/]+/events(:bulk)?$")
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 
 
+#: longest wait before a bridge whose processing passes keep failing is tried again [s]
+MAX_RETRY_DELAY_S = 60.0
+
+
 class Scheduler:
     """Runs :meth:`Processor.process_bridge` in worker threads, one task per bridge.
 
@@ -62,6 +66,13 @@ class Scheduler:
         self._tasks: dict[str, asyncio.Task[None]] = {}
         self._again: set[str] = set()
         self._sweeper: asyncio.Task[None] | None = None
+        #: consecutive failed passes per bridge (for the back-off)
+        self._failures: dict[str, int] = {}
+
+    def retry_delay_s(self, failures: int) -> float:
+        """Wait after the ``failures``-th failed pass in a row over a bridge: the sweep
+        interval, doubled with every further failure, at most ``MAX_RETRY_DELAY_S``. [s]"""
+        return float(min(self.sweep_interval_s * 2.0 ** (failures - 1), MAX_RETRY_DELAY_S))
 
     def kick(self, bridge_id: str) -> None:
         """Ask for a processing pass over ``bridge_id`` (call on the event loop)."""
@@ -81,14 +92,21 @@ class Scheduler:
                         self.processor.process_bridge, bridge_id
                     )
                 except Exception as exc:
+                    # e.g. the database is unreachable (what the engine raises is recorded as
+                    # the bridge's last_error by the processor): retry, backing off
+                    failures = self._failures.get(bridge_id, 0) + 1
+                    self._failures[bridge_id] = failures
+                    delay_s = self.retry_delay_s(failures)
                     logger.error(
-                        "processing %s failed: %s",
+                        "processing %s failed: %s (retry in %.3g s)",
                         bridge_id,
                         type(exc).__name__,
+                        delay_s,
                         extra={"bridge_id": bridge_id, "error": type(exc).__name__},
                     )
-                    await asyncio.sleep(self.sweep_interval_s)
+                    await asyncio.sleep(delay_s)
                     continue
+                self._failures.pop(bridge_id, None)
                 self.metrics.process_seconds.observe(time.perf_counter() - start)
                 if result.halted is not None:
                     processing_logger.error(

@@ -25,11 +25,16 @@ Processing runs per bridge in ``sequence`` order, each event exactly once:
   committed, the reason goes into the processing row's ``last_error`` and the bridge's
   processing halts there (the events stay stored and unprocessed) until the bridge is
   registered with another ``bridge_start_m``.
+* Processing halts the same way (``last_error``, nothing blamed on an event) when the engine
+  cannot be built from the bridge's stored settings or checkpoint, or fails on an event with
+  anything but a :class:`DetectionInputError` (an engine fault): retrying cannot help, so the
+  bridge waits for a new registration instead of failing on every pass.
 * The engine's CPU work runs in the calling (worker) thread, never on the event loop.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as dt
 import hashlib
@@ -37,7 +42,7 @@ import json
 import threading
 import uuid
 from bisect import bisect_right
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -213,6 +218,45 @@ class PassResult:
 _REGISTRATION_FIELDS = frozenset({"bridge_start_m"})
 
 
+class EngineFailedError(Exception):
+    """The engine could not be built for a bridge, or failed on an event, for a reason that
+    retrying cannot change (its registration, its stored state, an engine fault).
+
+    ``reason`` is what the processing row's ``last_error`` says.
+    """
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+@contextlib.contextmanager
+def _engine_step(sequence: int, *, building: bool) -> Iterator[None]:
+    """Turn what the engine raises into :class:`EngineFailedError` (``building``: every error,
+    while the engine is made or replayed; else all but an event's own
+    :class:`DetectionInputError`, which refuses that event)."""
+    try:
+        yield
+    except EngineFailedError:
+        raise
+    except DetectionInputError as exc:
+        if not building:
+            raise
+        raise EngineFailedError(
+            f"processing halted at sequence {sequence}: the engine cannot be built with the "
+            f"bridge's registration: {exc.field}: {exc}; the events are kept: register the "
+            "bridge with settings the engine accepts to resume (a new bridge id once events "
+            "are processed)"
+        ) from exc
+    except Exception as exc:
+        what = "built" if building else "run"
+        raise EngineFailedError(
+            f"processing halted at sequence {sequence}: the engine could not be {what} "
+            f"({type(exc).__name__}, an engine fault); the events are kept: processing "
+            "resumes when the bridge is registered with other settings"
+        ) from exc
+
+
 def _same_inputs(engine: Engine, geometry: BridgeGeometry, config: EngineConfig) -> bool:
     """Whether a restored engine was built with this geometry and configuration."""
 
@@ -300,7 +344,8 @@ class Processor:
         """
         if self._on_rebuild is not None:
             self._on_rebuild()
-        geometry, config = engine_inputs(bridge)
+        with _engine_step(processed_through + 1, building=True):
+            geometry, config = engine_inputs(bridge)
         lost_set = set(lost)
         with self.db.read() as session:
             cp = repository.latest_checkpoint(
@@ -309,10 +354,11 @@ class Processor:
                 at_most=processed_through,
                 engine_version=Engine.ENGINE_VERSION,
             )
+        with _engine_step(processed_through + 1, building=True):
             restored = Engine.restore(cp.data) if cp is not None else None
-        if restored is not None and not _same_inputs(restored, geometry, config):
-            restored = cp = None
-        engine = restored if restored is not None else Engine(geometry, config)
+            if restored is not None and not _same_inputs(restored, geometry, config):
+                restored = cp = None
+            engine = restored if restored is not None else Engine(geometry, config)
         first = cp.sequence + 1 if cp is not None else 1
         while first <= processed_through:
             last = min(processed_through, first + 49)
@@ -323,7 +369,8 @@ class Processor:
             for ev in events:
                 if ev.sequence in lost_set:
                     continue
-                engine.process(_input(ev, to_engine(ev.sequence, lost)))
+                with _engine_step(processed_through + 1, building=True):
+                    engine.process(_input(ev, to_engine(ev.sequence, lost)))
             first = last + 1
         return engine
 
@@ -398,12 +445,25 @@ class Processor:
                         "of a later event",
                     )
                 )
-            engine = self._engine_for(bridge, start, lost)
+            try:
+                engine = self._engine_for(bridge, start, lost)
+            except EngineFailedError as exc:
+                # the registration (or the stored state) cannot give an engine: say why in
+                # last_error and stop; nothing is blamed on an event
+                self._cache.pop(bridge_id, None)
+                halted = exc.reason
+                if self._persist(bridge, start, [], None, halted=halted) is None:
+                    halted = None  # another worker got there first: it decides
+                break
             try:
                 skipped = list(lost)
                 for ev in run:
                     try:
-                        result = engine.process(_input(ev, to_engine(ev.sequence, skipped)))
+                        with _engine_step(ev.sequence, building=False):
+                            result = engine.process(_input(ev, to_engine(ev.sequence, skipped)))
+                    except EngineFailedError as exc:
+                        halted = exc.reason
+                        break
                     except DetectionInputError as exc:
                         if exc.field in _REGISTRATION_FIELDS:
                             halted = (
@@ -506,10 +566,12 @@ class Processor:
             ):
                 session.rollback()
                 return None
-            _, config = engine_inputs(bridge)
-            prov = dict(engine_provenance(config))
-            prov.setdefault("engine_version", Engine.ENGINE_VERSION)
-            prov_id = repository.provenance_id(session=session, data=prov)
+            prov_id = 0  # only results reference it (an engine that ran had valid settings)
+            if any(o.result is not None for o in outcomes):
+                _, config = engine_inputs(bridge)
+                prov = dict(engine_provenance(config))
+                prov.setdefault("engine_version", Engine.ENGINE_VERSION)
+                prov_id = repository.provenance_id(session=session, data=prov)
             points: list[dict[str, Any]] = []
             changes: list[tuple[Any, Event]] = []
             for o in outcomes:
