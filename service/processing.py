@@ -71,14 +71,19 @@ def samples_from_bytes(data: bytes) -> NDArray[np.float64]:
     return np.frombuffer(data, dtype="<f4").astype(np.float64)
 
 
-def engine_inputs(bridge: Bridge) -> tuple[BridgeGeometry, EngineConfig]:
-    """The geometry and engine configuration of a stored bridge."""
-    geometry = BridgeGeometry(
+def bridge_geometry(bridge: Bridge) -> BridgeGeometry:
+    """The geometry of a stored bridge, as the engine takes it."""
+    return BridgeGeometry(
         spans_m=tuple(float(s) for s in bridge.spans_m),
         pier_positions_m=tuple(float(p) for p in bridge.pier_positions_m),
         length_m=float(bridge.length_m),
         bridge_start_m=None if bridge.bridge_start_m is None else float(bridge.bridge_start_m),
     )
+
+
+def engine_inputs(bridge: Bridge) -> tuple[BridgeGeometry, EngineConfig]:
+    """The geometry and engine configuration of a stored bridge."""
+    geometry = bridge_geometry(bridge)
     kwargs = {
         k: tuple(v) if isinstance(v, list) else v for k, v in dict(bridge.engine_config).items()
     }

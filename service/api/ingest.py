@@ -19,6 +19,12 @@ from pydantic import ValidationError
 from sqlalchemy.exc import IntegrityError
 
 from service.config import Settings
+from service.detection.pipeline import (
+    BridgeGeometry,
+    EngineConfig,
+    minimum_sample_rate_hz,
+    validate_config,
+)
 from service.errors import (
     BadRequestError,
     ConflictError,
@@ -28,15 +34,45 @@ from service.errors import (
     ServiceError,
     pydantic_errors,
 )
+from service.processing import bridge_geometry, engine_inputs
 from service.schemas import WireEvent
 from storage import repository
 from storage.db import Database
 from storage.models import Bridge
 
 FLOAT32_MAX = float(np.finfo(np.float32).max)
-#: Nyquist margin: sample_rate_hz must exceed this times the bridge's f_max_hz.
-NYQUIST_FACTOR = 2.0
-DEFAULT_F_MAX_HZ = 15.0
+
+
+@dataclass(frozen=True)
+class EngineNeeds:
+    """What the bridge's detection engine requires of every record (from the engine itself).
+
+    ``config`` and the minimums are ``None`` when the bridge's stored settings are ones the
+    engine refuses (a row of an older release): its processing halts with that reason in
+    ``last_error``, and events are checked against the bridge alone until it is registered
+    again.
+    """
+
+    geometry: BridgeGeometry
+    config: EngineConfig | None
+    #: the lowest sampling rate the engine accepts [Hz]
+    min_sample_rate_hz: float | None
+
+    @classmethod
+    def of(cls, bridge: Bridge) -> EngineNeeds:
+        try:
+            geometry, config = engine_inputs(bridge)
+            validate_config(config)
+        except (TypeError, ValueError):
+            return cls(geometry=bridge_geometry(bridge), config=None, min_sample_rate_hz=None)
+        return cls(
+            geometry=geometry, config=config, min_sample_rate_hz=minimum_sample_rate_hz(config)
+        )
+
+
+def _round_up(value: float, step: float) -> float:
+    """``value`` rounded up to a multiple of ``step`` (for messages: never below the need)."""
+    return math.ceil(value / step) * step
 
 
 @dataclass(frozen=True)
@@ -171,21 +207,22 @@ def parse_bulk(body: bytes, *, ndjson: bool, max_events: int) -> list[WireEvent 
     return out
 
 
-def _f_max_hz(bridge: Bridge) -> float:
-    return float(bridge.engine_config.get("f_max_hz", DEFAULT_F_MAX_HZ))
-
-
-def prepare(event: WireEvent, *, bridge: Bridge, settings: Settings) -> Prepared:
-    """Check an event against the bridge and the limits; compute the stored form."""
+def prepare(
+    event: WireEvent, *, bridge: Bridge, settings: Settings, needs: EngineNeeds | None = None
+) -> Prepared:
+    """Check an event against the bridge, its engine's needs and the limits; compute the
+    stored form (``needs``: ``EngineNeeds.of(bridge)``, computed once per request)."""
+    needs = EngineNeeds.of(bridge) if needs is None else needs
     errors: list[dict[str, str]] = []
-    f_max = _f_max_hz(bridge)
     fs = event.sample_rate_hz
-    if fs <= NYQUIST_FACTOR * f_max:
+    if needs.min_sample_rate_hz is not None and fs < needs.min_sample_rate_hz:
+        assert needs.config is not None
         errors.append(
             {
                 "field": "sample_rate_hz",
-                "message": f"{fs:g} Hz is too low: it must exceed {NYQUIST_FACTOR:g} × "
-                f"f_max_hz = {NYQUIST_FACTOR * f_max:g} Hz",
+                "message": f"{fs:g} Hz is too low for this bridge's engine settings (f_max_hz "
+                f"{needs.config.f_max_hz:g} Hz, wavelet {needs.config.wavelet}): it needs at "
+                f"least {_round_up(needs.min_sample_rate_hz, 0.1):.1f} Hz",
             }
         )
     elif fs > settings.max_sample_rate_hz:
@@ -264,12 +301,13 @@ def _store_once(
         if bridge is None:
             raise NotFoundError(f"unknown bridge '{bridge_id}' (PUT /v1/bridges/{bridge_id})")
         prepared: list[Prepared | ServiceError] = []
+        needs = EngineNeeds.of(bridge)
         for item in items:
             if isinstance(item, ServiceError):
                 prepared.append(item)
                 continue
             try:
-                prepared.append(prepare(item, bridge=bridge, settings=settings))
+                prepared.append(prepare(item, bridge=bridge, settings=settings, needs=needs))
             except ServiceError as exc:
                 prepared.append(exc)
         valid = [p for p in prepared if isinstance(p, Prepared)]

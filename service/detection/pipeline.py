@@ -51,7 +51,12 @@ from service.detection.indicator import (
 )
 from service.detection.positioning import position_grid_m, record_length_m
 from service.detection.track_line import TrackLineEnds, estimate_bridge_ends_track_line
-from service.detection.wavelet import MorletFilterBank, frequency_grid_hz, morlet_parameters
+from service.detection.wavelet import (
+    MorletFilterBank,
+    frequency_grid_hz,
+    min_sample_rate_hz,
+    morlet_parameters,
+)
 
 INDICATORS = ("paper", "improved")
 CHARTS = ("moving", "ewma")
@@ -275,6 +280,22 @@ def validate_config(config: EngineConfig) -> None:
             field="working_rate_factor",
         )
     _positive(config.location_footprint_m, "location_footprint_m", "m")
+
+
+def minimum_sample_rate_hz(config: EngineConfig) -> float:
+    """Lowest sampling rate the engine accepts with these settings [Hz].
+
+    Twice the band edge of the highest CWT frequency (:func:`wavelet.min_sample_rate_hz`,
+    which the engine's filter bank checks every event against): 63.46 Hz with the defaults
+    (15 Hz, ``cmor1.0-1.5``). ``working_rate_factor`` (validated ≥ 2) only chooses how far a
+    faster record is decimated, never a working rate below this one. ``config`` must pass
+    :func:`validate_config`.
+    """
+    frequencies_hz = frequency_grid_hz(
+        f_min_hz=config.f_min_hz, f_max_hz=config.f_max_hz, f_step_hz=config.f_step_hz
+    )
+    f_b, f_c = morlet_parameters(config.wavelet)
+    return min_sample_rate_hz(float(frequencies_hz.max()), f_b=f_b, f_c=f_c)
 
 
 @dataclass

@@ -104,6 +104,17 @@ def band_edge_hz(f_max_hz: float, *, f_b: float, f_c: float) -> float:
     return f_max_hz * (1.0 + du / f_c)
 
 
+def min_sample_rate_hz(f_max_hz: float, *, f_b: float, f_c: float) -> float:
+    """Lowest input rate the fast CWT accepts: twice the band edge of the ``f_max`` filter. [Hz]
+
+    Below it the input cannot hold the filters' pass band without aliasing
+    (:meth:`MorletFilterBank.decimation` refuses it); above it the working rate is the input
+    rate divided by the largest integer that keeps ``min_working_rate_factor · f_edge``
+    (≥ 2, so never below this rate either), or the input rate itself.
+    """
+    return 2.0 * band_edge_hz(f_max_hz, f_b=f_b, f_c=f_c)
+
+
 def coi_half_width_s(
     frequencies_hz: NDArray[np.float64], *, f_b: float, f_c: float
 ) -> NDArray[np.float64]:
@@ -233,14 +244,16 @@ class MorletFilterBank:
     def __post_init__(self) -> None:
         self.frequencies_hz = np.asarray(self.frequencies_hz, dtype=np.float64)
         self.f_b, self.f_c = morlet_parameters(self.wavelet)
-        self.f_edge_hz = band_edge_hz(float(self.frequencies_hz.max()), f_b=self.f_b, f_c=self.f_c)
+        f_max_hz = float(self.frequencies_hz.max())
+        self.f_edge_hz = band_edge_hz(f_max_hz, f_b=self.f_b, f_c=self.f_c)
+        self.min_sample_rate_hz = min_sample_rate_hz(f_max_hz, f_b=self.f_b, f_c=self.f_c)
 
     def decimation(self, sample_rate_hz: float) -> int:
         """Integer decimation factor ``q`` for this input rate (1 = no decimation)."""
-        if sample_rate_hz < 2.0 * self.f_edge_hz:
+        if sample_rate_hz < self.min_sample_rate_hz:
             raise DetectionInputError(
                 f"sample_rate_hz {sample_rate_hz} is too low for f_max "
-                f"{self.frequencies_hz.max()} Hz: need at least {2.0 * self.f_edge_hz:.1f} Hz",
+                f"{self.frequencies_hz.max()} Hz: need at least {self.min_sample_rate_hz:.1f} Hz",
                 field="sample_rate_hz",
             )
         return max(1, int(sample_rate_hz // (self.min_working_rate_factor * self.f_edge_hz)))

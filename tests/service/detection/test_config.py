@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import numpy as np
 import pytest
 
 from service.detection.errors import DetectionInputError
@@ -12,6 +13,8 @@ from service.detection.pipeline import (
     BridgeGeometry,
     Engine,
     EngineConfig,
+    EventInput,
+    minimum_sample_rate_hz,
     validate_config,
 )
 
@@ -99,3 +102,27 @@ def test_good_settings_pass(changes: dict[str, Any]) -> None:
     config = dataclasses.replace(EngineConfig(), **changes)
     validate_config(config)
     Engine(GEOMETRY, config)
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{}, {"f_max_hz": 10.0}, {"f_max_hz": 15.05}, {"wavelet": "cmor2-1"}, {"f_step_hz": 0.7}],
+)
+def test_minimum_sample_rate_is_the_engines_own(changes: dict[str, Any]) -> None:
+    """The rate ingest checks against is exactly where the engine starts refusing records."""
+    config = dataclasses.replace(EngineConfig(), **changes)
+    minimum = minimum_sample_rate_hz(config)
+    record = np.zeros(4000)
+
+    def refused(rate_hz: float) -> bool:
+        try:
+            Engine(GEOMETRY, config).process(EventInput(1, rate_hz, 30.0, record))
+        except DetectionInputError as err:
+            assert err.field == "sample_rate_hz"
+            return True
+        return False
+
+    assert not refused(minimum)
+    assert refused(float(np.nextafter(minimum, 0.0)))
+    if not changes:
+        assert minimum == pytest.approx(63.464, abs=1e-3)
