@@ -25,8 +25,9 @@ Processing runs per bridge in ``sequence`` order, each event exactly once:
   committed, the reason goes into the processing row's ``last_error`` and the bridge's
   processing halts there (the events stay stored and unprocessed) until the bridge is
   registered with another ``bridge_start_m``.
-* Processing halts the same way (``last_error``, nothing blamed on an event) when the engine
-  cannot be built from the bridge's stored settings or checkpoint, or fails on an event with
+* Processing halts the same way (``last_error``, nothing blamed on an event) when the
+  baseline's events cannot form a baseline (:class:`BaselineError`), when the engine cannot be
+  built from the bridge's stored settings or checkpoint, or fails on an event with
   anything but a :class:`DetectionInputError` (an engine fault): retrying cannot help, so the
   bridge waits for a new registration instead of failing on every pass.
 * The engine's CPU work runs in the calling (worker) thread, never on the event loop.
@@ -49,7 +50,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from service.detection.errors import DetectionInputError
+from service.detection.errors import BaselineError, DetectionInputError
 from service.detection.pipeline import (
     AlarmChange,
     BridgeGeometry,
@@ -476,6 +477,16 @@ class Processor:
                                 f"{exc}; the events are kept: register the bridge with a "
                                 f"{exc.field} that the records cover (or null to estimate the "
                                 "bridge ends) to resume"
+                            )
+                            break
+                        if isinstance(exc, BaselineError):
+                            # the baseline's events together do not make one: not an event's
+                            # fault, and skipping the event would corrupt the engine state
+                            halted = (
+                                f"processing halted at sequence {ev.sequence}: {exc.field}: "
+                                f"{exc}; the events are kept: register the bridge again (e.g. "
+                                "with a known bridge_start_m, allowed while the baseline is "
+                                "collecting) to resume"
                             )
                             break
                         outcomes.append(

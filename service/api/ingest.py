@@ -19,9 +19,12 @@ from pydantic import ValidationError
 from sqlalchemy.exc import IntegrityError
 
 from service.config import Settings
+from service.detection.bridge_ends import MIN_OUTSIDE_M
 from service.detection.pipeline import (
     BridgeGeometry,
     EngineConfig,
+    baseline_coverage_m,
+    minimum_record_length_m,
     minimum_sample_rate_hz,
     validate_config,
 )
@@ -207,6 +210,45 @@ def parse_bulk(body: bytes, *, ndjson: bool, max_events: int) -> list[WireEvent 
     return out
 
 
+def _too_short(n: int, *, event: WireEvent, bridge: Bridge, needs: EngineNeeds) -> str | None:
+    """Why a record of ``n`` samples is too short for the bridge's engine, or None."""
+    fs, v = event.sample_rate_hz, event.speed_m_s
+    if needs.config is None:  # settings the engine refuses: the bridge's length at least
+        needed = math.ceil(bridge.length_m / v * fs)
+        if n >= needed:
+            return None
+        return (
+            f"{n} samples ({n / fs:.3g} s) are shorter than the bridge ({bridge.length_m:g} m) "
+            f"at {v:g} m/s: need at least {needed}"
+        )
+    config = needs.config
+    least_m = minimum_record_length_m(needs.geometry, config, speed_m_s=v)
+
+    def covers(k: int) -> bool:
+        cover = baseline_coverage_m(n_samples=k, sample_rate_hz=fs, speed_m_s=v, config=config)
+        return cover >= least_m
+
+    if covers(n):
+        return None
+    # the coverage is the record's length (n - 1) / fs · v rounded down to record_step_m: start
+    # just below the count that reaches the next grid point past least_m (rounding aside)
+    step = config.record_step_m
+    needed = max(n + 1, math.ceil(math.ceil(least_m / step) * step / v * fs) - 1)
+    while not covers(needed):
+        needed += 1
+    covered_m = baseline_coverage_m(n_samples=n, sample_rate_hz=fs, speed_m_s=v, config=config)
+    why = (
+        f"the bridge's {needs.geometry.total_length_m:g} m"
+        if needs.geometry.bridge_start_m is not None
+        else f"the bridge's {needs.geometry.total_length_m:g} m, {MIN_OUTSIDE_M:g} m on either "
+        "side to estimate its ends and the wavelet's edge zone at either record end"
+    )
+    return (
+        f"{n} samples at {fs:g} Hz and {v:g} m/s cover {covered_m:.2f} m; the engine needs "
+        f"{least_m:.2f} m ({why}): at least {needed} samples"
+    )
+
+
 def prepare(
     event: WireEvent, *, bridge: Bridge, settings: Settings, needs: EngineNeeds | None = None
 ) -> Prepared:
@@ -249,16 +291,9 @@ def prepare(
             }
         )
     elif not errors:
-        needed = math.ceil(bridge.length_m / event.speed_m_s * fs)
-        if n < needed:
-            errors.append(
-                {
-                    "field": "accel_m_s2",
-                    "message": f"{n} samples ({n / fs:.3g} s) are shorter than the bridge "
-                    f"({bridge.length_m:g} m) at {event.speed_m_s:g} m/s: need at least "
-                    f"{needed}",
-                }
-            )
+        short = _too_short(n, event=event, bridge=bridge, needs=needs)
+        if short is not None:
+            errors.append({"field": "accel_m_s2", "message": short})
     accel = np.asarray(event.accel_m_s2, dtype=np.float64)
     if not errors:
         big = np.flatnonzero(np.abs(accel) > FLOAT32_MAX)

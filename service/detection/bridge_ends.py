@@ -27,6 +27,25 @@ from numpy.typing import NDArray
 from service.detection.errors import DetectionInputError
 from service.detection.wavelet import coi_half_width_s
 
+#: Least record length the box fit keeps outside the bridge on either side [m].
+MIN_OUTSIDE_M = 5.0
+
+
+def min_record_length_m(
+    *, length_m: float, f_max_hz: float, f_b: float, f_c: float, speed_m_s: float, step_m: float
+) -> float:
+    """Shortest record from which :func:`estimate_bridge_ends` can place the bridge [m].
+
+    The bridge, ``MIN_OUTSIDE_M`` on either side, and on either side the edge zone of the
+    shortest wavelet (``coi_half_width_s`` at ``f_max_hz`` times the speed), which the fit
+    leaves out of every row; two more grid steps (``step_m``) for the rounding to the grid.
+    At 30 m/s with the defaults: 120 m + 2 × 5 m + 2 × 4.24 m + 0.5 m = 139.0 m. The fit
+    turns the edge zone into metres with the baseline's mean speed: records of one speed each
+    as long as this always suffice.
+    """
+    edge_m = float(coi_half_width_s(np.array([f_max_hz]), f_b=f_b, f_c=f_c)[0]) * speed_m_s
+    return length_m + 2.0 * MIN_OUTSIDE_M + 2.0 * edge_m + 2.0 * step_m
+
 
 @dataclass(frozen=True)
 class BridgeEnds:
@@ -48,7 +67,7 @@ def estimate_bridge_ends(
     mean_speed_m_s: float,
     f_b: float,
     f_c: float,
-    min_outside_m: float = 5.0,
+    min_outside_m: float = MIN_OUTSIDE_M,
 ) -> BridgeEnds:
     """Fit a box of length ``length_m`` to the baseline average moduli (see module notes).
 

@@ -23,5 +23,13 @@ class DetectionInputError(DetectionError, ValueError):
         self.field = field
 
 
+class BaselineError(DetectionInputError):
+    """The baseline cannot be formed from its events with the bridge's registration (e.g. the
+    records are too short to place the bridge ends in): no single event's fault.
+
+    ``field`` names what the problem is about (``accel_m_s2``, ``bridge_start_m`` …).
+    """
+
+
 class DetectionStateError(DetectionError):
     """A snapshot cannot be restored (corrupt, or written by an incompatible engine)."""

@@ -23,11 +23,13 @@ samples), released when the baseline completes.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import json
 import math
 import statistics
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,9 +37,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.detection.batches import MovingBatches
-from service.detection.bridge_ends import estimate_bridge_ends
+from service.detection.bridge_ends import estimate_bridge_ends, min_record_length_m
 from service.detection.control_chart import ChartCalibration, calibrate
-from service.detection.errors import DetectionInputError, DetectionStateError
+from service.detection.errors import BaselineError, DetectionInputError, DetectionStateError
 from service.detection.indicator import (
     SpeedModel,
     fit_speed_model,
@@ -298,6 +300,63 @@ def minimum_sample_rate_hz(config: EngineConfig) -> float:
     return min_sample_rate_hz(float(frequencies_hz.max()), f_b=f_b, f_c=f_c)
 
 
+def _fine_points(length_m: float, step_m: float) -> int:
+    """Points of the baseline's fine grid (``record_step_m``) a record of ``length_m`` covers."""
+    return math.floor(length_m / step_m) + 1
+
+
+def baseline_coverage_m(
+    *, n_samples: int, sample_rate_hz: float, speed_m_s: float, config: EngineConfig
+) -> float:
+    """How far from the recording start the baseline's fine grid reaches on a record [m]
+    (the record's length rounded down to ``record_step_m``; the baseline covers the shortest)."""
+    length = record_length_m(
+        n_samples=n_samples, sample_rate_hz=sample_rate_hz, speed_m_s=speed_m_s
+    )
+    step = config.record_step_m
+    return step * float(_fine_points(length, step) - 1)
+
+
+def minimum_record_length_m(
+    geometry: BridgeGeometry, config: EngineConfig, *, speed_m_s: float
+) -> float:
+    """The least :func:`baseline_coverage_m` of a record at ``speed_m_s`` the engine can use [m].
+
+    With the bridge ends to estimate (no ``bridge_start_m``): the bridge, the margins of the
+    box fit (:data:`bridge_ends.MIN_OUTSIDE_M` either side) and the edge zones of the shortest
+    wavelet (:func:`bridge_ends.min_record_length_m`). With a given ``bridge_start_m`` the
+    bridge's length: whether the records reach ``bridge_start_m + length`` is the
+    registration's question, answered when the baseline completes. ``config`` must pass
+    :func:`validate_config`.
+    """
+    length = geometry.total_length_m
+    if geometry.bridge_start_m is not None:
+        return length
+    frequencies_hz = frequency_grid_hz(
+        f_min_hz=config.f_min_hz, f_max_hz=config.f_max_hz, f_step_hz=config.f_step_hz
+    )
+    f_b, f_c = morlet_parameters(config.wavelet)
+    return min_record_length_m(
+        length_m=length,
+        f_max_hz=float(frequencies_hz.max()),
+        f_b=f_b,
+        f_c=f_c,
+        speed_m_s=speed_m_s,
+        step_m=config.record_step_m,
+    )
+
+
+@contextlib.contextmanager
+def _forming_baseline() -> Iterator[None]:
+    """What is refused while the baseline is formed is refused as :class:`BaselineError`."""
+    try:
+        yield
+    except BaselineError:
+        raise
+    except DetectionInputError as exc:
+        raise BaselineError(f"the baseline cannot be formed: {exc}", field=exc.field) from exc
+
+
 @dataclass
 class _Alarm:
     active: bool = False
@@ -464,9 +523,10 @@ class Engine:
         if seq <= cfg.baseline_events:
             self._accumulate_baseline(x, fs, v)
             if seq == cfg.baseline_events:
-                self._finish_baseline()
-                if cfg.calibration_events == 0:
-                    baseline = self._calibrate(seq)
+                with _forming_baseline():
+                    self._finish_baseline()
+                    if cfg.calibration_events == 0:
+                        baseline = self._calibrate(seq)
         else:
             matrix = self._bridge_matrix(x, fs, v)
             assert self._batches is not None and self._model is not None
@@ -477,7 +537,8 @@ class Engine:
                 )
                 self._pool_speeds.append(v)
                 if seq == cfg.baseline_events + cfg.calibration_events:
-                    baseline = self._calibrate(seq)
+                    with _forming_baseline():
+                        baseline = self._calibrate(seq)
         if self._batches is not None and seq >= cfg.baseline_events:
             points, changes = self._indicators(seq)
         self._next = seq + 1
@@ -529,7 +590,7 @@ class Engine:
     def _accumulate_baseline(self, x: NDArray[np.float64], fs: float, v: float) -> None:
         length = record_length_m(n_samples=x.size, sample_rate_hz=fs, speed_m_s=v)
         step = self.config.record_step_m
-        n = math.floor(length / step) + 1
+        n = _fine_points(length, step)
         grid = step * np.arange(n, dtype=np.float64)
         m = self._moduli(x, fs, v, grid)
         if n > self._fine_sum.shape[1]:

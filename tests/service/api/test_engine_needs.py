@@ -59,3 +59,67 @@ async def test_sample_rates_below_the_engines_minimum_are_refused(
     api.process("r")
     status = await _status(api, "r")
     assert status["processed_through_sequence"] == 1 and status["lost_sequences"] == []
+
+
+def _cut(event: dict[str, Any], n: int) -> dict[str, Any]:
+    return {**event, "accel_m_s2": event["accel_m_s2"][:n]}
+
+
+def _least_samples(message: str) -> int:
+    return int(message.rsplit("at least ", 1)[1].split()[0])
+
+
+async def test_records_too_short_for_the_bridge_ends_are_refused(api: Api) -> None:
+    # 1600 samples at 400 Hz and 30 m/s: the bridge's 120 m / 30 m/s x 400 Hz, all the ingest
+    # checked, but only 119.75 m of record: the engine cannot place the bridge in it
+    message = await _refused(api, "b1", _cut(make_event(1), 1600), "accel_m_s2")
+    assert "cover 119.75 m" in message and "needs 138.99 m" in message, message
+    least = _least_samples(message)
+    await _refused(api, "b1", _cut(make_event(1), least - 1), "accel_m_s2")
+    # records of exactly the stated minimum are stored and make a baseline
+    events = [_cut(make_event(i), least) for i in range(1, 12)]
+    r = await api.client.post("/v1/bridges/b1/events:bulk", json=events, headers=api.auth("ingest"))
+    assert r.status_code == 200 and r.json()["stored"] == 11, r.text
+    api.process("b1")
+    status = await _status(api, "b1")
+    assert status["last_error"] is None and status["lost_sequences"] == []
+    assert status["processed_through_sequence"] == 11
+    assert status["baseline_state"] == "established"
+
+
+async def test_a_given_bridge_start_needs_only_the_bridge_length(api: Api) -> None:
+    r = await api.client.put(
+        "/v1/bridges/g", json={**BRIDGE, "bridge_start_m": 5.0}, headers=api.auth()
+    )
+    assert r.status_code == 201, r.text
+    message = await _refused(api, "g", _cut(make_event(1, bridge_id="g"), 1600), "accel_m_s2")
+    assert "needs 120.00 m" in message, message
+    ok = _cut(make_event(1, bridge_id="g"), 1602)
+    r = await api.client.post("/v1/bridges/g/events", json=ok, headers=api.auth("ingest"))
+    assert r.status_code == 201, r.text
+
+
+async def test_a_baseline_that_cannot_be_formed_halts_with_the_reason(api: Api) -> None:
+    """Each record is long enough at its own speed, but the shortest (the slowest train) is too
+    short for the edge zones at the baseline's mean speed: no event is to blame."""
+    slow = make_event(1, speed_m_s=20.0)
+    least = _least_samples(await _refused(api, "b1", _cut(slow, 100), "accel_m_s2"))
+    events = [_cut(slow, least)] + [make_event(i, speed_m_s=60.0) for i in range(2, 12)]
+    r = await api.client.post("/v1/bridges/b1/events:bulk", json=events, headers=api.auth("ingest"))
+    assert r.status_code == 200 and r.json()["stored"] == 11, r.text
+    result = api.process("b1")
+    assert result.halted is not None
+    assert "sequence 10" in result.halted and "baseline cannot be formed" in result.halted
+    status = await _status(api, "b1")
+    assert status["last_error"] == result.halted
+    assert status["processed_through_sequence"] == 9 and status["lost_sequences"] == []
+    assert status["baseline_state"] == "collecting"
+    # a known start (allowed while the baseline is collecting) resumes it
+    r = await api.client.put(
+        "/v1/bridges/b1", json={**BRIDGE, "bridge_start_m": 10.0}, headers=api.auth()
+    )
+    assert r.status_code == 200 and r.json()["last_error"] is None, r.text
+    api.process("b1")
+    status = await _status(api, "b1")
+    assert status["processed_through_sequence"] == 11 and status["lost_sequences"] == []
+    assert status["baseline_state"] == "established"
