@@ -37,6 +37,7 @@ import numpy as np
 import scipy.special
 from numpy.typing import NDArray
 
+from service.detection.errors import DetectionInputError
 from service.detection.indicator import Z2_CLIP, SpeedModel, fit_speed_model
 
 
@@ -158,6 +159,50 @@ def upcrossing_limit(
     }
 
 
+#: Most draws of one bootstrap baseline before the pool is declared too small (see
+#: :func:`draw_baseline`; with the minimum baselines validate_config allows, fewer than one
+#: draw in ten is refused).
+MAX_BASELINE_DRAWS = 1000
+
+
+def draw_baseline(
+    rng: np.random.Generator, *, n_pool: int, n_baseline: int, features: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Multiplicities of one bootstrap baseline: ``n_baseline`` pool events drawn with
+    replacement, drawn again while they cannot fit the speed model with a residual left.
+
+    A draw of at most ``p`` distinct events (``p`` = the real model's number of speed features,
+    the columns of ``features``) or of speeds that do not span them fits every cell exactly:
+    σ = 0, ``1/σ`` infinite and the replicate's improved S.I. undefined (NaN limits). The
+    real baseline is never such a draw (its events are distinct and its model was fitted
+    with ``p`` features), so the bootstrap is conditioned on baselines that, like it, leave a
+    residual: at least ``p + 1`` distinct events whose features have rank ``p``. Draws that
+    pass are used as drawn (no reweighting); the same generator state gives the same draws.
+
+    Parameters
+    ----------
+    features : ndarray, shape (n_pool, p)
+        The speed features ``[1, u, …]`` of the pool events that the real model used.
+
+    Returns
+    -------
+    ndarray, shape (n_pool,)
+        How often each pool event was drawn (sums to ``n_baseline``).
+    """
+    p = features.shape[1]
+    for _ in range(MAX_BASELINE_DRAWS):
+        counts = np.bincount(rng.integers(0, n_pool, n_baseline), minlength=n_pool)
+        used = counts > 0
+        if int(used.sum()) > p and int(np.linalg.matrix_rank(features[used])) == p:
+            return counts.astype(np.float64)
+    raise DetectionInputError(
+        f"no bootstrap baseline of {n_baseline} events out of {n_pool} in "
+        f"{MAX_BASELINE_DRAWS} draws can fit the speed model ({p} features) with a residual: "
+        "the baseline is too small for the control limits",
+        field="baseline_events",
+    )
+
+
 def bootstrap_streams(
     pool: NDArray[np.float32],
     pool_speeds_m_s: NDArray[np.float64],
@@ -191,6 +236,13 @@ def bootstrap_streams(
     """
     n_pool = pool.shape[0]
     shape = pool.shape[1:]
+    # the features the real model was fitted with (a fit that fell back to a constant pads
+    # gram_inv with zeros): every bootstrap baseline must be able to fit the same ones
+    n_fit = int(np.count_nonzero(np.diag(speed_model.gram_inv)))
+    u64 = (np.asarray(pool_speeds_m_s, dtype=np.float64) - speed_model.center_m_s) / (
+        speed_model.scale_m_s
+    )
+    fit_features = u64[:, None] ** np.arange(n_fit, dtype=np.float64)[None, :]
     # float32 arithmetic: the calibration needs 1e-5 relative accuracy, not bit identity.
     flat = np.ascontiguousarray(pool.reshape(n_pool, -1), dtype=np.float32)
     u = (pool_speeds_m_s - speed_model.center_m_s) / speed_model.scale_m_s
@@ -200,9 +252,7 @@ def bootstrap_streams(
     out: dict[tuple[int, str], list[NDArray[np.float64]]] = {}
     b_max = max(batch_sizes)
     for _ in range(replicates):
-        counts = np.bincount(rng.integers(0, n_pool, n_baseline), minlength=n_pool).astype(
-            np.float64
-        )
+        counts = draw_baseline(rng, n_pool=n_pool, n_baseline=n_baseline, features=fit_features)
         m_h = ((counts @ flat.astype(np.float64)) / counts.sum()).astype(np.float32)
         model = fit_speed_model(
             pool.astype(np.float64),
@@ -434,4 +484,22 @@ def calibrate(
         limits[(b, ind, "ewma")] = math.exp(h)
         centers[(b, ind)] = mu
         details[f"{ind}/{b}"] = {**fit, "ewma_log_limit": h}
+    # the improved S.I. (and the exp of its EWMA) never exceeds Z2_CLIP: a limit at or above
+    # it can never be crossed; say so instead of leaving a chart that cannot alarm unnoticed
+    out_of_reach = [
+        f"{ind}/{b}/{chart}"
+        for (b, ind, chart), v in sorted(limits.items())
+        if ind == "improved" and v >= Z2_CLIP
+    ]
+    if out_of_reach:
+        details["limits_out_of_reach"] = out_of_reach
+    bad = sorted(k for k, v in limits.items() if not math.isfinite(v))
+    if bad:
+        b, ind, chart = bad[0]
+        raise DetectionInputError(
+            f"the {ind} indicator's {chart} control limit for batches of {b} events is not a "
+            "finite number: the healthy events give no usable in-control distribution (too "
+            "few baseline events?)",
+            field="baseline_events",
+        )
     return ChartCalibration(limits=limits, ewma_center=centers, details=details)

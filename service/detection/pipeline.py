@@ -195,6 +195,11 @@ def engine_provenance(config: EngineConfig) -> dict[str, object]:
 #: ill-conditioned beyond it (the calibration works in float32), and the paper's speed effect
 #: is smooth.
 MAX_SPEED_DEGREE = 5
+#: The improved indicator divides each cell's residual by σ estimated from the baseline with
+#: ν = baseline_events - (speed_degree + 1) degrees of freedom, so an in-control z² follows a
+#: scaled F(1, ν), whose variance is finite only for ν > 4: with fewer the tail of the chart
+#: statistic, which the control limits are extrapolated from, is not defined.
+MIN_IMPROVED_RESIDUAL_DOF = 5
 
 
 def _is_integer(value: object) -> bool:
@@ -282,6 +287,17 @@ def validate_config(config: EngineConfig) -> None:
             field="working_rate_factor",
         )
     _positive(config.location_footprint_m, "location_footprint_m", "m")
+    if config.indicator == "improved":
+        least = config.speed_degree + 1 + MIN_IMPROVED_RESIDUAL_DOF
+        if config.baseline_events < least:
+            raise DetectionInputError(
+                f"baseline_events must be at least {least} for the improved indicator with "
+                f"speed_degree {config.speed_degree}: it standardises by a spread estimated "
+                f"with baseline_events - {config.speed_degree + 1} degrees of freedom, and "
+                f"its control limits need more than 4 of them (use more baseline events, a "
+                f"lower speed_degree, or the paper indicator)",
+                field="baseline_events",
+            )
 
 
 def minimum_sample_rate_hz(config: EngineConfig) -> float:

@@ -256,6 +256,8 @@ BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
     ({"engine_options": {"ewma_lambda": True}}, "engine_options.ewma_lambda"),
     ({"engine_options": {"record_step_m": "0.25"}}, "engine_options.record_step_m"),
     ({"engine_options": {"calibration_replicates": 0}}, "engine_options.calibration_replicates"),
+    # too small a baseline for the improved indicator's limits (it gave null limits)
+    ({"baseline_events": 5, "batch_sizes": [5]}, "baseline_events"),
 ]
 
 

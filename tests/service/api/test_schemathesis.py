@@ -54,7 +54,7 @@ def live(database_url: str, tmp_path: Path) -> Iterator[tuple[str, str]]:
         httpx.put(
             url + "/v1/bridges/b1",
             json={"name": "B", "spans_m": [20.0] * 3, "pier_positions_m": [20.0, 40.0],
-                  "baseline_events": 5},
+                  "baseline_events": 8},
             headers={"Authorization": f"Bearer {token}"},
         ).raise_for_status()  # fmt: skip
         yield url, token
