@@ -278,11 +278,29 @@ async def get_bridge(
     return await anyio.to_thread.run_sync(_get, _db(request), bridge_id)
 
 
-def _ingest_one(request: Request, bridge_id: str, body: bytes) -> ingest.Outcome:
-    event = ingest.parse_event_json(body)
+def _ingest_one(
+    request: Request, bridge_id: str, item: WireEvent | ingest.Invalid
+) -> ingest.Outcome:
+    if isinstance(item, ingest.Invalid):
+        return ingest.refused(item)  # refused before the bridge is looked up
     settings = request.app.state.settings
-    [outcome] = ingest.store(_db(request), bridge_id=bridge_id, items=[event], settings=settings)
+    [outcome] = ingest.store(_db(request), bridge_id=bridge_id, items=[item], settings=settings)
     return outcome
+
+
+def _event_fields(
+    bridge_id: str, *, sequence: int | None, event_id: str | None, status: int, reason: str
+) -> dict[str, Any]:
+    """The fields of an ingest log line about one event (sequence, event_id, reason if known)."""
+    fields: dict[str, Any] = {"bridge_id": bridge_id}
+    if sequence is not None:
+        fields["sequence"] = sequence
+    if event_id is not None:
+        fields["event_id"] = event_id
+    fields["status"] = status
+    if reason:
+        fields["reason"] = reason
+    return fields
 
 
 def _count_outcome(metrics: Metrics, outcome: ingest.Outcome) -> None:
@@ -331,13 +349,21 @@ async def post_event(
     metrics: Metrics = request.app.state.metrics
     # the body is read: from here on the event is counted here, not as a refused request
     request.state.ingest_counted = True
+    item: WireEvent | ingest.Invalid | None = None
     try:
-        outcome = await anyio.to_thread.run_sync(_ingest_one, request, bridge_id, body)
-    except Exception as exc:
+        item = await anyio.to_thread.run_sync(ingest.parse_event, body)
+        outcome = await anyio.to_thread.run_sync(_ingest_one, request, bridge_id, item)
+    except Exception as exc:  # e.g. an unknown bridge (404)
         _count_failure(metrics, exc, n=1)
         logger.info(
             "event refused",
-            extra={"bridge_id": bridge_id, "status": getattr(exc, "status", 500)},
+            extra=_event_fields(
+                bridge_id,
+                sequence=item.sequence if item is not None else None,
+                event_id=item.event_id if item is not None else None,
+                status=getattr(exc, "status", 500),
+                reason=ingest.rejection_reason(exc)[0] if isinstance(exc, ServiceError) else "",
+            ),
         )
         raise
     _count_outcome(metrics, outcome)
@@ -350,13 +376,13 @@ async def post_event(
             if outcome.status == 200
             else "refused"
         ),
-        extra={
-            "bridge_id": bridge_id,
-            "sequence": outcome.sequence,
-            "event_id": outcome.event_id,
-            "status": outcome.status,
-            **({"reason": outcome.reason} if outcome.reason else {}),
-        },
+        extra=_event_fields(
+            bridge_id,
+            sequence=outcome.sequence,
+            event_id=outcome.event_id,
+            status=outcome.status,
+            reason=outcome.reason,
+        ),
     )
     if outcome.error is not None:
         raise outcome.error
@@ -374,29 +400,29 @@ async def post_event(
     )
 
 
-def _parse_bulk(request: Request, body: bytes, ndjson: bool) -> list[WireEvent | ServiceError]:
+def _parse_bulk(request: Request, body: bytes, ndjson: bool) -> list[WireEvent | ingest.Invalid]:
     settings = request.app.state.settings
     return ingest.parse_bulk(body, ndjson=ndjson, max_events=settings.max_bulk_events)
 
 
 def _store_bulk(
-    request: Request, bridge_id: str, items: list[WireEvent | ServiceError]
+    request: Request, bridge_id: str, items: list[WireEvent | ingest.Invalid]
 ) -> list[ingest.Outcome]:
     settings = request.app.state.settings
     return ingest.store(_db(request), bridge_id=bridge_id, items=items, settings=settings)
 
 
 def _bulk_result(
-    items: list[WireEvent | ServiceError], outcomes: list[ingest.Outcome]
+    items: list[WireEvent | ingest.Invalid], outcomes: list[ingest.Outcome]
 ) -> BulkResult:
     results = []
     for i, (item, o) in enumerate(zip(items, outcomes, strict=True)):
-        ev = item if isinstance(item, WireEvent) else None
+        # the identifiers the item carried valid, whatever became of it
         results.append(
             BulkItem(
                 index=i,
-                event_id=o.event_id or (ev.event_id if ev else None),
-                sequence=o.sequence or (ev.sequence if ev else None),
+                event_id=o.event_id if o.event_id is not None else item.event_id,
+                sequence=o.sequence if o.sequence is not None else item.sequence,
                 status=o.status,
                 detail=o.error.detail if o.error else None,
                 errors=o.error.errors if o.error and o.error.errors else None,

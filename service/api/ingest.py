@@ -126,6 +126,17 @@ def rejection_reason(error: ServiceError) -> tuple[str, str | None]:
     return "other", field
 
 
+def refused(item: Invalid) -> Outcome:
+    """The outcome of an event refused before it was stored."""
+    return Outcome(
+        item.error.status,
+        item.event_id,
+        item.sequence,
+        error=item.error,
+        reason=rejection_reason(item.error)[0],
+    )
+
+
 def canonical_sha256(event: WireEvent, accel_f64: np.ndarray) -> str:
     """SHA-256 of the canonical content: the fields and the float64 samples as received."""
     h = hashlib.sha256()
@@ -138,12 +149,48 @@ def canonical_sha256(event: WireEvent, accel_f64: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def parse_event_json(body: bytes) -> WireEvent:
+@dataclass(frozen=True)
+class Invalid:
+    """An event refused before it reached the bridge, with the ``event_id`` and ``sequence`` it
+    carried when they are valid by themselves (else None), for its result and log line."""
+
+    error: ServiceError
+    event_id: str | None = None
+    sequence: int | None = None
+
+
+def _identifiers(raw: Any, exc: ValidationError) -> tuple[str | None, int | None]:
+    """The ``event_id`` and ``sequence`` of a refused event's decoded JSON, each when present
+    and valid (the wire schema found nothing wrong with it), else None."""
+    if not isinstance(raw, dict):
+        return None, None
+    bad = {str(e["loc"][0]) for e in exc.errors(include_input=False) if e["loc"]}
+    event_id, sequence = raw.get("event_id"), raw.get("sequence")
+    return (
+        event_id if "event_id" not in bad and isinstance(event_id, str) else None,
+        sequence if "sequence" not in bad and type(sequence) is int else None,
+    )
+
+
+def parse_event(body: bytes) -> WireEvent | Invalid:
     """Parse one event body (strict JSON types, finite numbers, no unknown fields)."""
     try:
         return WireEvent.model_validate_json(body)
     except ValidationError as exc:
-        raise _as_service_error(exc) from None
+        error = _as_service_error(exc)
+        try:
+            raw = pydantic_core.from_json(body)
+        except ValueError:
+            return Invalid(error)  # not JSON: nothing to report
+        return Invalid(error, *_identifiers(raw, exc))
+
+
+def _validate_item(item: Any) -> WireEvent | Invalid:
+    """One element of a bulk JSON array (already decoded)."""
+    try:
+        return WireEvent.model_validate(item, strict=True)
+    except ValidationError as exc:
+        return Invalid(_as_service_error(exc), *_identifiers(item, exc))
 
 
 def _as_service_error(exc: ValidationError) -> ServiceError:
@@ -170,8 +217,8 @@ def _as_service_error(exc: ValidationError) -> ServiceError:
     return InvalidContentError(f"invalid event: {fields}", errors=items)
 
 
-def parse_bulk(body: bytes, *, ndjson: bool, max_events: int) -> list[WireEvent | ServiceError]:
-    """Split a bulk body into events (or the error of each bad one)."""
+def parse_bulk(body: bytes, *, ndjson: bool, max_events: int) -> list[WireEvent | Invalid]:
+    """Split a bulk body into events (or the error of each bad one, with its identifiers)."""
     items: list[Any]
     if ndjson:
         lines = [ln for ln in body.split(b"\n") if ln.strip()]
@@ -179,13 +226,7 @@ def parse_bulk(body: bytes, *, ndjson: bool, max_events: int) -> list[WireEvent 
             raise PayloadTooLargeError(
                 f"{len(lines)} events in one bulk request; at most {max_events} are accepted"
             )
-        out: list[WireEvent | ServiceError] = []
-        for line in lines:
-            try:
-                out.append(parse_event_json(line))
-            except ServiceError as exc:
-                out.append(exc)
-        return out
+        return [parse_event(line) for line in lines]
     try:
         items = pydantic_core.from_json(body)
     except ValueError:
@@ -201,13 +242,7 @@ def parse_bulk(body: bytes, *, ndjson: bool, max_events: int) -> list[WireEvent 
         raise PayloadTooLargeError(
             f"{len(items)} events in one bulk request; at most {max_events} are accepted"
         )
-    out = []
-    for item in items:
-        try:
-            out.append(WireEvent.model_validate(item, strict=True))
-        except ValidationError as exc:
-            out.append(_as_service_error(exc))
-    return out
+    return [_validate_item(item) for item in items]
 
 
 def _too_short(n: int, *, event: WireEvent, bridge: Bridge, needs: EngineNeeds) -> str | None:
@@ -315,7 +350,7 @@ def prepare(
 
 
 def store(
-    db: Database, *, bridge_id: str, items: list[WireEvent | ServiceError], settings: Settings
+    db: Database, *, bridge_id: str, items: list[WireEvent | Invalid], settings: Settings
 ) -> list[Outcome]:
     """Validate and store events in one transaction; one outcome per item, in order."""
     for attempt in range(5):
@@ -329,22 +364,22 @@ def store(
 
 
 def _store_once(
-    db: Database, *, bridge_id: str, items: list[WireEvent | ServiceError], settings: Settings
+    db: Database, *, bridge_id: str, items: list[WireEvent | Invalid], settings: Settings
 ) -> list[Outcome]:
     with db.write() as session:
         bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
         if bridge is None:
             raise NotFoundError(f"unknown bridge '{bridge_id}' (PUT /v1/bridges/{bridge_id})")
-        prepared: list[Prepared | ServiceError] = []
+        prepared: list[Prepared | Invalid] = []
         needs = EngineNeeds.of(bridge)
         for item in items:
-            if isinstance(item, ServiceError):
+            if isinstance(item, Invalid):
                 prepared.append(item)
                 continue
             try:
                 prepared.append(prepare(item, bridge=bridge, settings=settings, needs=needs))
             except ServiceError as exc:
-                prepared.append(exc)
+                prepared.append(Invalid(exc, item.event_id, item.sequence))
         valid = [p for p in prepared if isinstance(p, Prepared)]
         by_id = repository.find_events_by_event_ids(
             session=session, bridge_id=bridge_id, event_ids=[p.event.event_id for p in valid]
@@ -357,10 +392,8 @@ def _store_once(
         )
         outcomes: list[Outcome] = []
         for p in prepared:
-            if isinstance(p, ServiceError):
-                outcomes.append(
-                    Outcome(p.status, None, None, error=p, reason=rejection_reason(p)[0])
-                )
+            if isinstance(p, Invalid):
+                outcomes.append(refused(p))
                 continue
             ev = p.event
             n = len(p.accel_f32) // 4
