@@ -19,6 +19,15 @@ from pydantic import ValidationError
 from sqlalchemy.exc import IntegrityError
 
 from service.config import Settings
+from service.detection.bridge_ends import MIN_OUTSIDE_M
+from service.detection.pipeline import (
+    BridgeGeometry,
+    EngineConfig,
+    baseline_coverage_m,
+    minimum_record_length_m,
+    minimum_sample_rate_hz,
+    validate_config,
+)
 from service.errors import (
     BadRequestError,
     ConflictError,
@@ -28,15 +37,45 @@ from service.errors import (
     ServiceError,
     pydantic_errors,
 )
+from service.processing import bridge_geometry, engine_inputs
 from service.schemas import WireEvent
 from storage import repository
 from storage.db import Database
 from storage.models import Bridge
 
 FLOAT32_MAX = float(np.finfo(np.float32).max)
-#: Nyquist margin: sample_rate_hz must exceed this times the bridge's f_max_hz.
-NYQUIST_FACTOR = 2.0
-DEFAULT_F_MAX_HZ = 15.0
+
+
+@dataclass(frozen=True)
+class EngineNeeds:
+    """What the bridge's detection engine requires of every record (from the engine itself).
+
+    ``config`` and the minimums are ``None`` when the bridge's stored settings are ones the
+    engine refuses (a row of an older release): its processing halts with that reason in
+    ``last_error``, and events are checked against the bridge alone until it is registered
+    again.
+    """
+
+    geometry: BridgeGeometry
+    config: EngineConfig | None
+    #: the lowest sampling rate the engine accepts [Hz]
+    min_sample_rate_hz: float | None
+
+    @classmethod
+    def of(cls, bridge: Bridge) -> EngineNeeds:
+        try:
+            geometry, config = engine_inputs(bridge)
+            validate_config(config)
+        except (TypeError, ValueError):
+            return cls(geometry=bridge_geometry(bridge), config=None, min_sample_rate_hz=None)
+        return cls(
+            geometry=geometry, config=config, min_sample_rate_hz=minimum_sample_rate_hz(config)
+        )
+
+
+def _round_up(value: float, step: float) -> float:
+    """``value`` rounded up to a multiple of ``step`` (for messages: never below the need)."""
+    return math.ceil(value / step) * step
 
 
 @dataclass(frozen=True)
@@ -87,6 +126,17 @@ def rejection_reason(error: ServiceError) -> tuple[str, str | None]:
     return "other", field
 
 
+def refused(item: Invalid) -> Outcome:
+    """The outcome of an event refused before it was stored."""
+    return Outcome(
+        item.error.status,
+        item.event_id,
+        item.sequence,
+        error=item.error,
+        reason=rejection_reason(item.error)[0],
+    )
+
+
 def canonical_sha256(event: WireEvent, accel_f64: np.ndarray) -> str:
     """SHA-256 of the canonical content: the fields and the float64 samples as received."""
     h = hashlib.sha256()
@@ -99,12 +149,48 @@ def canonical_sha256(event: WireEvent, accel_f64: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def parse_event_json(body: bytes) -> WireEvent:
+@dataclass(frozen=True)
+class Invalid:
+    """An event refused before it reached the bridge, with the ``event_id`` and ``sequence`` it
+    carried when they are valid by themselves (else None), for its result and log line."""
+
+    error: ServiceError
+    event_id: str | None = None
+    sequence: int | None = None
+
+
+def _identifiers(raw: Any, exc: ValidationError) -> tuple[str | None, int | None]:
+    """The ``event_id`` and ``sequence`` of a refused event's decoded JSON, each when present
+    and valid (the wire schema found nothing wrong with it), else None."""
+    if not isinstance(raw, dict):
+        return None, None
+    bad = {str(e["loc"][0]) for e in exc.errors(include_input=False) if e["loc"]}
+    event_id, sequence = raw.get("event_id"), raw.get("sequence")
+    return (
+        event_id if "event_id" not in bad and isinstance(event_id, str) else None,
+        sequence if "sequence" not in bad and type(sequence) is int else None,
+    )
+
+
+def parse_event(body: bytes) -> WireEvent | Invalid:
     """Parse one event body (strict JSON types, finite numbers, no unknown fields)."""
     try:
         return WireEvent.model_validate_json(body)
     except ValidationError as exc:
-        raise _as_service_error(exc) from None
+        error = _as_service_error(exc)
+        try:
+            raw = pydantic_core.from_json(body)
+        except ValueError:
+            return Invalid(error)  # not JSON: nothing to report
+        return Invalid(error, *_identifiers(raw, exc))
+
+
+def _validate_item(item: Any) -> WireEvent | Invalid:
+    """One element of a bulk JSON array (already decoded)."""
+    try:
+        return WireEvent.model_validate(item, strict=True)
+    except ValidationError as exc:
+        return Invalid(_as_service_error(exc), *_identifiers(item, exc))
 
 
 def _as_service_error(exc: ValidationError) -> ServiceError:
@@ -131,8 +217,8 @@ def _as_service_error(exc: ValidationError) -> ServiceError:
     return InvalidContentError(f"invalid event: {fields}", errors=items)
 
 
-def parse_bulk(body: bytes, *, ndjson: bool, max_events: int) -> list[WireEvent | ServiceError]:
-    """Split a bulk body into events (or the error of each bad one)."""
+def parse_bulk(body: bytes, *, ndjson: bool, max_events: int) -> list[WireEvent | Invalid]:
+    """Split a bulk body into events (or the error of each bad one, with its identifiers)."""
     items: list[Any]
     if ndjson:
         lines = [ln for ln in body.split(b"\n") if ln.strip()]
@@ -140,13 +226,7 @@ def parse_bulk(body: bytes, *, ndjson: bool, max_events: int) -> list[WireEvent 
             raise PayloadTooLargeError(
                 f"{len(lines)} events in one bulk request; at most {max_events} are accepted"
             )
-        out: list[WireEvent | ServiceError] = []
-        for line in lines:
-            try:
-                out.append(parse_event_json(line))
-            except ServiceError as exc:
-                out.append(exc)
-        return out
+        return [parse_event(line) for line in lines]
     try:
         items = pydantic_core.from_json(body)
     except ValueError:
@@ -162,30 +242,64 @@ def parse_bulk(body: bytes, *, ndjson: bool, max_events: int) -> list[WireEvent 
         raise PayloadTooLargeError(
             f"{len(items)} events in one bulk request; at most {max_events} are accepted"
         )
-    out = []
-    for item in items:
-        try:
-            out.append(WireEvent.model_validate(item, strict=True))
-        except ValidationError as exc:
-            out.append(_as_service_error(exc))
-    return out
+    return [_validate_item(item) for item in items]
 
 
-def _f_max_hz(bridge: Bridge) -> float:
-    return float(bridge.engine_config.get("f_max_hz", DEFAULT_F_MAX_HZ))
+def _too_short(n: int, *, event: WireEvent, bridge: Bridge, needs: EngineNeeds) -> str | None:
+    """Why a record of ``n`` samples is too short for the bridge's engine, or None."""
+    fs, v = event.sample_rate_hz, event.speed_m_s
+    if needs.config is None:  # settings the engine refuses: the bridge's length at least
+        needed = math.ceil(bridge.length_m / v * fs)
+        if n >= needed:
+            return None
+        return (
+            f"{n} samples ({n / fs:.3g} s) are shorter than the bridge ({bridge.length_m:g} m) "
+            f"at {v:g} m/s: need at least {needed}"
+        )
+    config = needs.config
+    least_m = minimum_record_length_m(needs.geometry, config, speed_m_s=v)
+
+    def covers(k: int) -> bool:
+        cover = baseline_coverage_m(n_samples=k, sample_rate_hz=fs, speed_m_s=v, config=config)
+        return cover >= least_m
+
+    if covers(n):
+        return None
+    # the coverage is the record's length (n - 1) / fs · v rounded down to record_step_m: start
+    # just below the count that reaches the next grid point past least_m (rounding aside)
+    step = config.record_step_m
+    needed = max(n + 1, math.ceil(math.ceil(least_m / step) * step / v * fs) - 1)
+    while not covers(needed):
+        needed += 1
+    covered_m = baseline_coverage_m(n_samples=n, sample_rate_hz=fs, speed_m_s=v, config=config)
+    why = (
+        f"the bridge's {needs.geometry.total_length_m:g} m"
+        if needs.geometry.bridge_start_m is not None
+        else f"the bridge's {needs.geometry.total_length_m:g} m, {MIN_OUTSIDE_M:g} m on either "
+        "side to estimate its ends and the wavelet's edge zone at either record end"
+    )
+    return (
+        f"{n} samples at {fs:g} Hz and {v:g} m/s cover {covered_m:.2f} m; the engine needs "
+        f"{least_m:.2f} m ({why}): at least {needed} samples"
+    )
 
 
-def prepare(event: WireEvent, *, bridge: Bridge, settings: Settings) -> Prepared:
-    """Check an event against the bridge and the limits; compute the stored form."""
+def prepare(
+    event: WireEvent, *, bridge: Bridge, settings: Settings, needs: EngineNeeds | None = None
+) -> Prepared:
+    """Check an event against the bridge, its engine's needs and the limits; compute the
+    stored form (``needs``: ``EngineNeeds.of(bridge)``, computed once per request)."""
+    needs = EngineNeeds.of(bridge) if needs is None else needs
     errors: list[dict[str, str]] = []
-    f_max = _f_max_hz(bridge)
     fs = event.sample_rate_hz
-    if fs <= NYQUIST_FACTOR * f_max:
+    if needs.min_sample_rate_hz is not None and fs < needs.min_sample_rate_hz:
+        assert needs.config is not None
         errors.append(
             {
                 "field": "sample_rate_hz",
-                "message": f"{fs:g} Hz is too low: it must exceed {NYQUIST_FACTOR:g} × "
-                f"f_max_hz = {NYQUIST_FACTOR * f_max:g} Hz",
+                "message": f"{fs:g} Hz is too low for this bridge's engine settings (f_max_hz "
+                f"{needs.config.f_max_hz:g} Hz, wavelet {needs.config.wavelet}): it needs at "
+                f"least {_round_up(needs.min_sample_rate_hz, 0.1):.1f} Hz",
             }
         )
     elif fs > settings.max_sample_rate_hz:
@@ -212,16 +326,9 @@ def prepare(event: WireEvent, *, bridge: Bridge, settings: Settings) -> Prepared
             }
         )
     elif not errors:
-        needed = math.ceil(bridge.length_m / event.speed_m_s * fs)
-        if n < needed:
-            errors.append(
-                {
-                    "field": "accel_m_s2",
-                    "message": f"{n} samples ({n / fs:.3g} s) are shorter than the bridge "
-                    f"({bridge.length_m:g} m) at {event.speed_m_s:g} m/s: need at least "
-                    f"{needed}",
-                }
-            )
+        short = _too_short(n, event=event, bridge=bridge, needs=needs)
+        if short is not None:
+            errors.append({"field": "accel_m_s2", "message": short})
     accel = np.asarray(event.accel_m_s2, dtype=np.float64)
     if not errors:
         big = np.flatnonzero(np.abs(accel) > FLOAT32_MAX)
@@ -243,7 +350,7 @@ def prepare(event: WireEvent, *, bridge: Bridge, settings: Settings) -> Prepared
 
 
 def store(
-    db: Database, *, bridge_id: str, items: list[WireEvent | ServiceError], settings: Settings
+    db: Database, *, bridge_id: str, items: list[WireEvent | Invalid], settings: Settings
 ) -> list[Outcome]:
     """Validate and store events in one transaction; one outcome per item, in order."""
     for attempt in range(5):
@@ -257,21 +364,22 @@ def store(
 
 
 def _store_once(
-    db: Database, *, bridge_id: str, items: list[WireEvent | ServiceError], settings: Settings
+    db: Database, *, bridge_id: str, items: list[WireEvent | Invalid], settings: Settings
 ) -> list[Outcome]:
     with db.write() as session:
         bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
         if bridge is None:
             raise NotFoundError(f"unknown bridge '{bridge_id}' (PUT /v1/bridges/{bridge_id})")
-        prepared: list[Prepared | ServiceError] = []
+        prepared: list[Prepared | Invalid] = []
+        needs = EngineNeeds.of(bridge)
         for item in items:
-            if isinstance(item, ServiceError):
+            if isinstance(item, Invalid):
                 prepared.append(item)
                 continue
             try:
-                prepared.append(prepare(item, bridge=bridge, settings=settings))
+                prepared.append(prepare(item, bridge=bridge, settings=settings, needs=needs))
             except ServiceError as exc:
-                prepared.append(exc)
+                prepared.append(Invalid(exc, item.event_id, item.sequence))
         valid = [p for p in prepared if isinstance(p, Prepared)]
         by_id = repository.find_events_by_event_ids(
             session=session, bridge_id=bridge_id, event_ids=[p.event.event_id for p in valid]
@@ -284,10 +392,8 @@ def _store_once(
         )
         outcomes: list[Outcome] = []
         for p in prepared:
-            if isinstance(p, ServiceError):
-                outcomes.append(
-                    Outcome(p.status, None, None, error=p, reason=rejection_reason(p)[0])
-                )
+            if isinstance(p, Invalid):
+                outcomes.append(refused(p))
                 continue
             ev = p.event
             n = len(p.accel_f32) // 4

@@ -23,11 +23,13 @@ samples), released when the baseline completes.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import json
 import math
 import statistics
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,9 +37,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.detection.batches import MovingBatches
-from service.detection.bridge_ends import estimate_bridge_ends
+from service.detection.bridge_ends import estimate_bridge_ends, min_record_length_m
 from service.detection.control_chart import ChartCalibration, calibrate
-from service.detection.errors import DetectionInputError, DetectionStateError
+from service.detection.errors import BaselineError, DetectionInputError, DetectionStateError
 from service.detection.indicator import (
     SpeedModel,
     fit_speed_model,
@@ -51,7 +53,12 @@ from service.detection.indicator import (
 )
 from service.detection.positioning import position_grid_m, record_length_m
 from service.detection.track_line import TrackLineEnds, estimate_bridge_ends_track_line
-from service.detection.wavelet import MorletFilterBank, frequency_grid_hz
+from service.detection.wavelet import (
+    MorletFilterBank,
+    frequency_grid_hz,
+    min_sample_rate_hz,
+    morlet_parameters,
+)
 
 INDICATORS = ("paper", "improved")
 CHARTS = ("moving", "ewma")
@@ -184,28 +191,186 @@ def engine_provenance(config: EngineConfig) -> dict[str, object]:
     }
 
 
-def validate_config(config: EngineConfig) -> None:
-    """Raise :class:`DetectionInputError` naming the bad field."""
-    if config.baseline_events < 3:
-        raise DetectionInputError("baseline_events must be at least 3", field="baseline_events")
-    if not config.batch_sizes or any(b < 1 for b in config.batch_sizes):
-        raise DetectionInputError("batch_sizes must be positive integers", field="batch_sizes")
-    if len(set(config.batch_sizes)) != len(config.batch_sizes):
-        raise DetectionInputError("batch_sizes must be distinct", field="batch_sizes")
-    if config.indicator not in INDICATORS:
-        raise DetectionInputError(f"indicator must be one of {INDICATORS}", field="indicator")
-    if config.target_arl_trains <= 1:
-        raise DetectionInputError("target_arl_trains must exceed 1", field="target_arl_trains")
-    if config.calibration_events < 0:
-        raise DetectionInputError("calibration_events must be >= 0", field="calibration_events")
-    if config.position_step_m <= 0 or config.record_step_m <= 0:
-        raise DetectionInputError("grid steps must be positive", field="position_step_m")
-    if not (math.isfinite(config.location_footprint_m) and config.location_footprint_m > 0):
+#: Highest polynomial degree of the speed model: a monomial basis in the standardised speed is
+#: ill-conditioned beyond it (the calibration works in float32), and the paper's speed effect
+#: is smooth.
+MAX_SPEED_DEGREE = 5
+#: The improved indicator divides each cell's residual by σ estimated from the baseline with
+#: ν = baseline_events - (speed_degree + 1) degrees of freedom, so an in-control z² follows a
+#: scaled F(1, ν), whose variance is finite only for ν > 4: with fewer the tail of the chart
+#: statistic, which the control limits are extrapolated from, is not defined.
+MIN_IMPROVED_RESIDUAL_DOF = 5
+
+
+def _is_integer(value: object) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+
+
+def _is_real(value: object) -> bool:
+    return (
+        isinstance(value, int | float | np.integer | np.floating)
+        and not isinstance(value, bool | np.bool_)
+        and math.isfinite(value)
+    )
+
+
+def _integer(value: object, name: str, *, low: int, high: int | None = None) -> None:
+    """Refuse anything but an integer in ``[low, high]`` (booleans are not integers here)."""
+    span = f">= {low}" if high is None else f"from {low} to {high}"
+    if not _is_integer(value):
+        raise DetectionInputError(f"{name} must be an integer {span}, got {value!r}", field=name)
+    assert isinstance(value, int | np.integer)
+    if value < low or (high is not None and value > high):
+        raise DetectionInputError(f"{name} must be an integer {span}, got {value}", field=name)
+
+
+def _positive(value: object, name: str, unit: str) -> None:
+    """Refuse anything but a finite number > 0 (booleans are not numbers here)."""
+    if not (_is_real(value) and value > 0):  # type: ignore[operator]
         raise DetectionInputError(
-            "location_footprint_m must be a positive length", field="location_footprint_m"
+            f"{name} must be a finite number > 0 [{unit}], got {value!r}", field=name
         )
-    if not 0 < config.ewma_lambda <= 1:
-        raise DetectionInputError("ewma_lambda must be in (0, 1]", field="ewma_lambda")
+
+
+def validate_config(config: EngineConfig) -> None:
+    """Check every setting the engine uses; raise :class:`DetectionInputError` naming the
+    first bad field.
+
+    Types are checked too (the settings may come from JSON): integers where the engine counts,
+    finite numbers where it measures, booleans nowhere.
+    """
+    _integer(config.baseline_events, "baseline_events", low=3)
+    sizes = config.batch_sizes
+    if (
+        not isinstance(sizes, tuple | list)
+        or not sizes
+        or not all(_is_integer(b) and b >= 1 for b in sizes)
+    ):
+        raise DetectionInputError(
+            f"batch_sizes must be a non-empty list of positive integers, got {sizes!r}",
+            field="batch_sizes",
+        )
+    if len(set(sizes)) != len(sizes):
+        raise DetectionInputError("batch_sizes must be distinct", field="batch_sizes")
+    for name in ("f_min_hz", "f_max_hz", "f_step_hz"):
+        _positive(getattr(config, name), name, "Hz")
+    if config.f_min_hz > config.f_max_hz:
+        raise DetectionInputError(
+            f"f_min_hz ({config.f_min_hz:g} Hz) must not exceed f_max_hz ({config.f_max_hz:g} Hz)",
+            field="f_min_hz",
+        )
+    morlet_parameters(config.wavelet)  # a complex Morlet with positive B and C
+    _positive(config.position_step_m, "position_step_m", "m")
+    _positive(config.record_step_m, "record_step_m", "m")
+    if not isinstance(config.indicator, str) or config.indicator not in INDICATORS:
+        raise DetectionInputError(f"indicator must be one of {INDICATORS}", field="indicator")
+    if not (_is_real(config.target_arl_trains) and config.target_arl_trains > 1):
+        raise DetectionInputError(
+            f"target_arl_trains must be a finite number > 1 [trains], got "
+            f"{config.target_arl_trains!r}",
+            field="target_arl_trains",
+        )
+    _integer(config.calibration_events, "calibration_events", low=0)
+    _integer(config.seed, "seed", low=0)
+    _integer(config.speed_degree, "speed_degree", low=0, high=MAX_SPEED_DEGREE)
+    if not (_is_real(config.ewma_lambda) and 0 < config.ewma_lambda <= 1):
+        raise DetectionInputError(
+            f"ewma_lambda must be a number in (0, 1], got {config.ewma_lambda!r}",
+            field="ewma_lambda",
+        )
+    _integer(config.calibration_stream_events, "calibration_stream_events", low=1)
+    _integer(config.calibration_replicates, "calibration_replicates", low=1)
+    if not (_is_real(config.working_rate_factor) and config.working_rate_factor >= 2.0):
+        raise DetectionInputError(
+            "working_rate_factor must be a finite number >= 2 (the working rate may not fall "
+            f"below the Nyquist rate of the band edge), got {config.working_rate_factor!r}",
+            field="working_rate_factor",
+        )
+    _positive(config.location_footprint_m, "location_footprint_m", "m")
+    if config.indicator == "improved":
+        least = config.speed_degree + 1 + MIN_IMPROVED_RESIDUAL_DOF
+        if config.baseline_events < least:
+            raise DetectionInputError(
+                f"baseline_events must be at least {least} for the improved indicator with "
+                f"speed_degree {config.speed_degree}: it standardises by a spread estimated "
+                f"with baseline_events - {config.speed_degree + 1} degrees of freedom, and "
+                f"its control limits need more than 4 of them (use more baseline events, a "
+                f"lower speed_degree, or the paper indicator)",
+                field="baseline_events",
+            )
+
+
+def minimum_sample_rate_hz(config: EngineConfig) -> float:
+    """Lowest sampling rate the engine accepts with these settings [Hz].
+
+    Twice the band edge of the highest CWT frequency (:func:`wavelet.min_sample_rate_hz`,
+    which the engine's filter bank checks every event against): 63.46 Hz with the defaults
+    (15 Hz, ``cmor1.0-1.5``). ``working_rate_factor`` (validated ≥ 2) only chooses how far a
+    faster record is decimated, never a working rate below this one. ``config`` must pass
+    :func:`validate_config`.
+    """
+    frequencies_hz = frequency_grid_hz(
+        f_min_hz=config.f_min_hz, f_max_hz=config.f_max_hz, f_step_hz=config.f_step_hz
+    )
+    f_b, f_c = morlet_parameters(config.wavelet)
+    return min_sample_rate_hz(float(frequencies_hz.max()), f_b=f_b, f_c=f_c)
+
+
+def _fine_points(length_m: float, step_m: float) -> int:
+    """Points of the baseline's fine grid (``record_step_m``) a record of ``length_m`` covers."""
+    return math.floor(length_m / step_m) + 1
+
+
+def baseline_coverage_m(
+    *, n_samples: int, sample_rate_hz: float, speed_m_s: float, config: EngineConfig
+) -> float:
+    """How far from the recording start the baseline's fine grid reaches on a record [m]
+    (the record's length rounded down to ``record_step_m``; the baseline covers the shortest)."""
+    length = record_length_m(
+        n_samples=n_samples, sample_rate_hz=sample_rate_hz, speed_m_s=speed_m_s
+    )
+    step = config.record_step_m
+    return step * float(_fine_points(length, step) - 1)
+
+
+def minimum_record_length_m(
+    geometry: BridgeGeometry, config: EngineConfig, *, speed_m_s: float
+) -> float:
+    """The least :func:`baseline_coverage_m` of a record at ``speed_m_s`` the engine can use [m].
+
+    With the bridge ends to estimate (no ``bridge_start_m``): the bridge, the margins of the
+    box fit (:data:`bridge_ends.MIN_OUTSIDE_M` either side) and the edge zones of the shortest
+    wavelet (:func:`bridge_ends.min_record_length_m`). With a given ``bridge_start_m`` the
+    bridge's length: whether the records reach ``bridge_start_m + length`` is the
+    registration's question, answered when the baseline completes. ``config`` must pass
+    :func:`validate_config`.
+    """
+    length = geometry.total_length_m
+    if geometry.bridge_start_m is not None:
+        return length
+    frequencies_hz = frequency_grid_hz(
+        f_min_hz=config.f_min_hz, f_max_hz=config.f_max_hz, f_step_hz=config.f_step_hz
+    )
+    f_b, f_c = morlet_parameters(config.wavelet)
+    return min_record_length_m(
+        length_m=length,
+        f_max_hz=float(frequencies_hz.max()),
+        f_b=f_b,
+        f_c=f_c,
+        speed_m_s=speed_m_s,
+        step_m=config.record_step_m,
+    )
+
+
+@contextlib.contextmanager
+def _forming_baseline() -> Iterator[None]:
+    """What is refused while the baseline is formed is refused as :class:`BaselineError`."""
+    try:
+        yield
+    except BaselineError:
+        raise
+    except DetectionInputError as exc:
+        raise BaselineError(f"the baseline cannot be formed: {exc}", field=exc.field) from exc
 
 
 @dataclass
@@ -374,9 +539,10 @@ class Engine:
         if seq <= cfg.baseline_events:
             self._accumulate_baseline(x, fs, v)
             if seq == cfg.baseline_events:
-                self._finish_baseline()
-                if cfg.calibration_events == 0:
-                    baseline = self._calibrate(seq)
+                with _forming_baseline():
+                    self._finish_baseline()
+                    if cfg.calibration_events == 0:
+                        baseline = self._calibrate(seq)
         else:
             matrix = self._bridge_matrix(x, fs, v)
             assert self._batches is not None and self._model is not None
@@ -387,7 +553,8 @@ class Engine:
                 )
                 self._pool_speeds.append(v)
                 if seq == cfg.baseline_events + cfg.calibration_events:
-                    baseline = self._calibrate(seq)
+                    with _forming_baseline():
+                        baseline = self._calibrate(seq)
         if self._batches is not None and seq >= cfg.baseline_events:
             points, changes = self._indicators(seq)
         self._next = seq + 1
@@ -439,7 +606,7 @@ class Engine:
     def _accumulate_baseline(self, x: NDArray[np.float64], fs: float, v: float) -> None:
         length = record_length_m(n_samples=x.size, sample_rate_hz=fs, speed_m_s=v)
         step = self.config.record_step_m
-        n = math.floor(length / step) + 1
+        n = _fine_points(length, step)
         grid = step * np.arange(n, dtype=np.float64)
         m = self._moduli(x, fs, v, grid)
         if n > self._fine_sum.shape[1]:
