@@ -163,14 +163,15 @@ def foundation_stiffnesses(
     """
     piers = np.asarray(params.pier_positions_m)
     k = np.full(piers.size, params.foundation_stiffness_n_m)
-    if scour_pier_m is not None and severity > 0:
-        if not 0 <= severity < 1:
-            raise ScenarioError("severity", "must be in [0, 1)")
+    if not 0 <= severity < 1:
+        raise ScenarioError("severity", "must be in [0, 1)")
+    if scour_pier_m is not None:
         hit = np.flatnonzero(np.isclose(piers, scour_pier_m, atol=1e-6))
         if hit.size != 1:
+            listed = ", ".join(f"{p:g}" for p in params.pier_positions_m)
             raise ScenarioError(
                 "scour_pier_m",
-                f"{scour_pier_m} m is not an internal pier; piers are at {list(piers)} m",
+                f"{scour_pier_m:g} m is not an internal pier; piers are at {listed} m",
             )
         k[hit[0]] *= 1.0 - severity
     return k
@@ -275,6 +276,8 @@ def natural_frequencies_hz(
     -------
     ndarray, shape (n_modes,) [Hz]
     """
+    if n_modes < 1:
+        raise ScenarioError("n_modes", f"must be >= 1, not {n_modes}")
     kf = foundation_stiffnesses(params, scour_pier_m=scour_pier_m, severity=severity)
     k, m = bridge_matrices(params, foundation_stiffness_n_m=kf)
     n_modes = min(n_modes, k.shape[0])

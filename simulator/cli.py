@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import json
+import os
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -76,10 +77,41 @@ Workers = Annotated[
 Quiet = Annotated[
     bool, typer.Option("--quiet", help="No progress bar (on stderr) and no closing summary.")
 ]
+Overwrite = Annotated[
+    bool,
+    typer.Option(
+        "--overwrite",
+        help="Replace the dataset and answer key in non-empty directories (refused otherwise).",
+    ),
+]
+
+#: the command-line option of each scenario field, named in error messages
+OPTION_OF_FIELD = {
+    "model": "--model",
+    "n_events": "--events",
+    "seed": "--seed",
+    "onset_sequence": "--onset",
+    "scour_pier_m": "--pier-m",
+    "severity": "--severity",
+    "sample_rate_hz": "--sample-rate-hz",
+    "spans_m": "--spans/--span-length-m",
+    "noise_level": "--noise",
+    "approach_m": "--approach-m",
+    "exit_m": "--exit-m",
+    "baseline_events": "--baseline-events",
+    "trigger_jitter_s": "--jitter-s",
+    "bridge_id": "--bridge-id",
+    "workers": "--workers",
+    "n_modes": "--n-modes",
+}
 
 
-def _fail(exc: Exception) -> typer.Exit:
-    typer.echo(f"error: {exc}", err=True)
+def _fail(exc: Exception | str) -> typer.Exit:
+    if isinstance(exc, ScenarioError) and exc.field in OPTION_OF_FIELD:
+        message = f"{exc.field} ({OPTION_OF_FIELD[exc.field]}){str(exc)[len(exc.field) :]}"
+    else:
+        message = str(exc)
+    typer.echo(f"error: {message}", err=True)
     return typer.Exit(code=2)
 
 
@@ -144,7 +176,7 @@ def build_scenario(
 def modes(
     spans: Annotated[int, typer.Option("--spans", help="Number of equal spans.")] = 8,
     span_length_m: Annotated[float, typer.Option("--span-length-m", help="\\[m]")] = 20.0,
-    n_modes: Annotated[int, typer.Option("--n-modes", help="How many modes.")] = 10,
+    n_modes: Annotated[int, typer.Option("--n-modes", min=1, help="How many modes.")] = 10,
     pier_mass_kg: Annotated[float, typer.Option("--pier-mass-kg", help="\\[kg]")] = 42e3,
     pier_stiffness_n_m: Annotated[
         float, typer.Option("--pier-stiffness-n-m", help="\\[N/m]")
@@ -173,6 +205,11 @@ def modes(
         )
     except ScenarioError as exc:
         raise _fail(exc) from exc
+    if len(freqs) < n_modes:
+        raise _fail(
+            f"--n-modes {n_modes}: this bridge model has only {len(freqs)} modes "
+            "(one per degree of freedom)"
+        )
     if as_json:
         typer.echo(
             json.dumps(
@@ -219,6 +256,58 @@ def _progress_bar(quiet: bool) -> Any:
     )
 
 
+class OutputDirError(Exception):
+    """An output directory of ``simulate`` is unusable (missing parent, not empty, read-only)."""
+
+
+def _within(path: Path, parent: Path) -> bool:
+    return path == parent or parent in path.parents
+
+
+def prepare_output_dirs(out_dir: Path, answer_dir: Path, *, overwrite: bool) -> None:
+    """Check and create the dataset and answer directories before anything is simulated.
+
+    Each must be a directory or not exist yet; an existing one must be empty unless
+    ``overwrite`` (its dataset or answer key is then replaced); both must be writable.
+
+    Raises
+    ------
+    OutputDirError
+        Saying what to change.
+    """
+    out, ans = out_dir.resolve(), answer_dir.resolve()
+    if _within(ans, out):
+        raise OutputDirError("--answer-dir must not be the dataset directory or inside it")
+    for label, path in (("OUT_DIR", out_dir), ("--answer-dir", answer_dir)):
+        if path.exists() and not path.is_dir():
+            raise OutputDirError(f"{label} {path} exists and is not a directory")
+        if path.is_dir() and not overwrite:
+            entries = sorted(p.name for p in path.iterdir())
+            if entries:
+                shown = ", ".join(entries[:4]) + (", …" if len(entries) > 4 else "")
+                raise OutputDirError(
+                    f"{label} {path} is not empty ({shown}); pass --overwrite to replace the "
+                    "dataset and answer key there, or choose a new directory"
+                )
+    created: list[Path] = []
+    try:
+        for label, path in (("OUT_DIR", out_dir), ("--answer-dir", answer_dir)):
+            if not path.is_dir():
+                try:
+                    path.mkdir(parents=True)
+                except OSError as exc:
+                    raise OutputDirError(
+                        f"cannot create {label} {path}: {exc.strerror or exc}"
+                    ) from None
+                created.append(path)
+            if not os.access(path, os.W_OK | os.X_OK):
+                raise OutputDirError(f"{label} {path} is not writable")
+    except OutputDirError:
+        for path in created:  # leave nothing behind
+            path.rmdir()
+        raise
+
+
 @app.command()
 def simulate(
     out_dir: Annotated[Path, typer.Argument(help="Dataset directory (manifest + events).")],
@@ -242,14 +331,19 @@ def simulate(
     track: Track = None,
     condense: Condense = None,
     workers: Workers = None,
+    overwrite: Overwrite = False,
     quiet: Quiet = False,
 ) -> None:
-    """Write a scour-events/1 dataset to OUT_DIR and its answer key to --answer-dir."""
-    from simulator.dataset import write_dataset
+    """Write a scour-events/1 dataset to OUT_DIR and its answer key to --answer-dir.
+
+    Both directories must be new or empty unless --overwrite is given.
+    """
+    from simulator.dataset import onset_beyond_note, write_dataset
 
     options = _scenario_options(locals())
     try:
         sc = build_scenario(**options)
+        prepare_output_dirs(out_dir, answer_dir, overwrite=overwrite)
         progress = _progress_bar(quiet)
         if progress is None:
             write_dataset(sc, out_dir, answer_dir, workers=workers)
@@ -263,9 +357,13 @@ def simulate(
                     workers=workers,
                     progress=lambda done, total: progress.update(task, completed=done),
                 )
-    except ScenarioError as exc:
+    except (ScenarioError, OutputDirError) as exc:
         raise _fail(exc) from exc
+    except OSError as exc:
+        raise _fail(f"cannot write the dataset: {exc}") from exc
     if not quiet:
+        if sc.onset_sequence is not None and sc.severity > 0 and not sc.scour_in_dataset:
+            typer.echo(f"note: {onset_beyond_note(sc)} (the answer key says so)", err=True)
         typer.echo(f"wrote {sc.n_events} events to {out_dir} (answer key in {answer_dir})")
 
 

@@ -269,8 +269,17 @@ def manifest(sc: Scenario) -> dict[str, Any]:
 
 
 def answer_key(sc: Scenario, line: LineSetup, truths: list[dict[str, Any]]) -> dict[str, Any]:
-    """answer.json (contract 2): what the analyst must find, plus the per-event truth."""
-    scour = sc.onset_sequence is not None and sc.severity > 0
+    """answer.json (contract 2): what the analyst must find, plus the per-event truth.
+
+    A scenario whose scour onset lies after the last event (say the ``paper-blind-test`` preset,
+    onset 906, cut to a few events) produces a healthy dataset: its answer key says no scour
+    (``onset_sequence``, ``pier_position_m`` null, ``severity`` 0) and a ``note`` says why; the
+    scenario's own onset stays in ``scenario``.
+    """
+    scour = sc.scour_in_dataset
+    extra: dict[str, Any] = {}
+    if sc.onset_sequence is not None and sc.severity > 0 and not scour:
+        extra["note"] = onset_beyond_note(sc)
     return {
         "format": ANSWER_FORMAT,
         "seed": sc.seed,
@@ -286,8 +295,17 @@ def answer_key(sc: Scenario, line: LineSetup, truths: list[dict[str, Any]]) -> d
         "noise_level": sc.noise_level,
         "sample_rate_hz": sc.sample_rate_hz,
         "scenario": sc.to_dict(),
+        **extra,
         "events": truths,
     }
+
+
+def onset_beyond_note(sc: Scenario) -> str:
+    """Why a scenario with a scour onset still gives a healthy dataset."""
+    return (
+        f"the scenario's scour onset (event {sc.onset_sequence}) lies after the last event "
+        f"({sc.n_events}): no crossing of this dataset is over the scoured bridge"
+    )
 
 
 def _is_within(path: Path, parent: Path) -> bool:

@@ -39,7 +39,8 @@ class Scenario:
     noise_level : E_p of Eq. 7 [-]
     approach_m, exit_m : recorded track before / after the bridge [m]; None: drawn from the
         seed in ``approach_range_m`` / ``exit_range_m`` (unknown to the analyst)
-    baseline_events : the first N events are declared healthy in the manifest
+    baseline_events : the first N events are declared healthy in the manifest (at most
+        ``n_events``)
     trigger_jitter_s : each event's recording starts ``U(-j, j)`` seconds off nominal [s]
     with_track : model the track of Table 4; None: True for the carriage, False for the quarter
         car (the models of §5 and §2)
@@ -100,6 +101,12 @@ class Scenario:
             raise ScenarioError("spans_m", "needs at least one span, every span > 0 m")
         if not 1 <= self.baseline_events:
             raise ScenarioError("baseline_events", "must be >= 1")
+        if self.baseline_events > self.n_events:
+            raise ScenarioError(
+                "baseline_events",
+                f"{self.baseline_events} healthy baseline events declared but only "
+                f"{self.n_events} crossings simulated (n_events): give at most {self.n_events}",
+            )
         if self.onset_sequence is not None:
             if self.onset_sequence <= self.baseline_events:
                 raise ScenarioError(
@@ -163,6 +170,16 @@ class Scenario:
             pier_stiffness_n_m=self.pier_stiffness_n_m,
             foundation_stiffness_n_m=self.foundation_stiffness_n_m,
             damping_ratio=self.damping_ratio,
+        )
+
+    @property
+    def scour_in_dataset(self) -> bool:
+        """Whether at least one of the ``n_events`` crossings is over the scoured bridge (an
+        onset after the last event leaves the whole dataset healthy)."""
+        return (
+            self.onset_sequence is not None
+            and self.severity > 0
+            and self.onset_sequence <= self.n_events
         )
 
     def is_scoured(self, sequence: int) -> bool:

@@ -62,7 +62,8 @@ def test_report_quiet_json(runner: CliRunner, dataset: Path, tmp_path: Path) -> 
     assert json.loads(result.stdout)["format"] == "html" and out.stat().st_size > 1000
 
 
-SIMULATE = ["--model", "quarter-car", "--spans", "2", "--events", "2", "--seed", "1"]
+SIMULATE = ["--model", "quarter-car", "--spans", "2", "--events", "2", "--baseline-events", "1"]
+SIMULATE += ["--seed", "1"]
 
 
 def test_simulate_bar_on_stderr_and_quiet(runner: CliRunner, tmp_path: Path) -> None:

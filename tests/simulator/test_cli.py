@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+from click.testing import Result
 from typer.testing import CliRunner
 
 from simulator.cli import app
@@ -83,3 +84,110 @@ def test_simulate_and_play_take_every_scenario_option() -> None:
     wanted = set(inspect.signature(cli.build_scenario).parameters)
     for command in (cli.simulate, cli.play):
         assert wanted <= set(inspect.signature(command).parameters), command.__name__
+
+
+def _no_traceback(result: Result) -> None:
+    """The command stopped with a message and exit code 2, not an exception."""
+    assert result.exit_code == 2, result.output
+    assert isinstance(result.exception, SystemExit), result.exception
+
+
+@pytest.mark.parametrize("n_modes", ["0", "-3"])
+def test_modes_refuses_a_mode_count_below_one(n_modes: str) -> None:
+    result = runner.invoke(app, ["modes", "--n-modes", n_modes])
+    _no_traceback(result)
+    assert "--n-modes" in result.output
+
+
+def test_modes_refuses_more_modes_than_the_model_has() -> None:
+    result = runner.invoke(app, ["modes", "--spans", "1", "--n-modes", "1000"])
+    _no_traceback(result)
+    assert "--n-modes 1000" in result.output and "only" in result.output
+
+
+def test_modes_names_the_piers_as_plain_numbers() -> None:
+    result = runner.invoke(app, ["modes", "--pier-m", "30", "--severity", "0.3"])
+    _no_traceback(result)
+    assert "--pier-m" in result.output
+    assert "piers are at 20, 40, 60, 80, 100, 120, 140 m" in result.output
+    assert "np.float64" not in result.output
+    # a position that is no pier is refused even without a stiffness loss
+    _no_traceback(runner.invoke(app, ["modes", "--pier-m", "30"]))
+
+
+#: a tiny, fast dataset: quarter car on two spans, three events
+TINY = ["--model", "quarter-car", "--spans", "2", "--events", "3", "--baseline-events", "2"]
+TINY += ["--workers", "1", "--quiet"]
+
+
+def _simulate(out: Path, answer: Path, *extra: str) -> Result:
+    return runner.invoke(app, ["simulate", str(out), "--answer-dir", str(answer), *TINY, *extra])
+
+
+@pytest.mark.parametrize("which", ["out", "answer"])
+def test_simulate_says_when_a_directory_cannot_be_created(tmp_path: Path, which: str) -> None:
+    out = Path("/proc/scourwatch-test/d") if which == "out" else tmp_path / "d"
+    answer = Path("/proc/scourwatch-test/k") if which == "answer" else tmp_path / "k"
+    result = _simulate(out, answer)
+    _no_traceback(result)
+    label = "OUT_DIR" if which == "out" else "--answer-dir"
+    assert f"cannot create {label} /proc/scourwatch-test" in result.output
+    assert not (tmp_path / "d").exists() and not (tmp_path / "k").exists()  # nothing left
+
+
+def test_simulate_refuses_an_output_path_that_is_a_file(tmp_path: Path) -> None:
+    (tmp_path / "d").write_text("not a directory")
+    result = _simulate(tmp_path / "d", tmp_path / "k")
+    _no_traceback(result)
+    assert "exists and is not a directory" in result.output
+
+
+def test_simulate_replaces_a_dataset_only_with_overwrite(tmp_path: Path) -> None:
+    first = _simulate(tmp_path / "d", tmp_path / "k", "--seed", "4")
+    assert first.exit_code == 0, first.output
+    manifest = (tmp_path / "d" / "manifest.json").read_bytes()
+    answer = (tmp_path / "k" / "answer.json").read_bytes()
+    # the same directories again, another seed: refused, nothing changed
+    again = _simulate(tmp_path / "d", tmp_path / "k", "--seed", "5")
+    _no_traceback(again)
+    assert "OUT_DIR" in again.output and "--overwrite" in again.output
+    assert json.loads((tmp_path / "k" / "answer.json").read_bytes())["seed"] == 4
+    assert (tmp_path / "d" / "manifest.json").read_bytes() == manifest
+    # a fresh dataset directory but the old answer directory: refused as well
+    other = _simulate(tmp_path / "d2", tmp_path / "k", "--seed", "5")
+    _no_traceback(other)
+    assert "--answer-dir" in other.output and not (tmp_path / "d2").exists()
+    assert (tmp_path / "k" / "answer.json").read_bytes() == answer
+    # an existing but empty directory is fine
+    (tmp_path / "empty").mkdir()
+    assert _simulate(tmp_path / "empty", tmp_path / "k3").exit_code == 0
+    # --overwrite replaces both
+    forced = _simulate(tmp_path / "d", tmp_path / "k", "--seed", "5", "--overwrite")
+    assert forced.exit_code == 0, forced.output
+    assert json.loads((tmp_path / "k" / "answer.json").read_bytes())["seed"] == 5
+
+
+def test_simulate_refuses_more_baseline_events_than_events(tmp_path: Path) -> None:
+    result = runner.invoke(
+        app,
+        [
+            *("simulate", str(tmp_path / "d"), "--answer-dir", str(tmp_path / "k")),
+            *("--scenario", "paper-blind-test", "--events", "4", "--quiet"),
+        ],
+    )
+    _no_traceback(result)
+    assert "--baseline-events" in result.output and "200" in result.output
+    assert not (tmp_path / "d").exists()
+
+
+def test_simulate_says_when_the_presets_onset_is_cut_off(tmp_path: Path) -> None:
+    """``paper-blind-test`` cut to 3 events: no scoured event; the answer key and a note say so."""
+    args = ["simulate", str(tmp_path / "d"), "--answer-dir", str(tmp_path / "k")]
+    args += ["--scenario", "paper-blind-test", "--pier-m", "20", "--no-track", *TINY[:-1]]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "note: the scenario's scour onset (event 906) lies after the last event (3)" in (
+        result.stderr
+    )
+    answer = json.loads((tmp_path / "k" / "answer.json").read_text())
+    assert answer["onset_sequence"] is None and "event 906" in answer["note"]

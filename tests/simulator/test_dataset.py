@@ -136,6 +136,7 @@ def test_paper_preset_matches_section_5_2() -> None:
         ({"sample_rate_hz": 0.0}, "sample_rate_hz"),
         ({"bridge_id": "a b"}, "bridge_id"),
         ({"approach_m": 2.0}, "approach_m"),
+        ({"n_events": 4}, "baseline_events"),  # 200 healthy events declared of 4
     ],
 )
 def test_bad_scenarios_name_the_field(changes: dict, field: str) -> None:  # type: ignore[type-arg]
@@ -177,3 +178,22 @@ def test_noise_is_eq_7() -> None:
     noisy = add_noise(clean, level=0.05, rng=np.random.default_rng(2))
     assert np.std(noisy - clean) == pytest.approx(0.05 * np.std(clean), rel=0.02)
     assert np.array_equal(clean, np.sin(2 * np.pi * 3 * t))  # input untouched
+
+
+def test_an_onset_after_the_last_event_gives_an_honest_answer_key(tmp_path: Path) -> None:
+    """The scenario's onset lies beyond the dataset: the answer key must not promise scour."""
+    sc = dataclasses.replace(QC, n_events=3, onset_sequence=9)
+    write_dataset(sc, tmp_path / "data", tmp_path / "answer", workers=1)
+    answer = json.loads((tmp_path / "answer" / "answer.json").read_text())
+    _validator("answer").validate(answer)
+    assert (answer["onset_sequence"], answer["pier_position_m"], answer["severity"]) == (
+        None,
+        None,
+        0.0,
+    )
+    assert "event 9" in answer["note"] and "last event (3)" in answer["note"]
+    assert answer["scenario"]["onset_sequence"] == 9
+    assert not any(e["scoured"] for e in answer["events"])
+    # an onset inside the dataset: no note
+    write_dataset(QC, tmp_path / "d2", tmp_path / "a2", workers=1)
+    assert "note" not in json.loads((tmp_path / "a2" / "answer.json").read_text())

@@ -165,6 +165,8 @@ def test_rate_limit_and_cli(flaky: tuple[str, FlakyStore]) -> None:
         "2",
         "--events",
         "4",
+        "--baseline-events",
+        "2",
         "--seed",
         "3",
         "--approach-m",
