@@ -5,7 +5,9 @@ event as JSON (contract 4). 201 (stored) and 200 (exact duplicate) are success; 
 and 5xx are retried with exponential back-off, always with the same body, so a retry is
 idempotent (the ``event_id`` identifies the event) and nothing is ever counted twice; 408 and 429
 are retried the same way. Any other status (409 conflict, 404, 401/403, 422, 413) stops the player
-with :class:`~simulator.errors.DeliveryError`.
+with :class:`~simulator.errors.DeliveryError`, and so do errors a retry cannot mend: a URL that is
+not ``http(s)://host[:port]`` is refused before anything is simulated, and an unsupported
+protocol or a malformed request is never retried.
 """
 
 from __future__ import annotations
@@ -22,6 +24,34 @@ from simulator.errors import DeliveryError
 from simulator.scenario import Scenario
 
 RETRYABLE_STATUS = frozenset({408, 429})  # besides every 5xx
+#: transport errors no retry can mend (the others, connect errors and timeouts, are retried)
+PERMANENT_ERRORS: tuple[type[Exception], ...] = (
+    httpx.UnsupportedProtocol,
+    httpx.LocalProtocolError,
+    httpx.InvalidURL,
+)
+
+
+def check_service_url(url: str) -> None:
+    """Refuse a service URL that can never work: not ``http(s)://host[:port]``.
+
+    Raises
+    ------
+    DeliveryError
+        Naming the URL and what is wrong with it.
+    """
+    example = "e.g. http://127.0.0.1:8000"
+    try:
+        parsed = httpx.URL(url)
+        port = parsed.port
+    except (httpx.InvalidURL, ValueError) as exc:
+        raise DeliveryError(f"service URL {url!r} is malformed ({exc}); {example}") from None
+    if parsed.scheme not in ("http", "https"):
+        raise DeliveryError(f"service URL {url!r} must start with http:// or https:// ({example})")
+    if not parsed.host:
+        raise DeliveryError(f"service URL {url!r} has no host ({example})")
+    if port is not None and not 1 <= port <= 65535:
+        raise DeliveryError(f"service URL {url!r}: port {port} is not in 1-65535")
 
 
 @dataclass
@@ -51,6 +81,10 @@ def _post_with_retry(
     for attempt in range(1, max_attempts + 1):
         try:
             resp = client.post(path, json=body)
+        except PERMANENT_ERRORS as exc:
+            raise DeliveryError(
+                f"event {body.get('event_id')}: {type(exc).__name__}: {exc} (not retried)"
+            ) from None
         except httpx.TransportError as exc:
             last = f"{type(exc).__name__}: {exc}"
         else:
@@ -120,11 +154,16 @@ def register_bridge(client: httpx.Client, sc: Scenario, *, admin_token: str) -> 
     man = manifest(sc)
     body = {**man["bridge"], "baseline_events": man["baseline_events"]}
     body.pop("id")
-    resp = client.put(
-        f"/v1/bridges/{sc.bridge_id}",
-        json=body,
-        headers={"Authorization": f"Bearer {admin_token}"},
-    )
+    try:
+        resp = client.put(
+            f"/v1/bridges/{sc.bridge_id}",
+            json=body,
+            headers={"Authorization": f"Bearer {admin_token}"},
+        )
+    except (httpx.TransportError, httpx.InvalidURL) as exc:
+        raise DeliveryError(
+            f"registering bridge {sc.bridge_id} at {client.base_url}: {type(exc).__name__}: {exc}"
+        ) from None
     if resp.status_code >= 400:
         raise DeliveryError(
             f"registering bridge {sc.bridge_id}: HTTP {resp.status_code}: {resp.text[:500]}",
@@ -147,6 +186,7 @@ def play(
     on_event: Callable[[dict[str, Any], int], None] | None = None,
 ) -> PlayReport:
     """Simulate the scenario and post every event to the service at ``url`` as it is made."""
+    check_service_url(url)
     headers = {"Authorization": f"Bearer {token}"}
     with httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s) as client:
         if admin_token:

@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 from simulator.errors import DeliveryError
-from simulator.player import play
+from simulator.player import play, post_events
 from simulator.scenario import Scenario
 
 SC = Scenario(
@@ -186,3 +186,40 @@ def test_rate_limit_and_cli(flaky: tuple[str, FlakyStore]) -> None:
     assert store.created == [f"flaky-{i:06d}" for i in range(1, 5)]
     assert elapsed >= 3 / 20  # at most 20 events per second
     assert store.auth == {"Bearer cli-token"}
+
+
+@pytest.mark.parametrize(
+    ("url", "reason"),
+    [
+        ("notaurl", "http:// or https://"),
+        ("ftp://127.0.0.1", "http:// or https://"),
+        ("http://", "no host"),
+        ("http://127.0.0.1:99999", "port 99999"),
+    ],
+)
+def test_a_url_that_can_never_work_is_refused_at_once(url: str, reason: str) -> None:
+    from typer.testing import CliRunner
+
+    from simulator.cli import app
+
+    with pytest.raises(DeliveryError, match=reason):
+        play(SC, url=url, token="t", workers=1)
+    result = CliRunner().invoke(
+        app,
+        [
+            *("play", "--url", url, "--token", "t", "--model", "quarter-car", "--spans", "2"),
+            *("--events", "2", "--baseline-events", "1", "--workers", "1", "--quiet"),
+        ],
+    )
+    assert result.exit_code == 2 and reason in result.output
+
+
+def test_an_unsupported_protocol_is_not_retried() -> None:
+    import httpx
+
+    sleeps: list[float] = []
+    event = {"event_id": "flaky-000001", "sequence": 1}
+    with httpx.Client(base_url="ftp://127.0.0.1") as client, pytest.raises(DeliveryError) as err:
+        post_events([event], client=client, bridge_id="flaky", sleep=sleeps.append)
+    assert "UnsupportedProtocol" in str(err.value) and "not retried" in str(err.value)
+    assert sleeps == []
