@@ -8,9 +8,13 @@ from typing import Annotated, Any
 
 import typer
 
+from service.cli_paths import output_file_problem
 from service.dataset import DatasetError, read_manifest
 from service.detection.errors import DetectionInputError
 from service.progress import progress_bar
+
+#: what ``--plot`` can write (matplotlib picks the format by the suffix)
+PLOT_SUFFIXES = (".png", ".svg", ".pdf")
 
 
 def _summary(result: dict[str, Any]) -> str:
@@ -53,7 +57,8 @@ def analyze(
         typer.Option("--answer-dir", help="Answer directory (answer.json) to score against."),
     ] = None,
     plot: Annotated[
-        Path | None, typer.Option("--plot", help="Write a PNG of the S.I. series.")
+        Path | None,
+        typer.Option("--plot", help="Write a PNG of the S.I. series (.svg and .pdf work too)."),
     ] = None,
     quiet: Annotated[
         bool, typer.Option("--quiet", help="No progress bar (it goes to stderr otherwise).")
@@ -66,6 +71,14 @@ def analyze(
     """Run the scour detection pipeline over a dataset directory (bridge ends, S.I., alarms)."""
     from service.analysis import analyze_dataset, config_from_manifest, plot_analysis, read_answer
 
+    if plot is not None:
+        # before the analysis, which may take minutes
+        problem = output_file_problem(plot)
+        if problem is None and plot.suffix.lower() not in PLOT_SUFFIXES:
+            problem = f"the file must end in {', '.join(PLOT_SUFFIXES)}"
+        if problem is not None:
+            typer.echo(f"--plot {plot}: {problem}", err=True)
+            raise typer.Exit(2)
     try:
         manifest = read_manifest(dataset_dir)
         overrides: dict[str, Any] = {}
@@ -100,7 +113,11 @@ def analyze(
         onset = None
         if answer_dir is not None:
             onset = read_answer(answer_dir).get("onset_sequence")
-        plot_analysis(result, plot, onset_sequence=onset)
+        try:
+            plot_analysis(result, plot, onset_sequence=onset)
+        except OSError as exc:
+            typer.echo(f"--plot {plot}: cannot write it ({exc.strerror or exc})", err=True)
+            raise typer.Exit(2) from exc
     if json_out:
         typer.echo(json.dumps(result))
     else:

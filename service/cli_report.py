@@ -46,6 +46,7 @@ def report(
     ] = False,
 ) -> None:
     """Write a report with the dashboard's figures (Figs. 13, 14, 15 and 9 of the paper)."""
+    from service.cli_paths import output_file_problem
     from service.dataset import DatasetError
     from service.detection.errors import DetectionInputError
     from service.report import (
@@ -73,6 +74,9 @@ def report(
         out = Path(args[0])
     if out.suffix.lower() not in (".pdf", ".html", ".htm"):
         fail(f"OUT must end in .pdf or .html, not {out.name!r}")
+    problem = output_file_problem(out)
+    if problem is not None:
+        fail(f"cannot write {out}: {problem}")
     sizes: tuple[int, ...] | None = None
     if batch_sizes is not None:
         try:
@@ -105,6 +109,8 @@ def report(
         fail(f"bad dataset: {exc}")
     except DetectionInputError as exc:
         fail(f"unusable event (field '{exc.field}'): {exc}")
+    except OSError as exc:
+        fail(f"cannot write {out}: {exc.strerror or exc}")
     first_alarm = data.first_alarm()
     if json_out:
         typer.echo(

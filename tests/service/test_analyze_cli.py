@@ -155,3 +155,32 @@ def test_bridge_start_beyond_the_records_names_the_field(
     assert "field 'bridge.bridge_start_m'" in result.output
     assert "baseline records cover" in result.output
     assert "Traceback" not in result.output
+
+
+@pytest.mark.parametrize(
+    ("plot", "message"),
+    [
+        ("/nonexistent/dir/x.png", "the directory /nonexistent/dir does not exist"),
+        ("{tmp}", "is a directory"),
+        ("{tmp}/x.txt", "must end in .png"),
+    ],
+)
+def test_an_unwritable_plot_path_is_refused_before_the_analysis(
+    small_dataset: tuple[Path, Path],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    plot: str,
+    message: str,
+) -> None:
+    import service.analysis
+
+    def must_not_run(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the analysis ran before --plot was checked")
+
+    monkeypatch.setattr(service.analysis, "analyze_dataset", must_not_run)
+    data, _ = small_dataset
+    args = ["analyze", str(data), "--quiet", "--plot", plot.format(tmp=tmp_path)]
+    result = CliRunner().invoke(build_app(), args)
+    assert result.exit_code == 2, result.output
+    assert isinstance(result.exception, SystemExit)
+    assert "--plot" in result.stderr and message in result.stderr

@@ -204,3 +204,16 @@ def test_report_command(dataset_dir: Path, tmp_path: Path) -> None:
     assert bad.exit_code == 2 and "GET /v1/bridges/b" in bad.output
     bad = runner.invoke(app, ["report", str(dataset_dir), str(out), "--batch-sizes", "a,b"])
     assert bad.exit_code == 2 and "--batch-sizes" in bad.output
+    # an OUT that cannot be written: a message before the work, not a traceback after it
+    for where, why in (
+        ("/nonexistent/d/r.html", "the directory /nonexistent/d does not exist"),
+        (str(tmp_path / "dir.html"), "is a directory"),
+    ):
+        (tmp_path / "dir.html").mkdir(exist_ok=True)
+        for args in (
+            [str(dataset_dir), where],
+            ["--url", "http://127.0.0.1:9", "--bridge", "b", where],
+        ):
+            bad = runner.invoke(app, ["report", *args])
+            assert bad.exit_code == 2 and isinstance(bad.exception, SystemExit), bad.output
+            assert f"cannot write {where}" in bad.output and why in bad.output
