@@ -3,7 +3,8 @@
 ``replay`` posts a ``scour-events/1`` dataset directory into a running service over HTTP:
 it creates or updates the bridge from the manifest, posts every event in bulk requests (several
 in flight), retries network errors and 5xx with exponential back-off, and is resumable (events
-the server already holds come back as 200 duplicates).
+the server already holds come back as 200 duplicates). Errors no retry can mend (a URL that is
+not ``http(s)://host[:port]``, an unsupported protocol) stop it at once.
 """
 
 from __future__ import annotations
@@ -15,18 +16,21 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, NoReturn
 
 import httpx
 import typer
+from alembic.util.exc import CommandError
 from sqlalchemy import make_url
+from sqlalchemy.exc import DBAPIError, SQLAlchemyError
 
 from service.auth import ROLES, new_token
 from service.config import Settings
 from storage import migrate, repository
-from storage.db import open_database
+from storage.db import UnsupportedDatabaseError, check_database_url, open_database
 
 
 class ReplayError(RuntimeError):
@@ -109,6 +113,36 @@ class ReplayStats:
         return self.stored + self.duplicates + len(self.rejected)
 
 
+#: transport errors no retry can mend (connect errors, timeouts and the like are retried)
+PERMANENT_ERRORS: tuple[type[Exception], ...] = (
+    httpx.UnsupportedProtocol,
+    httpx.LocalProtocolError,
+    httpx.InvalidURL,
+)
+
+
+def check_service_url(url: str) -> None:
+    """Refuse a service URL that can never work: not ``http(s)://host[:port]``.
+
+    Raises
+    ------
+    ReplayError
+        Naming the URL and what is wrong with it.
+    """
+    example = "e.g. http://127.0.0.1:8000"
+    try:
+        parsed = httpx.URL(url)
+        port = parsed.port
+    except (httpx.InvalidURL, ValueError) as exc:
+        raise ReplayError(f"--url {url!r} is malformed ({exc}); {example}") from None
+    if parsed.scheme not in ("http", "https"):
+        raise ReplayError(f"--url {url!r} must start with http:// or https:// ({example})")
+    if not parsed.host:
+        raise ReplayError(f"--url {url!r} has no host ({example})")
+    if port is not None and not 1 <= port <= 65535:
+        raise ReplayError(f"--url {url!r}: port {port} is not in 1-65535")
+
+
 def _request(
     client: httpx.Client,
     method: str,
@@ -127,6 +161,10 @@ def _request(
             if response.status_code < 500:
                 return response
             reason = f"HTTP {response.status_code}"
+        except PERMANENT_ERRORS as exc:
+            raise ReplayError(
+                f"{method} {url}: {type(exc).__name__}: {exc} (not retried)"
+            ) from None
         except httpx.TransportError as exc:
             reason = type(exc).__name__
         if time.monotonic() > deadline:
@@ -150,6 +188,7 @@ def replay(
     progress: Callable[[int, int], None] | None = None,
 ) -> ReplayStats:
     """Replay a dataset; see the module docstring. ``progress(done, total)`` is called often."""
+    check_service_url(url)
     manifest = read_manifest(dataset_dir)
     bid = bridge_id or str(manifest["bridge"]["id"])
     base = url.rstrip("/")
@@ -246,8 +285,62 @@ _LOOPBACK = {"127.0.0.1", "::1", "localhost"}
 
 
 def _db_url(db: str | None) -> str:
+    """The database URL of a command (``--db`` or the settings), refused if unsupported."""
     settings = Settings()
-    return db or settings.resolved_database_url()
+    url = db or settings.resolved_database_url()
+    try:
+        check_database_url(url)
+    except UnsupportedDatabaseError as exc:
+        _fail(str(exc))
+    return url
+
+
+def _reason(exc: BaseException) -> str:
+    """The driver's one-line reason of a database error."""
+    orig = getattr(exc, "orig", None) or exc
+    lines = [line.strip() for line in str(orig).splitlines() if line.strip()]
+    return lines[0] if lines else type(orig).__name__
+
+
+@contextmanager
+def _database_errors(url: str, *, doing: str) -> Iterator[None]:
+    """Database failures as a message naming the URL (password masked), never a traceback."""
+    try:
+        yield
+    except SQLAlchemyError as exc:
+        _fail(f"{doing} failed on the database {_redact(url)}: {_reason(exc)}")
+
+
+def _current_revision(url: str) -> str | None:
+    """The schema revision at ``url``; an unreachable database stops the command."""
+    try:
+        return migrate.current_revision(url)
+    except (DBAPIError, SQLAlchemyError) as exc:
+        _fail(f"could not reach the database {_redact(url)}: {_reason(exc)}")
+
+
+def _require_current(url: str, *, auto_upgrade: bool = False) -> None:
+    """Stop unless the schema at ``url`` is at the head revision (or upgrade it)."""
+    _current_revision(url)  # reachable?
+    try:
+        with _database_errors(url, doing="the migration"):
+            migrate.ensure_current(url, auto_upgrade=auto_upgrade)
+    except migrate.SchemaOutOfDateError as exc:
+        _fail(str(exc))
+
+
+def _migrate(url: str, revision: str, *, direction: str) -> None:
+    """``migrate.upgrade`` or ``downgrade`` with messages for unknown revisions and failures."""
+    _current_revision(url)  # reachable?
+    step = migrate.upgrade if direction == "upgrade" else migrate.downgrade
+    known = ", ".join(migrate.known_revisions())
+    try:
+        with _database_errors(url, doing=f"db {direction} {revision}"):
+            step(url, revision)
+    except CommandError as exc:
+        if "Can't locate revision" in str(exc):
+            _fail(f"unknown revision {revision!r}; the known revisions are {known} (or head, base)")
+        _fail(f"db {direction} {revision}: {exc} (known revisions: {known}, head, base)")
 
 
 def _ensure_parent(url: str) -> None:
@@ -273,7 +366,7 @@ DbOption = Annotated[
 def serve(
     db: DbOption = None,
     host: Annotated[str, typer.Option(help="Bind address.")] = "127.0.0.1",
-    port: Annotated[int, typer.Option(help="TCP port.")] = 8000,
+    port: Annotated[int, typer.Option(min=1, max=65535, help="TCP port (1-65535).")] = 8000,
     workers: Annotated[int, typer.Option(min=1, help="uvicorn worker processes.")] = 1,
     upgrade: Annotated[
         bool, typer.Option("--upgrade/--no-upgrade", help="Apply pending migrations first.")
@@ -308,13 +401,10 @@ def serve(
         _fail(f"--log-level must be debug, info, warning or error, not {log_level!r}")
     url = _db_url(db)
     _ensure_parent(url)
-    try:
-        migrate.ensure_current(url, auto_upgrade=upgrade)
-    except migrate.SchemaOutOfDateError as exc:
-        _fail(str(exc))
+    _require_current(url, auto_upgrade=upgrade)
     database = open_database(url)
     try:
-        with database.read() as session:
+        with _database_errors(url, doing="counting the tokens"), database.read() as session:
             n_tokens = repository.count_tokens(session=session)
     finally:
         database.dispose()
@@ -387,6 +477,10 @@ def replay_command(
 
     if not dataset_dir.is_dir():
         _fail(f"{dataset_dir} is not a dataset directory (manifest.json + events.jsonl[.gz])")
+    try:
+        check_service_url(url)
+    except ReplayError as exc:
+        _fail(str(exc))
     started = time.perf_counter()
     with progress_bar("replaying", quiet=quiet) as bar:
         try:
@@ -466,14 +560,11 @@ def token_create(
         _fail(f"--role must be one of {', '.join(ROLES)}, not {role!r}")
     url = _db_url(db)
     _ensure_parent(url)
-    try:
-        migrate.ensure_current(url, auto_upgrade=False)
-    except migrate.SchemaOutOfDateError as exc:
-        _fail(str(exc))
+    _require_current(url)
     token = new_token()
     database = open_database(url)
     try:
-        with database.write() as session:
+        with _database_errors(url, doing="token create"), database.write() as session:
             repository.add_token(session=session, token=token, role=role, name=name or role)
     finally:
         database.dispose()
@@ -483,9 +574,11 @@ def token_create(
 @token_app.command("list")
 def token_list(db: DbOption = None) -> None:
     """List tokens (id, role, name; never the token)."""
-    database = open_database(_db_url(db))
+    url = _db_url(db)
+    _require_current(url)
+    database = open_database(url)
     try:
-        with database.read() as session:
+        with _database_errors(url, doing="token list"), database.read() as session:
             for t in repository.list_tokens(session=session):
                 state = "revoked" if t.revoked_at else "active"
                 typer.echo(f"{t.id}\t{t.role}\t{state}\t{t.name}")
@@ -499,9 +592,11 @@ def token_revoke(
     db: DbOption = None,
 ) -> None:
     """Revoke a token."""
-    database = open_database(_db_url(db))
+    url = _db_url(db)
+    _require_current(url)
+    database = open_database(url)
     try:
-        with database.write() as session:
+        with _database_errors(url, doing="token revoke"), database.write() as session:
             if not repository.revoke_token(session=session, token_id=token_id):
                 _fail(f"no active token with id {token_id}")
     finally:
@@ -515,13 +610,15 @@ db_app = typer.Typer(help="Database schema migrations and checks.", no_args_is_h
 @db_app.command("upgrade")
 def db_upgrade(
     db: DbOption = None,
-    revision: Annotated[str, typer.Option(help="Target revision.")] = "head",
+    revision: Annotated[
+        str, typer.Option(help="Target revision (e.g. 0001; default the newest).")
+    ] = "head",
 ) -> None:
     """Apply migrations (SQLite and PostgreSQL)."""
     url = _db_url(db)
     _ensure_parent(url)
-    migrate.upgrade(url, revision)
-    typer.echo(f"database {_redact(url)} at revision {migrate.current_revision(url)}")
+    _migrate(url, revision, direction="upgrade")
+    typer.echo(f"database {_redact(url)} at revision {_current_revision(url)}")
 
 
 @db_app.command("downgrade")
@@ -531,15 +628,15 @@ def db_downgrade(
 ) -> None:
     """Revert migrations."""
     url = _db_url(db)
-    migrate.downgrade(url, revision)
-    typer.echo(f"database {_redact(url)} at revision {migrate.current_revision(url)}")
+    _migrate(url, revision, direction="downgrade")
+    typer.echo(f"database {_redact(url)} at revision {_current_revision(url)}")
 
 
 @db_app.command("current")
 def db_current(db: DbOption = None) -> None:
     """Print the schema revision and whether it is current."""
     url = _db_url(db)
-    current = migrate.current_revision(url)
+    current = _current_revision(url)
     head = migrate.head_revision()
     typer.echo(
         f"current {current or 'none'}, head {head}: {'ok' if current == head else 'OUT OF DATE'}"
@@ -550,18 +647,32 @@ def db_current(db: DbOption = None) -> None:
 
 @db_app.command("check")
 def db_check(db: DbOption = None) -> None:
-    """Integrity check (SQLite ``PRAGMA integrity_check``) and processing consistency."""
+    """Integrity check (SQLite ``PRAGMA integrity_check``) and processing consistency.
+
+    Exit status 1 when the integrity check fails or the schema is not at the newest revision
+    (the per-bridge counts need it: run ``scourwatch db upgrade``).
+    """
     url = _db_url(db)
+    current = _current_revision(url)
+    head = migrate.head_revision()
     database = open_database(url)
     ok = True
     try:
         if database.is_sqlite:
-            with database.write_engine.connect() as conn:
-                result = conn.exec_driver_sql("PRAGMA integrity_check").scalar()
-                conn.rollback()
+            with _database_errors(url, doing="PRAGMA integrity_check"):
+                with database.write_engine.connect() as conn:
+                    result = conn.exec_driver_sql("PRAGMA integrity_check").scalar()
+                    conn.rollback()
             typer.echo(f"integrity_check: {result}")
             ok = result == "ok"
-        with database.read() as session:
+        if current != head:
+            typer.echo(
+                f"the schema is at revision {current or 'none (empty database)'}, the service "
+                f"needs {head}: run `scourwatch db upgrade --db URL`, then check again",
+                err=True,
+            )
+            raise typer.Exit(1)
+        with _database_errors(url, doing="db check"), database.read() as session:
             for bridge in repository.list_bridges(session=session):
                 proc = repository.get_processing(session=session, bridge_id=bridge.id)
                 n = repository.count_events(session=session, bridge_id=bridge.id)

@@ -14,7 +14,42 @@ from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import Engine, create_engine, event, make_url
+from sqlalchemy.exc import ArgumentError, NoSuchModuleError
 from sqlalchemy.orm import Session, sessionmaker
+
+#: the database URLs scourwatch works with: (backend, driver) as SQLAlchemy names them
+SUPPORTED_DATABASES = {
+    ("sqlite", "pysqlite"): "sqlite:///PATH",
+    ("postgresql", "psycopg"): "postgresql+psycopg://USER[:PASSWORD]@HOST[:PORT]/DATABASE",
+}
+
+
+class UnsupportedDatabaseError(ValueError):
+    """A database URL that is malformed or names a database or driver scourwatch does not use."""
+
+
+def check_database_url(url: str) -> None:
+    """Refuse a URL that is not one of :data:`SUPPORTED_DATABASES` (without connecting).
+
+    Raises
+    ------
+    UnsupportedDatabaseError
+        Naming the URL's scheme and the supported ones.
+    """
+    supported = " or ".join(SUPPORTED_DATABASES.values())
+    try:
+        parsed = make_url(url)
+    except ArgumentError:
+        # not echoed: a malformed URL may still hold a password
+        raise UnsupportedDatabaseError(f"the database URL is malformed; use {supported}") from None
+    try:
+        key = (parsed.get_backend_name(), parsed.get_driver_name())
+    except NoSuchModuleError:  # the driver name looks up the dialect
+        key = (parsed.get_backend_name(), "")
+    if key not in SUPPORTED_DATABASES:
+        raise UnsupportedDatabaseError(
+            f"database URL scheme {parsed.drivername!r} is not supported; use {supported}"
+        )
 
 
 def is_sqlite(url: str) -> bool:

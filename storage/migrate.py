@@ -30,6 +30,12 @@ def head_revision() -> str:
     return str(heads[0])
 
 
+def known_revisions() -> list[str]:
+    """Every migration revision, oldest first."""
+    script = ScriptDirectory.from_config(alembic_config("sqlite://"))
+    return [str(r.revision) for r in reversed(list(script.walk_revisions()))]
+
+
 def current_revision(url: str) -> str | None:
     """The revision the database at ``url`` is at (``None``: no schema)."""
     engine = make_engine(url, write=False)

@@ -1,0 +1,123 @@
+"""The operator commands stop with a message that says what to fix, never a traceback: bad or
+unreachable database URLs, unknown revisions, an out-of-date schema, a bad port, a service URL
+that can never work."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from service.cli_server import ReplayError, ReplayStats, _request
+from storage import migrate
+
+EXE = str(Path(sys.executable).parent / "scourwatch")
+UNREACHABLE = "postgresql+psycopg://nobody:s3cret@127.0.0.1:1/x"
+
+
+def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [EXE, *args], capture_output=True, text=True, timeout=timeout, check=False
+    )
+
+
+def _refused(proc: subprocess.CompletedProcess[str], *, code: int = 2) -> str:
+    assert proc.returncode == code, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr
+    for exception in ("NoSuchModuleError", "OperationalError", "CommandError", "OverflowError"):
+        assert exception not in proc.stderr
+    return proc.stderr
+
+
+@pytest.mark.parametrize(
+    "command",
+    [("serve",), ("db", "current"), ("db", "check"), ("db", "upgrade"), ("token", "list")],
+)
+def test_an_unsupported_database_url_names_the_supported_ones(command: tuple[str, ...]) -> None:
+    err = _refused(_run(*command, "--db", "bogus://x"))
+    assert "scheme 'bogus' is not supported" in err
+    assert "sqlite:///" in err and "postgresql+psycopg://" in err
+
+
+@pytest.mark.parametrize(
+    "command",
+    [("serve",), ("db", "current"), ("db", "upgrade"), ("token", "create", "--role", "read")],
+)
+def test_an_unreachable_database_is_named_with_the_password_masked(
+    command: tuple[str, ...],
+) -> None:
+    err = _refused(_run(*command, "--db", UNREACHABLE))
+    assert "could not reach the database postgresql+psycopg://nobody:***@127.0.0.1:1/x" in err
+    assert "s3cret" not in err
+    assert "Connection refused" in err or "failed" in err  # the driver's one-line reason
+    assert len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("port", ["-1", "0", "65536"])
+def test_serve_refuses_a_port_out_of_range(sqlite_url: str, port: str) -> None:
+    migrate.upgrade(sqlite_url)  # so that only the port can stop it
+    err = _refused(_run("serve", "--db", sqlite_url, "--port", port, timeout=30))
+    assert "--port" in err
+
+
+def test_unknown_revisions_are_named_with_the_known_ones(database_url: str) -> None:
+    known = ", ".join(migrate.known_revisions())
+    assert known.startswith("0001, 0002")
+    for args in (("db", "upgrade", "--revision", "9999"), ("db", "downgrade", "9999")):
+        err = _refused(_run(*args, "--db", database_url))
+        assert f"unknown revision '9999'; the known revisions are {known}" in err
+
+
+def test_db_check_on_an_older_schema_says_to_upgrade(database_url: str) -> None:
+    assert _run("db", "upgrade", "--revision", "0001", "--db", database_url).returncode == 0
+    err = _refused(_run("db", "check", "--db", database_url), code=1)
+    assert "the schema is at revision 0001" in err and "scourwatch db upgrade" in err
+    assert "no such column" not in err and "does not exist" not in err
+    assert _run("db", "upgrade", "--db", database_url).returncode == 0
+    assert _run("db", "check", "--db", database_url).returncode == 0
+
+
+@pytest.mark.parametrize("url", ["ftp://127.0.0.1/", "http://"])
+def test_a_request_that_can_never_succeed_is_not_retried(url: str) -> None:
+    stats = ReplayStats()
+    started = time.monotonic()
+    with httpx.Client() as client, pytest.raises(ReplayError, match="not retried"):
+        _request(client, "GET", url, retry_for_s=5.0, stats=stats, lock=threading.Lock())
+    assert stats.retries == 0 and time.monotonic() - started < 2.0
+
+
+def test_a_connect_error_is_still_retried() -> None:
+    stats = ReplayStats()
+    with httpx.Client() as client, pytest.raises(ReplayError, match="still failing"):
+        _request(
+            client,
+            "GET",
+            "http://127.0.0.1:9/",
+            retry_for_s=0.5,
+            stats=stats,
+            lock=threading.Lock(),
+        )
+    assert stats.retries >= 1
+
+
+@pytest.mark.parametrize(
+    ("url", "reason"),
+    [("notaurl", "must start with http:// or https://"), ("http://:80", "has no host")],
+)
+def test_replay_refuses_a_url_that_can_never_work_at_once(
+    tmp_path: Path, url: str, reason: str
+) -> None:
+    from simulator.dataset import write_dataset
+    from simulator.scenario import Scenario
+
+    sc = Scenario(model="quarter-car", n_events=2, seed=1, spans_m=(20.0, 20.0), baseline_events=1)
+    write_dataset(sc, tmp_path / "data", tmp_path / "answer", workers=1)
+    started = time.monotonic()
+    err = _refused(_run("replay", str(tmp_path / "data"), "--url", url, "--token", "x", timeout=60))
+    assert f"--url {url!r} {reason}" in err
+    assert time.monotonic() - started < 30  # not --retry-for's 300 s
