@@ -39,7 +39,7 @@ def _dataset() -> Path:
     if not (data / "events.jsonl.gz").is_file():
         subprocess.run(
             [EXE, "simulate", str(data), "--answer-dir", str(CACHE / "paper-blind-test" / "answer"),
-             "--scenario", "paper-blind-test", "--quiet"],
+             "--scenario", "paper-blind-test", "--overwrite", "--quiet"],
             check=True,
         )  # fmt: skip
     return data
