@@ -254,27 +254,37 @@ def grid_dataset(pier_m: float, severity: float) -> tuple[Path, Path]:
     )
 
 
-#: The second §5.3 grid runs on the healthy line of this seed (experiments/lines.py): another
-#: rail profile and approach, to check on cases nothing was tuned on.
+#: §5.3 grids on other healthy lines (experiments/lines.py): another rail profile and approach
+#: each. Seed 2 (a development line) was the first, run after the location rule's variants had
+#: been tried on the blind test's grid; seeds 25 and 26 (the first two of the second held-out
+#: lines) were added once the rule was fixed, to measure it on cases nothing was chosen on.
 SECOND_GRID_SEED = 2
+HELD_OUT_GRID_SEEDS = (25, 26)
+LINE_GRID_SEEDS = (SECOND_GRID_SEED, *HELD_OUT_GRID_SEEDS)
 
 
-def second_grid_scenario(pier_m: float, severity: float) -> Scenario:
-    """§5.3 on another line: 200 healthy events (the line of ``SECOND_GRID_SEED``), 200 scoured."""
-    return dataclasses.replace(grid_scenario(pier_m, severity), seed=SECOND_GRID_SEED)
+def line_grid_scenario(seed: int, pier_m: float, severity: float) -> Scenario:
+    """§5.3 on the line of ``seed``: its 200 healthy events, then 200 scoured."""
+    return dataclasses.replace(grid_scenario(pier_m, severity), seed=seed)
 
 
-def second_grid_cached(pier_m: float, severity: float) -> bool:
-    return is_cached(second_grid_scenario(pier_m, severity), label=f"grid2-{pier_m:g}-{severity:g}")
+def _line_grid_label(seed: int, pier_m: float, severity: float) -> str:
+    return f"grid{seed}-{pier_m:g}-{severity:g}"
 
 
-def second_grid_dataset(pier_m: float, severity: float) -> tuple[Path, Path]:
+def line_grid_cached(seed: int, pier_m: float, severity: float) -> bool:
+    return is_cached(
+        line_grid_scenario(seed, pier_m, severity), label=_line_grid_label(seed, pier_m, severity)
+    )
+
+
+def line_grid_dataset(seed: int, pier_m: float, severity: float) -> tuple[Path, Path]:
     from experiments.lines import line_dataset
 
-    base, _ = line_dataset(SECOND_GRID_SEED)
+    base, _ = line_dataset(seed)
     return dataset(
-        second_grid_scenario(pier_m, severity),
-        label=f"grid2-{pier_m:g}-{severity:g}",
+        line_grid_scenario(seed, pier_m, severity),
+        label=_line_grid_label(seed, pier_m, severity),
         reuse=(base, 200),
     )
 
@@ -295,10 +305,11 @@ def main() -> None:
         for p in PIERS_M:
             grid_dataset(p, sev)
             print("grid", p, sev, flush=True)
-    for sev in SEVERITIES:
-        for p in PIERS_M:
-            second_grid_dataset(p, sev)
-            print("second grid", p, sev, flush=True)
+    for seed in LINE_GRID_SEEDS:
+        for sev in SEVERITIES:
+            for p in PIERS_M:
+                line_grid_dataset(seed, p, sev)
+                print("grid on line", seed, p, sev, flush=True)
 
 
 if __name__ == "__main__":

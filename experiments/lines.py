@@ -43,10 +43,14 @@ def line_scenario(seed: int) -> Scenario:
 NOISE_FREE_SEEDS = (6, 13, 20, 22)
 
 
-def noise_free_dataset(seed: int) -> tuple[Path, Path]:
-    """The same line, vehicles and events without the paper's measurement noise (E_p = 0)."""
-    sc = dataclasses.replace(line_scenario(seed), noise_level=0.0)
-    return ds.dataset(sc, label=f"{line_label(seed)}-noise-free")
+def noise_free_dataset(seed: int, *, n_events: int = 200) -> tuple[Path, Path]:
+    """The same line, vehicles and events without the paper's measurement noise (E_p = 0);
+    ``n_events`` beyond 200 extend it (events 1-200 are those of the 200-event dataset)."""
+    sc = dataclasses.replace(line_scenario(seed), noise_level=0.0, n_events=n_events)
+    if n_events == 200:
+        return ds.dataset(sc, label=f"{line_label(seed)}-noise-free")
+    base, _ = noise_free_dataset(seed)
+    return ds.dataset(sc, label=f"{line_label(seed)}-noise-free-{n_events}", reuse=(base, 200))
 
 
 def line_label(seed: int) -> str:

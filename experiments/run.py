@@ -525,18 +525,44 @@ def _line_row(seed: int, *, jitter: bool) -> tuple[str, float | None]:
 
 NOISE_LEVELS = (0.0, 0.01, 0.02, 0.05)
 NOISE_DRAWS = 5
+#: baseline sizes of §7b's second table (the paper's 5 % noise)
+BASELINE_SIZES = (200, 400, 800)
+
+
+def _rms_row(label: str, errs: list[float]) -> str:
+    e = np.abs(errs)
+    return (
+        f"| {label} | {e.size} | {math.sqrt(float(np.mean(e**2))):.2f} | "
+        f"{int(np.sum(e <= 1.0))} of {e.size} | {e.max():.2f} |"
+    )
 
 
 def noise_section() -> list[str]:
-    """§7b: the bridge-start error against the measurement noise, on noise-free records."""
+    """§7b: the bridge-start error against the measurement noise and the number of baseline
+    events, on noise-free records with fresh noise added."""
     from experiments.lines import NOISE_FREE_SEEDS, noise_free_dataset
     from service.detection.track_line import estimate_bridge_ends_track_line
 
     rng = np.random.default_rng(2026)
+    rng_events = np.random.default_rng(2027)
     errors: dict[float, list[float]] = {lvl: [] for lvl in NOISE_LEVELS}
+    by_events: dict[int, list[float]] = {n: [] for n in BASELINE_SIZES}
     clean_rows = []
+
+    def estimate(records: list[Any], level: float, gen: np.random.Generator) -> Any:
+        # Eq. 7: white, E_p times each record's standard deviation
+        noisy = [
+            (fs, v, x + level * float(np.std(x)) * gen.standard_normal(x.size))
+            for fs, v, x in records
+        ]
+        return estimate_bridge_ends_track_line(noisy, length_m=length)
+
+    def start_error(records: list[Any], level: float, gen: np.random.Generator) -> float:
+        ends = estimate(records, level, gen)
+        return math.inf if ends is None else ends.start_m - truth
+
     for seed in NOISE_FREE_SEEDS:
-        d, a = noise_free_dataset(seed)
+        d, a = noise_free_dataset(seed, n_events=max(BASELINE_SIZES))
         answer = read_answer(a)
         truth = float(answer["bridge_start_m"])
         length = float(answer["bridge_length_m"])
@@ -545,36 +571,38 @@ def noise_section() -> list[str]:
             for ev in iter_events(d)
         ]
         for lvl in NOISE_LEVELS:
-            for _ in range(1 if lvl == 0 else NOISE_DRAWS):
-                # Eq. 7: white, E_p times each record's standard deviation
-                noisy = [
-                    (fs, v, x + lvl * float(np.std(x)) * rng.standard_normal(x.size))
-                    for fs, v, x in records
-                ]
-                ends = estimate_bridge_ends_track_line(noisy, length_m=length)
-                err = math.inf if ends is None else ends.start_m - truth
-                errors[lvl].append(err)
-                if lvl == 0:
-                    assert ends is not None
-                    clean_rows.append(f"{seed}: {err:+.2f} m (R² {ends.fit_r2:.2f})")
-    rows = [
-        "### 7b. What the sensor's noise costs",
+            if lvl == 0:
+                # the noise is drawn all the same (times zero), so every level's draws stay
+                clean = estimate(records[:200], 0.0, rng)
+                assert clean is not None
+                errors[lvl].append(clean.start_m - truth)
+                clean_rows.append(f"{seed}: {clean.start_m - truth:+.2f} m (R² {clean.fit_r2:.2f})")
+                continue
+            errors[lvl] += [start_error(records[:200], lvl, rng) for _ in range(NOISE_DRAWS)]
+        for n in BASELINE_SIZES:
+            by_events[n] += [start_error(records[:n], 0.05, rng_events) for _ in range(NOISE_DRAWS)]
+    head = "| {} | estimates | RMS error [m] | within 1 m | largest [m] |"
+    return [
+        "### 7b. What the sensor's noise costs, and what more baseline events buy",
         "",
         f"Seeds {', '.join(map(str, NOISE_FREE_SEEDS))} simulated again without measurement "
         "noise (the same vehicles and speeds), then fresh white noise at `E_p` of Eq. 7 "
         f"added, {NOISE_DRAWS} draws per line and level; 200 events each, the sleeper-line "
         "estimate of the start. Without noise: " + "; ".join(clean_rows) + ".",
         "",
-        "| noise `E_p` | estimates | RMS error [m] | within 1 m | largest [m] |",
+        head.format("noise `E_p`"),
         "| ---: | ---: | ---: | ---: | ---: |",
+        *(_rms_row(f"{lvl:.0%}", errs) for lvl, errs in errors.items()),
+        "",
+        f"The same lines extended to {max(BASELINE_SIZES)} noise-free events, the paper's 5 % "
+        f"noise added ({NOISE_DRAWS} fresh draws per line and size), the start estimated from "
+        "the first N events:",
+        "",
+        head.format("baseline events N"),
+        "| ---: | ---: | ---: | ---: | ---: |",
+        *(_rms_row(str(n), errs) for n, errs in by_events.items()),
+        "",
     ]
-    for lvl, errs in errors.items():
-        e = np.abs(errs)
-        rows.append(
-            f"| {lvl:.0%} | {e.size} | {math.sqrt(float(np.mean(e**2))):.2f} | "
-            f"{int(np.sum(e <= 1.0))} of {e.size} | {e.max():.2f} |"
-        )
-    return [*rows, ""]
 
 
 # ---------------------------------------------------------------------------- §5.3 grid
@@ -743,32 +771,75 @@ def grid_section(fig_dir: Path, *, severities: tuple[float, ...]) -> list[str]:
     rows += ["![Fig. 16](figures/fig16_grid.png)", ""]
     reported_m = {case: pts["improved"][1] for case, pts in given_out.items()}
     rows += _grid_signature(fig_dir, given_engine, z_maps, reported_m, severities)
-    rows += _second_grid(severities)
+    rows += _line_grids(severities)
     return rows
 
 
-def _second_grid(severities: tuple[float, ...]) -> list[str]:
-    """§6d: the same grid on another line, with its own baseline and the bridge start given."""
+def _line_grids(severities: tuple[float, ...]) -> list[str]:
+    """§6d–6e: the same grid on other lines, each with its own baseline, the bridge start given."""
+    rows: list[str] = []
+    summary: list[str] = []
+    for seed in ds.LINE_GRID_SEEDS:
+        out = _line_grid(seed, severities)
+        if seed == ds.SECOND_GRID_SEED:
+            rows += [
+                f"### 6d. The same grid on another line (seed {seed}), bridge start given",
+                "",
+                f"The line of seed {seed} (§7): another rail profile and approach; baseline = its "
+                "200 healthy events, each case 200 scoured events after them. Nothing in the "
+                "engine was tuned on this line before the five location variants of §6c were "
+                "run on it.",
+                "",
+            ]
+        else:
+            if seed == ds.HELD_OUT_GRID_SEEDS[0]:
+                rows += [
+                    "### 6e. Held-out grids (seeds "
+                    + ", ".join(str(k) for k in ds.HELD_OUT_GRID_SEEDS)
+                    + "), bridge start given",
+                    "",
+                    "Two more lines (the first two of §7's second held-out set), simulated after "
+                    "the location rule was fixed and run through it unchanged: the figures to "
+                    "judge it by.",
+                    "",
+                ]
+            rows += [f"#### Line of seed {seed}", ""]
+        rows += _grid_tables(out, {"paper": [], "improved": []}, severities)
+        n = len(out)
+        for ind in ("paper", "improved"):
+            locs = [(case[0], pts[ind][1]) for case, pts in out.items()]
+            within = sum(abs(loc - pier) <= 3.0 for pier, loc in locs)
+            right = sum(_nearest_pier(loc) == pier for pier, loc in locs)
+            summary.append(f"| {seed} | {ind} | {within} of {n} | {right} of {n} |")
+    rows += [
+        "#### Location on the other lines at a glance",
+        "",
+        "| line seed | indicator | within 3 m | nearest pier right |",
+        "| ---: | --- | ---: | ---: |",
+        *summary,
+        "",
+    ]
+    return rows
+
+
+def _line_grid(
+    seed: int, severities: tuple[float, ...]
+) -> dict[tuple[float, float], dict[str, tuple[float, float]]]:
     from experiments.lines import line_dataset
 
-    seed = ds.SECOND_GRID_SEED
     base, base_ans = line_dataset(seed)
     geometry = dataclasses.replace(
         geometry_from_manifest(read_manifest(base)),
         bridge_start_m=float(read_answer(base_ans)["bridge_start_m"]),
     )
-    _, out, healthy = _grid_runs(
-        geometry, severities, baseline=base, case_dataset=ds.second_grid_dataset, healthy=False
+    _, out, _ = _grid_runs(
+        geometry,
+        severities,
+        baseline=base,
+        case_dataset=lambda p, s: ds.line_grid_dataset(seed, p, s),
+        healthy=False,
     )
-    rows = [
-        f"### 6d. The same grid on another line (seed {seed}), bridge start given",
-        "",
-        f"The line of seed {seed} (§7): another rail profile and approach; baseline = its 200 "
-        "healthy events, each case 200 scoured events after them. Nothing in the engine was "
-        "tuned on this line before the five location variants of §6c were run on it.",
-        "",
-    ]
-    return rows + _grid_tables(out, healthy, severities)
+    return out
 
 
 def _grid_signature(

@@ -114,6 +114,7 @@ _SEEDED_CHAINS = (
     "line_start_errors",
     "grid_points",
     "second_grid_points",
+    "held_out_grid_points",
 )
 
 #: test files whose module-scoped fixtures simulate a dataset or start a server: each stays on

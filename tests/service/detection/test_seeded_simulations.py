@@ -327,9 +327,9 @@ def test_grid_location_with_the_bridge_start_given(grid_points: dict[str, Any]) 
 @pytest.mark.xfail(
     strict=True,
     reason="known gap: with the bridge start given, 13 of 20 cases are located within 3 m on "
-    "the blind test's line (19 of 20 on a second line): at the 20 m pier the change peaks "
-    "5–6 m past it, at the 80 m pier up to 21 m past it, where the trailing bogie 19 m behind "
-    "the instrumented one crosses the pier (docs/results.md §6c)",
+    "the blind test's line (19, 10 and 12 of 20 on three other lines): at the 20 m pier the "
+    "change peaks 5–6 m past it, at the 80 m pier up to 21 m past it, where the trailing bogie "
+    "19 m behind the instrumented one crosses the pier (docs/results.md §6c–e)",
 )
 def test_grid_location_within_3_m_with_the_bridge_start_given(grid_points: dict[str, Any]) -> None:
     """§5.3 location claim for the improved indicator (target 20 of 20 within 3 m)."""
@@ -337,15 +337,14 @@ def test_grid_location_within_3_m_with_the_bridge_start_given(grid_points: dict[
     assert all(e <= 3.0 for e in errors), errors
 
 
-@pytest.fixture(scope="session")
-def second_grid_points() -> dict[tuple[float, float], Any]:
-    """The §5.3 grid on another line (seed 2): its 200 healthy events as the baseline, the
+def _line_grid_points(seed: int) -> dict[tuple[float, float], Any]:
+    """The §5.3 grid on the line of ``seed``: its 200 healthy events as the baseline, the
     bridge start given; the improved batch-of-200 point of each case."""
     from experiments.lines import line_dataset
 
     for p, s in _GRID:
-        _need(ds.second_grid_cached(p, s), f"the second grid's case {s:.1%} at {p:g} m")
-    base, base_ans = line_dataset(ds.SECOND_GRID_SEED)
+        _need(ds.line_grid_cached(seed, p, s), f"the grid of line {seed}'s case {s:.1%} at {p:g} m")
+    base, base_ans = line_dataset(seed)
     geometry = dataclasses.replace(
         geometry_from_manifest(read_manifest(base)),
         bridge_start_m=float(read_answer(base_ans)["bridge_start_m"]),
@@ -354,7 +353,17 @@ def second_grid_points() -> dict[tuple[float, float], Any]:
     for ev in iter_events(base):
         engine.process(event_input(ev))
     snap = engine.snapshot()
-    return {(p, s): _grid_point(snap, ds.second_grid_dataset(p, s)[0]) for p, s in _GRID}
+    return {(p, s): _grid_point(snap, ds.line_grid_dataset(seed, p, s)[0]) for p, s in _GRID}
+
+
+@pytest.fixture(scope="session")
+def second_grid_points() -> dict[tuple[float, float], Any]:
+    return _line_grid_points(ds.SECOND_GRID_SEED)
+
+
+@pytest.fixture(scope="session")
+def held_out_grid_points() -> dict[int, dict[tuple[float, float], Any]]:
+    return {seed: _line_grid_points(seed) for seed in ds.HELD_OUT_GRID_SEEDS}
 
 
 def test_second_grid_locates_the_scour(second_grid_points: dict[tuple[float, float], Any]) -> None:
@@ -368,6 +377,24 @@ def test_second_grid_locates_the_scour(second_grid_points: dict[tuple[float, flo
         for case, pt in second_grid_points.items()
     }
     assert all(nearest[case] == case[0] for case in nearest), nearest
+
+
+def test_held_out_grids_locate_as_measured(
+    held_out_grid_points: dict[int, dict[tuple[float, float], Any]],
+) -> None:
+    """Two lines simulated after the location rule was fixed (docs/results.md §6e), the bridge
+    start given: the rule does worse there than on the lines it was chosen or checked on.
+    Measured: seed 25, 10 of 20 within 3 m and the nearest pier right in 11 (the 80 m pier
+    read at 95-97 m, the 60 m pier at 37-39 m from 15 %, the 40 m pier at 30 m from 22.5 %);
+    seed 26, 12 and 16 (the 60 m pier at 49-50 m). Held there, so that a regression fails."""
+    floors = {25: (10, 11), 26: (12, 16)}
+    for seed, points in held_out_grid_points.items():
+        within = sum(abs(pt.location_m - p) <= 3.0 for (p, _s), pt in points.items())
+        nearest = sum(
+            min(ds.PIERS_M, key=lambda q, pt=pt: (abs(q - pt.location_m), q)) == p
+            for (p, _s), pt in points.items()
+        )
+        assert within >= floors[seed][0] and nearest >= floors[seed][1], (seed, within, nearest)
 
 
 def _events_between(d: Path, first: int, last: int) -> list[dict[str, Any]]:
