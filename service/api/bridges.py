@@ -162,13 +162,8 @@ def _put_bridge(db: Database, bridge_id: str, body: BridgeIn) -> tuple[BridgeOut
         value = getattr(body, name)
         if value is not None:
             values[name] = value
-    for name, value in body.engine_options.items():
-        if name in values or name in ("baseline_events",):
-            raise InvalidContentError(
-                f"engine_options.{name} duplicates a top-level field",
-                errors=[{"field": f"engine_options.{name}", "message": "use the top-level field"}],
-            )
-        values[name] = value
+    # BridgeIn refuses an engine_options entry that has a top-level field of its own
+    values.update(body.engine_options)
     try:
         config = engine_config_kwargs(values)
     except KeyError as exc:
@@ -519,12 +514,7 @@ def _indicator(
         bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
         if bridge is None:
             raise NotFoundError(f"unknown bridge '{bridge_id}'")
-        sizes = bridge.engine_config.get("batch_sizes")
-        if sizes is not None and batch_size not in sizes:
-            raise InvalidContentError(
-                f"batch_size {batch_size} is not computed for this bridge (one of {sizes})",
-                errors=[{"field": "batch_size", "message": f"one of {sizes}"}],
-            )
+        # batch_size: checked against the bridge's sizes by the route's dependency
         points = repository.indicator_series(
             session=session,
             bridge_id=bridge_id,
