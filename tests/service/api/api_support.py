@@ -72,6 +72,21 @@ class Api:
         """The Authorization header of a role."""
         return {"Authorization": f"Bearer {self.tokens[role]}"}
 
+    async def post_events(self, bridge_id: str, sequences: range) -> None:
+        """Post the synthetic events of ``sequences`` in one bulk request; all must be stored."""
+        events = [make_event(i, bridge_id=bridge_id) for i in sequences]
+        r = await self.client.post(
+            f"/v1/bridges/{bridge_id}/events:bulk", json=events, headers=self.auth("ingest")
+        )
+        assert r.status_code == 200 and r.json()["stored"] == len(events), r.text
+
+    async def status(self, bridge_id: str) -> dict[str, Any]:
+        """The bridge's status document (``GET /v1/bridges/{id}``)."""
+        r = await self.client.get(f"/v1/bridges/{bridge_id}", headers=self.auth("read"))
+        assert r.status_code == 200, r.text
+        doc: dict[str, Any] = r.json()
+        return doc
+
     def process(self, bridge_id: str = "b1") -> Any:
         """Run the processor synchronously (background processing is off in these tests)."""
         return self.app.state.processor.process_bridge(bridge_id)

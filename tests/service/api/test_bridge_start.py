@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from api_support import BRIDGE, Api, make_event
+from api_support import BRIDGE, Api
 from sqlalchemy import text
 
 from storage import repository
@@ -18,21 +18,6 @@ pytestmark = pytest.mark.anyio
 PROBLEM = "application/problem+json"
 #: the synthetic events (api_support.make_event) carry the bridge response over 60–180 m
 GIVEN = {**BRIDGE, "bridge_start_m": 60.0}
-
-
-async def _post(api: Api, bridge_id: str, sequences: range) -> None:
-    events = [make_event(i, bridge_id=bridge_id) for i in sequences]
-    r = await api.client.post(
-        f"/v1/bridges/{bridge_id}/events:bulk", json=events, headers=api.auth("ingest")
-    )
-    assert r.status_code == 200 and r.json()["stored"] == len(events), r.text
-
-
-async def _status(api: Api, bridge_id: str) -> dict[str, Any]:
-    r = await api.client.get(f"/v1/bridges/{bridge_id}", headers=api.auth("read"))
-    assert r.status_code == 200, r.text
-    doc: dict[str, Any] = r.json()
-    return doc
 
 
 def _results(api: Api, bridge_id: str) -> tuple[list[Any], list[Any]]:
@@ -74,15 +59,15 @@ async def test_round_trip_given_and_estimated(api_factory: Any) -> None:
     )
     assert moved.status_code == 200 and moved.json()["bridge_start_m"] == 0.0
     r = await api.client.put("/v1/bridges/g", json=GIVEN, headers=api.auth())
-    assert r.status_code == 200 and (await _status(api, "g"))["bridge_start_m"] == 60.0
+    assert r.status_code == 200 and (await api.status("g"))["bridge_start_m"] == 60.0
     r = await api.client.put("/v1/bridges/e", json=BRIDGE, headers=api.auth())
     assert r.status_code == 201 and r.json()["bridge_start_m"] is None
     assert r.json()["bridge_ends_method"] == "estimated"
 
     for bridge_id in ("g", "e"):
-        await _post(api, bridge_id, range(1, 13))
+        await api.post_events(bridge_id, range(1, 13))
         api.process(bridge_id)
-    given, estimated = await _status(api, "g"), await _status(api, "e")
+    given, estimated = await api.status("g"), await api.status("e")
     assert given["processed_through_sequence"] == 12 and given["last_error"] is None
     assert given["bridge_ends"] == {
         "bridge_start_m": 60.0,
@@ -152,11 +137,11 @@ async def test_start_beyond_the_records_halts_then_resumes(api_factory: Any) -> 
     # 200 m + 120 m lies beyond the 240 m records
     far = {**BRIDGE, "bridge_start_m": 200.0}
     assert (await api.client.put("/v1/bridges/h", json=far, headers=api.auth())).status_code == 201
-    await _post(api, "h", range(1, 16))
+    await api.post_events("h", range(1, 16))
     stored = _events(api, "h")
     result = api.process("h")
     assert result.halted is not None and "bridge_start_m" in result.halted
-    status = await _status(api, "h")
+    status = await api.status("h")
     assert status["processed_through_sequence"] == 9  # the 10th completes the baseline
     assert status["baseline_state"] == "collecting" and status["bridge_ends"] is None
     assert status["lost_sequences"] == []  # no event is blamed
@@ -164,10 +149,10 @@ async def test_start_beyond_the_records_halts_then_resumes(api_factory: Any) -> 
     assert "sequence 10" in status["last_error"] and "320.0 m" in status["last_error"]
     assert status["events_stored"] == 15 and _events(api, "h") == stored
     # halted: another pass does nothing, an event posted meanwhile is stored and waits
-    await _post(api, "h", range(16, 17))
+    await api.post_events("h", range(16, 17))
     again = api.process("h")
     assert (again.processed, again.lost, again.halted) == (0, 0, None)
-    assert (await _status(api, "h"))["processed_through_sequence"] == 9
+    assert (await api.status("h"))["processed_through_sequence"] == 9
 
     # the same registration does not resume; a start the records cover does
     r = await api.client.put("/v1/bridges/h", json=far, headers=api.auth())
@@ -176,7 +161,7 @@ async def test_start_beyond_the_records_halts_then_resumes(api_factory: Any) -> 
     assert r.status_code == 200, r.text
     assert r.json()["last_error"] is None
     api.process("h")
-    status = await _status(api, "h")
+    status = await api.status("h")
     assert status["processed_through_sequence"] == 16 and status["lost_sequences"] == []
     assert status["bridge_ends"] == {
         "bridge_start_m": 60.0,
@@ -189,7 +174,7 @@ async def test_start_beyond_the_records_halts_then_resumes(api_factory: Any) -> 
     assert (
         await api.client.put("/v1/bridges/ref", json=GIVEN, headers=api.auth())
     ).status_code == 201
-    await _post(api, "ref", range(1, 17))
+    await api.post_events("ref", range(1, 17))
     api.process("ref")
     resumed, reference = _results(api, "h"), _results(api, "ref")
     assert resumed[0] and resumed == reference

@@ -8,7 +8,7 @@ import asyncio
 from typing import Any
 
 import pytest
-from api_support import BRIDGE, Api, make_event
+from api_support import BRIDGE, Api
 from sqlalchemy import text
 
 from service.app import MAX_RETRY_DELAY_S, Scheduler
@@ -34,21 +34,6 @@ def _register_unchecked(api: Api, bridge_id: str, engine_config: dict[str, Any])
         )
 
 
-async def _post(api: Api, bridge_id: str, sequences: range) -> None:
-    events = [make_event(i, bridge_id=bridge_id) for i in sequences]
-    r = await api.client.post(
-        f"/v1/bridges/{bridge_id}/events:bulk", json=events, headers=api.auth("ingest")
-    )
-    assert r.status_code == 200 and r.json()["stored"] == len(events), r.text
-
-
-async def _status(api: Api, bridge_id: str) -> dict[str, Any]:
-    r = await api.client.get(f"/v1/bridges/{bridge_id}", headers=api.auth("read"))
-    assert r.status_code == 200, r.text
-    doc: dict[str, Any] = r.json()
-    return doc
-
-
 def _events(api: Api, bridge_id: str) -> list[Any]:
     with api.db.read() as session:
         rows = session.execute(
@@ -71,13 +56,13 @@ async def test_settings_the_engine_refuses_halt_with_the_reason(
 ) -> None:
     api: Api = await api_factory()
     _register_unchecked(api, "b3", engine_config)
-    await _post(api, "b3", range(1, 4))
+    await api.post_events("b3", range(1, 4))
     stored = _events(api, "b3")
     result = api.process("b3")
     assert result.halted is not None and "sequence 1" in result.halted
     if named is not None:
         assert named in result.halted
-    status = await _status(api, "b3")
+    status = await api.status("b3")
     assert status["last_error"] == result.halted
     assert status["processed_through_sequence"] == 0 and status["lost_sequences"] == []
     assert _events(api, "b3") == stored
@@ -90,14 +75,14 @@ async def test_settings_the_engine_refuses_halt_with_the_reason(
     assert r.status_code == 200, r.text
     assert r.json()["last_error"] is None
     api.process("b3")
-    status = await _status(api, "b3")
+    status = await api.status("b3")
     assert status["processed_through_sequence"] == 3 and status["last_error"] is None
 
 
 async def test_an_engine_fault_on_an_event_halts_with_the_reason(
     api: Api, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    await _post(api, "b1", range(1, 6))
+    await api.post_events("b1", range(1, 6))
     real = Engine.process
 
     def faulty(self: Engine, event: Any) -> Any:
@@ -109,7 +94,7 @@ async def test_an_engine_fault_on_an_event_halts_with_the_reason(
     result = api.process("b1")
     assert result.halted is not None
     assert "sequence 4" in result.halted and "ZeroDivisionError" in result.halted
-    status = await _status(api, "b1")
+    status = await api.status("b1")
     assert status["last_error"] == result.halted
     assert status["processed_through_sequence"] == 3 and status["lost_sequences"] == []
 

@@ -14,13 +14,6 @@ pytestmark = pytest.mark.anyio
 PROBLEM = "application/problem+json"
 
 
-async def _status(api: Api, bridge_id: str) -> dict[str, Any]:
-    r = await api.client.get(f"/v1/bridges/{bridge_id}", headers=api.auth("read"))
-    assert r.status_code == 200, r.text
-    doc: dict[str, Any] = r.json()
-    return doc
-
-
 async def _refused(api: Api, bridge_id: str, event: dict[str, Any], field: str) -> str:
     before = api.stored_state()
     r = await api.client.post(
@@ -57,7 +50,7 @@ async def test_sample_rates_below_the_engines_minimum_are_refused(
     r = await api.client.post("/v1/bridges/r/events", json=ok, headers=api.auth("ingest"))
     assert r.status_code == 201, r.text
     api.process("r")
-    status = await _status(api, "r")
+    status = await api.status("r")
     assert status["processed_through_sequence"] == 1 and status["lost_sequences"] == []
 
 
@@ -81,7 +74,7 @@ async def test_records_too_short_for_the_bridge_ends_are_refused(api: Api) -> No
     r = await api.client.post("/v1/bridges/b1/events:bulk", json=events, headers=api.auth("ingest"))
     assert r.status_code == 200 and r.json()["stored"] == 11, r.text
     api.process("b1")
-    status = await _status(api, "b1")
+    status = await api.status("b1")
     assert status["last_error"] is None and status["lost_sequences"] == []
     assert status["processed_through_sequence"] == 11
     assert status["baseline_state"] == "established"
@@ -110,7 +103,7 @@ async def test_a_baseline_that_cannot_be_formed_halts_with_the_reason(api: Api) 
     result = api.process("b1")
     assert result.halted is not None
     assert "sequence 10" in result.halted and "baseline cannot be formed" in result.halted
-    status = await _status(api, "b1")
+    status = await api.status("b1")
     assert status["last_error"] == result.halted
     assert status["processed_through_sequence"] == 9 and status["lost_sequences"] == []
     assert status["baseline_state"] == "collecting"
@@ -120,6 +113,6 @@ async def test_a_baseline_that_cannot_be_formed_halts_with_the_reason(api: Api) 
     )
     assert r.status_code == 200 and r.json()["last_error"] is None, r.text
     api.process("b1")
-    status = await _status(api, "b1")
+    status = await api.status("b1")
     assert status["processed_through_sequence"] == 11 and status["lost_sequences"] == []
     assert status["baseline_state"] == "established"
