@@ -371,6 +371,15 @@ def get_baseline(*, session: Session, bridge_id: str) -> Baseline | None:
     return session.get(Baseline, bridge_id)
 
 
+def baseline_end(*, session: Session, bridge_id: str) -> tuple[int, float] | None:
+    """The sequence the baseline was established at and its bridge end [m from the recording
+    start], or None while it is collecting (two columns: not the moduli)."""
+    row = session.execute(
+        select(Baseline.sequence, Baseline.bridge_end_m).where(Baseline.bridge_id == bridge_id)
+    ).one_or_none()
+    return None if row is None else (int(row[0]), float(row[1]))
+
+
 def add_points(*, session: Session, rows: list[dict[str, Any]]) -> None:
     """Bulk-insert indicator points (dicts of :class:`IndicatorPoint` columns)."""
     if rows:

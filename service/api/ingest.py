@@ -28,6 +28,7 @@ from service.detection.pipeline import (
     minimum_sample_rate_hz,
     validate_config,
 )
+from service.detection.positioning import record_length_m
 from service.errors import (
     BadRequestError,
     ConflictError,
@@ -60,16 +61,30 @@ class EngineNeeds:
     config: EngineConfig | None
     #: the lowest sampling rate the engine accepts [Hz]
     min_sample_rate_hz: float | None
+    #: once the baseline is established: the sequence it was formed at and the bridge end
+    #: [m from the recording start] every later record must reach (the engine refuses a
+    #: shorter one), else None
+    established: tuple[int, float] | None = None
 
     @classmethod
-    def of(cls, bridge: Bridge) -> EngineNeeds:
+    def of(cls, bridge: Bridge, *, established: tuple[int, float] | None = None) -> EngineNeeds:
+        """The needs of ``bridge``'s engine (``established``: see
+        :func:`storage.repository.baseline_end`)."""
         try:
             geometry, config = engine_inputs(bridge)
             validate_config(config)
         except (TypeError, ValueError):
-            return cls(geometry=bridge_geometry(bridge), config=None, min_sample_rate_hz=None)
+            return cls(
+                geometry=bridge_geometry(bridge),
+                config=None,
+                min_sample_rate_hz=None,
+                established=established,
+            )
         return cls(
-            geometry=geometry, config=config, min_sample_rate_hz=minimum_sample_rate_hz(config)
+            geometry=geometry,
+            config=config,
+            min_sample_rate_hz=minimum_sample_rate_hz(config),
+            established=established,
         )
 
 
@@ -248,6 +263,26 @@ def parse_bulk(body: bytes, *, ndjson: bool, max_events: int) -> list[WireEvent 
 def _too_short(n: int, *, event: WireEvent, bridge: Bridge, needs: EngineNeeds) -> str | None:
     """Why a record of ``n`` samples is too short for the bridge's engine, or None."""
     fs, v = event.sample_rate_hz, event.speed_m_s
+    if needs.established is not None and event.sequence > needs.established[0]:
+        # after the baseline the engine maps every record onto the established bridge: it
+        # refuses one that stops short of the bridge end (Engine._validate, the same test)
+        end_m = needs.established[1]
+        if record_length_m(n_samples=n, sample_rate_hz=fs, speed_m_s=v) >= end_m:
+            return None
+        def reaches(k: int) -> bool:
+            return record_length_m(n_samples=k, sample_rate_hz=fs, speed_m_s=v) >= end_m
+
+        needed = max(n + 1, math.ceil(end_m / v * fs) + 1)
+        while not reaches(needed):
+            needed += 1
+        while needed - 1 > n and reaches(needed - 1):  # float rounding: the least count
+            needed -= 1
+        covered_m = record_length_m(n_samples=n, sample_rate_hz=fs, speed_m_s=v)
+        return (
+            f"{n} samples at {fs:g} Hz and {v:g} m/s cover {covered_m:.2f} m; the bridge ends "
+            f"{end_m:.2f} m from the recording start (its baseline was established at sequence "
+            f"{needs.established[0]}): at least {needed} samples"
+        )
     if needs.config is None:  # settings the engine refuses: the bridge's length at least
         needed = math.ceil(bridge.length_m / v * fs)
         if n >= needed:
@@ -371,7 +406,9 @@ def _store_once(
         if bridge is None:
             raise NotFoundError(f"unknown bridge '{bridge_id}' (PUT /v1/bridges/{bridge_id})")
         prepared: list[Prepared | Invalid] = []
-        needs = EngineNeeds.of(bridge)
+        needs = EngineNeeds.of(
+            bridge, established=repository.baseline_end(session=session, bridge_id=bridge_id)
+        )
         for item in items:
             if isinstance(item, Invalid):
                 prepared.append(item)

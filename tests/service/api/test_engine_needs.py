@@ -116,3 +116,42 @@ async def test_a_baseline_that_cannot_be_formed_halts_with_the_reason(api: Api) 
     status = await api.status("b1")
     assert status["processed_through_sequence"] == 11 and status["lost_sequences"] == []
     assert status["baseline_state"] == "established"
+
+
+@pytest.mark.parametrize("bridge_start_m", [None, 60.0])
+async def test_after_the_baseline_records_must_reach_its_bridge_end(
+    api: Api, bridge_start_m: float | None
+) -> None:
+    """Once the baseline is established the engine refuses a record that stops short of its
+    bridge end; ingest refuses it too (422 stating the least number of samples) instead of
+    storing it with 201 and losing it at processing."""
+    r = await api.client.put(
+        "/v1/bridges/e", json={**BRIDGE, "bridge_start_m": bridge_start_m}, headers=api.auth()
+    )
+    assert r.status_code == 201, r.text
+    baseline = [make_event(i, bridge_id="e") for i in range(1, 11)]
+    r = await api.client.post(
+        "/v1/bridges/e/events:bulk", json=baseline, headers=api.auth("ingest")
+    )
+    assert r.status_code == 200 and r.json()["stored"] == 10, r.text
+    api.process("e")
+    status = await api.status("e")
+    assert status["baseline_state"] == "established", status
+    end_m = status["bridge_ends"]["bridge_end_m"]
+    assert 170.0 < end_m < 190.0, end_m  # the synthetic bridge spans 60-180 m
+    # 1900 samples at 400 Hz and 30 m/s are 142.4 m: more than the 138.99 m the engine needs
+    # to estimate the ends, less than the established bridge end
+    message = await _refused(api, "e", _cut(make_event(11, bridge_id="e"), 1900), "accel_m_s2")
+    assert f"the bridge ends {end_m:.2f} m" in message and "sequence 10" in message, message
+    least = _least_samples(message)
+    assert (least - 1) / 400.0 * 30.0 >= end_m > (least - 2) / 400.0 * 30.0
+    await _refused(api, "e", _cut(make_event(11, bridge_id="e"), least - 1), "accel_m_s2")
+    # in a bulk request the short one is refused alone; the stated minimum is processed
+    bulk = [_cut(make_event(11, bridge_id="e"), least), _cut(make_event(12, bridge_id="e"), 1900)]
+    r = await api.client.post("/v1/bridges/e/events:bulk", json=bulk, headers=api.auth("ingest"))
+    assert r.status_code == 200, r.text
+    assert [x["status"] for x in r.json()["results"]] == [201, 422], r.text
+    api.process("e")
+    status = await api.status("e")
+    assert status["processed_through_sequence"] == 11 and status["lost_sequences"] == []
+    assert status["last_error"] is None
