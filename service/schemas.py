@@ -370,6 +370,13 @@ class BridgeOut(BaseModel):
     )
     baseline_state: Literal["collecting", "established"]
     bridge_ends: BridgeEnds | None
+    charts_that_cannot_alarm: list[str] = Field(
+        default_factory=list,
+        description="Charts of the alarm-driving indicator (`indicator/batch_size/chart`) whose "
+        "control limit, calibrated from the baseline, lies at or above the most the indicator "
+        "can ever reach: they never raise an alarm. Empty while the baseline is collecting. "
+        "A larger baseline or larger batches lower the limits (register a new bridge id).",
+    )
     latest: list[LatestIndicator]
     open_alarms: list[AlarmOut]
     last_error: str | None = Field(

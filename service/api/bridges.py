@@ -20,6 +20,7 @@ from service.api.body import (
 )
 from service.api.queries import Chart, computed_batch_size
 from service.auth import Principal, require_admin, require_ingest, require_read
+from service.detection.pipeline import EngineConfig
 from service.errors import (
     ConflictError,
     InvalidContentError,
@@ -103,6 +104,18 @@ def _ends(bridge: Bridge, baseline: Baseline | None) -> BridgeEnds | None:
     )
 
 
+def _cannot_alarm(session: Session, bridge: Bridge, baseline: Baseline | None) -> list[str]:
+    """The alarm-driving indicator's charts whose limit it can never reach (from the
+    baseline's calibration provenance), as ``indicator/batch_size/chart``."""
+    if baseline is None:
+        return []
+    data = repository.get_provenance(session=session, provenance_id=baseline.provenance_id) or {}
+    calibration = data.get("calibration")
+    listed = calibration.get("limits_out_of_reach", []) if isinstance(calibration, dict) else []
+    indicator = str(dict(bridge.engine_config).get("indicator", EngineConfig.indicator))
+    return [str(c) for c in listed if str(c).split("/", 1)[0] == indicator]
+
+
 def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
     """The status of one bridge."""
     proc = repository.get_processing(session=session, bridge_id=bridge.id)
@@ -136,6 +149,7 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
         waiting_for_sequence=waiting,
         baseline_state="established" if baseline is not None else "collecting",
         bridge_ends=_ends(bridge, baseline),
+        charts_that_cannot_alarm=_cannot_alarm(session, bridge, baseline),
         latest=[
             LatestIndicator(
                 batch_size=p.batch_size,

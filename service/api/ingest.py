@@ -269,6 +269,7 @@ def _too_short(n: int, *, event: WireEvent, bridge: Bridge, needs: EngineNeeds) 
         end_m = needs.established[1]
         if record_length_m(n_samples=n, sample_rate_hz=fs, speed_m_s=v) >= end_m:
             return None
+
         def reaches(k: int) -> bool:
             return record_length_m(n_samples=k, sample_rate_hz=fs, speed_m_s=v) >= end_m
 
