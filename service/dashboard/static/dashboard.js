@@ -58,7 +58,7 @@
 
   // The one-line state of a bridge from its status document: counts, where the bridge lies in
   // the records and whether that was given (registered bridge_start_m) or estimated from the
-  // baseline, lost sequences, and why processing is halted.
+  // baseline, lost sequences, charts that can never alarm, and why processing is halted.
   function bridgeStateText(doc) {
     let text = doc.events_stored + " events stored, " + doc.processed_through_sequence +
       " processed";
@@ -72,6 +72,12 @@
         " m after the recording start";
     }
     if (doc.lost_sequences.length) text += "; " + doc.lost_sequences.length + " sequences lost";
+    const blind = doc.charts_that_cannot_alarm || [];
+    if (blind.length) {
+      text += "; " + blind.length + (blind.length > 1 ? " charts" : " chart") +
+        " can never alarm, the limit being above what the indicator reaches (" +
+        blind.join(", ") + "): a larger baseline or larger batches lower the limits";
+    }
     if (doc.last_error) text += "; " + doc.last_error;
     return text;
   }
@@ -505,7 +511,10 @@
           doc.baseline_events + " events";
       } else {
         v.className = "verdict";
-        v.textContent = "No open alarm: every chart is in control";
+        const blind = (doc.charts_that_cannot_alarm || []).length;
+        v.textContent = blind
+          ? "No open alarm; " + blind + " of the charts can never alarm (see below)"
+          : "No open alarm: every chart is in control";
       }
       document.getElementById("bridge-state").textContent = bridgeStateText(doc);
     }

@@ -94,3 +94,20 @@ def test_given_and_estimated_bridge_ends() -> None:
     )
     assert collecting == "30 events stored, 4 processed"
     assert halted.endswith("; processing halted at sequence 10: …")
+
+
+def test_charts_that_can_never_alarm_are_stated() -> None:
+    one, two, older = bridge_state_texts(
+        [
+            _doc(charts_that_cannot_alarm=["improved/5/moving"]),
+            _doc(charts_that_cannot_alarm=["improved/5/ewma", "improved/5/moving"]),
+            _doc(),  # a document without the field (an older service)
+        ]
+    )
+    assert one == (
+        "30 events stored, 30 processed; 1 chart can never alarm, the limit being above what "
+        "the indicator reaches (improved/5/moving): a larger baseline or larger batches lower "
+        "the limits"
+    )
+    assert "; 2 charts can never alarm" in two and "(improved/5/ewma, improved/5/moving)" in two
+    assert older == "30 events stored, 30 processed"
