@@ -348,6 +348,27 @@ def _ensure_parent(url: str) -> None:
         Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
 
 
+def _sqlite_file(url: str) -> Path | None:
+    """The file of an SQLite URL (None for other databases and in-memory SQLite)."""
+    parsed = make_url(url)
+    if parsed.get_backend_name() != "sqlite" or parsed.database in (None, "", ":memory:"):
+        return None
+    if parsed.database.startswith("file:"):  # a URI filename: SQLite's to interpret
+        return None
+    return Path(parsed.database)
+
+
+def _require_existing(url: str) -> None:
+    """Stop, without creating it, when an SQLite database file does not exist (SQLite would
+    create an empty one on connecting: a typo in the path must not leave files behind)."""
+    path = _sqlite_file(url)
+    if path is not None and not path.exists():
+        _fail(
+            f"no SQLite database at {path}; check the path, or create it with "
+            f"`scourwatch db upgrade --db {url}`"
+        )
+
+
 def _fail(message: str) -> NoReturn:
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(2)
@@ -369,8 +390,13 @@ def serve(
     port: Annotated[int, typer.Option(min=1, max=65535, help="TCP port (1-65535).")] = 8000,
     workers: Annotated[int, typer.Option(min=1, help="uvicorn worker processes.")] = 1,
     upgrade: Annotated[
-        bool, typer.Option("--upgrade/--no-upgrade", help="Apply pending migrations first.")
-    ] = False,
+        bool | None,
+        typer.Option(
+            "--upgrade/--no-upgrade",
+            help="Apply pending migrations first, creating an SQLite file that does not exist "
+            "(default: SCOURWATCH_AUTO_UPGRADE, false).",
+        ),
+    ] = None,
     log_level: Annotated[
         str,
         typer.Option(
@@ -400,8 +426,12 @@ def serve(
     if log_level.lower() not in ("critical", "error", "warning", "info", "debug", "trace"):
         _fail(f"--log-level must be debug, info, warning or error, not {log_level!r}")
     url = _db_url(db)
-    _ensure_parent(url)
-    _require_current(url, auto_upgrade=upgrade)
+    auto_upgrade = Settings().auto_upgrade if upgrade is None else upgrade
+    if auto_upgrade:
+        _ensure_parent(url)
+    else:
+        _require_existing(url)
+    _require_current(url, auto_upgrade=auto_upgrade)
     database = open_database(url)
     try:
         with _database_errors(url, doing="counting the tokens"), database.read() as session:
@@ -559,7 +589,7 @@ def token_create(
     if role not in ROLES:
         _fail(f"--role must be one of {', '.join(ROLES)}, not {role!r}")
     url = _db_url(db)
-    _ensure_parent(url)
+    _require_existing(url)
     _require_current(url)
     token = new_token()
     database = open_database(url)
@@ -575,6 +605,7 @@ def token_create(
 def token_list(db: DbOption = None) -> None:
     """List tokens (id, role, name; never the token)."""
     url = _db_url(db)
+    _require_existing(url)
     _require_current(url)
     database = open_database(url)
     try:
@@ -593,6 +624,7 @@ def token_revoke(
 ) -> None:
     """Revoke a token."""
     url = _db_url(db)
+    _require_existing(url)
     _require_current(url)
     database = open_database(url)
     try:
@@ -628,6 +660,7 @@ def db_downgrade(
 ) -> None:
     """Revert migrations."""
     url = _db_url(db)
+    _require_existing(url)
     _migrate(url, revision, direction="downgrade")
     typer.echo(f"database {_redact(url)} at revision {_current_revision(url)}")
 
@@ -636,6 +669,7 @@ def db_downgrade(
 def db_current(db: DbOption = None) -> None:
     """Print the schema revision and whether it is current."""
     url = _db_url(db)
+    _require_existing(url)
     current = _current_revision(url)
     head = migrate.head_revision()
     typer.echo(
@@ -653,6 +687,7 @@ def db_check(db: DbOption = None) -> None:
     (the per-bridge counts need it: run ``scourwatch db upgrade``).
     """
     url = _db_url(db)
+    _require_existing(url)
     current = _current_revision(url)
     head = migrate.head_revision()
     database = open_database(url)

@@ -4,6 +4,7 @@ that can never work."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
@@ -63,6 +64,58 @@ def test_serve_refuses_a_port_out_of_range(sqlite_url: str, port: str) -> None:
     migrate.upgrade(sqlite_url)  # so that only the port can stop it
     err = _refused(_run("serve", "--db", sqlite_url, "--port", port, timeout=30))
     assert "--port" in err
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ("serve",),
+        ("db", "current"),
+        ("db", "check"),
+        ("db", "downgrade", "base"),
+        ("token", "list"),
+        ("token", "revoke", "1"),
+        ("token", "create", "--role", "read"),
+    ],
+)
+def test_a_missing_sqlite_file_is_named_and_not_created(
+    tmp_path: Path, command: tuple[str, ...]
+) -> None:
+    missing = tmp_path / "typo" / "scourwatch.db"
+    url = f"sqlite:///{missing}"
+    err = _refused(_run(*command, "--db", url, timeout=30))
+    assert f"no SQLite database at {missing}" in err, err
+    assert f"scourwatch db upgrade --db {url}" in err
+    assert not missing.exists() and not missing.parent.exists()
+
+
+def test_serve_follows_scourwatch_auto_upgrade(tmp_path: Path) -> None:
+    """SCOURWATCH_AUTO_UPGRADE=true (documented for serve) creates and migrates the database;
+    with no token, a non-loopback address is then refused, before anything listens."""
+    db = tmp_path / "new" / "scourwatch.db"
+    env = {**os.environ, "SCOURWATCH_AUTO_UPGRADE": "true"}
+    proc = subprocess.run(
+        [EXE, "serve", "--db", f"sqlite:///{db}", "--host", "0.0.0.0", "--port", "1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+        env=env,
+    )
+    err = _refused(proc)
+    assert "only listens on loopback" in err, err
+    assert migrate.current_revision(f"sqlite:///{db}") == migrate.head_revision()
+    # --no-upgrade overrides the variable
+    other = tmp_path / "other.db"
+    proc = subprocess.run(
+        [EXE, "serve", "--no-upgrade", "--db", f"sqlite:///{other}", "--port", "1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+        env=env,
+    )
+    assert "no SQLite database at" in _refused(proc) and not other.exists()
 
 
 def test_unknown_revisions_are_named_with_the_known_ones(database_url: str) -> None:

@@ -24,7 +24,11 @@ def test_serve_refuses_an_out_of_date_schema(database_url: str) -> None:
 
 
 def test_db_upgrade_current_check_and_tokens(database_url: str) -> None:
-    assert _run("db", "current", "--db", database_url).returncode == 1
+    # an SQLite file that does not exist yet is not created by a look (exit 2), an empty
+    # PostgreSQL database is out of date (exit 1)
+    assert _run("db", "current", "--db", database_url).returncode == (
+        2 if database_url.startswith("sqlite") else 1
+    )
     up = _run("db", "upgrade", "--db", database_url)
     assert up.returncode == 0 and f"at revision {migrate.head_revision()}" in up.stdout
     assert "ok" in _run("db", "current", "--db", database_url).stdout
