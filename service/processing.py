@@ -718,6 +718,7 @@ class Processor:
                 location_m=float(change.location_m),
                 nearest_pier_m=pier,
                 annotations={
+                    **_inspect(bridge, pier),
                     "summary": _summary(bridge, change.location_m, pier),
                     "description": (
                         f"{change.indicator} scour indicator ({change.chart} chart, batches of "
@@ -768,6 +769,26 @@ def _summary(bridge: Bridge, location_m: float, nearest_pier_m: float | None) ->
     return f"Possible scour on {bridge.name}: {where}"
 
 
+def _inspect(bridge: Bridge, nearest_pier_m: float | None) -> dict[str, str]:
+    """The ``inspect`` annotation: the nearest pier first, then its neighbours [m].
+
+    On the §5.3 grids of four simulated lines (two held out) the location named the scoured
+    pier in 11 to 20 of 20 cases per line and a pier next to it in all 15 others
+    (docs/results.md §6), so the neighbours are part of the advice. Empty without piers.
+    """
+    if nearest_pier_m is None:
+        return {}
+    piers = sorted(float(p) for p in bridge.pier_positions_m)
+    k = min(range(len(piers)), key=lambda i: abs(piers[i] - float(nearest_pier_m)))
+    text = f"the pier at {piers[k]:g} m first"
+    neighbours = [f"{piers[i]:g} m" for i in (k - 1, k + 1) if 0 <= i < len(piers)]
+    if neighbours:
+        text += f", then its neighbour{'s' if len(neighbours) > 1 else ''} at "
+        text += " and ".join(neighbours)
+        text += " (the location names the scoured pier or one next to it)"
+    return {"inspect": text}
+
+
 def _episode(session: Any, bridge: Bridge, key: AlarmChange | OpenAlarm) -> Alarm | None:
     """The stored alarm of one engine episode (chart, batch size, raised-at sequence)."""
     return repository.find_episode(
@@ -784,8 +805,10 @@ def _locate(alarm: Alarm, bridge: Bridge, location_m: float, nearest_pier_m: flo
     """Move an alarm to a location [m from the bridge start], its summary with it."""
     alarm.location_m = float(location_m)
     alarm.nearest_pier_m = None if nearest_pier_m is None else float(nearest_pier_m)
+    annotations = {k: v for k, v in alarm.annotations.items() if k != "inspect"}
     alarm.annotations = {
-        **alarm.annotations,
+        **annotations,
+        **_inspect(bridge, nearest_pier_m),
         "summary": _summary(bridge, location_m, nearest_pier_m),
     }
 

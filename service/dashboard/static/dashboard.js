@@ -104,7 +104,8 @@
       el("td", { class: "num", text: String(a.raised_at_sequence) }),
       el("td", { text: a.labels.indicator + " " + a.labels.chart + ", batches of " +
                        a.labels.batch_size }),
-      el("td", { text: where }),
+      el("td", { text: where, title: a.annotations && a.annotations.inspect
+        ? "Inspect " + a.annotations.inspect : "" }),
       el("td", { class: "num", text: fmt(a.si) + " / " + fmt(a.limit) }),
       el("td", { class: "status status-" + a.status, text: a.status +
                  (a.acknowledged_by && a.status !== "firing" ? " by " +

@@ -167,6 +167,9 @@ async def test_alarm_lifecycle_feed_and_stream(api: Api) -> None:
     assert alarm["labels"]["bridge"] == "b1" and len(alarm["fingerprint"]) == 16
     assert alarm["starts_at"] == events[alarm["raised_at_sequence"] - 1]["recorded_at"]
     assert 0.0 <= alarm["location_m"] <= 120.0
+    pier = alarm["nearest_pier_m"]
+    assert pier in BRIDGE["pier_positions_m"]
+    assert alarm["annotations"]["inspect"].startswith(f"the pier at {pier:g} m first, then its")
     status = (await api.client.get("/v1/bridges/b1", headers=api.auth("read"))).json()
     assert any(a["id"] == alarm["id"] for a in status["open_alarms"])
     r = await api.client.post(f"/v1/alarms/{alarm['id']}/ack", headers=api.auth())
