@@ -14,4 +14,7 @@ USER scourwatch
 ENV SCOURWATCH_DATA_DIR=/data
 EXPOSE 8000
 ENTRYPOINT ["scourwatch"]
-CMD ["serve", "--host", "0.0.0.0", "--port", "8000"]
+# creates or migrates the database under /data; it refuses to listen beyond loopback until a
+# token exists: `docker run -v scourwatch:/data IMAGE token create --role admin` first
+# (docs/operations.md, "Docker")
+CMD ["serve", "--upgrade", "--host", "0.0.0.0", "--port", "8000"]

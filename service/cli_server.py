@@ -579,26 +579,74 @@ def replay_summary(stats: ReplayStats, *, dataset_dir: Path, seconds: float) -> 
 token_app = typer.Typer(help="Bearer tokens (stored hashed).", no_args_is_help=True)
 
 
+#: the least length of a token supplied with ``token create --from-env`` [characters]
+MIN_SUPPLIED_TOKEN_CHARS = 32
+
+
+def _supplied_token(variable: str) -> str:
+    """The token in environment variable ``variable``, refused unless it looks random enough."""
+    token = os.environ.get(variable, "")
+    if not token:
+        _fail(f"--from-env {variable}: the environment variable {variable} is not set or empty")
+    if len(token) < MIN_SUPPLIED_TOKEN_CHARS or any(c.isspace() for c in token):
+        _fail(
+            f"--from-env {variable}: a token must be at least {MIN_SUPPLIED_TOKEN_CHARS} "
+            "characters without spaces (e.g. python -c 'import secrets; "
+            "print(secrets.token_urlsafe(32))')"
+        )
+    return token
+
+
 @token_app.command("create")
 def token_create(
     role: Annotated[str, typer.Option(help="ingest | read | admin")],
     name: Annotated[str, typer.Option(help="Who or what holds the token.")] = "",
+    from_env: Annotated[
+        str | None,
+        typer.Option(
+            "--from-env",
+            metavar="VARIABLE",
+            help="Store the token held in this environment variable instead of a new random "
+            "one (at least 32 characters; for deployments that hand out secrets, e.g. docker "
+            "compose). Nothing is printed but its id; storing it again with the same role is "
+            "a no-op.",
+        ),
+    ] = None,
     db: DbOption = None,
 ) -> None:
     """Create a token and print it once (only its SHA-256 is stored)."""
     if role not in ROLES:
         _fail(f"--role must be one of {', '.join(ROLES)}, not {role!r}")
+    token = new_token() if from_env is None else _supplied_token(from_env)
     url = _db_url(db)
     _require_existing(url)
     _require_current(url)
-    token = new_token()
     database = open_database(url)
     try:
         with _database_errors(url, doing="token create"), database.write() as session:
-            repository.add_token(session=session, token=token, role=role, name=name or role)
+            existing = repository.token_row(session=session, token=token)
+            if existing is not None:
+                if existing.revoked_at is not None:
+                    _fail(f"--from-env {from_env}: that token (id {existing.id}) was revoked")
+                if existing.role != role:
+                    _fail(
+                        f"--from-env {from_env}: that token is already stored with role "
+                        f"{existing.role} (id {existing.id}); revoke it or use another one"
+                    )
+                stored, created = int(existing.id), False
+            else:
+                row = repository.add_token(
+                    session=session, token=token, role=role, name=name or role
+                )
+                stored, created = int(row.id), True
     finally:
         database.dispose()
-    typer.echo(token)
+    if from_env is None:
+        typer.echo(token)
+    elif created:
+        typer.echo(f"stored the token of {from_env} as id {stored} (role {role})")
+    else:
+        typer.echo(f"the token of {from_env} is already stored as id {stored} (role {role})")
 
 
 @token_app.command("list")

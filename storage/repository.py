@@ -67,6 +67,11 @@ def find_token(*, session: Session, token: str) -> ApiToken | None:
     )
 
 
+def token_row(*, session: Session, token: str) -> ApiToken | None:
+    """The row of ``token`` (live or revoked), or ``None``."""
+    return session.scalar(select(ApiToken).where(ApiToken.token_hash == hash_token(token)))
+
+
 def count_tokens(*, session: Session) -> int:
     """How many live tokens exist."""
     return int(

@@ -174,3 +174,35 @@ def test_replay_refuses_a_url_that_can_never_work_at_once(
     err = _refused(_run("replay", str(tmp_path / "data"), "--url", url, "--token", "x", timeout=60))
     assert f"--url {url!r} {reason}" in err
     assert time.monotonic() - started < 30  # not --retry-for's 300 s
+
+
+def test_token_create_from_env_checks_the_token(sqlite_url: str) -> None:
+    migrate.upgrade(sqlite_url)
+    good = "a" * 20 + "B" * 20
+
+    def create(role: str, value: str | None) -> subprocess.CompletedProcess[str]:
+        env = {k: v for k, v in os.environ.items() if k != "SW_TOKEN"}
+        if value is not None:
+            env["SW_TOKEN"] = value
+        return subprocess.run(
+            [EXE, "token", "create", "--role", role, "--from-env", "SW_TOKEN", "--db", sqlite_url],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+            env=env,
+        )
+
+    assert "SW_TOKEN is not set" in _refused(create("ingest", None))
+    assert "at least 32 characters" in _refused(create("ingest", "short"))
+    assert "at least 32 characters" in _refused(create("ingest", "x" * 20 + " " + "y" * 20))
+    first = create("ingest", good)
+    assert first.returncode == 0 and "stored the token of SW_TOKEN as id 1" in first.stdout
+    assert good not in first.stdout + first.stderr
+    again = create("ingest", good)
+    assert again.returncode == 0 and "already stored as id 1 (role ingest)" in again.stdout
+    assert "already stored with role ingest" in _refused(create("admin", good))
+    assert _run("token", "revoke", "1", "--db", sqlite_url).returncode == 0
+    assert "was revoked" in _refused(create("ingest", good))
+    listed = _run("token", "list", "--db", sqlite_url).stdout
+    assert listed.count("\n") == 1 and "revoked" in listed
