@@ -97,7 +97,8 @@ def run() -> str:
         f"×{pywt_ms / statistics.median(per_event):.1f}. "
         f"Target ≤ 5 ms per event: {'met' if statistics.median(per_event) <= 5 else 'missed'}.",
         f"Memory per bridge: ring buffer {ring_mb:.1f} MB (200 × 146 × 121 float32) + running sums "
-        f"{4 * 146 * 121 * 8 / 1e6:.2f} MB + speed model {5 * 146 * 121 * 8 / 1e6:.2f} MB; "
+        f"{4 * 146 * 121 * 8 / 1e6:.2f} MB + speed model {4 * 146 * 121 * 8 / 1e6:.2f} MB "
+        f"(3 coefficients and σ per cell) + M_healthy {146 * 121 * 8 / 1e6:.2f} MB; "
         f"snapshot {len(snap) / 1e6:.1f} MB.",
         "",
     ]

@@ -117,8 +117,10 @@ class Scenario:
                 raise ScenarioError("scour_pier_m", "is required when onset_sequence is given")
             piers = self.bridge_params().pier_positions_m
             if not any(abs(self.scour_pier_m - p) < 1e-6 for p in piers):
+                listed = ", ".join(f"{p:g}" for p in piers)
                 raise ScenarioError(
-                    "scour_pier_m", f"{self.scour_pier_m} m is not an internal pier {list(piers)}"
+                    "scour_pier_m",
+                    f"{self.scour_pier_m:g} m is not an internal pier; piers are at {listed} m",
                 )
         if not 0 <= self.severity < 1:
             raise ScenarioError("severity", "must be in [0, 1)")

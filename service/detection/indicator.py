@@ -20,7 +20,7 @@ Improved
                    (argmax_x T_x when no cell of those rows reaches z² = 25)
 
     The location reads only the rows whose wavelet is short along the track: the envelope's
-    standard deviation is ``v̄ (F_c / f) sqrt(F_b / 2)`` (v̄ the baseline's mean speed), 10.6 m
+    standard deviation is ``v̄ (F_c / f) sqrt(F_b / 2)`` (v̄ the baseline's mean speed), 10.3 m
     at 3 Hz and 29 m/s but 3.1 m at 10 Hz. Each row places the change where its own z² peaks,
     and the median over those rows ignores the rows that carry none (docs/algorithms.md §6).
 

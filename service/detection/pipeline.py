@@ -17,8 +17,8 @@
 
 Memory per bridge (defaults: 146 frequencies, 1 m grid over a 120 m bridge = 121 positions,
 B_max = 200): ring buffer 200 × 146 × 121 float32 = 14.1 MB, four running sums 0.57 MB, speed
-model 0.7 MB; during the baseline also the raw records (≈ 7.7 MB for 200 records of 4800
-samples), released when the baseline completes.
+model 0.57 MB, M_healthy 0.14 MB; during the baseline also the raw records (≈ 7.7 MB for 200
+records of 4800 samples), released when the baseline completes.
 """
 
 from __future__ import annotations

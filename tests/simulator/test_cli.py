@@ -75,6 +75,18 @@ def test_bad_input_names_the_field(tmp_path: Path, extra: list[str], field: str)
     assert field in result.output
 
 
+def test_a_pier_that_is_not_one_is_refused_as_documented(tmp_path: Path) -> None:
+    """docs/simulator.md quotes this message."""
+    args = ["simulate", str(tmp_path / "d"), "--answer-dir", str(tmp_path / "k")]
+    result = runner.invoke(app, [*args, "--pier-m", "30", "--onset", "300"])
+    assert result.exit_code == 2
+    expected = (
+        "error: scour_pier_m (--pier-m): 30 m is not an internal pier; piers are at 20, 40, 60, "
+        "80, 100 m"
+    )
+    assert expected in " ".join(result.output.split()), result.output
+
+
 def test_simulate_and_play_take_every_scenario_option() -> None:
     """Both commands hand their scenario options to ``build_scenario`` by name."""
     import inspect
