@@ -93,12 +93,31 @@ class ReportData:
                 return f"pier {i + 1} ({p:g} m)"
         return f"{position_m:.1f} m"
 
+    def charts_out_of_control(self) -> list[str]:
+        """The charts whose newest S.I. is above its limit (``batches of 20, moving chart``)."""
+        out: list[str] = []
+        for b in sorted(self.series):
+            s = self.series[b]
+            for chart, si, limit in (("moving", s.si, s.limit), ("ewma", s.ewma_si, s.ewma_limit)):
+                if si and limit and limit[-1] is not None and si[-1] > limit[-1]:
+                    out.append(f"batches of {b}, {chart} chart")
+        return out
+
     def verdict(self) -> str:
-        """One sentence for the asset owner."""
+        """One sentence for the asset owner ("every chart in control" only when it is)."""
         a = self.first_alarm()
         if a is None:
             if self.baseline is None:
                 return "The healthy baseline is not complete yet: no verdict."
+            out = self.charts_out_of_control()
+            if out:
+                charts = "; ".join(out)
+                return (
+                    f"No open alarm after {self.events_processed} events, but "
+                    f"{len(out)} chart{'s are' if len(out) > 1 else ' is'} out of control now "
+                    f"({charts}): an alarm was resolved while its chart was still above the "
+                    "limit."
+                )
             return f"No open alarm after {self.events_processed} events: every chart in control."
         return (
             f"Scour suspected near {self.pier_label(a.get('nearest_pier_m'))} since event "

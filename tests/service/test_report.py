@@ -217,3 +217,56 @@ def test_report_command(dataset_dir: Path, tmp_path: Path) -> None:
             bad = runner.invoke(app, ["report", *args])
             assert bad.exit_code == 2 and isinstance(bad.exception, SystemExit), bad.output
             assert f"cannot write {where}" in bad.output and why in bad.output
+
+
+def _verdict_data(si: list[float], limit: list[float | None], alarms: list[dict[str, Any]]) -> Any:
+    from service.report import ReportData, Series
+
+    s = Series(
+        batch_size=5,
+        sequence=list(range(10, 10 + len(si))),
+        si=si,
+        limit=limit,
+        location_m=[40.0] * len(si),
+    )
+    return ReportData(
+        bridge_id="b",
+        name="b",
+        length_m=120.0,
+        pier_positions_m=[20.0, 40.0],
+        baseline_events=9,
+        indicator="paper",
+        events_processed=9 + len(si),
+        source="test",
+        series={5: s},
+        alarms=alarms,
+        baseline={"bridge_start_m": 0.0},
+        delta=None,
+    )
+
+
+def test_the_verdict_never_says_in_control_while_a_chart_is_above_its_limit() -> None:
+    """An alarm resolved while its chart is still out of control leaves no open alarm; the
+    verdict says the chart is out of control instead of "every chart in control"."""
+    resolved = [
+        {
+            "raised_at_sequence": 11,
+            "status": "resolved",
+            "batch_size": 5,
+            "chart": "moving",
+            "nearest_pier_m": 40.0,
+        }
+    ]
+    above = _verdict_data([1.0, 4000.0, 4200.0], [360.0] * 3, resolved)
+    assert above.verdict() == (
+        "No open alarm after 12 events, but 1 chart is out of control now (batches of 5, "
+        "moving chart): an alarm was resolved while its chart was still above the limit."
+    )
+    back = _verdict_data([1.0, 4000.0, 100.0], [360.0] * 3, resolved)
+    assert back.verdict() == "No open alarm after 12 events: every chart in control."
+    firing = [{**resolved[0], "status": "firing"}]
+    assert (
+        _verdict_data([1.0, 4000.0], [360.0] * 2, firing)
+        .verdict()
+        .startswith("Scour suspected near pier 2 (40 m) since event 11")
+    )

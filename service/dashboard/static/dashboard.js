@@ -9,7 +9,7 @@
   const PAGE = body.dataset.page;
   const REFRESH_MS = 4000;
   const charts = {};          // name -> uPlot (exposed for tests)
-  window.scourwatch = { charts: charts, bridgeStateText: bridgeStateText };
+  window.scourwatch = { charts: charts, bridgeStateText: bridgeStateText, verdictOf: verdictOf };
 
   // ------------------------------------------------------------------ helpers
   async function api(path, opts) {
@@ -80,6 +80,52 @@
     }
     if (doc.last_error) text += "; " + doc.last_error;
     return text;
+  }
+
+  // The charts of the alarm-driving indicator whose newest S.I. is above its limit, from the
+  // status document's `latest` ("batches of 20, moving chart").
+  function chartsOutOfControl(doc) {
+    const indicator = (doc.engine_config && doc.engine_config.indicator) || "improved";
+    return (doc.latest || [])
+      .filter(p => p.indicator === indicator && p.limit !== null && p.limit !== undefined &&
+                   p.si > p.limit)
+      .sort((x, y) => x.batch_size - y.batch_size || (x.chart < y.chart ? -1 : 1))
+      .map(p => "batches of " + p.batch_size + ", " + p.chart + " chart");
+  }
+
+  // The banner of a bridge page: {className, text} from the status document, its open
+  // (unresolved) alarms and the pier positions. "Every chart is in control" only when it is:
+  // an alarm resolved while its chart is still out of control leaves no open alarm, and the
+  // banner says so instead.
+  function verdictOf(doc, openAlarms, piers) {
+    if (openAlarms.length) {
+      const first = openAlarms.reduce(
+        (x, y) => x.raised_at_sequence <= y.raised_at_sequence ? x : y);
+      return { className: "verdict alarm",
+               text: "Scour suspected near " + pierName(piers, first.nearest_pier_m) +
+                 " since event " + first.raised_at_sequence + " (" + openAlarms.length +
+                 " open alarm" + (openAlarms.length > 1 ? "s" : "") + ")" };
+    }
+    if (doc.last_error) {
+      return { className: "verdict waiting", text: "Processing halted: " + doc.last_error };
+    }
+    if (doc.baseline_state !== "established") {
+      return { className: "verdict waiting",
+               text: "Collecting the healthy baseline: " +
+                 Math.min(doc.processed_through_sequence, doc.baseline_events) + " of " +
+                 doc.baseline_events + " events" };
+    }
+    const out = chartsOutOfControl(doc);
+    if (out.length) {
+      return { className: "verdict alarm",
+               text: "No open alarm, but " + out.length + (out.length > 1 ? " charts are" :
+                 " chart is") + " out of control now (" + out.join("; ") + "): an alarm " +
+                 "was resolved while its chart was still above the limit" };
+    }
+    const blind = (doc.charts_that_cannot_alarm || []).length;
+    return { className: "verdict",
+             text: blind ? "No open alarm; " + blind + " of the charts can never alarm (see below)"
+                         : "No open alarm: every chart is in control" };
   }
 
   document.getElementById("logout").addEventListener("click", async () => {
@@ -496,27 +542,9 @@
     function verdict(doc) {
       const v = document.getElementById("verdict");
       const open = [...alarms.values()].filter(a => a.status !== "resolved");
-      if (open.length) {
-        const first = open.reduce((x, y) => x.raised_at_sequence <= y.raised_at_sequence ? x : y);
-        v.className = "verdict alarm";
-        v.textContent = "Scour suspected near " + pierName(state.piers, first.nearest_pier_m) +
-          " since event " + first.raised_at_sequence + " (" + open.length + " open alarm" +
-          (open.length > 1 ? "s" : "") + ")";
-      } else if (doc.last_error) {
-        v.className = "verdict waiting";
-        v.textContent = "Processing halted: " + doc.last_error;
-      } else if (doc.baseline_state !== "established") {
-        v.className = "verdict waiting";
-        v.textContent = "Collecting the healthy baseline: " +
-          Math.min(doc.processed_through_sequence, doc.baseline_events) + " of " +
-          doc.baseline_events + " events";
-      } else {
-        v.className = "verdict";
-        const blind = (doc.charts_that_cannot_alarm || []).length;
-        v.textContent = blind
-          ? "No open alarm; " + blind + " of the charts can never alarm (see below)"
-          : "No open alarm: every chart is in control";
-      }
+      const out = verdictOf(doc, open, state.piers);
+      v.className = out.className;
+      v.textContent = out.text;
       document.getElementById("bridge-state").textContent = bridgeStateText(doc);
     }
 

@@ -25,12 +25,16 @@ const sandbox = { document: { body: { dataset: {} }, getElementById: stub },
 vm.createContext(sandbox);
 vm.runInContext(fs.readFileSync(process.argv[process.argv.length - 1], "utf8"), sandbox);
 const docs = JSON.parse(fs.readFileSync(0, "utf8"));
-process.stdout.write(JSON.stringify(docs.map(d => sandbox.window.scourwatch.bridgeStateText(d))));
+const sw = sandbox.window.scourwatch;
+process.stdout.write(JSON.stringify(docs.map(d => d.verdict_of
+  ? sw.verdictOf(d.verdict_of.doc, d.verdict_of.open, d.verdict_of.piers)
+  : sw.bridgeStateText(d))));
 """
 
 
-def bridge_state_texts(docs: list[dict[str, Any]]) -> list[str]:
-    """``bridgeStateText(doc)`` of dashboard.js for each bridge status document."""
+def _run_js(docs: list[dict[str, Any]]) -> list[Any]:
+    """``bridgeStateText(doc)`` of dashboard.js for each bridge status document, or
+    ``verdictOf(doc, open, piers)`` for an entry ``{"verdict_of": {"doc", "open", "piers"}}``."""
     if NODE is None:
         pytest.skip("node is not installed: the dashboard's text helpers are not tested")
     proc = subprocess.run(
@@ -42,7 +46,13 @@ def bridge_state_texts(docs: list[dict[str, Any]]) -> list[str]:
         check=False,
     )
     assert proc.returncode == 0, proc.stderr
-    texts: list[str] = json.loads(proc.stdout)
+    out: list[Any] = json.loads(proc.stdout)
+    return out
+
+
+def bridge_state_texts(docs: list[dict[str, Any]]) -> list[str]:
+    """``bridgeStateText(doc)`` of dashboard.js for each bridge status document."""
+    texts: list[str] = _run_js(docs)
     return texts
 
 
@@ -111,3 +121,45 @@ def test_charts_that_can_never_alarm_are_stated() -> None:
     )
     assert "; 2 charts can never alarm" in two and "(improved/5/ewma, improved/5/moving)" in two
     assert older == "30 events stored, 30 processed"
+
+
+def _latest(si: float, limit: float | None, *, indicator: str = "improved") -> dict[str, Any]:
+    return {
+        "batch_size": 20,
+        "indicator": indicator,
+        "chart": "moving",
+        "sequence": 300,
+        "si": si,
+        "limit": limit,
+        "location_m": 40.0,
+    }
+
+
+def test_the_banner_never_says_in_control_while_a_chart_is_above_its_limit() -> None:
+    """An alarm resolved while its chart is still out of control leaves no open alarm: the
+    banner says the chart is out of control, not "every chart is in control"."""
+    est = {"baseline_state": "established", "last_error": None, "engine_config": {}}
+    alarm = {"raised_at_sequence": 250, "nearest_pier_m": 40.0}
+    cases = [
+        {"doc": {**est, "latest": [_latest(12.0, 5.0)]}, "open": [], "piers": [20, 40]},
+        {"doc": {**est, "latest": [_latest(3.0, 5.0)]}, "open": [], "piers": [20, 40]},
+        # the paper indicator above its limit does not count when the improved one drives
+        {
+            "doc": {**est, "latest": [_latest(12.0, 5.0, indicator="paper")]},
+            "open": [],
+            "piers": [],
+        },
+        {"doc": {**est, "latest": [_latest(12.0, 5.0)]}, "open": [alarm], "piers": [20, 40]},
+    ]
+    out = _run_js([{"verdict_of": c} for c in cases])
+    assert out[0] == {
+        "className": "verdict alarm",
+        "text": "No open alarm, but 1 chart is out of control now (batches of 20, moving "
+        "chart): an alarm was resolved while its chart was still above the limit",
+    }
+    assert (
+        out[1]
+        == out[2]
+        == {"className": "verdict", "text": "No open alarm: every chart is in control"}
+    )
+    assert out[3]["text"] == "Scour suspected near pier 2 (40 m) since event 250 (1 open alarm)"
