@@ -296,6 +296,20 @@ def events_from(
     ).all()
 
 
+def pending_event_metadata(
+    *, session: Session, bridge_id: str, after_sequence: int
+) -> Sequence[Any]:
+    """``(sequence, event_id, sample_rate_hz, speed_m_s, n_samples)`` of the stored events
+    after ``after_sequence`` (not processed yet), in order; no samples are loaded."""
+    return session.execute(
+        select(
+            Event.sequence, Event.event_id, Event.sample_rate_hz, Event.speed_m_s, Event.n_samples
+        )
+        .where(Event.bridge_id == bridge_id, Event.sequence > after_sequence)
+        .order_by(Event.sequence)
+    ).all()
+
+
 def earliest_received_after(
     *, session: Session, bridge_id: str, sequence: int
 ) -> dt.datetime | None:

@@ -170,6 +170,34 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
     )
 
 
+def _refuse_stranding(session: Session, bridge: Bridge, processed: int) -> None:
+    """Refuse (409, rolling the registration back) new settings under which the engine would
+    refuse an event already stored and not yet processed: accepted events are never lost to
+    a re-registration."""
+    needs = ingest.EngineNeeds.of(
+        bridge, established=repository.baseline_end(session=session, bridge_id=bridge.id)
+    )
+    for row in repository.pending_event_metadata(
+        session=session, bridge_id=bridge.id, after_sequence=processed
+    ):
+        refusal = ingest.stored_event_refusal(
+            sequence=int(row.sequence),
+            sample_rate_hz=float(row.sample_rate_hz),
+            speed_m_s=float(row.speed_m_s),
+            n_samples=int(row.n_samples),
+            bridge=bridge,
+            needs=needs,
+        )
+        if refusal is not None:
+            field, why = refusal
+            raise ConflictError(
+                f"bridge '{bridge.id}': with these settings the engine would refuse the stored "
+                f"event '{row.event_id}' (sequence {row.sequence}, not processed yet): {field}: "
+                f"{why}; keep settings that suit the stored events, or register a new bridge id",
+                errors=[{"field": "body", "message": f"stored event {row.sequence}: {field}"}],
+            )
+
+
 def _put_bridge(db: Database, bridge_id: str, body: BridgeIn) -> tuple[BridgeOut, bool]:
     values: dict[str, Any] = {"baseline_events": body.baseline_events}
     for name in _ENGINE_FIELDS:
@@ -229,6 +257,8 @@ def _put_bridge(db: Database, bridge_id: str, body: BridgeIn) -> tuple[BridgeOut
             engine_config=config,
             bridge_start_m=body.bridge_start_m,
         )
+        if changed and existing is not None:
+            _refuse_stranding(session, bridge, proc.processed_through_sequence if proc else 0)
         if changed and proc is not None and proc.last_error is not None:
             proc.last_error = None  # a new registration: processing resumes
             proc.updated_at = repository.utcnow()

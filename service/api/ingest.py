@@ -260,10 +260,24 @@ def parse_bulk(body: bytes, *, ndjson: bool, max_events: int) -> list[WireEvent 
     return [_validate_item(item) for item in items]
 
 
-def _too_short(n: int, *, event: WireEvent, bridge: Bridge, needs: EngineNeeds) -> str | None:
-    """Why a record of ``n`` samples is too short for the bridge's engine, or None."""
-    fs, v = event.sample_rate_hz, event.speed_m_s
-    if needs.established is not None and event.sequence > needs.established[0]:
+def _rate_too_low(fs: float, needs: EngineNeeds) -> str | None:
+    """Why ``fs`` [Hz] is below what the bridge's engine accepts, or None."""
+    if needs.min_sample_rate_hz is None or fs >= needs.min_sample_rate_hz:
+        return None
+    assert needs.config is not None
+    return (
+        f"{fs:g} Hz is too low for this bridge's engine settings (f_max_hz "
+        f"{needs.config.f_max_hz:g} Hz, wavelet {needs.config.wavelet}): it needs at "
+        f"least {_round_up(needs.min_sample_rate_hz, 0.1):.1f} Hz"
+    )
+
+
+def _too_short(
+    n: int, *, fs: float, v: float, sequence: int, bridge: Bridge, needs: EngineNeeds
+) -> str | None:
+    """Why a record of ``n`` samples at ``fs`` [Hz] and ``v`` [m/s] is too short for the
+    bridge's engine, or None."""
+    if needs.established is not None and sequence > needs.established[0]:
         # after the baseline the engine maps every record onto the established bridge: it
         # refuses one that stops short of the bridge end (Engine._validate, the same test)
         end_m = needs.established[1]
@@ -320,6 +334,29 @@ def _too_short(n: int, *, event: WireEvent, bridge: Bridge, needs: EngineNeeds) 
     )
 
 
+def stored_event_refusal(
+    *,
+    sequence: int,
+    sample_rate_hz: float,
+    speed_m_s: float,
+    n_samples: int,
+    bridge: Bridge,
+    needs: EngineNeeds,
+) -> tuple[str, str] | None:
+    """``(field, why)`` when the engine of ``bridge`` (as registered now) would refuse a stored
+    event with this metadata, else None: the checks of :func:`prepare` that depend on the
+    registration (a re-registration must not strand events already accepted)."""
+    low = _rate_too_low(sample_rate_hz, needs)
+    if low is not None:
+        return "sample_rate_hz", low
+    short = _too_short(
+        n_samples, fs=sample_rate_hz, v=speed_m_s, sequence=sequence, bridge=bridge, needs=needs
+    )
+    if short is not None:
+        return "accel_m_s2", short
+    return None
+
+
 def prepare(
     event: WireEvent, *, bridge: Bridge, settings: Settings, needs: EngineNeeds | None = None
 ) -> Prepared:
@@ -328,16 +365,9 @@ def prepare(
     needs = EngineNeeds.of(bridge) if needs is None else needs
     errors: list[dict[str, str]] = []
     fs = event.sample_rate_hz
-    if needs.min_sample_rate_hz is not None and fs < needs.min_sample_rate_hz:
-        assert needs.config is not None
-        errors.append(
-            {
-                "field": "sample_rate_hz",
-                "message": f"{fs:g} Hz is too low for this bridge's engine settings (f_max_hz "
-                f"{needs.config.f_max_hz:g} Hz, wavelet {needs.config.wavelet}): it needs at "
-                f"least {_round_up(needs.min_sample_rate_hz, 0.1):.1f} Hz",
-            }
-        )
+    low = _rate_too_low(fs, needs)
+    if low is not None:
+        errors.append({"field": "sample_rate_hz", "message": low})
     elif fs > settings.max_sample_rate_hz:
         errors.append(
             {
@@ -362,7 +392,14 @@ def prepare(
             }
         )
     elif not errors:
-        short = _too_short(n, event=event, bridge=bridge, needs=needs)
+        short = _too_short(
+            n,
+            fs=event.sample_rate_hz,
+            v=event.speed_m_s,
+            sequence=event.sequence,
+            bridge=bridge,
+            needs=needs,
+        )
         if short is not None:
             errors.append({"field": "accel_m_s2", "message": short})
     accel = np.asarray(event.accel_m_s2, dtype=np.float64)

@@ -1,0 +1,69 @@
+"""A re-registration must not strand events already accepted: new settings under which the
+engine would refuse a stored, not yet processed event are refused (409) and change nothing."""
+
+from __future__ import annotations
+
+import pytest
+from api_support import BRIDGE, Api, make_event
+
+pytestmark = pytest.mark.anyio
+
+SMALL = {**BRIDGE, "baseline_events": 3, "indicator": "paper"}
+
+
+async def _registered_with_a_pending_event(api: Api) -> dict[str, object]:
+    r = await api.client.put("/v1/bridges/c1", json=SMALL, headers=api.auth())
+    assert r.status_code == 201, r.text
+    # sequence 1 has not arrived: sequence 2 is stored and waits
+    r = await api.client.post(
+        "/v1/bridges/c1/events", json=make_event(2, bridge_id="c1"), headers=api.auth("ingest")
+    )
+    assert r.status_code == 201, r.text
+    before: dict[str, object] = await api.status("c1")
+    assert before["processed_through_sequence"] == 0 and before["events_stored"] == 1
+    return before
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        # 400 Hz records; f_max_hz 100 Hz needs about 423 Hz
+        ({"f_max_hz": 100.0}, "sample_rate_hz"),
+        # 240 m records cannot hold a 240 m bridge and the margins to estimate its ends
+        (
+            {"spans_m": [40.0] * 6, "pier_positions_m": [40.0, 80.0, 120.0, 160.0, 200.0]},
+            "accel_m_s2",
+        ),
+    ],
+)
+async def test_settings_that_would_refuse_a_stored_event_are_refused(
+    api: Api, change: dict[str, object], field: str
+) -> None:
+    before = await _registered_with_a_pending_event(api)
+    stored = api.stored_state()
+    r = await api.client.put("/v1/bridges/c1", json={**SMALL, **change}, headers=api.auth())
+    assert r.status_code == 409, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    detail = r.json()["detail"]
+    assert "stored event 'c1-000002' (sequence 2, not processed yet)" in detail, detail
+    assert f"{field}:" in detail
+    # nothing changed: the registration and the stored events are as before
+    assert await api.status("c1") == before
+    assert api.stored_state() == stored
+    # then sequence 1 arrives and both are processed under the kept settings
+    r = await api.client.post(
+        "/v1/bridges/c1/events", json=make_event(1, bridge_id="c1"), headers=api.auth("ingest")
+    )
+    assert r.status_code == 201, r.text
+    api.process("c1")
+    status = await api.status("c1")
+    assert status["processed_through_sequence"] == 2 and status["lost_sequences"] == []
+
+
+async def test_settings_that_suit_the_stored_events_are_taken(api: Api) -> None:
+    await _registered_with_a_pending_event(api)
+    r = await api.client.put(
+        "/v1/bridges/c1", json={**SMALL, "f_max_hz": 12.0, "name": "renamed"}, headers=api.auth()
+    )
+    assert r.status_code == 200, r.text
+    assert r.json()["name"] == "renamed" and r.json()["engine_config"]["f_max_hz"] == 12.0
