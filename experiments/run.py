@@ -523,6 +523,89 @@ def _line_row(seed: int, *, jitter: bool) -> tuple[str, float | None]:
     )
 
 
+#: baseline sizes of §7c (the first N of each line's 200 events)
+SMALL_BASELINE_SIZES = (10, 25, 50, 100, 200)
+
+
+def small_baseline_section() -> list[str]:
+    """§7c: the sleeper-line estimate of the bridge start from the first N baseline events of
+    every line, and what its fit R² says about it (``track_line.CONFIDENT_FIT_R2``)."""
+    from experiments.lines import HELD_OUT_SEEDS, SECOND_HELD_OUT_SEEDS, SEEDS, line_dataset
+    from service.detection.track_line import CONFIDENT_FIT_R2, estimate_bridge_ends_track_line
+
+    groups = {
+        "development (1–8)": SEEDS,
+        "held out (9–40)": HELD_OUT_SEEDS + SECOND_HELD_OUT_SEEDS,
+    }
+    # (group, N) -> [(error [m] or None when no line is found, R²)]
+    found: dict[tuple[str, int], list[tuple[float | None, float]]] = {}
+    for group, seeds in groups.items():
+        for seed in seeds:
+            d, a = line_dataset(seed)
+            truth = float(read_answer(a)["bridge_start_m"])
+            length = float(read_answer(a)["bridge_length_m"])
+            records = []
+            for ev in iter_events(d):
+                e = event_input(ev)
+                records.append(
+                    (e.sample_rate_hz, e.speed_m_s, np.asarray(e.accel_m_s2, dtype=np.float64))
+                )
+            for n in SMALL_BASELINE_SIZES:
+                line = estimate_bridge_ends_track_line(records[:n], length_m=length)
+                found.setdefault((group, n), []).append(
+                    (None, math.nan) if line is None else (line.start_m - truth, line.fit_r2)
+                )
+    rows = [
+        "### 7c. Small baselines: how many events the blind bridge ends need",
+        "",
+        "The sleeper-line estimate (the engine's, §3a of docs/algorithms.md) from the first N "
+        "of each line's 200 healthy events. Below about 50 events the line is too weak against "
+        "the rail profile and the noise, and the fit can lock on a wrong place tens of metres "
+        "off; its R² then stays low, so the service flags an estimate whose R² is below "
+        f"{CONFIDENT_FIT_R2:g} (`bridge_ends.warning` in the bridge status; the threshold was "
+        "set on the blind test's line and the development lines, before the held-out lines "
+        "were run):",
+        "",
+        "| lines | N | estimates | line found | within 1 m | within 3 m | median abs. error [m] "
+        "| largest abs. error [m] | median R² |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for (group, n), res in found.items():
+        errs = np.array([abs(e) for e, _ in res if e is not None])
+        r2 = np.array([r for e, r in res if e is not None])
+        rows.append(
+            f"| {group} | {n} | {len(res)} | {errs.size} | {int(np.sum(errs <= 1.0))} | "
+            f"{int(np.sum(errs <= 3.0))} | "
+            + (
+                f"{np.median(errs):.2f} | {errs.max():.2f} | {np.median(r2):.2f} |"
+                if errs.size
+                else "– | – | – |"
+            )
+        )
+    rows += [
+        "",
+        f"Split by the fit's R² (every N; estimates with R² ≥ {CONFIDENT_FIT_R2:g} are not "
+        "flagged):",
+        "",
+        "| lines | R² | estimates | within 1 m | within 3 m | largest abs. error [m] |",
+        "| --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for group in groups:
+        pooled = [
+            (abs(e), r) for n in SMALL_BASELINE_SIZES for e, r in found[(group, n)] if e is not None
+        ]
+        for label, keep in (
+            (f"≥ {CONFIDENT_FIT_R2:g}", lambda r: r >= CONFIDENT_FIT_R2),
+            (f"< {CONFIDENT_FIT_R2:g} (flagged)", lambda r: r < CONFIDENT_FIT_R2),
+        ):
+            errs = np.array([e for e, r in pooled if keep(r)])
+            rows.append(
+                f"| {group} | {label} | {errs.size} | {int(np.sum(errs <= 1.0))} | "
+                f"{int(np.sum(errs <= 3.0))} | " + (f"{errs.max():.2f} |" if errs.size else "– |")
+            )
+    return [*rows, ""]
+
+
 NOISE_LEVELS = (0.0, 0.01, 0.02, 0.05)
 NOISE_DRAWS = 5
 #: baseline sizes of §7b's second table (the paper's 5 % noise)
@@ -1001,6 +1084,7 @@ def main(argv: list[str] | None = None) -> None:
         ("§5.3 grid", grid),
         ("other lines", lambda: [] if args.skip_lines else lines_section()),
         ("noise", lambda: [] if args.skip_lines else noise_section()),
+        ("small baselines", lambda: [] if args.skip_lines else small_baseline_section()),
     ]
     with Progress(
         TextColumn("{task.description}"),

@@ -308,6 +308,19 @@ class BridgeEnds(BaseModel):
     method: Literal["given", "estimated"] = Field(
         description="given: the registered bridge_start_m; estimated: from the baseline."
     )
+    estimator: str | None = Field(
+        default=None,
+        description="For estimated ends: track-line (the sleeper-passing line) or moduli-box "
+        "(its fallback); null when given.",
+    )
+    fit_r2: float | None = Field(
+        default=None, description="The sleeper line's box-fit R² (track-line only)."
+    )
+    warning: str | None = Field(
+        default=None,
+        description="Why estimated ends may be far off (a poor sleeper-line fit, e.g. from too "
+        "few baseline events, or the moduli-box fallback), else null.",
+    )
 
 
 class LatestIndicator(BaseModel):

@@ -21,6 +21,7 @@ from service.api.body import (
 from service.api.queries import Chart, computed_batch_size
 from service.auth import Principal, require_admin, require_ingest, require_read
 from service.detection.pipeline import EngineConfig
+from service.detection.track_line import CONFIDENT_FIT_R2
 from service.errors import (
     ConflictError,
     InvalidContentError,
@@ -94,13 +95,36 @@ def ends_method(bridge: Bridge) -> Literal["given", "estimated"]:
     return "given" if bridge.bridge_start_m is not None else "estimated"
 
 
-def _ends(bridge: Bridge, baseline: Baseline | None) -> BridgeEnds | None:
+def _ends(session: Session, bridge: Bridge, baseline: Baseline | None) -> BridgeEnds | None:
     if baseline is None:
         return None
+    data = repository.get_provenance(session=session, provenance_id=baseline.provenance_id) or {}
+    estimator = data.get("bridge_ends_estimator")
+    r2 = data.get("track_line_fit_r2")
+    fit_r2 = float(r2) if isinstance(r2, int | float) else None
+    warning = None
+    if data.get("bridge_ends_method") == "estimated":
+        if estimator == "moduli-box":
+            warning = (
+                "the sleeper-passing line was not found in the baseline records, so the ends "
+                "come from the moduli box fit, which is metres to tens of metres off on our "
+                "simulated lines (docs/results.md §7): give bridge_start_m (a new bridge id)"
+            )
+        elif fit_r2 is not None and fit_r2 < CONFIDENT_FIT_R2:
+            warning = (
+                f"the sleeper line fits the baseline poorly (R² {fit_r2:.2f} < "
+                f"{CONFIDENT_FIT_R2:g}), as with too few baseline events "
+                f"({bridge.baseline_events} here): such estimates were tens of metres off on "
+                "our simulated lines (docs/results.md §7c); give bridge_start_m or use more "
+                "baseline events (a new bridge id)"
+            )
     return BridgeEnds(
         bridge_start_m=baseline.bridge_start_m,
         bridge_end_m=baseline.bridge_end_m,
         method=ends_method(bridge),
+        estimator=estimator if isinstance(estimator, str) else None,
+        fit_r2=fit_r2,
+        warning=warning,
     )
 
 
@@ -148,7 +172,7 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
         ],
         waiting_for_sequence=waiting,
         baseline_state="established" if baseline is not None else "collecting",
-        bridge_ends=_ends(bridge, baseline),
+        bridge_ends=_ends(session, bridge, baseline),
         charts_that_cannot_alarm=_cannot_alarm(session, bridge, baseline),
         latest=[
             LatestIndicator(
@@ -642,7 +666,7 @@ def _baseline(db: Database, bridge_id: str) -> BaselineOut:
             state="established",
             baseline_events=bridge.baseline_events,
             sequence=b.sequence,
-            bridge_ends=_ends(bridge, b),
+            bridge_ends=_ends(session, bridge, b),
             n_frequencies=b.n_frequencies,
             n_positions=b.n_positions,
             frequency_range_hz=[float(f.min()), float(f.max())] if f.size else None,

@@ -1,0 +1,73 @@
+"""Estimated bridge ends say when they may be far off: the sleeper line fits poorly with too
+few baseline events (docs/results.md §7c), and the bridge status carries a warning then."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+from api_support import Api
+
+from service.cli_server import bridge_body, iter_events, read_manifest
+from service.detection.track_line import CONFIDENT_FIT_R2
+from simulator.dataset import write_dataset
+from simulator.scenario import paper_blind_test
+
+pytestmark = pytest.mark.anyio
+
+N_EVENTS = 12
+
+
+@pytest.fixture(scope="module")
+def twelve_events(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, float]:
+    """The blind test's first 12 crossings, all of them the baseline."""
+    root = tmp_path_factory.mktemp("twelve")
+    sc = dataclasses.replace(paper_blind_test(), n_events=N_EVENTS, baseline_events=N_EVENTS)
+    write_dataset(sc, root / "d", root / "a", workers=1)
+    truth = float(json.loads((root / "a" / "answer.json").read_text())["bridge_start_m"])
+    return root / "d", truth
+
+
+async def _status(api: Api, dataset: Path, **registration: Any) -> dict[str, Any]:
+    body = {
+        **bridge_body(read_manifest(dataset)),
+        "batch_sizes": [5],
+        "engine_options": {"calibration_stream_events": 200, "calibration_replicates": 1},
+        **registration,
+    }
+    r = await api.client.put("/v1/bridges/t12", json=body, headers=api.auth())
+    assert r.status_code == 201, r.text
+    events = [
+        {**ev, "bridge_id": "t12"} if "bridge_id" in ev else ev for ev in iter_events(dataset)
+    ]
+    r = await api.client.post(
+        "/v1/bridges/t12/events:bulk", json=events, headers=api.auth("ingest")
+    )
+    assert r.status_code == 200 and r.json()["stored"] == N_EVENTS, r.text
+    api.process("t12")
+    status = await api.status("t12")
+    assert status["baseline_state"] == "established", status
+    return status
+
+
+async def test_a_poor_sleeper_line_fit_is_flagged(
+    api: Api, twelve_events: tuple[Path, float]
+) -> None:
+    dataset, truth = twelve_events
+    ends = (await _status(api, dataset))["bridge_ends"]
+    assert ends["method"] == "estimated" and ends["estimator"] == "track-line", ends
+    # what the warning is for: 12 events put this line's start tens of metres off
+    assert abs(ends["bridge_start_m"] - truth) > 10.0, (ends, truth)
+    assert ends["fit_r2"] < CONFIDENT_FIT_R2
+    assert ends["warning"] is not None and f"R² {ends['fit_r2']:.2f}" in ends["warning"]
+    assert "12 here" in ends["warning"] and "bridge_start_m" in ends["warning"]
+
+
+async def test_given_ends_carry_no_warning(api: Api, twelve_events: tuple[Path, float]) -> None:
+    dataset, truth = twelve_events
+    ends = (await _status(api, dataset, bridge_start_m=truth))["bridge_ends"]
+    assert ends["method"] == "given"
+    assert ends["estimator"] is None and ends["fit_r2"] is None and ends["warning"] is None
