@@ -13,7 +13,7 @@ import json
 from collections.abc import Sequence
 from typing import Any
 
-from sqlalchemy import delete, func, insert, select, update
+from sqlalchemy import Select, delete, func, insert, select, update
 from sqlalchemy.orm import Session, defer
 
 from storage.models import (
@@ -401,20 +401,40 @@ def indicator_series(
     after_sequence: int,
     limit: int,
 ) -> Sequence[IndicatorPoint]:
-    """S.I. points of one batch size (optionally one indicator/chart) after a sequence."""
-    stmt = select(IndicatorPoint).where(
-        IndicatorPoint.bridge_id == bridge_id,
-        IndicatorPoint.batch_size == batch_size,
-        IndicatorPoint.sequence > after_sequence,
-    )
-    if indicator is not None:
-        stmt = stmt.where(IndicatorPoint.indicator == indicator)
-    if chart is not None:
-        stmt = stmt.where(IndicatorPoint.chart == chart)
-    stmt = stmt.order_by(
-        IndicatorPoint.sequence, IndicatorPoint.indicator, IndicatorPoint.chart
-    ).limit(limit)
-    return session.scalars(stmt).all()
+    """One page of S.I. points of one batch size (optionally one indicator/chart) after a
+    sequence, ordered by (sequence, indicator, chart).
+
+    A page never splits a sequence, so that the next page can start after the page's last
+    sequence: it holds at most ``limit`` points, ending at a sequence boundary, except when
+    the first sequence alone has more than ``limit`` points: then it is that whole sequence.
+    """
+
+    def points(stmt: Select[IndicatorPoint]) -> Select[IndicatorPoint]:
+        stmt = stmt.where(
+            IndicatorPoint.bridge_id == bridge_id, IndicatorPoint.batch_size == batch_size
+        )
+        if indicator is not None:
+            stmt = stmt.where(IndicatorPoint.indicator == indicator)
+        if chart is not None:
+            stmt = stmt.where(IndicatorPoint.chart == chart)
+        return stmt.order_by(
+            IndicatorPoint.sequence, IndicatorPoint.indicator, IndicatorPoint.chart
+        )
+
+    rows = session.scalars(
+        points(select(IndicatorPoint).where(IndicatorPoint.sequence > after_sequence)).limit(
+            limit + 1
+        )
+    ).all()
+    if len(rows) <= limit or rows[limit].sequence != rows[limit - 1].sequence:
+        return rows[:limit]  # the rest, or a page that ends at a sequence boundary
+    last = rows[limit - 1].sequence  # split by the limit: leave it to the next page
+    page = [r for r in rows[:limit] if r.sequence != last]
+    if page:
+        return page
+    return session.scalars(
+        points(select(IndicatorPoint).where(IndicatorPoint.sequence == last))
+    ).all()
 
 
 def all_points(*, session: Session, bridge_id: str) -> Sequence[IndicatorPoint]:

@@ -578,7 +578,9 @@ async def get_indicator(
     chart: Annotated[Chart | None, Query()] = None,
     limit: Annotated[int, Query(ge=1, le=100_000)] = 10_000,
 ) -> IndicatorSeries:
-    """(sequence, S.I., location, limit) points after ``after_sequence``, for plots/clients."""
+    """(sequence, S.I., location, limit) points after ``after_sequence``, for plots/clients;
+    a page holds whole sequences only (``next_after_sequence``: its last), at most ``limit``
+    points unless its one sequence alone has more."""
     return await anyio.to_thread.run_sync(
         _indicator, _db(request), bridge_id, batch_size, indicator, chart, after_sequence, limit
     )
