@@ -25,7 +25,7 @@ from service.detection.pipeline import (
     EventResult,
     OpenAlarm,
 )
-from service.scoring import score
+from service.scoring import AnswerError, score, validate_answer
 
 
 def geometry_from_manifest(manifest: dict[str, Any]) -> BridgeGeometry:
@@ -163,8 +163,25 @@ def analyze_events(
 
 
 def read_answer(answer_dir: str | Path) -> dict[str, Any]:
-    """``answer.json`` of an answer directory."""
-    return dict(json.loads((Path(answer_dir) / "answer.json").read_text(encoding="utf-8")))
+    """``answer.json`` of an answer directory.
+
+    Raises
+    ------
+    service.scoring.AnswerError
+        Not readable, not JSON, or not a valid answer key (the message names the file and the
+        field).
+    """
+    path = Path(answer_dir) / "answer.json"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise AnswerError(f"{path}: cannot read it ({exc.strerror or exc})", field="body") from None
+    except ValueError as exc:  # also UnicodeDecodeError
+        raise AnswerError(f"{path}: not valid JSON ({exc})", field="body") from None
+    try:
+        return validate_answer(data)
+    except AnswerError as exc:
+        raise AnswerError(f"{path}, {exc}", field=exc.field) from None
 
 
 def config_from_manifest(manifest: dict[str, Any], **overrides: Any) -> EngineConfig:

@@ -12,6 +12,7 @@ from service.cli_paths import output_file_problem
 from service.dataset import DatasetError, read_manifest
 from service.detection.errors import DetectionInputError
 from service.progress import progress_bar
+from service.scoring import AnswerError
 
 #: what ``--plot`` can write (matplotlib picks the format by the suffix)
 PLOT_SUFFIXES = (".png", ".svg", ".pdf")
@@ -91,12 +92,17 @@ def analyze(
         if answer_dir is not None and not (answer_dir / "answer.json").is_file():
             typer.echo(f"{answer_dir / 'answer.json'}: answer file is missing", err=True)
             raise typer.Exit(2)
+        if answer_dir is not None:
+            read_answer(answer_dir)  # a bad answer key is named before the analysis
         with progress_bar("events", quiet=quiet, transient=True) as bar:
             result = analyze_dataset(
                 dataset_dir, answer_dir=answer_dir, config=config, progress=bar.advance
             )
     except DatasetError as exc:
         typer.echo(f"bad dataset: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    except AnswerError as exc:
+        typer.echo(f"bad answer key: {exc}", err=True)
         raise typer.Exit(2) from exc
     except DetectionInputError as exc:
         if exc.field == "bridge_start_m":

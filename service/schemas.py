@@ -185,6 +185,52 @@ class WireEvent(BaseModel):
     )
 
 
+ANSWER_FORMAT = "scour-events-answer/1"
+
+
+class AnswerEvent(BaseModel):
+    """The truth about one event in an answer key (``events[]`` of ``answer.json``)."""
+
+    model_config = ConfigDict(strict=True, extra="ignore", frozen=True)
+
+    sequence: int = Field(ge=1, le=MAX_SEQUENCE)
+    speed_m_s: PositiveLength
+    body_mass_kg: PositiveLength
+    body_inertia_kg_m2: FiniteFloat | None
+    trigger_offset_s: FiniteFloat
+    scoured: bool
+
+
+class AnswerKey(BaseModel):
+    """The answer key ``answer.json`` (``scour-events-answer/1``, see docs/wire-format.md and
+    docs/schemas/scour-events-1.answer.schema.json): the body of ``POST …/score`` and what
+    ``scourwatch analyze --answer-dir`` reads.
+
+    Strict JSON types, as for events (no strings for numbers, no booleans for integers, finite
+    numbers); the fields the simulator adds besides the schema's (``model``, ``scenario``, …)
+    are allowed and not checked."""
+
+    model_config = ConfigDict(strict=True, extra="ignore", frozen=True)
+
+    format: Literal["scour-events-answer/1"]
+    seed: int = Field(ge=0)
+    onset_sequence: int | None = Field(
+        ge=1, le=MAX_SEQUENCE, description="First scoured event; null: none is scoured."
+    )
+    pier_position_m: FiniteFloat | None = Field(
+        description="Scoured pier from the bridge start; null if none. [m]"
+    )
+    severity: float = Field(ge=0, lt=1, allow_inf_nan=False)
+    bridge_start_m: FiniteFloat = Field(
+        description="From the nominal recording start to the bridge start. [m]"
+    )
+    bridge_length_m: PositiveLength
+    approach_m: PositiveLength
+    exit_m: PositiveLength
+    note: str | None = None
+    events: list[AnswerEvent]
+
+
 def _json_type(annotation: Any) -> Any:
     """The strict JSON type of an EngineConfig annotation: a tuple is a JSON list, a float a
     finite number (an integer is one too)."""

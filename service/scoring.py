@@ -14,13 +14,42 @@
     estimate minus the true ``bridge_start_m`` [m] (when both are known).
 
 ``alarms`` are the raised alarms, as mappings (the ``--json`` shape: ``raised_at_sequence``,
-``location_m``, …) or objects with those attributes (``AlarmChange``).
+``location_m``, …) or objects with those attributes (``AlarmChange``); ``answer`` an answer key
+checked by :func:`validate_answer` (``POST …/score`` checks it with the same model).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from typing import Any
+
+from pydantic import ValidationError
+
+from service.errors import field_path
+from service.schemas import AnswerKey
+
+
+class AnswerError(ValueError):
+    """An answer key that is not a valid ``scour-events-answer/1``; ``field`` names the first
+    bad field (``body`` when it is not a JSON object)."""
+
+    def __init__(self, message: str, *, field: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+def validate_answer(data: Any) -> dict[str, Any]:
+    """``data`` (a decoded ``answer.json``) if it is a valid answer key, else
+    :class:`AnswerError` naming the first bad field (strict JSON types, see
+    :class:`service.schemas.AnswerKey`)."""
+    try:
+        AnswerKey.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors(include_input=False)[0]
+        field = field_path(first["loc"])
+        message = "expected a JSON object" if first["type"] == "model_type" else first["msg"]
+        raise AnswerError(f"field '{field}': {message}", field=field) from None
+    return dict(data)
 
 
 def _get(alarm: Any, key: str) -> Any:

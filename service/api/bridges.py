@@ -31,6 +31,7 @@ from service.metrics import Metrics
 from service.processing import alarm_document, engine_config_kwargs
 from service.schemas import (
     BRIDGE_ID_PATTERN,
+    AnswerKey,
     BaselineOut,
     BridgeEnds,
     BridgeIn,
@@ -640,7 +641,7 @@ async def get_baseline(
     return await anyio.to_thread.run_sync(_baseline, _db(request), bridge_id)
 
 
-def _score(db: Database, bridge_id: str, answer: dict[str, Any]) -> dict[str, Any]:
+def _score(db: Database, bridge_id: str, answer: AnswerKey) -> dict[str, Any]:
     from service.scoring import score
 
     with db.read() as session:
@@ -661,7 +662,7 @@ def _score(db: Database, bridge_id: str, answer: dict[str, Any]) -> dict[str, An
         proc = repository.get_processing(session=session, bridge_id=bridge_id)
     result = score(
         alarms,
-        answer,
+        answer.model_dump(exclude={"events"}),
         bridge_start_m_estimate=None if baseline is None else baseline.bridge_start_m,
     )
     result["alarms"] = len(alarms)
@@ -676,17 +677,13 @@ def _score(db: Database, bridge_id: str, answer: dict[str, Any]) -> dict[str, An
 )
 async def score_bridge(
     bridge_id: BridgeId,
-    answer: dict[str, Any],
+    answer: AnswerKey,
     request: Request,
     _p: Annotated[Principal, Depends(require_read)],
     _json: Annotated[None, Depends(json_body)],
 ) -> dict[str, Any]:
     """``scourwatch analyze --answer-dir`` semantics (``service.scoring.score``) over the
     alarms this service raised: detected, delay, location error, false alarms, bridge-start
-    error. The body is the simulator's ``answer.json``."""
-    if answer.get("format") != "scour-events-answer/1":
-        raise InvalidContentError(
-            "the body must be an answer.json (format scour-events-answer/1)",
-            errors=[{"field": "format", "message": "expected 'scour-events-answer/1'"}],
-        )
+    error. The body is the simulator's ``answer.json``, checked with strict JSON types (422
+    naming the field)."""
     return await anyio.to_thread.run_sync(_score, _db(request), bridge_id, answer)

@@ -197,3 +197,44 @@ def test_an_unwritable_plot_path_is_refused_before_the_analysis(
     assert result.exit_code == 2, result.output
     assert isinstance(result.exception, SystemExit)
     assert "--plot" in result.stderr and message in result.stderr
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"onset_sequence": "abc"}, "field 'onset_sequence'"),
+        ({"onset_sequence": "25"}, "field 'onset_sequence'"),
+        ({"bridge_start_m": {}}, "field 'bridge_start_m'"),
+        ({"pier_position_m": "x"}, "field 'pier_position_m'"),
+        (None, "not valid JSON"),
+    ],
+)
+def test_a_bad_answer_key_is_named_before_the_analysis(
+    small_dataset: tuple[Path, Path],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    change: dict[str, object] | None,
+    message: str,
+) -> None:
+    """A bad answer.json is a clear error and exit status 2 (it was a traceback from the
+    scorer, after the analysis), the same check as ``POST …/score``."""
+    import service.analysis
+
+    def must_not_run(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the analysis ran before the answer key was checked")
+
+    monkeypatch.setattr(service.analysis, "analyze_dataset", must_not_run)
+    data, answer = small_dataset
+    bad = tmp_path / "answer"
+    bad.mkdir()
+    text = (answer / "answer.json").read_text()
+    if change is None:
+        text = text[:-20]
+    else:
+        text = json.dumps({**json.loads(text), **change})
+    (bad / "answer.json").write_text(text)
+    result = CliRunner().invoke(build_app(), ["analyze", str(data), "--answer-dir", str(bad)])
+    assert result.exit_code == 2, result.output
+    assert isinstance(result.exception, SystemExit)
+    assert "bad answer key: " in result.stderr and message in result.stderr
+    assert str(bad / "answer.json") in result.stderr

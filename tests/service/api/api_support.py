@@ -24,6 +24,16 @@ BRIDGE = {
     "engine_options": {"calibration_stream_events": 200, "calibration_replicates": 1},
 }
 
+#: an answer key as the simulator writes it (docs/wire-format.md), with one event
+ANSWER: dict[str, Any] = {
+    "format": "scour-events-answer/1", "seed": 1, "model": "quarter-car", "with_track": True,
+    "onset_sequence": 25, "pier_position_m": 40.0, "severity": 0.3, "bridge_start_m": 60.0,
+    "bridge_length_m": 120.0, "approach_m": 60.0, "exit_m": 60.0, "noise_level": 0.02,
+    "sample_rate_hz": 400.0, "scenario": {"n_events": 30},
+    "events": [{"sequence": 1, "speed_m_s": 29.1, "body_mass_kg": 32100.0,
+                "body_inertia_kg_m2": None, "trigger_offset_s": 0.0, "scoured": False}],
+}  # fmt: skip
+
 
 def make_event(
     sequence: int,

@@ -7,7 +7,7 @@ from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 import pytest
-from api_support import Api, make_event
+from api_support import ANSWER, Api, make_event
 
 pytestmark = pytest.mark.anyio
 
@@ -203,7 +203,7 @@ JSON_BODY_ROUTES: list[tuple[str, str, dict[str, Any]]] = [
                                "baseline_events": 10}),
     ("POST", "/v1/alarms/1/ack", {"by": "inspector"}),
     ("POST", "/v1/alarms/1/resolve", {"by": "inspector"}),
-    ("POST", "/v1/bridges/b1/score", {"format": "scour-events-answer/1"}),
+    ("POST", "/v1/bridges/b1/score", ANSWER),
 ]  # fmt: skip
 
 
