@@ -21,7 +21,12 @@ from service.api import alarms, bridges, events, health
 from service.api.alarms import FeedNotifier
 from service.config import Settings
 from service.dashboard import mount_dashboard
-from service.errors import PayloadTooLargeError, error_response, install_handlers
+from service.errors import (
+    PayloadTooLargeError,
+    UnsupportedMediaTypeError,
+    error_response,
+    install_handlers,
+)
 from service.metrics import Metrics
 from service.processing import ChunkReport, Processor
 from storage import migrate, repository
@@ -208,6 +213,33 @@ class BodyLimitMiddleware:
             await error_response(exc, instance=scope["path"])(scope, receive, send)
 
 
+class ContentEncodingMiddleware:
+    """415 for a body in any ``Content-Encoding`` but ``identity``: the service decodes none
+    (a gzip body was read as malformed JSON). The answer says so (RFC 9110 §15.5.16), with
+    ``Accept-Encoding: identity``."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http":
+            for name, value in scope.get("headers", []):
+                if name != b"content-encoding":
+                    continue
+                codings = [c.strip().lower() for c in value.split(b",")]
+                if all(c in (b"", b"identity") for c in codings):
+                    continue
+                given = value.decode("latin-1")[:40]
+                refused = UnsupportedMediaTypeError(
+                    f"Content-Encoding '{given}' is not supported; send the body uncompressed",
+                    errors=[{"field": "Content-Encoding", "message": "only identity is supported"}],
+                    headers={"Accept-Encoding": "identity"},
+                )
+                await error_response(refused, instance=scope["path"])(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
+
+
 def _record_chunk(metrics: Metrics, report: ChunkReport) -> None:
     """Count and log one committed processing transaction."""
     metrics.events_processed.inc(report.processed)
@@ -333,6 +365,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         limit_bytes=settings.max_other_bytes,
         events_limit_bytes=max(settings.max_bulk_bytes, settings.max_event_bytes),
     )
+    app.add_middleware(ContentEncodingMiddleware)
 
     @app.middleware("http")
     async def _observe(request: Any, call_next: Callable[[Any], Awaitable[Any]]) -> Any:

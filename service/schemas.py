@@ -294,8 +294,8 @@ class BridgeIn(BaseModel):
     f_min_hz: PositiveLength | None = Field(default=None, description="Lowest CWT frequency. [Hz]")
     f_max_hz: PositiveLength | None = Field(default=None, description="Highest CWT frequency. [Hz]")
     f_step_hz: PositiveLength | None = Field(default=None, description="CWT frequency step. [Hz]")
-    wavelet: Text | None = Field(
-        default=None, max_length=40, description="PyWavelets name, e.g. cmor1.0-1.5."
+    wavelet: Annotated[str, Field(max_length=40), AfterValidator(_no_nul)] | None = Field(
+        default=None, description="PyWavelets name, e.g. cmor1.0-1.5."
     )
     indicator: Literal["improved", "paper"] | None = Field(
         default=None, description="The scour indicator that drives the alarms."
@@ -551,8 +551,11 @@ class AlarmAction(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    by: Text | None = Field(default=None, max_length=200, description="Who acts.")
-    comment: Text | None = Field(default=None, max_length=2000)
+    # the length inside the optional type, so that it is checked (and named) as a string's
+    by: Annotated[str, Field(max_length=200), AfterValidator(_no_nul)] | None = Field(
+        default=None, description="Who acts."
+    )
+    comment: Annotated[str, Field(max_length=2000), AfterValidator(_no_nul)] | None = None
 
 
 class Health(BaseModel):

@@ -91,15 +91,17 @@ def _read_feed(db: Database, after: int, bridge_id: str | None, limit: int) -> l
         ]
 
 
-def _parse_cursor(value: str | None) -> int:
+def _parse_cursor(value: str | None, *, field: str = "after") -> int:
+    """A cursor given as ``field`` (the query parameter ``after`` or the ``Last-Event-ID``
+    header), else a 422 naming it."""
     if value is None or value == "":
         return 0
-    if not value.isdigit() or len(value) > 18:
+    if not (value.isascii() and value.isdigit()) or len(value) > 18:
         from service.errors import InvalidContentError
 
         raise InvalidContentError(
-            "the cursor is the next_cursor (or an event id) of an earlier answer",
-            errors=[{"field": "after", "message": "expected a non-negative integer cursor"}],
+            f"{field} is a cursor: the next_cursor (or an event id) of an earlier answer",
+            errors=[{"field": field, "message": "expected a non-negative integer cursor"}],
         )
     return int(value)
 
@@ -124,7 +126,9 @@ async def alarm_feed(
     _p: Annotated[Principal, Depends(require_read)],
     after: Cursor = None,
     bridge_id: BridgeFilter = None,
-    wait_s: Annotated[float, Query(ge=0, le=3600, description="Long-poll up to. [s]")] = 0.0,
+    wait_s: Annotated[
+        float, Query(ge=0, le=3600, allow_inf_nan=False, description="Long-poll up to. [s]")
+    ] = 0.0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> AlarmFeed:
     """Changes (raised, cleared, acknowledged, resolved) in strict cursor order; waits up to
@@ -158,15 +162,21 @@ async def alarm_stream(
     after: Cursor = None,
     bridge_id: BridgeFilter = None,
     close_after_s: Annotated[
-        float | None, Query(gt=0, le=86_400, description="Close the stream after. [s]")
+        float | None,
+        Query(gt=0, le=86_400, allow_inf_nan=False, description="Close the stream after. [s]"),
     ] = None,
-    last_event_id: Annotated[str | None, Header(max_length=18)] = None,
+    # checked by _parse_cursor, which names the header as clients write it
+    last_event_id: Annotated[str | None, Header()] = None,
 ) -> StreamingResponse:
     """``id: CURSOR`` / ``event: raised|cleared|acknowledged|resolved`` / ``data: change``;
     resumes after ``Last-Event-ID``. A comment line is sent every 15 s as a heartbeat."""
     db: Database = request.app.state.db
     notifier: FeedNotifier = request.app.state.notifier
-    cursor = _parse_cursor(last_event_id if last_event_id else after)
+    cursor = (
+        _parse_cursor(last_event_id, field="Last-Event-ID")
+        if last_event_id
+        else _parse_cursor(after)
+    )
     end = None if close_after_s is None else time.monotonic() + close_after_s
 
     async def events() -> AsyncIterator[bytes]:

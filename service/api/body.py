@@ -1,10 +1,16 @@
-"""Reading request bodies with a size limit (also for chunked bodies) and a media-type check."""
+"""Reading request bodies with a size limit (also for chunked bodies), a media-type check and
+the refusal of duplicate object keys."""
 
 from __future__ import annotations
 
+import json
+import re
+from typing import Any
+
+import anyio.to_thread
 from fastapi import Request
 
-from service.errors import PayloadTooLargeError, UnsupportedMediaTypeError
+from service.errors import BadRequestError, PayloadTooLargeError, UnsupportedMediaTypeError
 
 JSON_TYPES = ("application/json",)
 NDJSON_TYPES = ("application/x-ndjson", "application/ndjson", "application/jsonl")
@@ -26,20 +32,142 @@ def require_media_type(request: Request, allowed: tuple[str, ...]) -> str:
     )
 
 
+#: one token of a JSON text for :func:`has_duplicate_key`: what lies before it (no quote, no
+#: brace: numbers, commas, brackets, whitespace, literals), then a string (with the colon that
+#: makes it a key) or a brace, or the end. Every alternative matches wherever the run before it
+#: stops (an unterminated string runs to the end), so a scan is linear even for malformed input.
+_TOKEN = re.compile(rb'[^"{}]*+(?:("[^"\\]*+(?:\\[\s\S]?[^"\\]*+)*+"?)(\s*+:)?|([{}])|\Z)')
+
+
+def _key(token: bytes) -> str:
+    """A key's string (a JSON string token, quotes included), escapes resolved."""
+    if b"\\" not in token:
+        return token[1:-1].decode("utf-8", "replace")
+    try:
+        return str(json.loads(token))
+    except ValueError:
+        return token.decode("utf-8", "replace")  # malformed: the JSON parser will say so
+
+
+#: the most tokens :func:`has_duplicate_key` scans in Python; a body with more (not an event:
+#: an event has a dozen) is checked by the C JSON parser instead
+_SCAN_TOKENS = 20_000
+
+
+def _scan(body: bytes) -> bool | None:
+    """Whether some object holds a key twice, or None after ``_SCAN_TOKENS`` tokens."""
+    stack: list[set[str] | None] = []
+    for n, match in enumerate(_TOKEN.finditer(body)):
+        if n > _SCAN_TOKENS:
+            return None
+        string, colon, brace = match.groups()
+        if brace is not None:
+            if brace == b"{":
+                stack.append(None)  # its keys, once it has one
+            elif stack:
+                stack.pop()
+        elif colon is not None and stack:
+            key = _key(string)
+            keys = stack[-1]
+            if keys is None:
+                stack[-1] = {key}
+            elif key in keys:
+                return True
+            else:
+                keys.add(key)
+    return False
+
+
+def has_duplicate_key(body: bytes) -> bool:
+    """Whether some object of the JSON text ``body`` holds a key twice (False when it is not
+    JSON: the parser reports that). A quick scan of strings and braces only, so a long array
+    of numbers costs about what parsing it does."""
+    quick = _scan(body)
+    if quick is not None:
+        return quick
+    found = False
+
+    def check(pairs: list[tuple[str, Any]]) -> None:
+        nonlocal found
+        if not found and len({key for key, _ in pairs}) != len(pairs):
+            found = True
+
+    try:
+        json.loads(body, object_pairs_hook=check)
+    except (ValueError, RecursionError):
+        return False
+    return found
+
+
+class _Pairs(list[tuple[str, Any]]):
+    """A JSON object as its (key, value) pairs, in order."""
+
+
+def _first_duplicate(value: Any, path: str) -> str | None:
+    if isinstance(value, _Pairs):
+        seen: set[str] = set()
+        for key, item in value:
+            where = f"{path}.{key}" if path else key
+            if key in seen:
+                return where
+            seen.add(key)
+            found = _first_duplicate(item, where)
+            if found is not None:
+                return found
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            found = _first_duplicate(item, f"{path}[{i}]")
+            if found is not None:
+                return found
+    return None
+
+
+def duplicate_key(body: bytes) -> str | None:
+    """The path of the first key that an object of the JSON text ``body`` holds twice
+    (``sequence``, ``[3].sequence``, ``events[0].scoured``), or None (also when ``body`` is not
+    JSON: the parser reports that)."""
+    if not has_duplicate_key(body):
+        return None
+    try:
+        doc = json.loads(body, object_pairs_hook=_Pairs)
+    except (ValueError, RecursionError):
+        return None
+    return _first_duplicate(doc, "")
+
+
+def duplicate_key_error(path: str) -> BadRequestError:
+    """The 400 of a JSON body with a duplicate key (which value counts would be a guess)."""
+    return BadRequestError(
+        f"the body is not acceptable JSON: the key '{path}' appears twice in one object",
+        errors=[{"field": path, "message": "duplicate key"}],
+    )
+
+
+def refuse_duplicate_keys(body: bytes) -> None:
+    """400 naming the first duplicated key of the JSON text ``body``, if any."""
+    path = duplicate_key(body)
+    if path is not None:
+        raise duplicate_key_error(path)
+
+
 async def json_body(request: Request) -> None:
-    """Dependency of the routes whose body is JSON: 415 for any other (or no) Content-Type.
+    """Dependency of the routes whose body is JSON: 415 for any other (or no) Content-Type,
+    400 for an object with a duplicate key.
 
     Declare it after the route's auth dependency, so that 401/403 come first; FastAPI calls it
     before it validates the body, so a JSON body sent as ``text/plain`` is a 415, not a 422.
     """
     require_media_type(request, JSON_TYPES)
+    await anyio.to_thread.run_sync(refuse_duplicate_keys, await request.body())
 
 
 async def optional_json_body(request: Request) -> None:
     """Like :func:`json_body` for routes whose body is optional: a request without a body needs
     no Content-Type; one with a body must declare it as JSON."""
-    if await request.body():
+    body = await request.body()
+    if body:
         require_media_type(request, JSON_TYPES)
+        await anyio.to_thread.run_sync(refuse_duplicate_keys, body)
 
 
 async def read_limited(request: Request, *, limit_bytes: int) -> bytes:

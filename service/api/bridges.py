@@ -14,6 +14,8 @@ from service.api import ingest
 from service.api.body import (
     JSON_TYPES,
     NDJSON_TYPES,
+    duplicate_key,
+    duplicate_key_error,
     json_body,
     read_limited,
     require_media_type,
@@ -296,6 +298,28 @@ async def get_bridge(
     return await anyio.to_thread.run_sync(_get, _db(request), bridge_id)
 
 
+def _without_duplicate_keys(
+    item: WireEvent | ingest.Invalid, body: bytes
+) -> WireEvent | ingest.Invalid:
+    """``item``, parsed from ``body``, or a 400 if ``body`` holds a key twice (which value the
+    parser kept would be a guess). Only a valid event is scanned: it has a dozen strings, so
+    the scan costs about what parsing its samples does."""
+    if isinstance(item, ingest.Invalid):
+        return item
+    path = duplicate_key(body)
+    if path is None:
+        return item
+    return ingest.Invalid(
+        duplicate_key_error(path),
+        event_id=None if path == "event_id" else item.event_id,
+        sequence=None if path == "sequence" else item.sequence,
+    )
+
+
+def _parse_event(body: bytes) -> WireEvent | ingest.Invalid:
+    return _without_duplicate_keys(ingest.parse_event(body), body)
+
+
 def _ingest_one(
     request: Request, bridge_id: str, item: WireEvent | ingest.Invalid
 ) -> ingest.Outcome:
@@ -369,7 +393,7 @@ async def post_event(
     request.state.ingest_counted = True
     item: WireEvent | ingest.Invalid | None = None
     try:
-        item = await anyio.to_thread.run_sync(ingest.parse_event, body)
+        item = await anyio.to_thread.run_sync(_parse_event, body)
         outcome = await anyio.to_thread.run_sync(_ingest_one, request, bridge_id, item)
     except Exception as exc:  # e.g. an unknown bridge (404)
         _count_failure(metrics, exc, n=1)
@@ -420,7 +444,18 @@ async def post_event(
 
 def _parse_bulk(request: Request, body: bytes, ndjson: bool) -> list[WireEvent | ingest.Invalid]:
     settings = request.app.state.settings
-    return ingest.parse_bulk(body, ndjson=ndjson, max_events=settings.max_bulk_events)
+    items = ingest.parse_bulk(body, ndjson=ndjson, max_events=settings.max_bulk_events)
+    if ndjson:
+        # each line is a JSON text of its own, refused by itself (as a malformed line is)
+        lines = [ln for ln in body.split(b"\n") if ln.strip()]  # as ingest.parse_bulk splits
+        return [_without_duplicate_keys(i, ln) for i, ln in zip(items, lines, strict=True)]
+    # one JSON text: a duplicate key anywhere refuses it whole (as malformed JSON does); when
+    # no item is a valid event, every one is refused anyway
+    if any(isinstance(i, WireEvent) for i in items):
+        path = duplicate_key(body)
+        if path is not None:
+            raise duplicate_key_error(path)
+    return items
 
 
 def _store_bulk(
