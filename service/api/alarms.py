@@ -36,7 +36,7 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
     for s, d in {
         401: "No or unknown token",
         403: "Wrong role",
-        404: "Unknown alarm",
+        404: "Unknown alarm or bridge",
         409: "Not possible in this state",
         422: "Invalid parameters",
     }.items()
@@ -81,6 +81,18 @@ def _change_out(row: AlarmChange) -> AlarmChangeOut:
         bridge_id=row.bridge_id,
         alarm=dict(row.alarm),
     )
+
+
+def _require_bridge(db: Database, bridge_id: str | None) -> None:
+    """404 for a ``bridge_id`` filter naming no bridge (not an empty feed forever)."""
+    if bridge_id is None:
+        return
+    with db.read() as session:
+        if repository.get_bridge(session=session, bridge_id=bridge_id) is None:
+            raise NotFoundError(
+                f"unknown bridge '{bridge_id}'",
+                errors=[{"field": "bridge_id", "message": "no bridge has this id"}],
+            )
 
 
 def _read_feed(db: Database, after: int, bridge_id: str | None, limit: int) -> list[AlarmChangeOut]:
@@ -136,6 +148,7 @@ async def alarm_feed(
     db: Database = request.app.state.db
     notifier: FeedNotifier = request.app.state.notifier
     cursor = _parse_cursor(after)
+    await anyio.to_thread.run_sync(_require_bridge, db, bridge_id)
     wait = min(wait_s, request.app.state.settings.long_poll_max_s)
     deadline = time.monotonic() + wait
     while True:
@@ -177,6 +190,7 @@ async def alarm_stream(
         if last_event_id
         else _parse_cursor(after)
     )
+    await anyio.to_thread.run_sync(_require_bridge, db, bridge_id)
     end = None if close_after_s is None else time.monotonic() + close_after_s
 
     async def events() -> AsyncIterator[bytes]:

@@ -207,8 +207,11 @@ def delta_moduli(
 
 
 def alarm_list(db: Database, bridge_id: str | None) -> dict[str, Any]:
-    """Every alarm (current state) and the feed cursor they are current at."""
+    """Every alarm (current state) and the feed cursor they are current at; a ``bridge_id``
+    naming no bridge is a 404 (not an empty list)."""
     with db.read() as session:
+        if bridge_id is not None:
+            _bridge(session, bridge_id)
         cursor = repository.last_cursor(session=session)
         alarms = repository.list_alarms(session=session, bridge_id=bridge_id)
         return {"alarms": [alarm_document(a) for a in alarms], "cursor": cursor}
