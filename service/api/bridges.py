@@ -14,6 +14,8 @@ from service.api import ingest
 from service.api.body import (
     JSON_TYPES,
     NDJSON_TYPES,
+    duplicate_key,
+    duplicate_key_error,
     json_body,
     read_limited,
     require_media_type,
@@ -32,6 +34,7 @@ from service.metrics import Metrics
 from service.processing import alarm_document, engine_config_kwargs
 from service.schemas import (
     BRIDGE_ID_PATTERN,
+    AnswerKey,
     BaselineOut,
     BridgeEnds,
     BridgeIn,
@@ -349,6 +352,28 @@ async def get_bridge(
     return await anyio.to_thread.run_sync(_get, _db(request), bridge_id)
 
 
+def _without_duplicate_keys(
+    item: WireEvent | ingest.Invalid, body: bytes
+) -> WireEvent | ingest.Invalid:
+    """``item``, parsed from ``body``, or a 400 if ``body`` holds a key twice (which value the
+    parser kept would be a guess). Only a valid event is scanned: it has a dozen strings, so
+    the scan costs about what parsing its samples does."""
+    if isinstance(item, ingest.Invalid):
+        return item
+    path = duplicate_key(body)
+    if path is None:
+        return item
+    return ingest.Invalid(
+        duplicate_key_error(path),
+        event_id=None if path == "event_id" else item.event_id,
+        sequence=None if path == "sequence" else item.sequence,
+    )
+
+
+def _parse_event(body: bytes) -> WireEvent | ingest.Invalid:
+    return _without_duplicate_keys(ingest.parse_event(body), body)
+
+
 def _ingest_one(
     request: Request, bridge_id: str, item: WireEvent | ingest.Invalid
 ) -> ingest.Outcome:
@@ -422,7 +447,7 @@ async def post_event(
     request.state.ingest_counted = True
     item: WireEvent | ingest.Invalid | None = None
     try:
-        item = await anyio.to_thread.run_sync(ingest.parse_event, body)
+        item = await anyio.to_thread.run_sync(_parse_event, body)
         outcome = await anyio.to_thread.run_sync(_ingest_one, request, bridge_id, item)
     except Exception as exc:  # e.g. an unknown bridge (404)
         _count_failure(metrics, exc, n=1)
@@ -473,7 +498,18 @@ async def post_event(
 
 def _parse_bulk(request: Request, body: bytes, ndjson: bool) -> list[WireEvent | ingest.Invalid]:
     settings = request.app.state.settings
-    return ingest.parse_bulk(body, ndjson=ndjson, max_events=settings.max_bulk_events)
+    items = ingest.parse_bulk(body, ndjson=ndjson, max_events=settings.max_bulk_events)
+    if ndjson:
+        # each line is a JSON text of its own, refused by itself (as a malformed line is)
+        lines = [ln for ln in body.split(b"\n") if ln.strip()]  # as ingest.parse_bulk splits
+        return [_without_duplicate_keys(i, ln) for i, ln in zip(items, lines, strict=True)]
+    # one JSON text: a duplicate key anywhere refuses it whole (as malformed JSON does); when
+    # no item is a valid event, every one is refused anyway
+    if any(isinstance(i, WireEvent) for i in items):
+        path = duplicate_key(body)
+        if path is not None:
+            raise duplicate_key_error(path)
+    return items
 
 
 def _store_bulk(
@@ -632,7 +668,9 @@ async def get_indicator(
     chart: Annotated[Chart | None, Query()] = None,
     limit: Annotated[int, Query(ge=1, le=100_000)] = 10_000,
 ) -> IndicatorSeries:
-    """(sequence, S.I., location, limit) points after ``after_sequence``, for plots/clients."""
+    """(sequence, S.I., location, limit) points after ``after_sequence``, for plots/clients;
+    a page holds whole sequences only (``next_after_sequence``: its last), at most ``limit``
+    points unless its one sequence alone has more."""
     return await anyio.to_thread.run_sync(
         _indicator, _db(request), bridge_id, batch_size, indicator, chart, after_sequence, limit
     )
@@ -692,7 +730,7 @@ async def get_baseline(
     return await anyio.to_thread.run_sync(_baseline, _db(request), bridge_id)
 
 
-def _score(db: Database, bridge_id: str, answer: dict[str, Any]) -> dict[str, Any]:
+def _score(db: Database, bridge_id: str, answer: AnswerKey) -> dict[str, Any]:
     from service.scoring import score
 
     with db.read() as session:
@@ -713,7 +751,7 @@ def _score(db: Database, bridge_id: str, answer: dict[str, Any]) -> dict[str, An
         proc = repository.get_processing(session=session, bridge_id=bridge_id)
     result = score(
         alarms,
-        answer,
+        answer.model_dump(exclude={"events"}),
         bridge_start_m_estimate=None if baseline is None else baseline.bridge_start_m,
     )
     result["alarms"] = len(alarms)
@@ -728,17 +766,13 @@ def _score(db: Database, bridge_id: str, answer: dict[str, Any]) -> dict[str, An
 )
 async def score_bridge(
     bridge_id: BridgeId,
-    answer: dict[str, Any],
+    answer: AnswerKey,
     request: Request,
     _p: Annotated[Principal, Depends(require_read)],
     _json: Annotated[None, Depends(json_body)],
 ) -> dict[str, Any]:
     """``scourwatch analyze --answer-dir`` semantics (``service.scoring.score``) over the
     alarms this service raised: detected, delay, location error, false alarms, bridge-start
-    error. The body is the simulator's ``answer.json``."""
-    if answer.get("format") != "scour-events-answer/1":
-        raise InvalidContentError(
-            "the body must be an answer.json (format scour-events-answer/1)",
-            errors=[{"field": "format", "message": "expected 'scour-events-answer/1'"}],
-        )
+    error. The body is the simulator's ``answer.json``, checked with strict JSON types (422
+    naming the field)."""
     return await anyio.to_thread.run_sync(_score, _db(request), bridge_id, answer)
