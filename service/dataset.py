@@ -204,7 +204,8 @@ def check_event(
 
 
 def iter_events(dataset_dir: str | Path) -> Iterator[dict[str, Any]]:
-    """The events of ``events.jsonl.gz`` (or ``events.jsonl``), in order, each checked.
+    """The events of ``events.jsonl.gz`` (or ``events.jsonl``), in order, each checked:
+    ``sequence`` 1, 2, 3… without gaps, ``recorded_at`` not decreasing, ``event_id`` unique.
 
     Raises
     ------
@@ -215,6 +216,8 @@ def iter_events(dataset_dir: str | Path) -> Iterator[dict[str, Any]]:
     fh, name = _open_events(d)
     expected = 1
     last_time: dt.datetime | None = None
+    #: event_id -> the line that holds it (ids are unique in a dataset, as on the wire)
+    seen_ids: dict[str, int] = {}
     with fh:
         lineno = 0
         while True:
@@ -232,6 +235,15 @@ def iter_events(dataset_dir: str | Path) -> Iterator[dict[str, Any]]:
             except json.JSONDecodeError as exc:
                 raise DatasetError(f"not valid JSON ({exc.msg})", file=name, line=lineno) from exc
             ev = check_event(obj, file=name, line=lineno, expected_sequence=expected)
+            first = seen_ids.setdefault(ev["event_id"], lineno)
+            if first != lineno:
+                raise DatasetError(
+                    f"{ev['event_id']!r} repeats the event_id of line {first} "
+                    "(event ids are unique)",
+                    file=name,
+                    line=lineno,
+                    field="event_id",
+                )
             # as times, not strings ("…:00.5Z" sorts before "…:00Z")
             recorded = recorded_at_datetime(ev["recorded_at"])
             if last_time is not None and recorded < last_time:

@@ -96,6 +96,25 @@ def test_bad_event_names_file_line_and_field(
     assert "events.jsonl, line 2, field 'speed_m_s'" in result.output
 
 
+def test_a_repeated_event_id_is_refused(small_dataset: tuple[Path, Path], tmp_path: Path) -> None:
+    """A dataset whose event 3 repeats event 2's id: analyze would use it, replay would have
+    it refused (409) and the sequence declared lost; both now refuse the dataset up front."""
+    data, _ = small_dataset
+    bad = tmp_path / "dup"
+    bad.mkdir()
+    shutil.copy(data / "manifest.json", bad / "manifest.json")
+    with gzip.open(data / "events.jsonl.gz", "rt") as fh:
+        events = [json.loads(fh.readline()) for _ in range(5)]
+    events[2]["event_id"] = events[1]["event_id"]
+    with gzip.open(bad / "events.jsonl.gz", "wt") as fh:
+        fh.writelines(json.dumps(e) + "\n" for e in events)
+    result = CliRunner().invoke(build_app(), ["analyze", str(bad), "--json"])
+    assert result.exit_code == 2, result.output
+    assert "events.jsonl.gz, line 3, field 'event_id'" in result.output
+    assert repr(events[1]["event_id"]) in result.output
+    assert "Traceback" not in result.output
+
+
 def test_bad_manifest_field(small_dataset: tuple[Path, Path], tmp_path: Path) -> None:
     data, _ = small_dataset
     bad = tmp_path / "badm"

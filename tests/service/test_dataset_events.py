@@ -50,3 +50,15 @@ def test_a_decreasing_time_is_refused(tmp_path: Path) -> None:
     with pytest.raises(DatasetError) as info:
         list(iter_events(_write(tmp_path, times)))
     assert (info.value.field, info.value.line) == ("recorded_at", 2)
+
+
+def test_a_repeated_event_id_is_refused(tmp_path: Path) -> None:
+    """``event_id`` is unique (wire-format.md): the service would refuse the second one with
+    409 and declare its sequence lost, so the reader refuses it, naming the line and the id."""
+    events = [_event(i, f"2026-01-01T06:00:0{i}Z") for i in (1, 2, 3, 4)]
+    events[2]["event_id"] = events[1]["event_id"]
+    (tmp_path / "events.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    with pytest.raises(DatasetError) as info:
+        list(iter_events(tmp_path))
+    assert (info.value.field, info.value.line) == ("event_id", 3)
+    assert "'b1-000002'" in str(info.value) and "line 2" in str(info.value)
