@@ -1,16 +1,19 @@
 """The service's operator commands: ``serve``, ``replay``, ``token`` and ``db``.
 
 ``replay`` posts a ``scour-events/1`` dataset directory into a running service over HTTP:
-it creates or updates the bridge from the manifest, posts every event in bulk requests (several
-in flight), retries network errors and 5xx with exponential back-off, and is resumable (events
-the server already holds come back as 200 duplicates). Errors no retry can mend (a URL that is
-not ``http(s)://host[:port]``, an unsupported protocol) stop it at once.
+it reads and checks the whole dataset first, registers the bridge from the manifest when it is
+not registered yet (a registered bridge is kept as the operator left it, and how it differs from
+the manifest is said; ``replace_registration`` overwrites it deliberately), posts every event in
+bulk requests (several in flight), retries network errors and 5xx with exponential back-off, and
+is resumable (events the server already holds come back as 200 duplicates). Errors no retry can
+mend (a URL that is not ``http(s)://host[:port]``, an unsupported protocol) stop it at once.
 """
 
 from __future__ import annotations
 
 import gzip
 import json
+import math
 import os
 import threading
 import time
@@ -94,6 +97,35 @@ def bridge_body(manifest: dict[str, Any]) -> dict[str, Any]:
     return body
 
 
+#: the fields of a registration that a manifest gives and a replay compares [m, events]
+COMPARED_FIELDS = ("spans_m", "pier_positions_m", "length_m", "baseline_events", "bridge_start_m")
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, int | float) and isinstance(b, int | float):
+        return math.isclose(a, b, rel_tol=1e-12, abs_tol=1e-12)
+    return bool(a == b)
+
+
+def registration_differences(registered: dict[str, Any], body: dict[str, Any]) -> list[str]:
+    """How a registered bridge (``GET /v1/bridges/{id}``) differs from a manifest's
+    :func:`bridge_body`: geometry, ``baseline_events`` and ``bridge_start_m``, each as
+    ``"NAME REGISTERED registered, MANIFEST's in the manifest"`` (JSON values)."""
+    manifest = {
+        **body,
+        "length_m": body.get("length_m", float(sum(body["spans_m"]))),
+        "bridge_start_m": body.get("bridge_start_m"),
+    }
+    return [
+        f"{name} {json.dumps(registered.get(name))} registered, "
+        f"{json.dumps(manifest[name])} in the manifest"
+        for name in COMPARED_FIELDS
+        if not _same(registered.get(name), manifest[name])
+    ]
+
+
 @dataclass
 class ReplayStats:
     """Counts of a replay."""
@@ -106,6 +138,10 @@ class ReplayStats:
     rejected: list[dict[str, Any]] = field(default_factory=list)
     requests: int = 0
     retries: int = 0
+    #: what became of the bridge's registration: "created", "kept" (already registered),
+    #: "replaced" (``replace_registration``), "not checked" (a token that may not read it, or
+    #: ``register=False``)
+    registration: str = "not checked"
 
     @property
     def posted(self) -> int:
@@ -185,9 +221,17 @@ def replay(
     batch_events: int = 50,
     retry_for_s: float = 300.0,
     register: bool = True,
+    replace_registration: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    warn: Callable[[str], None] | None = None,
 ) -> ReplayStats:
-    """Replay a dataset; see the module docstring. ``progress(done, total)`` is called often."""
+    """Replay a dataset; see the module docstring. ``progress(done, total)`` is called often;
+    ``warn(message)`` is told how a registered bridge that is kept differs from the manifest.
+
+    ``register=False`` leaves the registration alone; otherwise an unregistered bridge is
+    registered from the manifest and a registered one kept, unless ``replace_registration``
+    (then the manifest's registration replaces it: the service refuses that with 409 once
+    processing has started)."""
     check_service_url(url)
     manifest = read_manifest(dataset_dir)
     bid = bridge_id or str(manifest["bridge"]["id"])
@@ -196,33 +240,31 @@ def replay(
     stats = ReplayStats(bridge_id=bid)
     lock = threading.Lock()
     timeout = httpx.Timeout(120.0, connect=10.0)
+    # the whole dataset is read and checked before the service is touched
+    total = 0
+    chunks: list[list[dict[str, Any]]] = []
+    chunk: list[dict[str, Any]] = []
+    for event in iter_events(dataset_dir):
+        chunk.append(event)
+        total += 1
+        if len(chunk) >= batch_events:
+            chunks.append(chunk)
+            chunk = []
+    if chunk:
+        chunks.append(chunk)
     with httpx.Client(headers=headers, timeout=timeout) as client:
         if register:
-            r = _request(
+            _register(
                 client,
-                "PUT",
                 f"{base}/v1/bridges/{bid}",
-                json=bridge_body(manifest),
+                bid,
+                bridge_body(manifest),
+                replace=replace_registration,
+                warn=warn,
                 retry_for_s=retry_for_s,
                 stats=stats,
                 lock=lock,
             )
-            if r.status_code == 403:
-                # an ingest token cannot register: the bridge must already exist
-                pass
-            elif r.status_code >= 400:
-                raise ReplayError(f"PUT /v1/bridges/{bid}: HTTP {r.status_code}: {_detail(r)}")
-        total = 0
-        chunks: list[list[dict[str, Any]]] = []
-        chunk: list[dict[str, Any]] = []
-        for event in iter_events(dataset_dir):
-            chunk.append(event)
-            total += 1
-            if len(chunk) >= batch_events:
-                chunks.append(chunk)
-                chunk = []
-        if chunk:
-            chunks.append(chunk)
         stats.total = total
         if progress is not None:
             progress(0, total)
@@ -267,6 +309,45 @@ def replay(
             for f in pending:
                 f.result()
     return stats
+
+
+def _register(
+    client: httpx.Client,
+    url: str,
+    bid: str,
+    body: dict[str, Any],
+    *,
+    replace: bool,
+    warn: Callable[[str], None] | None,
+    retry_for_s: float,
+    stats: ReplayStats,
+    lock: threading.Lock,
+) -> None:
+    """Register bridge ``bid`` unless it is registered (or ``replace``); see :func:`replay`."""
+    r = _request(client, "GET", url, retry_for_s=retry_for_s, stats=stats, lock=lock)
+    if r.status_code == 403 and not replace:
+        return  # e.g. an ingest token, which may neither read nor register: it must exist
+    if r.status_code not in (200, 403, 404):
+        raise ReplayError(f"GET /v1/bridges/{bid}: HTTP {r.status_code}: {_detail(r)}")
+    if r.status_code == 200 and not replace:
+        stats.registration = "kept"
+        differences = registration_differences(r.json(), body)
+        if differences and warn is not None:
+            warn(
+                f"bridge {bid} is already registered and is kept as it is, which differs from "
+                f"the manifest: {'; '.join(differences)} (--replace-registration overwrites "
+                "the registration with the manifest's)"
+            )
+        return
+    r = _request(client, "PUT", url, json=body, retry_for_s=retry_for_s, stats=stats, lock=lock)
+    if r.status_code == 409:
+        raise ReplayError(
+            f"PUT /v1/bridges/{bid}: HTTP 409: {_detail(r)} (nothing was replaced and no event "
+            "posted; replay without --replace-registration to keep the registration)"
+        )
+    if r.status_code >= 400:
+        raise ReplayError(f"PUT /v1/bridges/{bid}: HTTP {r.status_code}: {_detail(r)}")
+    stats.registration = "created" if r.status_code == 201 else "replaced"
 
 
 def _detail(response: httpx.Response) -> str:
@@ -486,6 +567,17 @@ def replay_command(
     bridge_id: Annotated[
         str | None, typer.Option("--bridge-id", help="Bridge id (default: the manifest's).")
     ] = None,
+    replace_registration: Annotated[
+        bool,
+        typer.Option(
+            "--replace-registration",
+            help="Overwrite the bridge's registration with the manifest's (geometry, "
+            "baseline_events, bridge_start_m; engine settings back to their defaults) even when "
+            "it is registered already. Without it a registered bridge is kept as it is, and how "
+            "it differs from the manifest is said on stderr. The service refuses a change (409) "
+            "once processing has started. Needs an admin token.",
+        ),
+    ] = False,
     concurrency: Annotated[int, typer.Option(min=1, help="Requests in flight.")] = 2,
     batch: Annotated[int, typer.Option(min=1, help="Events per bulk request.")] = 50,
     retry_for: Annotated[
@@ -499,6 +591,9 @@ def replay_command(
     ] = False,
 ) -> None:
     """Post a dataset to a running service (bulk, resumable, with a progress bar on stderr).
+
+    The bridge is registered from the manifest when it is not registered yet (admin token); a
+    registered bridge keeps its registration unless --replace-registration.
 
     Exit status 0 when every event is stored or already held, 1 when some were rejected, 2
     when the replay could not go on.
@@ -522,7 +617,9 @@ def replay_command(
                 concurrency=concurrency,
                 batch_events=batch,
                 retry_for_s=retry_for,
+                replace_registration=replace_registration,
                 progress=bar.update,
+                warn=lambda message: typer.echo(f"warning: {message}", err=True),
             )
         except ReplayError as exc:
             _fail(str(exc))

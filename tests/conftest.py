@@ -122,6 +122,7 @@ _SEEDED_CHAINS = (
 _ONE_WORKER_FILES = (
     "tests/service/dashboard/test_browser.py",
     "tests/service/api/test_live_ops.py",
+    "tests/service/api/test_replay_registration.py",
     "tests/service/test_analyze_cli.py",
     "tests/service/test_cli_output.py",
     "tests/service/test_report.py",

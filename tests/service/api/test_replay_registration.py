@@ -1,0 +1,212 @@
+"""``scourwatch replay`` and a bridge's registration, against a real ``scourwatch serve`` on
+SQLite: an unregistered bridge is registered from the manifest, a registered one is kept as the
+operator left it (how it differs from the manifest is said on stderr, in one line), and
+``--replace-registration`` overwrites it deliberately, the service's 409 once processing has
+started reported in one line. A dataset the reader refuses touches nothing."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+EXE = str(Path(sys.executable).parent / "scourwatch")
+N_EVENTS = 5
+BASELINE_EVENTS = 12  # more than the dataset holds: the baseline stays collecting (cheap)
+#: cheap calibration, for a bridge that could complete its baseline
+CHEAP = {"calibration_stream_events": 100, "calibration_replicates": 1}
+
+
+def _run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [EXE, *args], capture_output=True, text=True, timeout=timeout, check=False
+    )
+
+
+@dataclass
+class Live:
+    url: str
+    admin: str
+    ingest: str
+    data: Path
+    manifest: dict[str, Any]
+
+    def auth(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.admin}"}
+
+    def put(self, bridge_id: str, **settings: Any) -> None:
+        b = self.manifest["bridge"]
+        body = {
+            "name": "registered by the operator",
+            "spans_m": b["spans_m"],
+            "pier_positions_m": b["pier_positions_m"],
+            "baseline_events": BASELINE_EVENTS,
+            **settings,
+        }
+        r = httpx.put(f"{self.url}/v1/bridges/{bridge_id}", json=body, headers=self.auth())
+        assert r.status_code == 201, r.text
+
+    def get(self, bridge_id: str) -> httpx.Response:
+        return httpx.get(f"{self.url}/v1/bridges/{bridge_id}", headers=self.auth())
+
+    def replay(self, data: Path, bridge_id: str, *flags: str) -> subprocess.CompletedProcess[str]:
+        return _run(
+            "replay", str(data), "--url", self.url, "--bridge-id", bridge_id, "--quiet", *flags
+        )
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
+    from simulator.dataset import write_dataset
+    from simulator.scenario import Scenario
+
+    root = tmp_path_factory.mktemp("registration")
+    sc = Scenario(
+        model="quarter-car", n_events=BASELINE_EVENTS, seed=2, baseline_events=BASELINE_EVENTS
+    )
+    write_dataset(sc, root / "full", root / "answer", workers=1)
+    # the first N_EVENTS events under the same manifest
+    data = root / "data"
+    data.mkdir()
+    shutil.copy(root / "full" / "manifest.json", data / "manifest.json")
+    with gzip.open(root / "full" / "events.jsonl.gz", "rt") as fh:
+        lines = [fh.readline() for _ in range(N_EVENTS)]
+    with gzip.open(data / "events.jsonl.gz", "wt") as out:
+        out.writelines(lines)
+    db = f"sqlite:///{root / 'scourwatch.db'}"
+    assert _run("db", "upgrade", "--db", db).returncode == 0
+    admin = _run("token", "create", "--role", "admin", "--db", db).stdout.strip()
+    ingest = _run("token", "create", "--role", "ingest", "--db", db).stdout.strip()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SCOURWATCH_")}
+    proc = subprocess.Popen(
+        [EXE, "serve", "--db", db, "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+        start_new_session=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(300):
+            try:
+                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                time.sleep(0.1)
+        manifest = json.loads((data / "manifest.json").read_text())
+        assert "bridge_start_m" not in manifest["bridge"]
+        assert manifest["baseline_events"] == BASELINE_EVENTS
+        yield Live(url=url, admin=admin, ingest=ingest, data=data, manifest=manifest)
+    finally:
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(timeout=30)
+
+
+def _one_line(text: str) -> str:
+    assert "Traceback" not in text
+    lines = text.strip().splitlines()
+    assert len(lines) == 1, text
+    return lines[0]
+
+
+def test_an_unregistered_bridge_is_registered_from_the_manifest(live: Live) -> None:
+    r = live.replay(live.data, "fresh", "--token", live.admin)
+    assert (r.returncode, r.stdout, r.stderr) == (0, "", "")
+    doc = live.get("fresh").json()
+    b = live.manifest["bridge"]
+    assert (doc["name"], doc["spans_m"], doc["bridge_start_m"]) == (b["name"], b["spans_m"], None)
+    assert doc["engine_config"] == {"baseline_events": BASELINE_EVENTS}
+    assert doc["events_stored"] == N_EVENTS
+
+
+def test_a_registered_bridge_keeps_the_operators_settings(live: Live) -> None:
+    """The reviewer's case: registered with batch sizes, the paper indicator and a known
+    bridge start; the manifest gives no start. The replay used to PUT the manifest's
+    registration, silently resetting the engine settings and the start."""
+    live.put("kept", batch_sizes=[5, 10], indicator="paper", bridge_start_m=40.0)
+    before = live.get("kept").json()
+    r = live.replay(live.data, "kept", "--token", live.admin)
+    assert r.returncode == 0 and r.stdout == ""
+    warning = _one_line(r.stderr)
+    assert warning.startswith("warning: bridge kept is already registered and is kept")
+    assert "bridge_start_m 40.0 registered, null in the manifest" in warning
+    assert "baseline_events" not in warning and "spans_m" not in warning  # only what differs
+    assert "--replace-registration" in warning
+    after = live.get("kept").json()
+    operators = {"baseline_events": BASELINE_EVENTS, "batch_sizes": [5, 10], "indicator": "paper"}
+    assert before["engine_config"] == operators and after["engine_config"] == operators
+    assert (after["bridge_start_m"], after["name"]) == (40.0, "registered by the operator")
+    assert after["events_stored"] == N_EVENTS
+    # a registration equal to the manifest's in what it gives: nothing to say
+    again = live.replay(live.data, "fresh", "--token", live.admin)
+    assert (again.returncode, again.stderr) == (0, "")
+
+
+def test_replace_registration_overwrites_it(live: Live) -> None:
+    live.put("replaced", batch_sizes=[5, 10], bridge_start_m=40.0)
+    r = live.replay(live.data, "replaced", "--token", live.admin, "--replace-registration")
+    assert (r.returncode, r.stderr) == (0, "")
+    doc = live.get("replaced").json()
+    assert doc["engine_config"] == {"baseline_events": BASELINE_EVENTS}
+    assert doc["bridge_start_m"] is None and doc["name"] == live.manifest["bridge"]["name"]
+
+
+def test_replace_registration_after_processing_started_reports_the_409(live: Live) -> None:
+    live.put("started", indicator="paper", engine_options=CHEAP)
+    assert live.replay(live.data, "started", "--token", live.ingest).returncode == 0
+    deadline = time.monotonic() + 60
+    while live.get("started").json()["processed_through_sequence"] == 0:
+        assert time.monotonic() < deadline, "not processed in time"
+        time.sleep(0.2)
+    r = live.replay(live.data, "started", "--token", live.admin, "--replace-registration")
+    assert r.returncode == 2
+    line = _one_line(r.stderr)
+    assert line.startswith("error: PUT /v1/bridges/started: HTTP 409: ")
+    assert "can no longer change" in line and "without --replace-registration" in line
+    assert live.get("started").json()["engine_config"]["indicator"] == "paper"
+    # without the option the registration is kept (and the events are already stored)
+    kept = live.replay(live.data, "started", "--token", live.admin)
+    assert kept.returncode == 0 and "warning:" not in kept.stderr
+
+
+def test_an_ingest_token_neither_reads_nor_registers(live: Live) -> None:
+    live.put("ingested", bridge_start_m=40.0)
+    r = live.replay(live.data, "ingested", "--token", live.ingest)
+    assert (r.returncode, r.stderr) == (0, "")  # no registration to compare, none touched
+    assert live.get("ingested").json()["bridge_start_m"] == 40.0
+    refused = live.replay(live.data, "ingested", "--token", live.ingest, "--replace-registration")
+    assert refused.returncode == 2
+    assert _one_line(refused.stderr).startswith("error: PUT /v1/bridges/ingested: HTTP 403: ")
+
+
+def test_a_refused_dataset_touches_nothing(live: Live, tmp_path: Path) -> None:
+    """A repeated event_id is refused before any request: the bridge is not registered."""
+    bad = tmp_path / "dup"
+    bad.mkdir()
+    shutil.copy(live.data / "manifest.json", bad / "manifest.json")
+    with gzip.open(live.data / "events.jsonl.gz", "rt") as fh:
+        events = [json.loads(line) for line in fh]
+    events[2]["event_id"] = events[1]["event_id"]
+    with gzip.open(bad / "events.jsonl.gz", "wt") as out:
+        out.writelines(json.dumps(e) + "\n" for e in events)
+    r = live.replay(bad, "untouched", "--token", live.admin)
+    assert r.returncode == 2
+    line = _one_line(r.stderr)
+    assert "events.jsonl.gz, line 3, field 'event_id'" in line
+    assert live.get("untouched").status_code == 404
