@@ -376,8 +376,22 @@ def play(
     ] = None,
     admin_token: Annotated[
         str | None,
-        typer.Option("--admin-token", help="If given, register the bridge first (PUT)."),
+        typer.Option(
+            "--admin-token",
+            help="If given, register the bridge first (PUT) unless it is registered already: a "
+            "registered bridge is kept as it is, and how it differs from the scenario is said "
+            "on stderr.",
+        ),
     ] = None,
+    replace_registration: Annotated[
+        bool,
+        typer.Option(
+            "--replace-registration",
+            help="With --admin-token: overwrite a registered bridge's registration with the "
+            "scenario's (engine settings back to their defaults); the service refuses that "
+            "(409) once processing has started.",
+        ),
+    ] = False,
     preset: Preset = None,
     model: Model = None,
     events: Events = None,
@@ -403,6 +417,12 @@ def play(
     from simulator.player import play as run_play
 
     options = _scenario_options(locals())
+    if replace_registration and not admin_token:
+        raise _fail("--replace-registration needs --admin-token (registering needs an admin)")
+
+    def warn(message: str) -> None:
+        typer.echo(f"warning: {message}", err=True)
+
     try:
         sc = build_scenario(**options)
         progress = _progress_bar(quiet)
@@ -414,6 +434,8 @@ def play(
                 rate_events_per_s=rate,
                 workers=workers,
                 admin_token=admin_token,
+                replace_registration=replace_registration,
+                warn=warn,
             )
         else:
             with progress:
@@ -425,6 +447,8 @@ def play(
                     rate_events_per_s=rate,
                     workers=workers,
                     admin_token=admin_token,
+                    replace_registration=replace_registration,
+                    warn=warn,
                     on_event=lambda event, status: progress.advance(task),
                 )
     except (ScenarioError, DeliveryError) as exc:

@@ -8,10 +8,17 @@ are retried the same way. Any other status (409 conflict, 404, 401/403, 422, 413
 with :class:`~simulator.errors.DeliveryError`, and so do errors a retry cannot mend: a URL that is
 not ``http(s)://host[:port]`` is refused before anything is simulated, and an unsupported
 protocol or a malformed request is never retried.
+
+With an admin token the player registers the bridge first (``PUT /v1/bridges/{id}``), but only
+when ``GET /v1/bridges/{id}`` says it is not registered: a registered bridge keeps what its
+operator gave it, and how it differs from the scenario is said; ``replace_registration``
+overwrites it deliberately.
 """
 
 from __future__ import annotations
 
+import json
+import math
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -149,24 +156,80 @@ def post_events(
     return report
 
 
-def register_bridge(client: httpx.Client, sc: Scenario, *, admin_token: str) -> int:
-    """``PUT /v1/bridges/{id}`` with the manifest's bridge plus ``baseline_events``."""
+#: the registration fields the manifest gives, compared with a registered bridge's [m, events]
+COMPARED_FIELDS = ("spans_m", "pier_positions_m", "length_m", "baseline_events", "bridge_start_m")
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, int | float) and isinstance(b, int | float):
+        return math.isclose(a, b, rel_tol=1e-12, abs_tol=1e-12)
+    return bool(a == b)
+
+
+def registration_differences(registered: dict[str, Any], body: dict[str, Any]) -> list[str]:
+    """How a registered bridge (the ``GET /v1/bridges/{id}`` document) differs from the
+    registration the player would make: geometry, ``baseline_events``, ``bridge_start_m``."""
+    mine = {**body, "bridge_start_m": body.get("bridge_start_m")}
+    return [
+        f"{name} {json.dumps(registered.get(name))} registered, "
+        f"{json.dumps(mine[name])} in the scenario"
+        for name in COMPARED_FIELDS
+        if not _same(registered.get(name), mine[name])
+    ]
+
+
+def register_bridge(
+    client: httpx.Client,
+    sc: Scenario,
+    *,
+    admin_token: str,
+    replace: bool = False,
+    warn: Callable[[str], None] | None = None,
+) -> int:
+    """Register the scenario's bridge (``PUT /v1/bridges/{id}`` with the manifest's bridge plus
+    ``baseline_events``) when it is not registered yet; return the status that decided it.
+
+    A registered bridge is kept as it is (``GET`` 200), its operator's settings and all, and
+    ``warn`` is told how it differs from the scenario's; ``replace`` overwrites it (the service
+    refuses that with 409 once processing has started)."""
     man = manifest(sc)
     body = {**man["bridge"], "baseline_events": man["baseline_events"]}
     body.pop("id")
+    path = f"/v1/bridges/{sc.bridge_id}"
+    headers = {"Authorization": f"Bearer {admin_token}"}
     try:
-        resp = client.put(
-            f"/v1/bridges/{sc.bridge_id}",
-            json=body,
-            headers={"Authorization": f"Bearer {admin_token}"},
-        )
+        found = client.get(path, headers=headers)
+        if found.status_code == 200 and not replace:
+            differences = registration_differences(found.json(), body)
+            if differences and warn is not None:
+                warn(
+                    f"bridge {sc.bridge_id} is already registered and is kept as it is, which "
+                    f"differs from the scenario: {'; '.join(differences)} "
+                    "(--replace-registration overwrites the registration with the scenario's)"
+                )
+            return 200
+        if found.status_code not in (200, 404):
+            raise DeliveryError(
+                f"looking up bridge {sc.bridge_id}: HTTP {found.status_code}: {found.text[:500]}",
+                status_code=found.status_code,
+            )
+        resp = client.put(path, json=body, headers=headers)
     except (httpx.TransportError, httpx.InvalidURL) as exc:
         raise DeliveryError(
             f"registering bridge {sc.bridge_id} at {client.base_url}: {type(exc).__name__}: {exc}"
         ) from None
+    except ValueError as exc:  # a 200 that is not JSON: not the service
+        raise DeliveryError(f"looking up bridge {sc.bridge_id}: not JSON ({exc})") from None
     if resp.status_code >= 400:
+        hint = (
+            " (nothing was replaced; play without --replace-registration to keep the registration)"
+            if resp.status_code == 409
+            else ""
+        )
         raise DeliveryError(
-            f"registering bridge {sc.bridge_id}: HTTP {resp.status_code}: {resp.text[:500]}",
+            f"registering bridge {sc.bridge_id}: HTTP {resp.status_code}: {resp.text[:500]}" + hint,
             status_code=resp.status_code,
         )
     return resp.status_code
@@ -180,17 +243,24 @@ def play(
     rate_events_per_s: float | None = None,
     workers: int | None = None,
     admin_token: str | None = None,
+    replace_registration: bool = False,
+    warn: Callable[[str], None] | None = None,
     timeout_s: float = 30.0,
     backoff_s: float = 0.2,
     max_attempts: int = 12,
     on_event: Callable[[dict[str, Any], int], None] | None = None,
 ) -> PlayReport:
-    """Simulate the scenario and post every event to the service at ``url`` as it is made."""
+    """Simulate the scenario and post every event to the service at ``url`` as it is made.
+
+    With ``admin_token`` the bridge is registered first unless it is registered already (see
+    :func:`register_bridge`; ``replace_registration`` overwrites a registered one)."""
     check_service_url(url)
     headers = {"Authorization": f"Bearer {token}"}
     with httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s) as client:
         if admin_token:
-            register_bridge(client, sc, admin_token=admin_token)
+            register_bridge(
+                client, sc, admin_token=admin_token, replace=replace_registration, warn=warn
+            )
         events = (event for event, _ in simulate_events(sc, workers=workers))
         return post_events(
             events,

@@ -223,3 +223,138 @@ def test_an_unsupported_protocol_is_not_retried() -> None:
         post_events([event], client=client, bridge_id="flaky", sleep=sleeps.append)
     assert "UnsupportedProtocol" in str(err.value) and "not retried" in str(err.value)
     assert sleeps == []
+
+
+class Registry:
+    """A bridge registry (``GET``/``PUT /v1/bridges/{id}``) that stores every event (201)."""
+
+    def __init__(self, registered: dict[str, Any] | None = None, *, put_status: int = 0) -> None:
+        self.registered = registered
+        self.put_status = put_status  # 0: store the registration (201 new, 200 replaced)
+        self.puts: list[dict[str, Any]] = []
+        self.events: list[str] = []
+
+    def handle(self, handler: BaseHTTPRequestHandler) -> None:
+        status, payload = 201, {}
+        if handler.path.endswith("/events"):
+            length = int(handler.headers["Content-Length"])
+            self.events.append(json.loads(handler.rfile.read(length))["event_id"])
+        elif handler.command == "GET":
+            status, payload = (404, {}) if self.registered is None else (200, self.registered)
+        else:  # PUT
+            length = int(handler.headers["Content-Length"])
+            body = json.loads(handler.rfile.read(length))
+            self.puts.append(body)
+            if self.put_status:
+                status, payload = self.put_status, {"detail": "settings can no longer change"}
+            else:
+                status = 201 if self.registered is None else 200
+                self.registered = payload = body
+        data = json.dumps(payload).encode()
+        handler.send_response(status)
+        handler.send_header("Content-Type", "application/json")
+        handler.send_header("Content-Length", str(len(data)))
+        handler.end_headers()
+        handler.wfile.write(data)
+
+
+def _serve_registry(registry: Registry) -> Iterator[str]:
+    class Handler(BaseHTTPRequestHandler):
+        protocol_version = "HTTP/1.1"
+
+        def do_GET(self) -> None:
+            registry.handle(self)
+
+        def do_PUT(self) -> None:
+            registry.handle(self)
+
+        def do_POST(self) -> None:
+            registry.handle(self)
+
+        def log_message(self, format: str, *args: Any) -> None:
+            return
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}"
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join(timeout=5)
+
+
+def _play_cli(url: str, *flags: str) -> Any:
+    from typer.testing import CliRunner
+
+    from simulator.cli import app
+
+    return CliRunner().invoke(
+        app,
+        [
+            *("play", "--url", url, "--token", "ingest", "--model", "quarter-car", "--spans", "2"),
+            *("--span-length-m", "20", "--events", "2", "--baseline-events", "1"),
+            *("--approach-m", "30", "--exit-m", "20", "--bridge-id", "flaky", "--workers", "1"),
+            *("--quiet", *flags),
+        ],
+    )
+
+
+#: how an operator registered bridge "flaky": the scenario's geometry, their own settings
+OPERATORS = {
+    "id": "flaky",
+    "name": "registered by the operator",
+    "length_m": 40.0,
+    "spans_m": [20.0, 20.0],
+    "pier_positions_m": [20.0],
+    "baseline_events": 1,
+    "bridge_start_m": 40.0,
+    "engine_config": {"baseline_events": 1, "batch_sizes": [5, 10], "indicator": "paper"},
+}
+
+
+def test_play_registers_an_unregistered_bridge() -> None:
+    registry = Registry()
+    for url in _serve_registry(registry):
+        result = _play_cli(url, "--admin-token", "admin")
+    assert (result.exit_code, result.stderr) == (0, ""), result.output
+    [put] = registry.puts
+    assert (put["spans_m"], put["pier_positions_m"], put["baseline_events"]) == ([20, 20], [20], 1)
+    assert registry.events == ["flaky-000001", "flaky-000002"]
+
+
+def test_play_keeps_a_registered_bridge_and_says_what_differs() -> None:
+    """It used to PUT the scenario's registration, silently resetting the operator's engine
+    settings and bridge start."""
+    registry = Registry(dict(OPERATORS))
+    for url in _serve_registry(registry):
+        result = _play_cli(url, "--admin-token", "admin")
+    assert result.exit_code == 0, result.output
+    assert registry.puts == [] and registry.registered == OPERATORS
+    [warning] = result.stderr.strip().splitlines()
+    assert warning.startswith("warning: bridge flaky is already registered and is kept")
+    assert "bridge_start_m 40.0 registered, null in the scenario" in warning
+    assert "spans_m" not in warning and "baseline_events" not in warning
+    assert registry.events == ["flaky-000001", "flaky-000002"]
+
+
+def test_play_replace_registration_overwrites_and_reports_a_409() -> None:
+    registry = Registry(dict(OPERATORS))
+    for url in _serve_registry(registry):
+        result = _play_cli(url, "--admin-token", "admin", "--replace-registration")
+    assert (result.exit_code, result.stderr) == (0, ""), result.output
+    [put] = registry.puts
+    assert "bridge_start_m" not in put and "batch_sizes" not in put
+
+    refusing = Registry(dict(OPERATORS), put_status=409)
+    for url in _serve_registry(refusing):
+        result = _play_cli(url, "--admin-token", "admin", "--replace-registration")
+    assert result.exit_code == 2
+    [line] = result.stderr.strip().splitlines()
+    assert line.startswith("error: registering bridge flaky: HTTP 409: ")
+    assert "without --replace-registration" in line
+    assert refusing.events == []  # nothing posted
+
+    alone = _play_cli("http://127.0.0.1:9", "--replace-registration")
+    assert alone.exit_code == 2 and "needs --admin-token" in alone.stderr
