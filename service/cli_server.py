@@ -11,10 +11,12 @@ mend (a URL that is not ``http(s)://host[:port]``, an unsupported protocol) stop
 
 from __future__ import annotations
 
+import errno
 import gzip
 import json
 import math
 import os
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -524,6 +526,7 @@ def serve(
             f"no token is configured, so the service only listens on loopback (not {host}); "
             "create one with `scourwatch token create --role admin`"
         )
+    _check_address(host, port)
     os.environ["SCOURWATCH_DATABASE_URL"] = url
     os.environ["SCOURWATCH_AUTO_UPGRADE"] = "false"
     os.environ["SCOURWATCH_LOG_FORMAT"] = fmt
@@ -549,6 +552,31 @@ def serve(
         access_log=False,
         timeout_graceful_shutdown=10,
     )
+
+
+def _check_address(host: str, port: int) -> None:
+    """Stop, before anything is printed or served, when ``host:port`` cannot be listened on
+    (already in use, not an address of this machine, a privileged port): bound here and
+    released at once the way uvicorn binds it, so uvicorn's own bind then succeeds."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    where = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+        except socket.gaierror as exc:
+            _fail(f"--host {host!r} is not a known host name or address ({exc.strerror})")
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                _fail(
+                    f"{where} is already in use (another `scourwatch serve`?); stop what listens "
+                    "there or pick another --port"
+                )
+            if exc.errno == errno.EADDRNOTAVAIL:
+                _fail(f"cannot listen on {where}: {host} is not an address of this machine")
+            if exc.errno == errno.EACCES:
+                _fail(f"cannot listen on {where}: permission denied (ports below 1024 need root)")
+            _fail(f"cannot listen on {where}: {exc.strerror or exc}")
 
 
 def _redact(url: str) -> str:

@@ -5,6 +5,7 @@ that can never work."""
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 import threading
@@ -64,6 +65,23 @@ def test_serve_refuses_a_port_out_of_range(sqlite_url: str, port: str) -> None:
     migrate.upgrade(sqlite_url)  # so that only the port can stop it
     err = _refused(_run("serve", "--db", sqlite_url, "--port", port, timeout=30))
     assert "--port" in err
+
+
+def test_serve_on_a_port_in_use_names_it_before_serving(sqlite_url: str) -> None:
+    """It used to print "serving … on http://127.0.0.1:PORT", then uvicorn's [Errno 98] log
+    line, and exit 3."""
+    migrate.upgrade(sqlite_url)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        proc = _run("serve", "--db", sqlite_url, "--port", str(port), timeout=60)
+    err = _refused(proc)
+    assert err.strip().splitlines() == [
+        f"error: 127.0.0.1:{port} is already in use (another `scourwatch serve`?); stop what "
+        "listens there or pick another --port"
+    ]
+    assert "serving" not in proc.stdout and "Errno" not in err
 
 
 @pytest.mark.parametrize(
