@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, NoReturn
 
 import typer
 
@@ -56,7 +56,7 @@ def report(
         write_report,
     )
 
-    def fail(message: str) -> None:
+    def fail(message: str) -> NoReturn:
         typer.echo(f"report: {message}", err=True)
         raise typer.Exit(2)
 
@@ -85,6 +85,12 @@ def report(
             fail(f"--batch-sizes must be integers separated by commas, not {batch_sizes!r}")
         if not sizes or min(sizes) < 1:
             fail("--batch-sizes needs at least one size >= 1")
+        repeated = sorted({b for b in sizes if sizes.count(b) > 1})
+        if repeated:
+            fail(
+                f"--batch-sizes must be distinct, not {batch_sizes!r} "
+                f"({', '.join(map(str, repeated))} repeated)"
+            )
     try:
         if url is not None:
             assert bridge is not None
@@ -108,6 +114,8 @@ def report(
     except DatasetError as exc:
         fail(f"bad dataset: {exc}")
     except DetectionInputError as exc:
+        if exc.field == "batch_sizes":  # a setting, not an event
+            fail(f"--batch-sizes: {exc}")
         fail(f"unusable event (field '{exc.field}'): {exc}")
     except OSError as exc:
         fail(f"cannot write {out}: {exc.strerror or exc}")

@@ -183,6 +183,28 @@ def test_report_renders_pdf_and_html(report_data: ReportData, tmp_path: Path) ->
     assert report_data.verdict() in text
 
 
+@pytest.mark.parametrize(
+    ("sizes", "message"),
+    [
+        ("5,5", "--batch-sizes must be distinct, not '5,5' (5 repeated)"),
+        ("8,4,8,4", "--batch-sizes must be distinct, not '8,4,8,4' (4, 8 repeated)"),
+        ("0,5", "--batch-sizes needs at least one size >= 1"),
+    ],
+)
+def test_report_names_unusable_batch_sizes(
+    dataset_dir: Path, tmp_path: Path, sizes: str, message: str
+) -> None:
+    """Repeated sizes used to be reported as "unusable event (field 'batch_sizes')", after
+    reading the dataset: a setting is named as the option, before any work."""
+    from service.cli import app
+
+    out = tmp_path / "r.html"
+    r = CliRunner().invoke(app, ["report", str(dataset_dir), str(out), "--batch-sizes", sizes])
+    assert r.exit_code == 2
+    assert r.stderr.strip().splitlines() == [f"report: {message}"]
+    assert not out.exists()
+
+
 def test_report_command(dataset_dir: Path, tmp_path: Path) -> None:
     from service.cli import app
 
