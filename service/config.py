@@ -55,6 +55,12 @@ class Settings(BaseSettings):
         description="How long a missing sequence holds later events back before it is "
         "declared lost. [s]",
     )
+    max_sequence_gap: int = Field(
+        default=10_000,
+        gt=0,
+        description="Largest jump of an event's sequence past the highest one stored for its "
+        "bridge (past 0 for a bridge without events); a larger one is refused (422). [sequences]",
+    )
     checkpoint_every_events: int = Field(
         default=100, gt=0, description="Engine snapshot interval. [events]"
     )

@@ -129,6 +129,21 @@ def _conflict(
     )
 
 
+def _too_far(event: WireEvent, *, highest: int, limit: int) -> Outcome:
+    """A 422 outcome for a sequence implausibly far past the bridge's highest stored one: the
+    sequences between would all be declared lost (e.g. a recorder posting a timestamp)."""
+    after = f"the highest stored sequence {highest}" if highest else "0 (no event is stored)"
+    message = (
+        f"sequence {event.sequence} is {event.sequence - highest} past {after}; at most "
+        f"{limit} are accepted (max_sequence_gap): the sequences between would all be "
+        "declared lost"
+    )
+    error = InvalidContentError(
+        f"invalid event: sequence: {message}", errors=[{"field": "sequence", "message": message}]
+    )
+    return Outcome(422, event.event_id, event.sequence, error=error, reason="invalid")
+
+
 def rejection_reason(error: ServiceError) -> tuple[str, str | None]:
     """The metrics ``reason`` of a refused event and its first offending field (or None)."""
     field = error.errors[0]["field"] if error.errors else None
@@ -428,6 +443,8 @@ def _store_once(
         lost = repository.lost_among(
             session=session, bridge_id=bridge_id, sequences=[p.event.sequence for p in valid]
         )
+        # the highest sequence stored, including what this request stored before
+        highest = repository.max_sequence(session=session, bridge_id=bridge_id)
         outcomes: list[Outcome] = []
         for p in prepared:
             if isinstance(p, Invalid):
@@ -476,6 +493,9 @@ def _store_once(
                     )
                 )
                 continue
+            if ev.sequence > highest + settings.max_sequence_gap:
+                outcomes.append(_too_far(ev, highest=highest, limit=settings.max_sequence_gap))
+                continue
             repository.add_event(
                 session=session,
                 bridge_id=bridge_id,
@@ -489,6 +509,7 @@ def _store_once(
             )
             by_id[ev.event_id] = (ev.sequence, p.content_sha256)
             by_seq[ev.sequence] = ev.event_id
+            highest = max(highest, ev.sequence)
             outcomes.append(Outcome(201, ev.event_id, ev.sequence, n, p.content_sha256))
         session.flush()
     return outcomes

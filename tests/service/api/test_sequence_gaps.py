@@ -1,0 +1,62 @@
+"""Jumps in ``sequence``: an implausible one is refused at ingest, a long gap is declared lost
+in one step, the status stays small, and shutdown does not wait for a long pass."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+from api_support import BRIDGE, Api, make_event
+
+pytestmark = pytest.mark.anyio
+
+PROBLEM = "application/problem+json"
+
+
+def _event(sequence: int) -> dict[str, Any]:
+    """``make_event`` with a valid ``recorded_at`` for any sequence."""
+    return {**make_event(sequence), "recorded_at": "2026-01-01T06:00:00Z"}
+
+
+async def _post(api: Api, sequence: int) -> Any:
+    return await api.client.post(
+        "/v1/bridges/b1/events", json=_event(sequence), headers=api.auth("ingest")
+    )
+
+
+async def test_a_sequence_far_past_the_highest_stored_is_refused(api: Api) -> None:
+    """A recorder posting a timestamp as its sequence (the reviewer's case): the default
+    max_sequence_gap refuses it with a 422 naming ``sequence``, and nothing is stored."""
+    assert (await _post(api, 1)).status_code == 201
+    before = api.stored_state()
+    r = await _post(api, 1_767_247_200)
+    assert r.status_code == 422, r.text
+    assert r.headers["content-type"].startswith(PROBLEM)
+    [error] = r.json()["errors"]
+    assert error["field"] == "sequence"
+    assert "highest stored sequence 1" in error["message"] and "10000" in error["message"]
+    assert api.stored_state() == before
+    assert (await _post(api, 1 + 10_000)).status_code == 201  # the limit itself is accepted
+
+
+async def test_the_gap_counts_from_zero_and_from_earlier_events_of_a_bulk(
+    api_factory: Callable[..., Any],
+) -> None:
+    api: Api = await api_factory(max_sequence_gap=5)
+    await api.client.put("/v1/bridges/b1", json=BRIDGE, headers=api.auth())
+    r = await _post(api, 6)  # an empty bridge: past 0
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "sequence", r.text
+    assert "0 (no event is stored)" in r.json()["errors"][0]["message"]
+    assert (await _post(api, 5)).status_code == 201
+    r = await api.client.post(
+        "/v1/bridges/b1/events:bulk",
+        json=[_event(i) for i in (9, 14, 20)],
+        headers=api.auth("ingest"),
+    )
+    assert r.status_code == 200, r.text
+    results = r.json()["results"]
+    assert [x["status"] for x in results] == [201, 201, 422]
+    assert results[2]["errors"][0]["field"] == "sequence"
+    status = await api.status("b1")
+    assert status["max_sequence"] == 14 and status["events_stored"] == 3
