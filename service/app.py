@@ -208,6 +208,18 @@ class BodyLimitMiddleware:
             await error_response(exc, instance=scope["path"])(scope, receive, send)
 
 
+def _runs(lost: tuple[tuple[int, str], ...]) -> list[tuple[int, int, str]]:
+    """``(sequence, reason)`` pairs (ascending) -> ``(first, last, reason)`` runs of
+    consecutive sequences with the same reason."""
+    runs: list[tuple[int, int, str]] = []
+    for sequence, reason in lost:
+        if runs and runs[-1][1] == sequence - 1 and runs[-1][2] == reason:
+            runs[-1] = (runs[-1][0], sequence, reason)
+        else:
+            runs.append((sequence, sequence, reason))
+    return runs
+
+
 def _record_chunk(metrics: Metrics, report: ChunkReport) -> None:
     """Count and log one committed processing transaction."""
     metrics.events_processed.inc(report.processed)
@@ -229,13 +241,22 @@ def _record_chunk(metrics: Metrics, report: ChunkReport) -> None:
             "max_delay_s": round(max(report.delays_s, default=0.0), 3),
         },
     )
-    for sequence, reason in report.lost:
+    for first, last, reason in _runs(report.lost):
+        # one line per run of consecutive sequences skipped for the same reason (a gap
+        # declared lost is one line, however long)
         processing_logger.warning(
-            "sequence %d of %s skipped: %s",
-            sequence,
+            "sequence %d of %s skipped: %s"
+            if first == last
+            else f"sequences %d to {last} of %s skipped: %s",
+            first,
             report.bridge_id,
             reason,
-            extra={"bridge_id": report.bridge_id, "sequence": sequence, "reason": reason},
+            extra={
+                "bridge_id": report.bridge_id,
+                "sequence": first,
+                "last_sequence": last,
+                "reason": reason,
+            },
         )
     for note in report.alarm_changes:
         processing_logger.warning(

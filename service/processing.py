@@ -15,6 +15,9 @@ Processing runs per bridge in ``sequence`` order, each event exactly once:
   was built with; otherwise it is rebuilt from the newest stored checkpoint
   (``Engine.restore``) and the stored events after it (from 1 if there is none).
 * The engine always sees exactly what is stored: the float32 samples widened to float64.
+* A gap times out as a whole: when the first event received beyond it has waited the gap
+  timeout, every missing sequence below the next stored one is declared lost in one
+  transaction (one bulk insert, O(gap)).
 * A sequence declared lost (gap timeout) or refused by the engine is skipped: the engine sees
   the remaining events renumbered without gaps (engine sequence = wire sequence minus the
   skipped sequences before it), and its results are mapped back to wire sequences. Without
@@ -424,32 +427,34 @@ class Processor:
                     last_sequence=start + n,
                 )
                 top = repository.max_sequence(session=session, bridge_id=bridge_id)
-                lost = [
-                    r.sequence
-                    for r in repository.lost_sequences(session=session, bridge_id=bridge_id)
-                ]
+                lost = repository.lost_sequence_numbers(session=session, bridge_id=bridge_id)
                 backlog = max(0, top - start)
-                waiting_since = None
+                waiting_since = next_stored = None
                 if not events or events[0].sequence != start + 1:
                     waiting_since = repository.earliest_received_after(
                         session=session, bridge_id=bridge_id, sequence=start
                     )
+                    next_stored = repository.next_stored_sequence(
+                        session=session, bridge_id=bridge_id, after=start
+                    )
             run = _contiguous(events, start + 1)
             outcomes: list[_Outcome] = []
             if not run:
-                if waiting_since is None:
+                if waiting_since is None or next_stored is None:
                     break  # nothing beyond: all done
                 age = (repository.utcnow() - waiting_since).total_seconds()
                 if age < self.gap_timeout_s:
                     break  # hold later events back
-                outcomes.append(
-                    _Outcome(
-                        start + 1,
-                        None,
-                        None,
-                        f"gap timeout: not received within {self.gap_timeout_s:g} s "
-                        "of a later event",
-                    )
+                # the whole gap below the next stored event timed out together: declare it
+                # lost in one transaction (O(gap) work, not a pass per missing sequence)
+                last_lost = next_stored - 1
+                if max_events is not None:
+                    last_lost = min(last_lost, start + max_events - processed - lost_total)
+                reason = (
+                    f"gap timeout: not received within {self.gap_timeout_s:g} s of a later event"
+                )
+                outcomes.extend(
+                    _Outcome(s, None, None, reason) for s in range(start + 1, last_lost + 1)
                 )
             try:
                 engine = self._engine_for(bridge, start, lost)
@@ -590,14 +595,13 @@ class Processor:
                 prov_id = repository.provenance_id(session=session, data=prov)
             points: list[dict[str, Any]] = []
             changes: list[tuple[Any, Event]] = []
+            repository.add_lost_sequences(
+                session=session,
+                bridge_id=bridge.id,
+                lost=[(o.sequence, str(o.lost_reason)) for o in outcomes if o.result is None],
+            )
             for o in outcomes:
                 if o.result is None:
-                    repository.add_lost_sequence(
-                        session=session,
-                        bridge_id=bridge.id,
-                        sequence=o.sequence,
-                        reason=str(o.lost_reason),
-                    )
                     continue
                 assert o.event is not None
                 if o.result.baseline is not None:
@@ -819,14 +823,19 @@ def to_engine(sequence: int, skipped: list[int]) -> int:
 
 
 def to_wire(engine_sequence: int, skipped: list[int]) -> int:
-    """The engine's gap-free sequence -> wire sequence (``skipped`` sorted ascending)."""
-    wire = engine_sequence
-    for s in skipped:
-        if s <= wire:
-            wire += 1
+    """The engine's gap-free sequence -> wire sequence (``skipped`` sorted ascending).
+
+    The least wire sequence ``w`` with ``to_engine(w) == engine_sequence`` (it is never a
+    skipped one), by bisection: O(log² n) however long the gaps are.
+    """
+    lo, hi = engine_sequence, engine_sequence + len(skipped)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if to_engine(mid, skipped) < engine_sequence:
+            lo = mid + 1
         else:
-            break
-    return wire
+            hi = mid
+    return lo
 
 
 def to_wire_result(result: EventResult, skipped: list[int]) -> EventResult:

@@ -330,6 +330,42 @@ def add_lost_sequence(*, session: Session, bridge_id: str, sequence: int, reason
     )
 
 
+def add_lost_sequences(
+    *, session: Session, bridge_id: str, lost: Sequence[tuple[int, str]]
+) -> None:
+    """Record that each ``(sequence, reason)`` of ``lost`` is skipped (one bulk insert)."""
+    if not lost:
+        return
+    now = utcnow()
+    session.execute(
+        insert(LostSequence),
+        [
+            {"bridge_id": bridge_id, "sequence": s, "reason": reason, "declared_at": now}
+            for s, reason in lost
+        ],
+    )
+
+
+def lost_sequence_numbers(*, session: Session, bridge_id: str) -> list[int]:
+    """Every skipped sequence of a bridge, ascending (the numbers only)."""
+    return [
+        int(s)
+        for s in session.scalars(
+            select(LostSequence.sequence)
+            .where(LostSequence.bridge_id == bridge_id)
+            .order_by(LostSequence.sequence)
+        )
+    ]
+
+
+def next_stored_sequence(*, session: Session, bridge_id: str, after: int) -> int | None:
+    """The lowest stored sequence above ``after`` (``None``: none is stored)."""
+    value = session.scalar(
+        select(func.min(Event.sequence)).where(Event.bridge_id == bridge_id, Event.sequence > after)
+    )
+    return None if value is None else int(value)
+
+
 def get_lost_sequence(*, session: Session, bridge_id: str, sequence: int) -> LostSequence | None:
     """The record of a skipped sequence, if it was skipped."""
     return session.get(LostSequence, (bridge_id, sequence))

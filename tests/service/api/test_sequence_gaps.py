@@ -3,6 +3,8 @@ in one step, the status stays small, and shutdown does not wait for a long pass.
 
 from __future__ import annotations
 
+import asyncio
+import logging
 from collections.abc import Callable
 from typing import Any
 
@@ -60,3 +62,43 @@ async def test_the_gap_counts_from_zero_and_from_earlier_events_of_a_bulk(
     assert results[2]["errors"][0]["field"] == "sequence"
     status = await api.status("b1")
     assert status["max_sequence"] == 14 and status["events_stored"] == 3
+
+
+async def _post_bulk(api: Api, sequences: list[int]) -> None:
+    r = await api.client.post(
+        "/v1/bridges/b1/events:bulk",
+        json=[_event(i) for i in sequences],
+        headers=api.auth("ingest"),
+    )
+    assert r.status_code == 200 and r.json()["stored"] == len(sequences), r.text
+
+
+async def test_a_long_gap_is_declared_lost_in_one_transaction(
+    api_factory: Callable[..., Any], caplog: pytest.LogCaptureFixture
+) -> None:
+    """Every missing sequence below the next stored one is declared lost in one step (it was
+    one transaction per sequence, re-reading every lost one: minutes for 10 000), and the
+    engine's results after the gap carry their wire sequences."""
+    api: Api = await api_factory(gap_timeout_s=0.2)
+    await api.client.put("/v1/bridges/b1", json=BRIDGE, headers=api.auth())
+    await _post_bulk(api, [1, 2, 3, 4, 5])
+    assert api.process().processed == 5
+    await _post_bulk(api, list(range(1006, 1016)))  # 1000 missing: 6 … 1005
+    assert api.process().processed == 0  # held back until the gap times out
+    await asyncio.sleep(0.4)
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="scourwatch.processing"):
+        result = api.process()
+    assert (result.processed, result.lost) == (10, 1000)
+    skipped = [r for r in caplog.records if "skipped" in r.getMessage()]
+    assert [r.getMessage() for r in skipped] == [
+        "sequences 6 to 1005 of b1 skipped: gap timeout: not received within 0.2 s of a later event"
+    ]
+    transactions = [r for r in caplog.records if r.getMessage().startswith("processed ")]
+    assert len(transactions) == 2  # the gap, then the 10 events (chunks of 25)
+    status = await api.status("b1")
+    assert status["processed_through_sequence"] == 1015 and status["last_error"] is None
+    assert status["baseline_state"] == "established"
+    assert {p["sequence"] for p in status["latest"]} == {1015}
+    r = await api.client.get("/v1/bridges/b1/baseline", headers=api.auth("read"))
+    assert r.json()["sequence"] == 1010  # the 10th received event, by its wire sequence
