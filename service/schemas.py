@@ -344,6 +344,18 @@ class AlarmOut(BaseModel):
     provenance: dict[str, Any] | None = None
 
 
+#: most entries of the bridge status's ``lost_sequences`` and ``lost_ranges`` (the highest)
+LOST_LISTED = 100
+
+
+class LostRange(BaseModel):
+    """A run of consecutive skipped sequences with the same reason."""
+
+    first: int
+    last: int
+    reason: str
+
+
 class BridgeOut(BaseModel):
     """A bridge with its processing status."""
 
@@ -364,7 +376,19 @@ class BridgeOut(BaseModel):
     events_stored: int
     processed_through_sequence: int
     max_sequence: int
-    lost_sequences: list[dict[str, Any]]
+    lost_sequences: list[dict[str, Any]] = Field(
+        description="The most recent skipped sequences (at most LOST_LISTED, the highest, "
+        "ascending), each with its reason: declared lost after the gap timeout or refused by "
+        "the engine. lost_count says how many there are in all."
+    )
+    lost_count: int = Field(
+        default=0, description="How many sequences were skipped in all (lost or refused)."
+    )
+    lost_ranges: list[LostRange] = Field(
+        default_factory=list,
+        description="The skipped sequences as runs of consecutive sequences with the same "
+        "reason (at most LOST_LISTED, the highest, ascending): a gap declared lost is one run.",
+    )
     waiting_for_sequence: int | None = Field(
         description="The missing sequence holding later events back, if any."
     )

@@ -358,6 +358,51 @@ def lost_sequence_numbers(*, session: Session, bridge_id: str) -> list[int]:
     ]
 
 
+def count_lost(*, session: Session, bridge_id: str) -> int:
+    """How many sequences of a bridge were skipped."""
+    return int(
+        session.scalar(
+            select(func.count())
+            .select_from(LostSequence)
+            .where(LostSequence.bridge_id == bridge_id)
+        )
+        or 0
+    )
+
+
+def latest_lost(*, session: Session, bridge_id: str, limit: int) -> list[LostSequence]:
+    """The ``limit`` highest skipped sequences of a bridge, ascending."""
+    rows = session.scalars(
+        select(LostSequence)
+        .where(LostSequence.bridge_id == bridge_id)
+        .order_by(LostSequence.sequence.desc())
+        .limit(limit)
+    ).all()
+    return list(reversed(rows))
+
+
+def latest_lost_runs(*, session: Session, bridge_id: str, limit: int) -> list[tuple[int, int, str]]:
+    """The ``limit`` highest runs of consecutive skipped sequences with the same reason, as
+    ``(first, last, reason)``, ascending (gaps and islands: within a run of one reason,
+    ``sequence - row_number`` over that reason is constant)."""
+    rank = func.row_number().over(partition_by=LostSequence.reason, order_by=LostSequence.sequence)
+    numbered = (
+        select(
+            LostSequence.sequence, LostSequence.reason, (LostSequence.sequence - rank).label("run")
+        )
+        .where(LostSequence.bridge_id == bridge_id)
+        .subquery()
+    )
+    first = func.min(numbered.c.sequence)
+    rows = session.execute(
+        select(first, func.max(numbered.c.sequence), numbered.c.reason)
+        .group_by(numbered.c.reason, numbered.c.run)
+        .order_by(first.desc())
+        .limit(limit)
+    ).all()
+    return [(int(a), int(b), str(r)) for a, b, r in reversed(rows)]
+
+
 def next_stored_sequence(*, session: Session, bridge_id: str, after: int) -> int | None:
     """The lowest stored sequence above ``after`` (``None``: none is stored)."""
     value = session.scalar(

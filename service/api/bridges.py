@@ -31,6 +31,7 @@ from service.metrics import Metrics
 from service.processing import alarm_document, engine_config_kwargs
 from service.schemas import (
     BRIDGE_ID_PATTERN,
+    LOST_LISTED,
     BaselineOut,
     BridgeEnds,
     BridgeIn,
@@ -42,6 +43,7 @@ from service.schemas import (
     IndicatorSample,
     IndicatorSeries,
     LatestIndicator,
+    LostRange,
     WireEvent,
 )
 from storage import repository
@@ -144,7 +146,14 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
         max_sequence=top,
         lost_sequences=[
             {"sequence": r.sequence, "reason": r.reason}
-            for r in repository.lost_sequences(session=session, bridge_id=bridge.id)
+            for r in repository.latest_lost(session=session, bridge_id=bridge.id, limit=LOST_LISTED)
+        ],
+        lost_count=repository.count_lost(session=session, bridge_id=bridge.id),
+        lost_ranges=[
+            LostRange(first=first, last=last, reason=reason)
+            for first, last, reason in repository.latest_lost_runs(
+                session=session, bridge_id=bridge.id, limit=LOST_LISTED
+            )
         ],
         waiting_for_sequence=waiting,
         baseline_state="established" if baseline is not None else "collecting",

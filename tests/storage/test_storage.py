@@ -127,3 +127,32 @@ def test_provenance_is_deduplicated(database_url: str) -> None:
         c = repository.provenance_id(session=s, data={"engine": "2"})
     assert a == b != c
     db.dispose()
+
+
+def test_lost_sequences_as_runs_and_the_latest(database_url: str) -> None:
+    """The bridge status's compact view of the skipped sequences: runs of consecutive ones
+    with the same reason, the highest few, and the count."""
+    migrate.upgrade(database_url)
+    db = open_database(database_url)
+    try:
+        with db.write() as session:
+            _bridge(session)
+            _bridge(session, "b2")
+            lost = [(1, "a"), (2, "a"), (3, "b"), (4, "a"), (6, "a"), (7, "a"), (8, "b")]
+            repository.add_lost_sequences(session=session, bridge_id="b1", lost=lost)
+            repository.add_lost_sequences(session=session, bridge_id="b2", lost=[(5, "a")])
+        with db.read() as session:
+            runs = repository.latest_lost_runs(session=session, bridge_id="b1", limit=10)
+            assert runs == [(1, 2, "a"), (3, 3, "b"), (4, 4, "a"), (6, 7, "a"), (8, 8, "b")]
+            assert repository.latest_lost_runs(session=session, bridge_id="b1", limit=2) == [
+                (6, 7, "a"),
+                (8, 8, "b"),
+            ]
+            latest = repository.latest_lost(session=session, bridge_id="b1", limit=3)
+            assert [(r.sequence, r.reason) for r in latest] == [(6, "a"), (7, "a"), (8, "b")]
+            assert repository.count_lost(session=session, bridge_id="b1") == 7
+            assert repository.lost_sequence_numbers(session=session, bridge_id="b1") == [
+                1, 2, 3, 4, 6, 7, 8
+            ]  # fmt: skip
+    finally:
+        db.dispose()

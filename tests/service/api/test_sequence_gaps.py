@@ -98,6 +98,12 @@ async def test_a_long_gap_is_declared_lost_in_one_transaction(
     assert len(transactions) == 2  # the gap, then the 10 events (chunks of 25)
     status = await api.status("b1")
     assert status["processed_through_sequence"] == 1015 and status["last_error"] is None
+    # the status stays small: the count, the run and the 100 most recent sequences
+    reason = "gap timeout: not received within 0.2 s of a later event"
+    assert status["lost_count"] == 1000
+    assert status["lost_ranges"] == [{"first": 6, "last": 1005, "reason": reason}]
+    assert [x["sequence"] for x in status["lost_sequences"]] == list(range(906, 1006))
+    assert {x["reason"] for x in status["lost_sequences"]} == {reason}
     assert status["baseline_state"] == "established"
     assert {p["sequence"] for p in status["latest"]} == {1015}
     r = await api.client.get("/v1/bridges/b1/baseline", headers=api.auth("read"))
