@@ -68,6 +68,8 @@ class Scheduler:
         self._sweeper: asyncio.Task[None] | None = None
         #: consecutive failed passes per bridge (for the back-off)
         self._failures: dict[str, int] = {}
+        #: set by stop(): no new pass, no back-off wait
+        self._stopped = asyncio.Event()
 
     def retry_delay_s(self, failures: int) -> float:
         """Wait after the ``failures``-th failed pass in a row over a bridge: the sweep
@@ -76,7 +78,7 @@ class Scheduler:
 
     def kick(self, bridge_id: str) -> None:
         """Ask for a processing pass over ``bridge_id`` (call on the event loop)."""
-        if not self.enabled:
+        if not self.enabled or self._stopped.is_set():
             return
         self._again.add(bridge_id)
         if bridge_id not in self._tasks:
@@ -104,7 +106,8 @@ class Scheduler:
                         delay_s,
                         extra={"bridge_id": bridge_id, "error": type(exc).__name__},
                     )
-                    await asyncio.sleep(delay_s)
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self._stopped.wait(), delay_s)
                     continue
                 self._failures.pop(bridge_id, None)
                 self.metrics.process_seconds.observe(time.perf_counter() - start)
@@ -149,13 +152,19 @@ class Scheduler:
             self._sweeper = asyncio.get_running_loop().create_task(self._sweep())
 
     async def stop(self) -> None:
-        """Stop the sweeper and wait for running passes to finish their transaction."""
+        """Stop the sweeper and the passes: a running pass ends after its current transaction
+        (:meth:`Processor.stop`, checked between transactions), a bridge waiting to retry
+        stops waiting; returns when no pass runs any more."""
+        self.processor.stop()
         if self._sweeper is not None:
             self._sweeper.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._sweeper
             self._sweeper = None
         self._again.clear()
+        self._stopped.set()  # ends a back-off wait at once
+        # never cancel a task that waits for its worker thread: that would not stop the
+        # thread, only stop waiting for it while the database is closed under it
         tasks = list(self._tasks.values())
         if tasks:
             await asyncio.gather(*tasks, return_exceptions=True)

@@ -320,6 +320,20 @@ class Processor:
         self._cache: dict[str, _Cached] = {}
         self._locks: dict[str, threading.Lock] = {}
         self._locks_guard = threading.Lock()
+        self._stopping = threading.Event()
+
+    def stop(self) -> None:
+        """Ask every running and later pass to end after its current transaction (shutdown).
+
+        Thread-safe; nothing committed is lost and nothing half-done is written (the next
+        start resumes from ``processed_through_sequence``).
+        """
+        self._stopping.set()
+
+    @property
+    def stopping(self) -> bool:
+        """Whether :meth:`stop` was called."""
+        return self._stopping.is_set()
 
     def _lock(self, bridge_id: str) -> threading.Lock:
         with self._locks_guard:
@@ -387,6 +401,8 @@ class Processor:
 
     def process_bridge(self, bridge_id: str, *, max_events: int | None = None) -> PassResult:
         """Process what is ready on one bridge; returns counts. Blocking (run in a thread)."""
+        if self._stopping.is_set():
+            return PassResult(0, 0, 0, -1)
         lock = self._lock(bridge_id)
         if not lock.acquire(blocking=False):
             return PassResult(0, 0, 0, -1)
@@ -411,6 +427,8 @@ class Processor:
         backlog = 0
         halted: str | None = None
         while max_events is None or processed + lost_total < max_events:
+            if self._stopping.is_set():
+                break  # shutting down: between transactions, nothing is lost
             with self.db.read() as session:
                 bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
                 proc = repository.get_processing(session=session, bridge_id=bridge_id)

@@ -5,11 +5,16 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
+import anyio.to_thread
 import pytest
 from api_support import BRIDGE, Api, make_event
+
+from service.app import Scheduler
 
 pytestmark = pytest.mark.anyio
 
@@ -108,3 +113,38 @@ async def test_a_long_gap_is_declared_lost_in_one_transaction(
     assert {p["sequence"] for p in status["latest"]} == {1015}
     r = await api.client.get("/v1/bridges/b1/baseline", headers=api.auth("read"))
     assert r.json()["sequence"] == 1010  # the 10th received event, by its wire sequence
+
+
+async def test_shutdown_ends_a_long_pass_between_transactions(
+    api_factory: Callable[..., Any],
+) -> None:
+    """``Scheduler.stop`` (the server's lifespan end, on SIGTERM/SIGINT) no longer waits for
+    the whole pass: it ends after the transaction in progress, and what is committed stays."""
+    api: Api = await api_factory(process_chunk_events=1)
+    await api.client.put("/v1/bridges/b1", json=BRIDGE, headers=api.auth())
+    await _post_bulk(api, list(range(1, 41)))
+    processor = api.app.state.processor
+    committed = threading.Event()
+    count = processor._on_processed
+
+    def on_processed(report: Any) -> None:
+        count(report)
+        committed.set()
+
+    processor._on_processed = on_processed
+    scheduler = Scheduler(
+        processor,
+        notifier=api.app.state.notifier,
+        metrics=api.app.state.metrics,
+        sweep_interval_s=60.0,
+        enabled=True,
+    )
+    scheduler.kick("b1")
+    assert await anyio.to_thread.run_sync(committed.wait, 60.0)  # the pass is running
+    start = time.perf_counter()
+    await scheduler.stop()
+    assert time.perf_counter() - start < 10.0
+    status = await api.status("b1")
+    assert 1 <= status["processed_through_sequence"] < 40, status["processed_through_sequence"]
+    assert status["last_error"] is None
+    assert api.process().processed == 0  # a stopped processor starts no pass
