@@ -109,6 +109,9 @@ class _Failing:
         self.calls += 1
         raise ConnectionError("database unreachable")
 
+    def stop(self) -> None:
+        """What ``Scheduler.stop`` asks of a processor (nothing runs here between passes)."""
+
 
 async def test_failing_passes_back_off() -> None:
     processor = _Failing()
@@ -128,3 +131,22 @@ async def test_failing_passes_back_off() -> None:
         await asyncio.sleep(0.01)
     assert 3 <= processor.calls <= 8, processor.calls
     await scheduler.stop()
+
+
+async def test_stop_ends_a_back_off_wait_at_once() -> None:
+    """Shutdown does not sit out a failing bridge's retry delay (up to a minute)."""
+    processor = _Failing()
+    scheduler = Scheduler(
+        processor,  # type: ignore[arg-type]
+        notifier=None,  # type: ignore[arg-type]
+        metrics=None,  # type: ignore[arg-type]
+        sweep_interval_s=30.0,
+        enabled=True,
+    )
+    scheduler.kick("b1")
+    while processor.calls == 0:
+        await asyncio.sleep(0.01)
+    start = asyncio.get_running_loop().time()
+    await scheduler.stop()  # the pass failed: it is waiting 30 s to retry
+    assert asyncio.get_running_loop().time() - start < 5.0
+    assert processor.calls == 1
