@@ -64,6 +64,7 @@ from service.detection.pipeline import (
     OpenAlarm,
     engine_provenance,
     validate_config,
+    validate_resources,
 )
 from storage import repository
 from storage.db import Database
@@ -94,20 +95,25 @@ def engine_inputs(bridge: Bridge) -> tuple[BridgeGeometry, EngineConfig]:
     return geometry, EngineConfig(**kwargs)  # type: ignore[arg-type]
 
 
-def engine_config_kwargs(values: dict[str, Any]) -> dict[str, Any]:
-    """Validate engine settings by building an ``EngineConfig``; JSON-ready kwargs back.
+def engine_config_kwargs(values: dict[str, Any], *, geometry: BridgeGeometry) -> dict[str, Any]:
+    """Validate engine settings for a bridge of ``geometry`` by building an ``EngineConfig``
+    (``validate_config``, then ``validate_resources``); JSON-ready kwargs back.
 
     Raises
     ------
+    KeyError
+        For an unknown field (its name).
     ValueError
-        Naming the field, for an unknown field or a value the engine refuses.
+        Naming the field, for a value the engine refuses.
     """
     names = {f.name for f in dataclasses.fields(EngineConfig)}
     unknown = sorted(set(values) - names)
     if unknown:
         raise KeyError(unknown[0])
     kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
-    validate_config(EngineConfig(**kwargs))  # type: ignore[arg-type] # DetectionInputError (a ValueError) names the field
+    config = EngineConfig(**kwargs)  # type: ignore[arg-type]
+    validate_config(config)  # DetectionInputError (a ValueError) names the field
+    validate_resources(geometry, config)
     return {k: list(v) if isinstance(v, tuple) else v for k, v in kwargs.items()}
 
 

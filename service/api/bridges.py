@@ -20,7 +20,8 @@ from service.api.body import (
 )
 from service.api.queries import Chart, computed_batch_size
 from service.auth import Principal, require_admin, require_ingest, require_read
-from service.detection.pipeline import EngineConfig
+from service.config import Settings
+from service.detection.pipeline import BridgeGeometry, EngineConfig, minimum_sample_rate_hz
 from service.errors import (
     ConflictError,
     InvalidContentError,
@@ -179,7 +180,29 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
     )
 
 
-def _put_bridge(db: Database, bridge_id: str, body: BridgeIn) -> tuple[BridgeOut, bool]:
+def _sample_rate_problem(body: BridgeIn, config: dict[str, Any], settings: Settings) -> None:
+    """Refuse settings whose minimum sampling rate is above what the service accepts: no event
+    could ever be accepted (422 naming ``f_max_hz``, or ``wavelet`` when only that was given)."""
+    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}
+    engine = EngineConfig(**kwargs)  # type: ignore[arg-type] # validated by engine_config_kwargs
+    need_hz = minimum_sample_rate_hz(engine)
+    if need_hz <= settings.max_sample_rate_hz:
+        return
+    field = "wavelet" if body.wavelet is not None and body.f_max_hz is None else "f_max_hz"
+    message = (
+        f"f_max_hz {engine.f_max_hz:g} Hz with the wavelet {engine.wavelet} needs records "
+        f"sampled at {need_hz:.1f} Hz or more, above the service's max_sample_rate_hz "
+        f"{settings.max_sample_rate_hz:g} Hz: no event could be accepted (a lower f_max_hz or a "
+        "wider-band wavelet)"
+    )
+    raise InvalidContentError(
+        f"engine settings refused: {message}", errors=[{"field": field, "message": message}]
+    )
+
+
+def _put_bridge(
+    db: Database, bridge_id: str, body: BridgeIn, settings: Settings
+) -> tuple[BridgeOut, bool]:
     values: dict[str, Any] = {"baseline_events": body.baseline_events}
     for name in _ENGINE_FIELDS:
         value = getattr(body, name)
@@ -187,8 +210,14 @@ def _put_bridge(db: Database, bridge_id: str, body: BridgeIn) -> tuple[BridgeOut
             values[name] = value
     # BridgeIn refuses an engine_options entry that has a top-level field of its own
     values.update(body.engine_options)
+    geometry = BridgeGeometry(
+        spans_m=tuple(body.spans_m),
+        pier_positions_m=tuple(body.pier_positions_m),
+        length_m=body.bridge_length_m(),
+        bridge_start_m=body.bridge_start_m,
+    )
     try:
-        config = engine_config_kwargs(values)
+        config = engine_config_kwargs(values, geometry=geometry)
     except KeyError as exc:
         field = f"engine_options.{exc.args[0]}"
         raise InvalidContentError(
@@ -202,6 +231,7 @@ def _put_bridge(db: Database, bridge_id: str, body: BridgeIn) -> tuple[BridgeOut
         raise InvalidContentError(
             f"engine settings refused: {exc}", errors=[{"field": field, "message": str(exc)}]
         ) from None
+    _sample_rate_problem(body, config, settings)
     with db.write() as session:
         existing = repository.get_bridge(session=session, bridge_id=bridge_id)
         proc = repository.get_processing(session=session, bridge_id=bridge_id)
@@ -262,7 +292,9 @@ async def put_bridge(
 ) -> BridgeOut:
     """Register a bridge or update it (geometry and engine settings are fixed once processing
     has started)."""
-    doc, created = await anyio.to_thread.run_sync(_put_bridge, _db(request), bridge_id, body)
+    doc, created = await anyio.to_thread.run_sync(
+        _put_bridge, _db(request), bridge_id, body, request.app.state.settings
+    )
     response.status_code = 201 if created else 200
     request.app.state.scheduler.kick(bridge_id)
     return doc

@@ -27,6 +27,7 @@ from service.detection.pipeline import (
     minimum_record_length_m,
     minimum_sample_rate_hz,
     validate_config,
+    validate_resources,
 )
 from service.detection.positioning import record_length_m
 from service.errors import (
@@ -73,6 +74,7 @@ class EngineNeeds:
         try:
             geometry, config = engine_inputs(bridge)
             validate_config(config)
+            validate_resources(geometry, config)
         except (TypeError, ValueError):
             return cls(
                 geometry=bridge_geometry(bridge),

@@ -202,6 +202,43 @@ MAX_SPEED_DEGREE = 5
 MIN_IMPROVED_RESIDUAL_DOF = 5
 
 
+# Resource bounds of the settings (validate_config, validate_resources): far above every
+# documented use (the defaults: 146 CWT frequencies, a 1 m grid over a 120 m bridge = 121
+# positions, batches up to 200, 12 replicates of 800 calibration events), so that no accepted
+# registration exhausts the memory or the CPU of the service (e.g. f_step_hz 1e-9 asked for
+# 10¹⁰ frequencies, a MemoryError on every event).
+
+#: most CWT frequencies (the defaults' 146 × 13.7; the filter bank, every matrix and the work
+#: per event grow with them)
+MAX_FREQUENCIES = 2_000
+#: lowest f_min_hz [Hz] (the defaults' 0.5 / 50): the lowest wavelet lasts 5.26 s · C / f
+#: (790 s at 0.01 Hz with C = 1.5), and the record is zero-padded to it
+MIN_F_MIN_HZ = 0.01
+#: highest f_max_hz [Hz] (the defaults' 15 × 66; the sleeper-passing line is at 48 Hz); the
+#: service also refuses a band whose minimum sampling rate is above its max_sample_rate_hz
+MAX_F_MAX_HZ = 1_000.0
+#: finest position_step_m and record_step_m [m] (the defaults' 1 m / 100 and 0.25 m / 25)
+MIN_GRID_STEP_M = 0.01
+#: most points of the monitoring grid over the bridge (the defaults' 121 × 165; a 20 km
+#: bridge at 1 m)
+MAX_BRIDGE_POSITIONS = 20_001
+#: most cells of one event's matrix, frequencies × positions (the defaults' 17,666 × 57; 4 MB
+#: of float32)
+MAX_MATRIX_CELLS = 1_000_000
+#: most matrix values held at once: the ring buffer of the largest batch, or the bootstrap
+#: pool of the baseline and calibration events, × cells (2²⁷ float32 = 512 MiB; the
+#: defaults' ring buffer holds 3.5 M = 14.1 MB, 38 × less)
+MAX_HELD_VALUES = 2**27
+#: most bootstrap draws of the calibration, calibration_replicates × the stream length
+#: max(calibration_stream_events, 4 B_max) (the defaults' 12 × 800 = 9,600 × 26)
+MAX_CALIBRATION_DRAWS = 250_000
+#: highest target_arl_trains (the defaults' 10⁴ × 10⁵: a train a minute for 1,900 years)
+MAX_TARGET_ARL_TRAINS = 1e9
+#: highest working_rate_factor (the defaults' 2.5 × 400: at 100 the usual records are not
+#: decimated at all)
+MAX_WORKING_RATE_FACTOR = 1_000.0
+
+
 def _is_integer(value: object) -> bool:
     return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
 
@@ -259,15 +296,41 @@ def validate_config(config: EngineConfig) -> None:
             f"f_min_hz ({config.f_min_hz:g} Hz) must not exceed f_max_hz ({config.f_max_hz:g} Hz)",
             field="f_min_hz",
         )
+    if config.f_min_hz < MIN_F_MIN_HZ:
+        raise DetectionInputError(
+            f"f_min_hz must be at least {MIN_F_MIN_HZ:g} Hz (its wavelet lasts 5.26 s · C / "
+            f"f_min_hz), got {config.f_min_hz:g}",
+            field="f_min_hz",
+        )
+    if config.f_max_hz > MAX_F_MAX_HZ:
+        raise DetectionInputError(
+            f"f_max_hz must be at most {MAX_F_MAX_HZ:g} Hz, got {config.f_max_hz:g}",
+            field="f_max_hz",
+        )
+    n_frequencies = n_frequencies_of(config)
+    if n_frequencies > MAX_FREQUENCIES:
+        raise DetectionInputError(
+            f"f_step_hz {config.f_step_hz:g} Hz from {config.f_min_hz:g} to "
+            f"{config.f_max_hz:g} Hz gives {n_frequencies} CWT frequencies; at most "
+            f"{MAX_FREQUENCIES} (a coarser step or a narrower band)",
+            field="f_step_hz",
+        )
     morlet_parameters(config.wavelet)  # a complex Morlet with positive B and C
-    _positive(config.position_step_m, "position_step_m", "m")
-    _positive(config.record_step_m, "record_step_m", "m")
+    for name in ("position_step_m", "record_step_m"):
+        _positive(getattr(config, name), name, "m")
+        if getattr(config, name) < MIN_GRID_STEP_M:
+            raise DetectionInputError(
+                f"{name} must be at least {MIN_GRID_STEP_M:g} m, got {getattr(config, name):g}",
+                field=name,
+            )
     if not isinstance(config.indicator, str) or config.indicator not in INDICATORS:
         raise DetectionInputError(f"indicator must be one of {INDICATORS}", field="indicator")
-    if not (_is_real(config.target_arl_trains) and config.target_arl_trains > 1):
+    if not (
+        _is_real(config.target_arl_trains) and 1 < config.target_arl_trains <= MAX_TARGET_ARL_TRAINS
+    ):
         raise DetectionInputError(
-            f"target_arl_trains must be a finite number > 1 [trains], got "
-            f"{config.target_arl_trains!r}",
+            f"target_arl_trains must be a number > 1 and at most {MAX_TARGET_ARL_TRAINS:g} "
+            f"[trains], got {config.target_arl_trains!r}",
             field="target_arl_trains",
         )
     _integer(config.calibration_events, "calibration_events", low=0)
@@ -280,10 +343,30 @@ def validate_config(config: EngineConfig) -> None:
         )
     _integer(config.calibration_stream_events, "calibration_stream_events", low=1)
     _integer(config.calibration_replicates, "calibration_replicates", low=1)
-    if not (_is_real(config.working_rate_factor) and config.working_rate_factor >= 2.0):
+    stream = max(config.calibration_stream_events, 4 * max(sizes))
+    if config.calibration_replicates * stream > MAX_CALIBRATION_DRAWS:
+        # name what makes the stream long: the stream setting, or the largest batch
+        name = (
+            "calibration_stream_events"
+            if config.calibration_stream_events >= 4 * max(sizes)
+            else "batch_sizes"
+        )
+        if config.calibration_replicates > stream:
+            name = "calibration_replicates"
         raise DetectionInputError(
-            "working_rate_factor must be a finite number >= 2 (the working rate may not fall "
-            f"below the Nyquist rate of the band edge), got {config.working_rate_factor!r}",
+            f"the calibration would draw calibration_replicates {config.calibration_replicates}"
+            f" × max(calibration_stream_events, 4 × the largest batch) {stream} = "
+            f"{config.calibration_replicates * stream} events; at most {MAX_CALIBRATION_DRAWS}",
+            field=name,
+        )
+    if not (
+        _is_real(config.working_rate_factor)
+        and 2.0 <= config.working_rate_factor <= MAX_WORKING_RATE_FACTOR
+    ):
+        raise DetectionInputError(
+            "working_rate_factor must be a number >= 2 (the working rate may not fall below "
+            f"the Nyquist rate of the band edge) and at most {MAX_WORKING_RATE_FACTOR:g}, got "
+            f"{config.working_rate_factor!r}",
             field="working_rate_factor",
         )
     _positive(config.location_footprint_m, "location_footprint_m", "m")
@@ -298,6 +381,65 @@ def validate_config(config: EngineConfig) -> None:
                 f"lower speed_degree, or the paper indicator)",
                 field="baseline_events",
             )
+
+
+def n_frequencies_of(config: EngineConfig) -> int:
+    """How many CWT frequencies the settings give (:func:`wavelet.frequency_grid_hz`'s count,
+    without making the grid); the band and step must be finite and positive."""
+    return math.floor((config.f_max_hz - config.f_min_hz) / config.f_step_hz + 1e-9) + 1
+
+
+def n_positions_of(geometry: BridgeGeometry, config: EngineConfig) -> int:
+    """Points of the monitoring grid over the bridge (:func:`positioning.position_grid_m`'s
+    count); the length and step must be finite and positive."""
+    return math.floor(geometry.total_length_m / config.position_step_m + 1e-9) + 1
+
+
+def validate_resources(geometry: BridgeGeometry, config: EngineConfig) -> None:
+    """Check that settings :func:`validate_config` accepts stay within the engine's memory
+    bounds for this bridge; raise :class:`DetectionInputError` naming a field.
+
+    The monitoring grid over the bridge (at most :data:`MAX_BRIDGE_POSITIONS` points), one
+    event's matrix (at most :data:`MAX_MATRIX_CELLS` frequencies × positions) and the matrices
+    held at once (:data:`MAX_HELD_VALUES`: the ring buffer of the largest batch, or the
+    bootstrap pool of the baseline and calibration events).
+    """
+    length = geometry.total_length_m
+    if not (math.isfinite(length) and length > 0):
+        raise DetectionInputError("bridge length must be positive", field="length_m")
+    n_positions = n_positions_of(geometry, config)
+    if n_positions > MAX_BRIDGE_POSITIONS:
+        raise DetectionInputError(
+            f"position_step_m {config.position_step_m:g} m over the bridge's {length:g} m gives "
+            f"{n_positions} grid points; at most {MAX_BRIDGE_POSITIONS}",
+            field="position_step_m",
+        )
+    cells = n_frequencies_of(config) * n_positions
+    if cells > MAX_MATRIX_CELLS:
+        raise DetectionInputError(
+            f"{n_frequencies_of(config)} CWT frequencies × {n_positions} positions over the "
+            f"bridge = {cells} cells per event; at most {MAX_MATRIX_CELLS} (a coarser "
+            "position_step_m or f_step_hz)",
+            field="position_step_m",
+        )
+    pool = config.baseline_events + config.calibration_events
+    held = max(max(config.batch_sizes), pool)
+    if held * cells > MAX_HELD_VALUES:
+        if max(config.batch_sizes) >= pool:
+            name = "batch_sizes"
+        else:
+            name = (
+                "calibration_events"
+                if config.calibration_events > config.baseline_events
+                else "baseline_events"
+            )
+        raise DetectionInputError(
+            f"the engine would hold {held} event matrices of {cells} cells (the largest batch "
+            f"{max(config.batch_sizes)}, or the {pool} baseline and calibration events): "
+            f"{held * cells} values, at most {MAX_HELD_VALUES} (smaller batches or baseline, "
+            "or a coarser grid)",
+            field=name,
+        )
 
 
 def minimum_sample_rate_hz(config: EngineConfig) -> float:
@@ -388,8 +530,7 @@ class Engine:
 
     def __init__(self, geometry: BridgeGeometry, config: EngineConfig) -> None:
         validate_config(config)
-        if geometry.total_length_m <= 0:
-            raise DetectionInputError("bridge length must be positive", field="length_m")
+        validate_resources(geometry, config)
         if geometry.bridge_start_m is not None and not (
             math.isfinite(geometry.bridge_start_m) and geometry.bridge_start_m >= 0
         ):

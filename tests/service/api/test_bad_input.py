@@ -374,6 +374,33 @@ BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
     ({"engine_options": {"calibration_replicates": 0}}, "engine_options.calibration_replicates"),
     # too small a baseline for the improved indicator's limits (it gave null limits)
     ({"baseline_events": 5, "batch_sizes": [5]}, "baseline_events"),
+    # settings beyond the engine's resource bounds: each was a 201 and then a MemoryError on
+    # every event, or no event that could ever be accepted, or hours of calibration
+    (
+        {"baseline_events": 3, "indicator": "paper", "f_step_hz": 1e-9},  # 1.45e10 frequencies
+        "f_step_hz",
+    ),
+    ({"f_max_hz": 1e6}, "f_max_hz"),  # needs 4.2 MHz sampling
+    ({"f_min_hz": 1e-300}, "f_min_hz"),
+    ({"target_arl_trains": 1e308}, "target_arl_trains"),
+    ({"engine_options": {"position_step_m": 1e-6}}, "engine_options.position_step_m"),
+    ({"engine_options": {"record_step_m": 1e-6}}, "engine_options.record_step_m"),
+    (
+        {"engine_options": {"calibration_replicates": 10**8}},
+        "engine_options.calibration_replicates",
+    ),
+    (
+        {"engine_options": {"calibration_stream_events": 10**9}},
+        "engine_options.calibration_stream_events",
+    ),
+    ({"engine_options": {"working_rate_factor": 1e300}}, "engine_options.working_rate_factor"),
+    # a 1 cm grid over the 120 m bridge: 146 × 12,001 cells per event matrix
+    ({"engine_options": {"position_step_m": 0.01}}, "engine_options.position_step_m"),
+    ({"batch_sizes": [5, 100_000]}, "batch_sizes"),  # 4 × B calibration events, the ring buffer
+    ({"baseline_events": 100_000}, "baseline_events"),  # the bootstrap pool
+    # within the bounds, but its minimum sampling rate (225 kHz) is above the service's
+    # max_sample_rate_hz (100 kHz): no event could be accepted
+    ({"f_max_hz": 1000.0, "f_step_hz": 1.0, "wavelet": "cmor0.0001-1.5"}, "f_max_hz"),
 ]
 
 
@@ -403,6 +430,27 @@ async def test_consistent_geometry_is_accepted(api: Api, geometry: dict[str, Any
     r = await api.client.put("/v1/bridges/b2", json={**_bridge(), **geometry}, headers=api.auth())
     assert r.status_code == 201, r.text
     assert r.json()["pier_positions_m"] == geometry["pier_positions_m"]
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"f_max_hz": 200.0}, "f_max_hz"),  # 846 Hz needed
+        ({"wavelet": "cmor0.001-1.5"}, "wavelet"),  # 1088 Hz needed with f_max_hz 15
+    ],
+)
+async def test_settings_no_event_could_meet_are_refused(
+    api_factory: Callable[..., Any], change: dict[str, Any], field: str
+) -> None:
+    """The engine's minimum sampling rate above the service's max_sample_rate_hz: every event
+    would be refused, so the registration is."""
+    api: Api = await api_factory(max_sample_rate_hz=500.0)
+    before = api.stored_state()
+    r = await api.client.put("/v1/bridges/b2", json={**_bridge(), **change}, headers=api.auth())
+    await _expect_problem(api, r, 422, field, before)
+    assert "max_sample_rate_hz 500 Hz" in r.json()["errors"][0]["message"]
+    r = await api.client.put("/v1/bridges/b2", json=_bridge(), headers=api.auth())
+    assert r.status_code == 201, r.text  # 63.5 Hz with the defaults
 
 
 async def test_engine_option_type_errors_are_plain(api: Api) -> None:

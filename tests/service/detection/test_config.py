@@ -10,12 +10,25 @@ import pytest
 
 from service.detection.errors import DetectionInputError
 from service.detection.pipeline import (
+    MAX_BRIDGE_POSITIONS,
+    MAX_CALIBRATION_DRAWS,
+    MAX_F_MAX_HZ,
+    MAX_FREQUENCIES,
+    MAX_HELD_VALUES,
+    MAX_MATRIX_CELLS,
+    MAX_TARGET_ARL_TRAINS,
+    MAX_WORKING_RATE_FACTOR,
+    MIN_F_MIN_HZ,
+    MIN_GRID_STEP_M,
     BridgeGeometry,
     Engine,
     EngineConfig,
     EventInput,
     minimum_sample_rate_hz,
+    n_frequencies_of,
+    n_positions_of,
     validate_config,
+    validate_resources,
 )
 
 GEOMETRY = BridgeGeometry(spans_m=(20.0,) * 6, pier_positions_m=(20.0, 40.0, 60.0, 80.0, 100.0))
@@ -68,6 +81,25 @@ BAD: list[tuple[str, Any]] = [
     ("calibration_stream_events", 0),
     ("calibration_replicates", 0),
     ("location_footprint_m", 0.0),
+    # beyond the resource bounds (MAX_FREQUENCIES, MIN_F_MIN_HZ, ...): accepted, then a
+    # MemoryError or hours of work
+    ("f_step_hz", 1e-9),
+    ("f_step_hz", 0.007),  # 2072 frequencies over 0.5-15 Hz
+    ("f_max_hz", 1e6),
+    ("f_max_hz", 1000.01),
+    ("f_min_hz", 1e-300),
+    ("f_min_hz", 0.0099),
+    ("position_step_m", 1e-6),
+    ("record_step_m", 1e-6),
+    ("record_step_m", 0.0099),
+    ("calibration_replicates", 10**8),
+    ("calibration_stream_events", 10**9),
+    ("calibration_stream_events", 250_001),
+    ("batch_sizes", (5, 100_000)),  # a 400,000-event calibration stream
+    ("working_rate_factor", 1e300),
+    ("working_rate_factor", 1000.5),
+    ("target_arl_trains", 1e308),
+    ("target_arl_trains", 1.01e9),
 ]
 
 
@@ -96,6 +128,15 @@ def test_a_bad_setting_is_refused_naming_its_field(field: str, value: Any) -> No
         {"f_max_hz": 15},
         {"batch_sizes": [5, 10]},  # JSON gives lists
         {"indicator": "paper", "baseline_events": 3},
+        # at the resource bounds
+        {"f_min_hz": MIN_F_MIN_HZ},
+        {"f_max_hz": MAX_F_MAX_HZ, "f_step_hz": 1.0},
+        {"f_min_hz": 0.5, "f_max_hz": 0.5 + 0.01 * (MAX_FREQUENCIES - 1), "f_step_hz": 0.01},
+        {"record_step_m": MIN_GRID_STEP_M},
+        {"target_arl_trains": MAX_TARGET_ARL_TRAINS},
+        {"working_rate_factor": MAX_WORKING_RATE_FACTOR},
+        {"calibration_replicates": MAX_CALIBRATION_DRAWS // 800},  # × 4 × 200 events
+        {"calibration_replicates": 1, "calibration_stream_events": MAX_CALIBRATION_DRAWS},
     ],
 )
 def test_good_settings_pass(changes: dict[str, Any]) -> None:
@@ -126,3 +167,42 @@ def test_minimum_sample_rate_is_the_engines_own(changes: dict[str, Any]) -> None
     assert refused(float(np.nextafter(minimum, 0.0)))
     if not changes:
         assert minimum == pytest.approx(63.464, abs=1e-3)
+
+
+def test_the_defaults_are_far_inside_the_resource_bounds() -> None:
+    """The documented use (146 frequencies, 121 positions over 120 m, batches up to 200,
+    12 × max(300, 800) calibration events) and the bounds' stated margins."""
+    config = EngineConfig()
+    n_f, n_x = n_frequencies_of(config), n_positions_of(GEOMETRY, config)
+    assert (n_f, n_x) == (146, 121)
+    assert MAX_FREQUENCIES >= 10 * n_f and MAX_BRIDGE_POSITIONS >= 100 * n_x
+    assert MAX_MATRIX_CELLS >= 50 * n_f * n_x
+    assert MAX_HELD_VALUES >= 30 * 200 * n_f * n_x
+    assert MAX_CALIBRATION_DRAWS >= 20 * 12 * 800
+    validate_resources(GEOMETRY, config)
+
+
+# (geometry, settings, the field named): within validate_config's bounds, beyond the engine's
+# memory bounds for the bridge
+LONG = BridgeGeometry(spans_m=(30_000.0,), pier_positions_m=())
+BAD_FOR_THE_BRIDGE: list[tuple[BridgeGeometry, dict[str, Any], str]] = [
+    (LONG, {}, "position_step_m"),  # 30,001 grid points
+    (GEOMETRY, {"position_step_m": 0.01}, "position_step_m"),  # 146 × 12,001 cells
+    (GEOMETRY, {"f_step_hz": 0.01, "position_step_m": 0.1}, "position_step_m"),
+    (GEOMETRY, {"batch_sizes": (20, 10_000), "calibration_replicates": 1}, "batch_sizes"),
+    (GEOMETRY, {"baseline_events": 8_000}, "baseline_events"),
+    (GEOMETRY, {"calibration_events": 8_000}, "calibration_events"),
+]
+
+
+@pytest.mark.parametrize(("geometry", "changes", "field"), BAD_FOR_THE_BRIDGE)
+def test_settings_beyond_the_memory_bounds_of_the_bridge_are_refused(
+    geometry: BridgeGeometry, changes: dict[str, Any], field: str
+) -> None:
+    config = dataclasses.replace(EngineConfig(), **changes)
+    validate_config(config)
+    with pytest.raises(DetectionInputError) as err:
+        validate_resources(geometry, config)
+    assert err.value.field == field, str(err.value)
+    with pytest.raises(DetectionInputError):  # before it allocates anything
+        Engine(geometry, config)
