@@ -336,11 +336,6 @@ class Processor:
         """
         self._stopping.set()
 
-    @property
-    def stopping(self) -> bool:
-        """Whether :meth:`stop` was called."""
-        return self._stopping.is_set()
-
     def _lock(self, bridge_id: str) -> threading.Lock:
         with self._locks_guard:
             return self._locks.setdefault(bridge_id, threading.Lock())
