@@ -73,6 +73,8 @@ class Scheduler:
         self._sweeper: asyncio.Task[None] | None = None
         #: consecutive failed passes per bridge (for the back-off)
         self._failures: dict[str, int] = {}
+        #: set by stop(): no new pass, no back-off wait
+        self._stopped = asyncio.Event()
 
     def retry_delay_s(self, failures: int) -> float:
         """Wait after the ``failures``-th failed pass in a row over a bridge: the sweep
@@ -81,7 +83,7 @@ class Scheduler:
 
     def kick(self, bridge_id: str) -> None:
         """Ask for a processing pass over ``bridge_id`` (call on the event loop)."""
-        if not self.enabled:
+        if not self.enabled or self._stopped.is_set():
             return
         self._again.add(bridge_id)
         if bridge_id not in self._tasks:
@@ -109,7 +111,8 @@ class Scheduler:
                         delay_s,
                         extra={"bridge_id": bridge_id, "error": type(exc).__name__},
                     )
-                    await asyncio.sleep(delay_s)
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self._stopped.wait(), delay_s)
                     continue
                 self._failures.pop(bridge_id, None)
                 self.metrics.process_seconds.observe(time.perf_counter() - start)
@@ -154,13 +157,19 @@ class Scheduler:
             self._sweeper = asyncio.get_running_loop().create_task(self._sweep())
 
     async def stop(self) -> None:
-        """Stop the sweeper and wait for running passes to finish their transaction."""
+        """Stop the sweeper and the passes: a running pass ends after its current transaction
+        (:meth:`Processor.stop`, checked between transactions), a bridge waiting to retry
+        stops waiting; returns when no pass runs any more."""
+        self.processor.stop()
         if self._sweeper is not None:
             self._sweeper.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._sweeper
             self._sweeper = None
         self._again.clear()
+        self._stopped.set()  # ends a back-off wait at once
+        # never cancel a task that waits for its worker thread: that would not stop the
+        # thread, only stop waiting for it while the database is closed under it
         tasks = list(self._tasks.values())
         if tasks:
             await asyncio.gather(*tasks, return_exceptions=True)
@@ -240,6 +249,18 @@ class ContentEncodingMiddleware:
         await self.app(scope, receive, send)
 
 
+def _runs(lost: tuple[tuple[int, str], ...]) -> list[tuple[int, int, str]]:
+    """``(sequence, reason)`` pairs (ascending) -> ``(first, last, reason)`` runs of
+    consecutive sequences with the same reason."""
+    runs: list[tuple[int, int, str]] = []
+    for sequence, reason in lost:
+        if runs and runs[-1][1] == sequence - 1 and runs[-1][2] == reason:
+            runs[-1] = (runs[-1][0], sequence, reason)
+        else:
+            runs.append((sequence, sequence, reason))
+    return runs
+
+
 def _record_chunk(metrics: Metrics, report: ChunkReport) -> None:
     """Count and log one committed processing transaction."""
     metrics.events_processed.inc(report.processed)
@@ -261,13 +282,22 @@ def _record_chunk(metrics: Metrics, report: ChunkReport) -> None:
             "max_delay_s": round(max(report.delays_s, default=0.0), 3),
         },
     )
-    for sequence, reason in report.lost:
+    for first, last, reason in _runs(report.lost):
+        # one line per run of consecutive sequences skipped for the same reason (a gap
+        # declared lost is one line, however long)
         processing_logger.warning(
-            "sequence %d of %s skipped: %s",
-            sequence,
+            "sequence %d of %s skipped: %s"
+            if first == last
+            else f"sequences %d to {last} of %s skipped: %s",
+            first,
             report.bridge_id,
             reason,
-            extra={"bridge_id": report.bridge_id, "sequence": sequence, "reason": reason},
+            extra={
+                "bridge_id": report.bridge_id,
+                "sequence": first,
+                "last_sequence": last,
+                "reason": reason,
+            },
         )
     for note in report.alarm_changes:
         processing_logger.warning(
