@@ -71,7 +71,10 @@
       text += "; bridge start given at " + fmt(doc.bridge_start_m, 1) +
         " m after the recording start";
     }
-    if (doc.lost_sequences.length) text += "; " + doc.lost_sequences.length + " sequences lost";
+    // lost_sequences lists at most the 100 highest: the count is lost_count (older services:
+    // the list's length)
+    const nLost = doc.lost_count !== undefined ? doc.lost_count : doc.lost_sequences.length;
+    if (nLost) text += "; " + nLost + " sequences lost";
     const blind = doc.charts_that_cannot_alarm || [];
     if (blind.length) {
       text += "; " + blind.length + (blind.length > 1 ? " charts" : " chart") +

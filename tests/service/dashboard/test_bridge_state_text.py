@@ -163,3 +163,10 @@ def test_the_banner_never_says_in_control_while_a_chart_is_above_its_limit() -> 
         == {"className": "verdict", "text": "No open alarm: every chart is in control"}
     )
     assert out[3]["text"] == "Scour suspected near pier 2 (40 m) since event 250 (1 open alarm)"
+
+
+def test_the_lost_count_is_the_status_count_not_the_listed_ones() -> None:
+    """``lost_sequences`` lists at most the 100 highest; ``lost_count`` counts them all."""
+    listed = [{"sequence": s, "reason": "gap timeout"} for s in range(4901, 5001)]
+    (text,) = bridge_state_texts([_doc(lost_sequences=listed, lost_count=5000)])
+    assert text == "30 events stored, 30 processed; 5000 sequences lost"
