@@ -679,11 +679,14 @@ def replay_summary(stats: ReplayStats, *, dataset_dir: Path, seconds: float) -> 
 
     ``events`` in the dataset; ``posted`` answered by the service: ``stored`` (new) +
     ``duplicates`` (already held) = ``accepted``, plus ``rejected``; ``requests`` bulk requests,
-    ``retries`` after network errors or 5xx; ``seconds`` wall time [s], ``events_per_s``.
+    ``retries`` after network errors or 5xx; ``seconds`` wall time [s], ``events_per_s``;
+    ``registration`` what became of the bridge's registration (``created``, ``kept``,
+    ``replaced`` or ``not checked``).
     """
     return {
         "dataset": str(dataset_dir),
         "bridge_id": stats.bridge_id,
+        "registration": stats.registration,
         "events": stats.total,
         "posted": stats.posted,
         "stored": stats.stored,

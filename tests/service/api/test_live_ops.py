@@ -111,6 +111,7 @@ def test_replay_json_then_quiet(live: Live) -> None:
     manifest = json.loads((live.data / "manifest.json").read_text())
     assert summary["bridge_id"] == manifest["bridge"]["id"]
     assert summary["seconds"] > 0 and summary["rejected_events"] == []
+    assert summary["registration"] == "not checked"  # an ingest token may not read the bridge
 
     again = _replay(live, "--json", "--quiet")
     assert again.returncode == 0 and again.stderr == ""

@@ -133,6 +133,10 @@ def test_an_unregistered_bridge_is_registered_from_the_manifest(live: Live) -> N
     assert (doc["name"], doc["spans_m"], doc["bridge_start_m"]) == (b["name"], b["spans_m"], None)
     assert doc["engine_config"] == {"baseline_events": BASELINE_EVENTS}
     assert doc["events_stored"] == N_EVENTS
+    # --json says what became of the registration: now it is kept
+    again = live.replay(live.data, "fresh", "--token", live.admin, "--json")
+    assert again.returncode == 0, again.stderr
+    assert json.loads(again.stdout)["registration"] == "kept"
 
 
 def test_a_registered_bridge_keeps_the_operators_settings(live: Live) -> None:
