@@ -68,6 +68,9 @@ def test_replay_with_a_given_bridge_start_equals_analyze(
         "bridge_start_m": BRIDGE_START_M,
         "bridge_end_m": BRIDGE_START_M + 120.0,
         "method": "given",
+        "estimator": None,
+        "fit_r2": None,
+        "warning": None,
     }
 
     offline = json.loads(_run("analyze", str(data), "--json", "--quiet"))

@@ -73,6 +73,9 @@ async def test_round_trip_given_and_estimated(api_factory: Any) -> None:
         "bridge_start_m": 60.0,
         "bridge_end_m": 180.0,
         "method": "given",
+        "estimator": None,
+        "fit_r2": None,
+        "warning": None,
     }
     assert estimated["bridge_ends"]["method"] == "estimated"
     assert estimated["bridge_ends"]["bridge_start_m"] != 60.0
@@ -167,6 +170,9 @@ async def test_start_beyond_the_records_halts_then_resumes(api_factory: Any) -> 
         "bridge_start_m": 60.0,
         "bridge_end_m": 180.0,
         "method": "given",
+        "estimator": None,
+        "fit_r2": None,
+        "warning": None,
     }
     assert _events(api, "h")[:15] == stored
 
