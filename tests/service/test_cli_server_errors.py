@@ -14,7 +14,10 @@ from pathlib import Path
 
 import httpx
 import pytest
+from click.testing import Result
+from typer.testing import CliRunner
 
+from service.cli import app as cli_app
 from service.cli_server import ReplayError, ReplayStats, _request
 from storage import migrate
 
@@ -26,6 +29,14 @@ def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [EXE, *args], capture_output=True, text=True, timeout=timeout, check=False
     )
+
+
+def _refused_in_process(*args: str) -> str:
+    """A command run in this process (no interpreter start-up) that must stop with exit 2."""
+    result = CliRunner().invoke(cli_app, list(args))
+    assert result.exit_code == 2, result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
+    return result.stderr
 
 
 def _refused(proc: subprocess.CompletedProcess[str], *, code: int = 2) -> str:
@@ -101,7 +112,7 @@ def test_a_missing_sqlite_file_is_named_and_not_created(
 ) -> None:
     missing = tmp_path / "typo" / "scourwatch.db"
     url = f"sqlite:///{missing}"
-    err = _refused(_run(*command, "--db", url, timeout=30))
+    err = _refused_in_process(*command, "--db", url)
     assert f"no SQLite database at {missing}" in err, err
     assert f"scourwatch db upgrade --db {url}" in err
     assert not missing.exists() and not missing.parent.exists()
@@ -194,33 +205,36 @@ def test_replay_refuses_a_url_that_can_never_work_at_once(
     assert time.monotonic() - started < 30  # not --retry-for's 300 s
 
 
-def test_token_create_from_env_checks_the_token(sqlite_url: str) -> None:
+def test_token_create_from_env_checks_the_token(
+    sqlite_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     migrate.upgrade(sqlite_url)
     good = "a" * 20 + "B" * 20
 
-    def create(role: str, value: str | None) -> subprocess.CompletedProcess[str]:
-        env = {k: v for k, v in os.environ.items() if k != "SW_TOKEN"}
-        if value is not None:
-            env["SW_TOKEN"] = value
-        return subprocess.run(
-            [EXE, "token", "create", "--role", role, "--from-env", "SW_TOKEN", "--db", sqlite_url],
-            capture_output=True,
-            text=True,
-            timeout=60,
-            check=False,
-            env=env,
-        )
+    def create(role: str, value: str | None) -> Result:
+        if value is None:
+            monkeypatch.delenv("SW_TOKEN", raising=False)
+        else:
+            monkeypatch.setenv("SW_TOKEN", value)
+        args = ("token", "create", "--role", role, "--from-env", "SW_TOKEN", "--db", sqlite_url)
+        return CliRunner().invoke(cli_app, list(args))
 
-    assert "SW_TOKEN is not set" in _refused(create("ingest", None))
-    assert "at least 32 characters" in _refused(create("ingest", "short"))
-    assert "at least 32 characters" in _refused(create("ingest", "x" * 20 + " " + "y" * 20))
+    def refused(result: Result) -> str:
+        assert result.exit_code == 2, result.output
+        assert result.exception is None or isinstance(result.exception, SystemExit)
+        return result.stderr
+
+    assert "SW_TOKEN is not set" in refused(create("ingest", None))
+    assert "at least 32 characters" in refused(create("ingest", "short"))
+    assert "at least 32 characters" in refused(create("ingest", "x" * 20 + " " + "y" * 20))
     first = create("ingest", good)
-    assert first.returncode == 0 and "stored the token of SW_TOKEN as id 1" in first.stdout
-    assert good not in first.stdout + first.stderr
+    assert first.exit_code == 0 and "stored the token of SW_TOKEN as id 1" in first.stdout
+    assert good not in first.output
     again = create("ingest", good)
-    assert again.returncode == 0 and "already stored as id 1 (role ingest)" in again.stdout
-    assert "already stored with role ingest" in _refused(create("admin", good))
-    assert _run("token", "revoke", "1", "--db", sqlite_url).returncode == 0
-    assert "was revoked" in _refused(create("ingest", good))
-    listed = _run("token", "list", "--db", sqlite_url).stdout
+    assert again.exit_code == 0 and "already stored as id 1 (role ingest)" in again.stdout
+    assert "already stored with role ingest" in refused(create("admin", good))
+    revoked = CliRunner().invoke(cli_app, ["token", "revoke", "1", "--db", sqlite_url])
+    assert revoked.exit_code == 0, revoked.output
+    assert "was revoked" in refused(create("ingest", good))
+    listed = CliRunner().invoke(cli_app, ["token", "list", "--db", sqlite_url]).stdout
     assert listed.count("\n") == 1 and "revoked" in listed
