@@ -561,10 +561,10 @@ def small_baseline_section() -> list[str]:
         "The sleeper-line estimate (the engine's, §3a of docs/algorithms.md) from the first N "
         "of each line's 200 healthy events. Below about 50 events the line is too weak against "
         "the rail profile and the noise, and the fit can lock on a wrong place tens of metres "
-        "off; its R² then stays low, so the service flags an estimate whose R² is below "
+        "off, mostly with a low R²; the service flags an estimate whose R² is below "
         f"{CONFIDENT_FIT_R2:g} (`bridge_ends.warning` in the bridge status; the threshold was "
-        "set on the blind test's line and the development lines, before the held-out lines "
-        "were run):",
+        "set on the blind test's line before any of these lines were run, so both groups "
+        "measure it):",
         "",
         "| lines | N | estimates | line found | within 1 m | within 3 m | median abs. error [m] "
         "| largest abs. error [m] | median R² |",

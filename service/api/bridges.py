@@ -121,7 +121,7 @@ def _ends(session: Session, bridge: Bridge, baseline: Baseline | None) -> Bridge
                 f"the sleeper line fits the baseline poorly (R² {fit_r2:.2f} < "
                 f"{CONFIDENT_FIT_R2:g}), as with too few baseline events "
                 f"({bridge.baseline_events} here): such estimates were tens of metres off on "
-                "our simulated lines (docs/results.md §7c); give bridge_start_m or use more "
+                "our simulated lines (docs/results.md §7c); give bridge_start_m or use 200 "
                 "baseline events (a new bridge id)"
             )
     return BridgeEnds(
