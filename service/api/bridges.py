@@ -101,10 +101,17 @@ def ends_method(bridge: Bridge) -> Literal["given", "estimated"]:
     return "given" if bridge.bridge_start_m is not None else "estimated"
 
 
-def _ends(session: Session, bridge: Bridge, baseline: Baseline | None) -> BridgeEnds | None:
+def _baseline_provenance(session: Session, baseline: Baseline | None) -> dict[str, Any]:
+    """The provenance of a baseline ({} while collecting): read once per document."""
+    if baseline is None:
+        return {}
+    return repository.get_provenance(session=session, provenance_id=baseline.provenance_id) or {}
+
+
+def _ends(bridge: Bridge, baseline: Baseline | None, data: dict[str, Any]) -> BridgeEnds | None:
+    """The ends of an established baseline; ``data`` its provenance."""
     if baseline is None:
         return None
-    data = repository.get_provenance(session=session, provenance_id=baseline.provenance_id) or {}
     estimator = data.get("bridge_ends_estimator")
     r2 = data.get("track_line_fit_r2")
     fit_r2 = float(r2) if isinstance(r2, int | float) else None
@@ -134,12 +141,9 @@ def _ends(session: Session, bridge: Bridge, baseline: Baseline | None) -> Bridge
     )
 
 
-def _cannot_alarm(session: Session, bridge: Bridge, baseline: Baseline | None) -> list[str]:
+def _cannot_alarm(bridge: Bridge, data: dict[str, Any]) -> list[str]:
     """The alarm-driving indicator's charts whose limit it can never reach (from the
-    baseline's calibration provenance), as ``indicator/batch_size/chart``."""
-    if baseline is None:
-        return []
-    data = repository.get_provenance(session=session, provenance_id=baseline.provenance_id) or {}
+    baseline's calibration provenance ``data``), as ``indicator/batch_size/chart``."""
     calibration = data.get("calibration")
     listed = calibration.get("limits_out_of_reach", []) if isinstance(calibration, dict) else []
     indicator = str(dict(bridge.engine_config).get("indicator", EngineConfig.indicator))
@@ -151,6 +155,7 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
     proc = repository.get_processing(session=session, bridge_id=bridge.id)
     processed = proc.processed_through_sequence if proc else 0
     baseline = repository.get_baseline(session=session, bridge_id=bridge.id)
+    provenance = _baseline_provenance(session, baseline)
     top = repository.max_sequence(session=session, bridge_id=bridge.id)
     waiting = None
     if top > processed:
@@ -185,8 +190,8 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
         ],
         waiting_for_sequence=waiting,
         baseline_state="established" if baseline is not None else "collecting",
-        bridge_ends=_ends(session, bridge, baseline),
-        charts_that_cannot_alarm=_cannot_alarm(session, bridge, baseline),
+        bridge_ends=_ends(bridge, baseline, provenance),
+        charts_that_cannot_alarm=_cannot_alarm(bridge, provenance),
         latest=[
             LatestIndicator(
                 batch_size=p.batch_size,
@@ -740,12 +745,13 @@ def _baseline(db: Database, bridge_id: str) -> BaselineOut:
         f = np.frombuffer(b.frequencies_hz, "<f8")
         x = np.frombuffer(b.positions_m, "<f8")
         m = np.frombuffer(b.mean_moduli, "<f8")
+        provenance = _baseline_provenance(session, b)
         return BaselineOut(
             bridge_id=bridge_id,
             state="established",
             baseline_events=bridge.baseline_events,
             sequence=b.sequence,
-            bridge_ends=_ends(session, bridge, b),
+            bridge_ends=_ends(bridge, b, provenance),
             n_frequencies=b.n_frequencies,
             n_positions=b.n_positions,
             frequency_range_hz=[float(f.min()), float(f.max())] if f.size else None,
@@ -754,7 +760,7 @@ def _baseline(db: Database, bridge_id: str) -> BaselineOut:
             if m.size
             else None,
             limits=list(b.limits),
-            provenance=repository.get_provenance(session=session, provenance_id=b.provenance_id),
+            provenance=provenance or None,
         )
 
 
