@@ -78,19 +78,19 @@ def analyze(
         if problem is None and plot.suffix.lower() not in PLOT_SUFFIXES:
             problem = f"the file must end in {', '.join(PLOT_SUFFIXES)}"
         if problem is not None:
-            typer.echo(f"--plot {plot}: {problem}", err=True)
+            typer.echo(f"error: --plot {plot}: {problem}", err=True)
             raise typer.Exit(2)
     try:
         manifest = read_manifest(dataset_dir)
         overrides: dict[str, Any] = {}
         if indicator is not None:
             if indicator not in ("improved", "paper"):
-                typer.echo("--indicator must be 'improved' or 'paper'", err=True)
+                typer.echo("error: --indicator must be 'improved' or 'paper'", err=True)
                 raise typer.Exit(2)
             overrides["indicator"] = indicator
         config = config_from_manifest(manifest, **overrides)
         if answer_dir is not None and not (answer_dir / "answer.json").is_file():
-            typer.echo(f"{answer_dir / 'answer.json'}: answer file is missing", err=True)
+            typer.echo(f"error: {answer_dir / 'answer.json'}: answer file is missing", err=True)
             raise typer.Exit(2)
         if answer_dir is not None:
             read_answer(answer_dir)  # a bad answer key is named before the analysis
@@ -99,21 +99,21 @@ def analyze(
                 dataset_dir, answer_dir=answer_dir, config=config, progress=bar.advance
             )
     except DatasetError as exc:
-        typer.echo(f"bad dataset: {exc}", err=True)
+        typer.echo(f"error: bad dataset: {exc}", err=True)
         raise typer.Exit(2) from exc
     except AnswerError as exc:
-        typer.echo(f"bad answer key: {exc}", err=True)
+        typer.echo(f"error: bad answer key: {exc}", err=True)
         raise typer.Exit(2) from exc
     except DetectionInputError as exc:
         if exc.field == "bridge_start_m":
             # the manifest's known bridge start, refused when the baseline is complete
             typer.echo(
-                f"bad dataset: {dataset_dir / 'manifest.json'}, field 'bridge.bridge_start_m': "
+                f"error: bad dataset: {dataset_dir / 'manifest.json'}, field 'bridge.bridge_start_m': "
                 f"{exc}",
                 err=True,
             )
         else:
-            typer.echo(f"unusable event (field '{exc.field}'): {exc}", err=True)
+            typer.echo(f"error: unusable event (field '{exc.field}'): {exc}", err=True)
         raise typer.Exit(2) from exc
     if plot is not None:
         onset = None
@@ -122,7 +122,7 @@ def analyze(
         try:
             plot_analysis(result, plot, onset_sequence=onset)
         except OSError as exc:
-            typer.echo(f"--plot {plot}: cannot write it ({exc.strerror or exc})", err=True)
+            typer.echo(f"error: --plot {plot}: cannot write it ({exc.strerror or exc})", err=True)
             raise typer.Exit(2) from exc
     if json_out:
         typer.echo(json.dumps(result))

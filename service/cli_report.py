@@ -57,7 +57,7 @@ def report(
     )
 
     def fail(message: str) -> NoReturn:
-        typer.echo(f"report: {message}", err=True)
+        typer.echo(f"error: {message}", err=True)
         raise typer.Exit(2)
 
     if url is None:

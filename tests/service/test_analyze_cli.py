@@ -76,6 +76,7 @@ def test_analyze_human_summary(small_dataset: tuple[Path, Path]) -> None:
 def test_missing_manifest_exits_2(tmp_path: Path) -> None:
     result = CliRunner().invoke(build_app(), ["analyze", str(tmp_path), "--json"])
     assert result.exit_code == 2
+    assert result.stderr.strip().startswith("error: "), result.stderr
     assert "manifest.json" in result.output
 
 
@@ -93,6 +94,7 @@ def test_bad_event_names_file_line_and_field(
     (bad / "events.jsonl").write_text(lines[0] + json.dumps(second) + "\n")
     result = CliRunner().invoke(build_app(), ["analyze", str(bad), "--json"])
     assert result.exit_code == 2
+    assert result.stderr.strip().startswith("error: "), result.stderr
     assert "events.jsonl, line 2, field 'speed_m_s'" in result.output
 
 
@@ -110,6 +112,7 @@ def test_a_repeated_event_id_is_refused(small_dataset: tuple[Path, Path], tmp_pa
         fh.writelines(json.dumps(e) + "\n" for e in events)
     result = CliRunner().invoke(build_app(), ["analyze", str(bad), "--json"])
     assert result.exit_code == 2, result.output
+    assert result.stderr.strip().startswith("error: "), result.stderr
     assert "events.jsonl.gz, line 3, field 'event_id'" in result.output
     assert repr(events[1]["event_id"]) in result.output
     assert "Traceback" not in result.output
@@ -124,6 +127,7 @@ def test_bad_manifest_field(small_dataset: tuple[Path, Path], tmp_path: Path) ->
     (bad / "manifest.json").write_text(json.dumps(m))
     result = CliRunner().invoke(build_app(), ["analyze", str(bad)])
     assert result.exit_code == 2
+    assert result.stderr.strip().startswith("error: "), result.stderr
     assert "baseline_events" in result.output
 
 
@@ -145,6 +149,7 @@ def test_bad_bridge_start_names_the_field(
     bad = _with_bridge_start(small_dataset[0], tmp_path / "bad", start_text)
     result = CliRunner().invoke(build_app(), ["analyze", str(bad), "--json"])
     assert result.exit_code == 2
+    assert result.stderr.strip().startswith("error: "), result.stderr
     assert "field 'bridge.bridge_start_m'" in result.output
     assert "Traceback" not in result.output
 
@@ -172,6 +177,7 @@ def test_bridge_start_beyond_the_records_names_the_field(
     far = _with_bridge_start(small_dataset[0], tmp_path / "far", "5000.0")
     result = CliRunner().invoke(build_app(), ["analyze", str(far), "--json", "--quiet"])
     assert result.exit_code == 2
+    assert result.stderr.strip().startswith("error: "), result.stderr
     assert "field 'bridge.bridge_start_m'" in result.output
     assert "baseline records cover" in result.output
     assert "Traceback" not in result.output
@@ -214,6 +220,7 @@ def test_an_unwritable_plot_path_is_refused_before_the_analysis(
     args = ["analyze", str(data), "--quiet", "--plot", plot.format(tmp=tmp_path)]
     result = CliRunner().invoke(build_app(), args)
     assert result.exit_code == 2, result.output
+    assert result.stderr.strip().startswith("error: "), result.stderr
     assert isinstance(result.exception, SystemExit)
     assert "--plot" in result.stderr and message in result.stderr
 
@@ -254,6 +261,7 @@ def test_a_bad_answer_key_is_named_before_the_analysis(
     (bad / "answer.json").write_text(text)
     result = CliRunner().invoke(build_app(), ["analyze", str(data), "--answer-dir", str(bad)])
     assert result.exit_code == 2, result.output
+    assert result.stderr.strip().startswith("error: "), result.stderr
     assert isinstance(result.exception, SystemExit)
     assert "bad answer key: " in result.stderr and message in result.stderr
     assert str(bad / "answer.json") in result.stderr

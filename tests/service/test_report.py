@@ -201,7 +201,7 @@ def test_report_names_unusable_batch_sizes(
     out = tmp_path / "r.html"
     r = CliRunner().invoke(app, ["report", str(dataset_dir), str(out), "--batch-sizes", sizes])
     assert r.exit_code == 2
-    assert r.stderr.strip().splitlines() == [f"report: {message}"]
+    assert r.stderr.strip().splitlines() == [f"error: {message}"]
     assert not out.exists()
 
 
