@@ -52,6 +52,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from sqlalchemy.orm import Session
 
 from service.detection.errors import BaselineError, DetectionInputError
 from service.detection.pipeline import (
@@ -324,6 +325,10 @@ class Processor:
         self._on_processed = on_processed
         self._on_rebuild = on_rebuild
         self._cache: dict[str, _Cached] = {}
+        # per bridge, (through, the lost sequences <= through): such rows never change (a
+        # sequence is declared lost only as processing passes it), so each chunk reads only
+        # the lost sequences above ``through``
+        self._lost_known: dict[str, tuple[int, list[int]]] = {}
         self._locks: dict[str, threading.Lock] = {}
         self._locks_guard = threading.Lock()
         self._stopping = threading.Event()
@@ -398,6 +403,19 @@ class Processor:
             first = last + 1
         return engine
 
+    def _lost_through(self, session: Session, bridge_id: str, start: int) -> list[int]:
+        """Every lost sequence of the bridge, ascending, reading only those not seen before."""
+        known = self._lost_known.get(bridge_id)
+        if known is None or known[0] > start:
+            through, lost = 0, []  # first pass (or the state went back): read them all
+        else:
+            through, lost = known[0], list(known[1])
+        lost.extend(
+            repository.lost_sequence_numbers(session=session, bridge_id=bridge_id, after=through)
+        )
+        self._lost_known[bridge_id] = (start, lost[: bisect_right(lost, start)])
+        return lost
+
     # --- one pass -----------------------------------------------------------------------
 
     def process_bridge(self, bridge_id: str, *, max_events: int | None = None) -> PassResult:
@@ -446,7 +464,7 @@ class Processor:
                     last_sequence=start + n,
                 )
                 top = repository.max_sequence(session=session, bridge_id=bridge_id)
-                lost = repository.lost_sequence_numbers(session=session, bridge_id=bridge_id)
+                lost = self._lost_through(session, bridge_id, start)
                 backlog = max(0, top - start)
                 waiting_since = next_stored = None
                 if not events or events[0].sequence != start + 1:

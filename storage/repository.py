@@ -360,16 +360,15 @@ def add_lost_sequences(
     )
 
 
-def lost_sequence_numbers(*, session: Session, bridge_id: str) -> list[int]:
-    """Every skipped sequence of a bridge, ascending (the numbers only)."""
-    return [
-        int(s)
-        for s in session.scalars(
-            select(LostSequence.sequence)
-            .where(LostSequence.bridge_id == bridge_id)
-            .order_by(LostSequence.sequence)
-        )
-    ]
+def lost_sequence_numbers(
+    *, session: Session, bridge_id: str, after: int | None = None
+) -> list[int]:
+    """The skipped sequences of a bridge, ascending (the numbers only); with ``after``, only
+    those above it."""
+    query = select(LostSequence.sequence).where(LostSequence.bridge_id == bridge_id)
+    if after is not None:
+        query = query.where(LostSequence.sequence > after)
+    return [int(s) for s in session.scalars(query.order_by(LostSequence.sequence))]
 
 
 def count_lost(*, session: Session, bridge_id: str) -> int:

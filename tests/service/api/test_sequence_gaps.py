@@ -148,3 +148,50 @@ async def test_shutdown_ends_a_long_pass_between_transactions(
     assert 1 <= status["processed_through_sequence"] < 40, status["processed_through_sequence"]
     assert status["last_error"] is None
     assert api.process().processed == 0  # a stopped processor starts no pass
+
+
+async def test_each_chunk_reads_only_the_lost_sequences_it_has_not_seen(
+    api_factory: Callable[..., Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every chunk needs the lost sequences (to number events for the engine); it used to read
+    all of them each time, O(total lost) per chunk. Declared lost, a sequence never changes,
+    so after the gap the processor reads only those above what it has seen: here the 1000
+    lost rows are read once over the 100 events after them (5 chunks of 25), and once more
+    by a new processor (a restart), whose results continue the same numbering."""
+    from storage import repository
+
+    api: Api = await api_factory(gap_timeout_s=0.2)
+    await api.client.put("/v1/bridges/b1", json=BRIDGE, headers=api.auth())
+    await _post_bulk(api, [1, 2, 3, 4, 5])
+    assert api.process().processed == 5
+    await _post_bulk(api, list(range(1006, 1056)))  # 1000 missing: 6 … 1005
+    await asyncio.sleep(0.4)
+    rows_read: list[int] = []
+    read = repository.lost_sequence_numbers
+
+    def counting(**kwargs: Any) -> list[int]:
+        out = read(**kwargs)
+        rows_read.append(len(out))
+        return out
+
+    monkeypatch.setattr(repository, "lost_sequence_numbers", counting)
+    result = api.process()
+    assert (result.processed, result.lost) == (50, 1000)
+    await _post_bulk(api, list(range(1056, 1106)))
+    assert api.process().processed == 50
+    assert sum(rows_read) == 1000, rows_read  # not 1000 per chunk after the gap
+    assert len(rows_read) >= 5
+
+    # a restarted processor reads them all once, then continues the engine's numbering
+    from service.processing import Processor
+
+    processor = api.app.state.processor
+    fresh = Processor(processor.db, gap_timeout_s=0.2)
+    rows_read.clear()
+    await _post_bulk(api, list(range(1106, 1131)))
+    assert fresh.process_bridge("b1").processed == 25
+    assert sum(rows_read) == 1000, rows_read
+    status = await api.status("b1")
+    assert status["processed_through_sequence"] == 1130 and status["last_error"] is None
+    assert status["lost_count"] == 1000
+    assert {p["sequence"] for p in status["latest"]} == {1130}
