@@ -202,7 +202,9 @@ def cwt_moduli_exact(
     scales = scales_for(frequencies_hz, sample_rate_hz=sample_rate_hz, center_frequency=f_c)
     spectra, nfft = _pywt_filter_spectra(scales, wavelet=wavelet, n_samples=x.size)
     xf = scipy.fft.fft(x, nfft)
-    out = scipy.fft.ifft(spectra * xf[np.newaxis, :], axis=-1)[:, : x.size]
+    # the product is a temporary: transforming it in place is the same arithmetic, without a
+    # copy of the (n_scales × n_fft) array
+    out = scipy.fft.ifft(spectra * xf[np.newaxis, :], axis=-1, overwrite_x=True)[:, : x.size]
     return np.abs(out)
 
 
@@ -376,7 +378,11 @@ class MorletFilterBank:
         out = np.empty((self.frequencies_hz.size, pos.size))
         for g in groups:
             xf = scipy.fft.fft(x_w, g.nfft)
-            w = scipy.fft.ifft(g.response * xf[np.newaxis, :], axis=-1)[:, lo : hi + 1]
+            # in place on the temporary product: the same arithmetic, no copy (a third of the
+            # CWT's time)
+            w = scipy.fft.ifft(g.response * xf[np.newaxis, :], axis=-1, overwrite_x=True)[
+                :, lo : hi + 1
+            ]
             if hi > lo:
                 # Interpolate the demodulated coefficient W·exp(-2πi f t): between two samples
                 # it only turns by the constant angle 2π f / fs_w, and it is far smoother than W.
