@@ -14,6 +14,7 @@ Paper §2.2 (Eq. 5) and §2.3; Table 2 lists the first ten natural frequencies o
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,6 +58,8 @@ class BridgeParams:
     def __post_init__(self) -> None:
         if len(self.spans_m) < 1:
             raise ScenarioError("spans_m", "at least one span is needed")
+        if not all(math.isfinite(s) for s in self.spans_m):
+            raise ScenarioError("spans_m", "every span length must be a finite number of metres")
         for name in (
             "flexural_rigidity_n_m2",
             "mass_kg_m",
@@ -67,6 +70,8 @@ class BridgeParams:
         ):
             if not getattr(self, name) > 0:
                 raise ScenarioError(name, "must be > 0")
+            if not math.isfinite(getattr(self, name)):
+                raise ScenarioError(name, "must be a finite number")
         if any(not s > 0 for s in self.spans_m):
             raise ScenarioError("spans_m", "every span length must be > 0 m")
         if not 0 <= self.damping_ratio < 1:
@@ -168,13 +173,17 @@ def foundation_stiffnesses(
     if scour_pier_m is not None:
         hit = np.flatnonzero(np.isclose(piers, scour_pier_m, atol=1e-6))
         if hit.size != 1:
-            listed = ", ".join(f"{p:g}" for p in params.pier_positions_m)
-            raise ScenarioError(
-                "scour_pier_m",
-                f"{scour_pier_m:g} m is not an internal pier; piers are at {listed} m",
-            )
+            raise ScenarioError("scour_pier_m", not_a_pier(scour_pier_m, params.pier_positions_m))
         k[hit[0]] *= 1.0 - severity
     return k
+
+
+def not_a_pier(x_m: float, pier_positions_m: tuple[float, ...]) -> str:
+    """Why ``x_m`` cannot be scoured: the internal piers there are, or that there is none."""
+    if not pier_positions_m:
+        return f"{x_m:g} m is not an internal pier; a bridge of one span has none"
+    listed = ", ".join(f"{p:g}" for p in pier_positions_m)
+    return f"{x_m:g} m is not an internal pier; piers are at {listed} m"
 
 
 def add_bridge(

@@ -103,6 +103,9 @@ OPTION_OF_FIELD = {
     "bridge_id": "--bridge-id",
     "workers": "--workers",
     "n_modes": "--n-modes",
+    "pier_mass_kg": "--pier-mass-kg",
+    "pier_stiffness_n_m": "--pier-stiffness-n-m",
+    "foundation_stiffness_n_m": "--foundation-stiffness-n-m",
 }
 
 

@@ -10,12 +10,13 @@ the healthy part of a dataset does not depend on the scour settings.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from dataclasses import dataclass
 
 import numpy as np
 
-from simulator.bridge import BridgeParams
+from simulator.bridge import BridgeParams, not_a_pier
 from simulator.errors import ScenarioError
 
 MODELS = ("carriage", "quarter-car")
@@ -83,6 +84,11 @@ class Scenario:
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise ScenarioError("model", f"must be one of {MODELS}, got {self.model!r}")
+        for f in dataclasses.fields(self):  # inf or NaN would reach the data as Infinity/NaN
+            val = getattr(self, f.name)
+            values = val if isinstance(val, tuple) else (val,)
+            if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+                raise ScenarioError(f.name, f"must be a finite number, not {val!r}")
         for name in ("n_events", "seed", "baseline_events", "substeps"):
             val = getattr(self, name)
             if not isinstance(val, int | np.integer) or isinstance(val, bool):
@@ -115,13 +121,10 @@ class Scenario:
                 )
             if self.scour_pier_m is None:
                 raise ScenarioError("scour_pier_m", "is required when onset_sequence is given")
+        if self.scour_pier_m is not None:  # checked even when no event is scoured
             piers = self.bridge_params().pier_positions_m
             if not any(abs(self.scour_pier_m - p) < 1e-6 for p in piers):
-                listed = ", ".join(f"{p:g}" for p in piers)
-                raise ScenarioError(
-                    "scour_pier_m",
-                    f"{self.scour_pier_m:g} m is not an internal pier; piers are at {listed} m",
-                )
+                raise ScenarioError("scour_pier_m", not_a_pier(self.scour_pier_m, piers))
         if not 0 <= self.severity < 1:
             raise ScenarioError("severity", "must be in [0, 1)")
         if not self.sample_rate_hz > 0:

@@ -203,3 +203,47 @@ def test_simulate_says_when_the_presets_onset_is_cut_off(tmp_path: Path) -> None
     )
     answer = json.loads((tmp_path / "k" / "answer.json").read_text())
     assert answer["onset_sequence"] is None and "event 906" in answer["note"]
+
+
+@pytest.mark.parametrize(
+    ("option", "field"),
+    [
+        ("--noise", "noise_level"),  # was written to the dataset as Infinity
+        ("--sample-rate-hz", "sample_rate_hz"),  # was a traceback
+        ("--span-length-m", "spans_m"),  # was blamed on --approach-m
+        ("--jitter-s", "trigger_jitter_s"),  # was blamed on --approach-m
+        ("--severity", "severity"),
+    ],
+)
+@pytest.mark.parametrize("value", ["inf", "nan"])
+def test_simulate_refuses_a_number_that_is_not_finite(
+    tmp_path: Path, option: str, field: str, value: str
+) -> None:
+    from simulator.cli import OPTION_OF_FIELD
+
+    result = _simulate(tmp_path / "d", tmp_path / "k", option, value)
+    _no_traceback(result)
+    assert f"error: {field} ({OPTION_OF_FIELD[field]})" in result.output, result.output
+    assert not (tmp_path / "d").exists() and not (tmp_path / "k").exists()
+
+
+def test_modes_refuses_an_infinite_stiffness_naming_its_option() -> None:
+    result = runner.invoke(app, ["modes", "--foundation-stiffness-n-m", "inf"])
+    _no_traceback(result)
+    assert "error: foundation_stiffness_n_m (--foundation-stiffness-n-m)" in result.output
+
+
+def test_a_pier_that_is_not_one_is_refused_even_without_an_onset(tmp_path: Path) -> None:
+    """docs: `--pier-m` must be an internal pier (the dataset was silently healthy before)."""
+    result = _simulate(tmp_path / "d", tmp_path / "k", "--pier-m", "30", "--severity", "0.3")
+    _no_traceback(result)
+    assert "scour_pier_m (--pier-m): 30 m is not an internal pier; piers are at 20 m" in (
+        result.output
+    )
+    assert not (tmp_path / "d").exists()
+
+
+def test_a_single_span_says_it_has_no_pier() -> None:
+    result = runner.invoke(app, ["modes", "--spans", "1", "--pier-m", "20", "--severity", "0.3"])
+    _no_traceback(result)
+    assert "a bridge of one span has none" in result.output, result.output
