@@ -341,11 +341,12 @@ def simulate(
 
     Both directories must be new or empty unless --overwrite is given.
     """
-    from simulator.dataset import onset_beyond_note, write_dataset
+    from simulator.dataset import check_setup, onset_beyond_note, write_dataset
 
     options = _scenario_options(locals())
     try:
         sc = build_scenario(**options)
+        check_setup(sc, workers=workers)
         prepare_output_dirs(out_dir, answer_dir, overwrite=overwrite)
         progress = _progress_bar(quiet)
         if progress is None:

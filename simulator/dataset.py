@@ -221,18 +221,36 @@ def _work(sequence: int) -> tuple[dict[str, Any], dict[str, Any]]:
     return _WORKER["sim"].simulate(sequence)
 
 
+def _worker_count(workers: int | None) -> int:
+    n_workers = (os.cpu_count() or 1) if workers is None else int(workers)
+    if n_workers < 1:
+        raise ScenarioError("workers", "must be >= 1")
+    return n_workers
+
+
+def check_setup(sc: Scenario, *, workers: int | None = None) -> LineSetup:
+    """What only the simulation would find wrong (a worker count below 1, a line longer than
+    the rail profile), found before anything is created or posted; returns the line."""
+    _worker_count(workers)
+    return line_setup(sc)
+
+
 def simulate_events(
     sc: Scenario, *, workers: int | None = None
 ) -> Iterator[tuple[dict[str, Any], dict[str, Any]]]:
     """Simulate every event of ``sc``; yields ``(wire event, truth)`` in sequence order.
 
     ``workers=None`` uses every core; ``workers=1`` runs in this process. The results are the
-    same whatever the number of workers.
+    same whatever the number of workers. The scenario and ``workers`` are checked on the call
+    (:class:`ScenarioError`), the events simulated as they are iterated.
     """
-    n_workers = (os.cpu_count() or 1) if workers is None else int(workers)
-    if n_workers < 1:
-        raise ScenarioError("workers", "must be >= 1")
-    line = line_setup(sc)
+    n_workers = _worker_count(workers)
+    return _simulate_events(sc, line_setup(sc), n_workers)
+
+
+def _simulate_events(
+    sc: Scenario, line: LineSetup, n_workers: int
+) -> Iterator[tuple[dict[str, Any], dict[str, Any]]]:
     n_workers = min(n_workers, sc.n_events)
     if multiprocessing.current_process().daemon:
         n_workers = 1  # a pool worker may not start its own pool
@@ -332,23 +350,28 @@ def write_dataset(
     ans = Path(answer_dir).resolve()
     if _is_within(ans, out):
         raise ScenarioError("answer_dir", "must not be the dataset directory or inside it")
+    line = line_setup(sc)
+    events = simulate_events(sc, workers=workers)  # checked before anything is written
     out.mkdir(parents=True, exist_ok=True)
     ans.mkdir(parents=True, exist_ok=True)
-    line = line_setup(sc)
     truths: list[dict[str, Any]] = []
     tmp = out / "events.jsonl.gz.partial"
-    with (
-        open(tmp, "wb") as raw,
-        gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0, compresslevel=6) as gz,
-    ):
-        text = io.TextIOWrapper(gz, encoding="utf-8", newline="\n")
-        for i, (event, truth) in enumerate(simulate_events(sc, workers=workers), start=1):
-            text.write(json.dumps(event, separators=(",", ":")) + "\n")
-            truths.append(truth)
-            if progress is not None:
-                progress(i, sc.n_events)
-        text.flush()
-        text.detach()
+    try:
+        with (
+            open(tmp, "wb") as raw,
+            gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0, compresslevel=6) as gz,
+        ):
+            text = io.TextIOWrapper(gz, encoding="utf-8", newline="\n")
+            for i, (event, truth) in enumerate(events, start=1):
+                text.write(json.dumps(event, separators=(",", ":"), allow_nan=False) + "\n")
+                truths.append(truth)
+                if progress is not None:
+                    progress(i, sc.n_events)
+            text.flush()
+            text.detach()
+    except BaseException:  # an error or Ctrl-C: no half-written file is left behind
+        tmp.unlink(missing_ok=True)
+        raise
     tmp.replace(out / "events.jsonl.gz")
     (out / "manifest.json").write_text(json.dumps(manifest(sc), indent=2) + "\n")
     (ans / "answer.json").write_text(json.dumps(answer_key(sc, line, truths), indent=1) + "\n")

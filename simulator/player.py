@@ -255,13 +255,14 @@ def play(
     With ``admin_token`` the bridge is registered first unless it is registered already (see
     :func:`register_bridge`; ``replace_registration`` overwrites a registered one)."""
     check_service_url(url)
+    simulated = simulate_events(sc, workers=workers)  # checked before the bridge is registered
     headers = {"Authorization": f"Bearer {token}"}
     with httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s) as client:
         if admin_token:
             register_bridge(
                 client, sc, admin_token=admin_token, replace=replace_registration, warn=warn
             )
-        events = (event for event, _ in simulate_events(sc, workers=workers))
+        events = (event for event, _ in simulated)
         return post_events(
             events,
             client=client,

@@ -247,3 +247,45 @@ def test_a_single_span_says_it_has_no_pier() -> None:
     result = runner.invoke(app, ["modes", "--spans", "1", "--pier-m", "20", "--severity", "0.3"])
     _no_traceback(result)
     assert "a bridge of one span has none" in result.output, result.output
+
+
+@pytest.mark.parametrize(
+    ("extra", "field"),
+    [
+        (["--workers", "0"], "workers (--workers)"),
+        (["--approach-m", "1e9"], "approach_m (--approach-m)"),
+    ],
+)
+def test_simulate_checks_everything_before_creating_a_directory(
+    tmp_path: Path, extra: list[str], field: str
+) -> None:
+    """A refused run leaves no directory and no events.jsonl.gz.partial behind, and an existing
+    dataset is left as it was even with --overwrite."""
+    result = _simulate(tmp_path / "d", tmp_path / "k", *extra)
+    _no_traceback(result)
+    assert f"error: {field}" in result.output, result.output
+    assert not (tmp_path / "d").exists() and not (tmp_path / "k").exists()
+    assert _simulate(tmp_path / "d", tmp_path / "k").exit_code == 0
+    before = sorted(p.name for p in (tmp_path / "d").iterdir())
+    events = (tmp_path / "d" / "events.jsonl.gz").read_bytes()
+    again = _simulate(tmp_path / "d", tmp_path / "k", "--overwrite", "--seed", "9", *extra)
+    _no_traceback(again)
+    assert sorted(p.name for p in (tmp_path / "d").iterdir()) == before
+    assert (tmp_path / "d" / "events.jsonl.gz").read_bytes() == events
+
+
+def test_a_failed_simulation_leaves_no_partial_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An error (or Ctrl-C) while simulating removes the half-written events file, so the
+    directory is not 'not empty' the next time."""
+    from simulator import dataset
+
+    def broken(self: object, sequence: int) -> object:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(dataset.EventSimulator, "simulate", broken)
+    sc = dataset.Scenario(model="quarter-car", n_events=2, baseline_events=1, spans_m=(20.0, 20.0))
+    with pytest.raises(KeyboardInterrupt):
+        dataset.write_dataset(sc, tmp_path / "d", tmp_path / "k", workers=1)
+    assert list((tmp_path / "d").iterdir()) == []

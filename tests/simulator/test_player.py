@@ -358,3 +358,13 @@ def test_play_replace_registration_overwrites_and_reports_a_409() -> None:
 
     alone = _play_cli("http://127.0.0.1:9", "--replace-registration")
     assert alone.exit_code == 2 and "needs --admin-token" in alone.stderr
+
+
+def test_play_checks_the_scenario_before_registering_the_bridge() -> None:
+    """--workers 0 used to be refused only after the bridge had been registered."""
+    registry = Registry()
+    for url in _serve_registry(registry):
+        result = _play_cli(url, "--admin-token", "admin", "--workers", "0")
+    assert result.exit_code == 2, result.output
+    assert "error: workers (--workers): must be >= 1" in result.stderr
+    assert registry.puts == [] and registry.events == []
