@@ -4,10 +4,11 @@
 event as JSON (contract 4). 201 (stored) and 200 (exact duplicate) are success; network errors
 and 5xx are retried with exponential back-off, always with the same body, so a retry is
 idempotent (the ``event_id`` identifies the event) and nothing is ever counted twice; 408 and 429
-are retried the same way. Any other status (409 conflict, 404, 401/403, 422, 413) stops the player
-with :class:`~simulator.errors.DeliveryError`, and so do errors a retry cannot mend: a URL that is
-not ``http(s)://host[:port]`` is refused before anything is simulated, and an unsupported
-protocol or a malformed request is never retried.
+are retried the same way, waiting at least as long as a ``Retry-After`` header asks (seconds or
+an HTTP date, at most ``max_retry_after_s``). Any other status (409 conflict, 404, 401/403, 422,
+413) stops the player with :class:`~simulator.errors.DeliveryError`, and so do errors a retry
+cannot mend: a URL that is not ``http(s)://host[:port]`` is refused before anything is
+simulated, and an unsupported protocol or a malformed request is never retried.
 
 With an admin token the player registers the bridge first (``PUT /v1/bridges/{id}``), but only
 when ``GET /v1/bridges/{id}`` says it is not registered: a registered bridge keeps what its
@@ -17,6 +18,7 @@ overwrites it deliberately.
 
 from __future__ import annotations
 
+import email.utils
 import json
 import math
 import time
@@ -72,6 +74,22 @@ class PlayReport:
     statuses: dict[int, int] = field(default_factory=dict)
 
 
+def retry_after_s(resp: httpx.Response, *, now_s: float | None = None) -> float | None:
+    """The wait a response's ``Retry-After`` header asks for [s]: delta-seconds or an HTTP
+    date (RFC 9110 §10.2.3); None when absent or unreadable."""
+    value = resp.headers.get("Retry-After", "").strip()
+    if not value:
+        return None
+    if value.isdigit():
+        return float(value)
+    try:
+        when = email.utils.parsedate_to_datetime(value)
+    except (TypeError, ValueError):
+        return None
+    now = time.time() if now_s is None else now_s
+    return max(0.0, when.timestamp() - now)
+
+
 def _post_with_retry(
     client: httpx.Client,
     path: str,
@@ -82,10 +100,12 @@ def _post_with_retry(
     max_backoff_s: float,
     max_attempts: int,
     sleep: Callable[[float], None],
+    max_retry_after_s: float = 120.0,
 ) -> int:
     delay = backoff_s
     last: str = ""
     for attempt in range(1, max_attempts + 1):
+        asked: float | None = None
         try:
             resp = client.post(path, json=body)
         except PERMANENT_ERRORS as exc:
@@ -104,9 +124,10 @@ def _post_with_retry(
                     status_code=resp.status_code,
                 )
             last = f"HTTP {resp.status_code}"
+            asked = retry_after_s(resp)
         if attempt < max_attempts:
             report.retries += 1
-            sleep(delay)
+            sleep(delay if asked is None else max(delay, min(asked, max_retry_after_s)))
             delay = min(max_backoff_s, delay * 2)
     raise DeliveryError(
         f"event {body.get('event_id')}: gave up after {max_attempts} tries ({last})"

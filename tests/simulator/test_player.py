@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from collections.abc import Iterator
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
@@ -368,3 +369,33 @@ def test_play_checks_the_scenario_before_registering_the_bridge() -> None:
     assert result.exit_code == 2, result.output
     assert "error: workers (--workers): must be >= 1" in result.stderr
     assert registry.puts == [] and registry.events == []
+
+
+def test_a_retry_after_header_is_honoured() -> None:
+    """429 and 503 with Retry-After were retried after 0.2 s, 0.4 s, ... whatever the service
+    asked, and a service that asked for a minute was given up on after about 60 s of tries."""
+    import email.utils
+
+    import httpx
+
+    answers = [
+        httpx.Response(429, headers={"Retry-After": "3"}),
+        httpx.Response(
+            503, headers={"Retry-After": email.utils.formatdate(time.time() + 30, usegmt=True)}
+        ),
+        httpx.Response(503, headers={"Retry-After": "soon"}),  # unreadable: the back-off
+        httpx.Response(429, headers={"Retry-After": "100000"}),  # capped
+        httpx.Response(201, json={}),
+    ]
+    transport = httpx.MockTransport(lambda request: answers.pop(0))
+    sleeps: list[float] = []
+    event = {"event_id": "flaky-000001", "sequence": 1}
+    with httpx.Client(base_url="http://svc", transport=transport) as client:
+        report = post_events(
+            [event], client=client, bridge_id="flaky", backoff_s=0.01, sleep=sleeps.append
+        )
+    assert report.created == 1 and report.retries == 4
+    assert sleeps[0] == 3.0
+    assert 25.0 < sleeps[1] <= 30.0
+    assert sleeps[2] == pytest.approx(0.04)
+    assert sleeps[3] == 120.0
