@@ -103,6 +103,7 @@ OPTION_OF_FIELD = {
     "bridge_id": "--bridge-id",
     "workers": "--workers",
     "n_modes": "--n-modes",
+    "rate_events_per_s": "--rate",
     "pier_mass_kg": "--pier-mass-kg",
     "pier_stiffness_n_m": "--pier-stiffness-n-m",
     "foundation_stiffness_n_m": "--foundation-stiffness-n-m",
@@ -371,6 +372,13 @@ def simulate(
         typer.echo(f"wrote {sc.n_events} events to {out_dir} (answer key in {answer_dir})")
 
 
+def _posted(report: Any, n_events: int | None) -> str:
+    """``3 of 40 events posted (through b1-000003)``: how far ``play`` got."""
+    of = "" if n_events is None else f" of {n_events}"
+    through = f" (through {report.last_event_id})" if report.last_event_id else ""
+    return f"{report.sent}{of} events posted{through}"
+
+
 @app.command()
 def play(
     url: Annotated[str, typer.Option("--url", help="Base URL of the monitoring service.")],
@@ -418,6 +426,7 @@ def play(
     quiet: Quiet = False,
 ) -> None:
     """Simulate crossings and post each one to the service as it is recorded."""
+    from simulator.player import PlayReport
     from simulator.player import play as run_play
 
     options = _scenario_options(locals())
@@ -427,11 +436,14 @@ def play(
     def warn(message: str) -> None:
         typer.echo(f"warning: {message}", err=True)
 
+    report = PlayReport()  # filled as events go out: how far it got, if it stops early
+    n_events: int | None = None
     try:
         sc = build_scenario(**options)
+        n_events = sc.n_events
         progress = _progress_bar(quiet)
         if progress is None:
-            report = run_play(
+            run_play(
                 sc,
                 url=url,
                 token=token,
@@ -440,11 +452,12 @@ def play(
                 admin_token=admin_token,
                 replace_registration=replace_registration,
                 warn=warn,
+                report=report,
             )
         else:
             with progress:
                 task = progress.add_task("posting", total=sc.n_events)
-                report = run_play(
+                run_play(
                     sc,
                     url=url,
                     token=token,
@@ -454,9 +467,21 @@ def play(
                     replace_registration=replace_registration,
                     warn=warn,
                     on_event=lambda event, status: progress.advance(task),
+                    report=report,
                 )
-    except (ScenarioError, DeliveryError) as exc:
+    except ScenarioError as exc:
         raise _fail(exc) from exc
+    except DeliveryError as exc:
+        if report.sent:
+            raise _fail(f"{exc} ({_posted(report, n_events)})") from exc
+        raise _fail(exc) from exc
+    except KeyboardInterrupt:
+        typer.echo(
+            f"interrupted: {_posted(report, n_events)}; the same command again resumes: the "
+            "service answers the events it already has as duplicates",
+            err=True,
+        )
+        raise typer.Exit(code=130) from None
     if not quiet:
         typer.echo(
             f"posted {report.sent} events ({report.created} new, {report.duplicates} duplicates, "

@@ -29,7 +29,7 @@ from typing import Any
 import httpx
 
 from simulator.dataset import manifest, simulate_events
-from simulator.errors import DeliveryError
+from simulator.errors import DeliveryError, ScenarioError
 from simulator.scenario import Scenario
 
 RETRYABLE_STATUS = frozenset({408, 429})  # besides every 5xx
@@ -72,6 +72,15 @@ class PlayReport:
     duplicates: int = 0
     retries: int = 0
     statuses: dict[int, int] = field(default_factory=dict)
+    last_event_id: str | None = None  # the last event delivered (they go in sequence order)
+
+
+def check_rate(rate_events_per_s: float | None) -> None:
+    """Refuse a ``--rate`` that is not a positive, finite number of events per second."""
+    if rate_events_per_s is not None and not 0 < rate_events_per_s < math.inf:
+        raise ScenarioError(
+            "rate_events_per_s", f"must be > 0 events per second, not {rate_events_per_s!r}"
+        )
 
 
 def retry_after_s(resp: httpx.Response, *, now_s: float | None = None) -> float | None:
@@ -145,9 +154,14 @@ def post_events(
     max_attempts: int = 12,
     on_event: Callable[[dict[str, Any], int], None] | None = None,
     sleep: Callable[[float], None] = time.sleep,
+    report: PlayReport | None = None,
 ) -> PlayReport:
-    """Post events one by one, at most ``rate_events_per_s`` per second. [1/s]"""
-    report = PlayReport()
+    """Post events one by one, at most ``rate_events_per_s`` per second. [1/s]
+
+    ``report`` (a new one by default) is filled as events go out, so that a caller interrupted
+    or stopped by :class:`DeliveryError` can say how far it got."""
+    check_rate(rate_events_per_s)
+    report = PlayReport() if report is None else report
     path = f"/v1/bridges/{bridge_id}/events"
     interval = None if not rate_events_per_s else 1.0 / rate_events_per_s
     next_at = time.monotonic()
@@ -168,6 +182,7 @@ def post_events(
             sleep=sleep,
         )
         report.sent += 1
+        report.last_event_id = event.get("event_id")
         if status == 201:
             report.created += 1
         else:
@@ -270,12 +285,14 @@ def play(
     backoff_s: float = 0.2,
     max_attempts: int = 12,
     on_event: Callable[[dict[str, Any], int], None] | None = None,
+    report: PlayReport | None = None,
 ) -> PlayReport:
     """Simulate the scenario and post every event to the service at ``url`` as it is made.
 
     With ``admin_token`` the bridge is registered first unless it is registered already (see
     :func:`register_bridge`; ``replace_registration`` overwrites a registered one)."""
     check_service_url(url)
+    check_rate(rate_events_per_s)
     simulated = simulate_events(sc, workers=workers)  # checked before the bridge is registered
     headers = {"Authorization": f"Bearer {token}"}
     with httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s) as client:
@@ -292,4 +309,5 @@ def play(
             backoff_s=backoff_s,
             max_attempts=max_attempts,
             on_event=on_event,
+            report=report,
         )

@@ -399,3 +399,47 @@ def test_a_retry_after_header_is_honoured() -> None:
     assert 25.0 < sleeps[1] <= 30.0
     assert sleeps[2] == pytest.approx(0.04)
     assert sleeps[3] == 120.0
+
+
+def test_ctrl_c_says_how_far_play_got_and_how_to_resume(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C used to end play with status 130 and not a word (nothing at all with --quiet)."""
+    from simulator import player
+
+    real = player._post_with_retry
+    calls: list[str] = []
+
+    def interrupted_at_the_third(*args: Any, **kwargs: Any) -> int:
+        calls.append(args[2]["event_id"])
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(player, "_post_with_retry", interrupted_at_the_third)
+    registry = Registry()
+    for url in _serve_registry(registry):
+        result = _play_cli(url, "--events", "4")
+    assert result.exit_code == 130, result.output
+    assert registry.events == ["flaky-000001", "flaky-000002"]
+    assert "interrupted: 2 of 4 events posted (through flaky-000002)" in result.stderr
+    assert "the same command again resumes" in result.stderr
+
+
+def test_a_refused_event_says_how_many_were_posted_before() -> None:
+    store = FlakyStore(conflict_on="flaky-000002")
+    for url in _serve(store):
+        result = _play_cli(url, "--events", "3")
+    assert result.exit_code == 2
+    [line] = result.stderr.strip().splitlines()
+    assert line.startswith("error: event flaky-000002: HTTP 409")
+    assert line.endswith("(1 of 3 events posted (through flaky-000001))")
+
+
+@pytest.mark.parametrize("rate", ["0", "-5", "nan", "inf"])
+def test_a_rate_that_is_no_rate_is_refused_before_anything_is_posted(rate: str) -> None:
+    """--rate 0, -5 or nan used to post as fast as it could, without a word."""
+    registry = Registry()
+    for url in _serve_registry(registry):
+        result = _play_cli(url, "--admin-token", "admin", "--rate", rate)
+    assert result.exit_code == 2, result.output
+    assert "error: rate_events_per_s (--rate): must be > 0 events per second" in result.stderr
+    assert registry.puts == [] and registry.events == []
