@@ -366,6 +366,13 @@ def simulate(
         raise _fail(exc) from exc
     except OSError as exc:
         raise _fail(f"cannot write the dataset: {exc}") from exc
+    except KeyboardInterrupt:
+        typer.echo(
+            f"interrupted: no dataset written; {out_dir} and {answer_dir} hold what they held "
+            "before",
+            err=True,
+        )
+        raise typer.Exit(code=130) from None
     if not quiet:
         if sc.onset_sequence is not None and sc.severity > 0 and not sc.scour_in_dataset:
             typer.echo(f"note: {onset_beyond_note(sc)} (the answer key says so)", err=True)

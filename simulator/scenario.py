@@ -20,7 +20,7 @@ from simulator.bridge import BridgeParams, not_a_pier
 from simulator.errors import ScenarioError
 
 MODELS = ("carriage", "quarter-car")
-_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # the whole id (fullmatch)
 
 
 @dataclass(frozen=True)
@@ -141,7 +141,7 @@ class Scenario:
                 raise ScenarioError(name, "needs 10 m <= low <= high")
         if not self.trigger_jitter_s >= 0:
             raise ScenarioError("trigger_jitter_s", "must be >= 0 s")
-        if not _ID_RE.match(self.bridge_id) or len(self.bridge_id) > 64:
+        if not _ID_RE.fullmatch(self.bridge_id) or len(self.bridge_id) > 64:
             raise ScenarioError("bridge_id", "use [A-Za-z0-9._-], at most 64 characters")
         if self.substeps < 1:
             raise ScenarioError("substeps", "must be >= 1")

@@ -289,3 +289,26 @@ def test_a_failed_simulation_leaves_no_partial_file(
     with pytest.raises(KeyboardInterrupt):
         dataset.write_dataset(sc, tmp_path / "d", tmp_path / "k", workers=1)
     assert list((tmp_path / "d").iterdir()) == []
+
+
+def test_ctrl_c_while_simulating_says_nothing_was_written(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from simulator import dataset
+
+    def interrupted(self: object, sequence: int) -> object:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(dataset.EventSimulator, "simulate", interrupted)
+    result = _simulate(tmp_path / "d", tmp_path / "k")
+    assert result.exit_code == 130
+    assert "interrupted: no dataset written" in result.stderr, result.output
+    assert list((tmp_path / "d").iterdir()) == []
+
+
+def test_a_bridge_id_with_a_trailing_newline_is_refused(tmp_path: Path) -> None:
+    """The id check let 'b1\\n' through (``$`` matches before a final newline) into the manifest
+    and every event_id."""
+    result = _simulate(tmp_path / "d", tmp_path / "k", "--bridge-id", "b1\n")
+    _no_traceback(result)
+    assert "bridge_id (--bridge-id)" in result.output
