@@ -15,9 +15,11 @@ from __future__ import annotations
 import datetime as dt
 import gzip
 import io
+import itertools
 import json
 import multiprocessing
 import os
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,6 +48,8 @@ FORMAT = "scour-events/1"
 ANSWER_FORMAT = "scour-events-answer/1"
 TRACK_MARGIN_M = 15.0
 MAX_SPEED_M_S = 50.0
+#: events a pool worker may simulate ahead of the consumer (memory stays bounded)
+LOOKAHEAD_PER_WORKER = 2
 
 
 @dataclass(frozen=True)
@@ -262,7 +266,18 @@ def _simulate_events(
         return
     ctx = multiprocessing.get_context("fork")
     with ctx.Pool(n_workers, initializer=_init_worker, initargs=(sc, line)) as pool:
-        yield from pool.imap(_work, sequences, chunksize=1)
+        # at most LOOKAHEAD_PER_WORKER events per worker ahead of the consumer (imap runs
+        # ahead without bound: a slow consumer, like play --rate, would hold every event)
+        todo = iter(sequences)
+        pending = deque(
+            pool.apply_async(_work, (s,))
+            for s in itertools.islice(todo, LOOKAHEAD_PER_WORKER * n_workers)
+        )
+        while pending:
+            result = pending.popleft().get()
+            for s in itertools.islice(todo, 1):
+                pending.append(pool.apply_async(_work, (s,)))
+            yield result
 
 
 def manifest(sc: Scenario) -> dict[str, Any]:

@@ -197,3 +197,32 @@ def test_an_onset_after_the_last_event_gives_an_honest_answer_key(tmp_path: Path
     # an onset inside the dataset: no note
     write_dataset(QC, tmp_path / "d2", tmp_path / "a2", workers=1)
     assert "note" not in json.loads((tmp_path / "a2" / "answer.json").read_text())
+
+
+def _marking_work(sequence: int) -> tuple[dict, dict]:  # type: ignore[type-arg]
+    """A stand-in for a pool worker's event: leaves a mark, simulates nothing."""
+    import os
+
+    (Path(os.environ["SCOURWATCH_TEST_MARKS"]) / f"{sequence}.done").touch()
+    return {"sequence": sequence}, {"sequence": sequence}
+
+
+def test_workers_run_only_a_few_events_ahead_of_the_consumer(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``play --rate 0.5`` used to simulate the whole scenario at once and hold every event in
+    memory (the pool's imap runs ahead without bound), so 'live' events were hours old and a
+    Ctrl-C threw the work away. The workers now stay at most 2 per worker ahead."""
+    import time
+
+    from simulator import dataset
+
+    monkeypatch.setenv("SCOURWATCH_TEST_MARKS", str(tmp_path))  # the forked workers see it
+    monkeypatch.setattr(dataset, "_work", _marking_work)
+    sc = dataclasses.replace(QC, n_events=12)
+    events = dataset.simulate_events(sc, workers=2)
+    assert next(events)[0] == {"sequence": 1}
+    time.sleep(1.0)  # room for workers that run ahead
+    done = len(list(tmp_path.glob("*.done")))
+    assert done <= 1 + 2 * 2, done
+    assert [e["sequence"] for e, _ in events] == list(range(2, 13))  # in order, every one
