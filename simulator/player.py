@@ -99,6 +99,55 @@ def retry_after_s(resp: httpx.Response, *, now_s: float | None = None) -> float 
     return max(0.0, when.timestamp() - now)
 
 
+def _is_retryable(status: int) -> bool:
+    return status >= 500 or status in RETRYABLE_STATUS
+
+
+def _request_with_retry(
+    client: httpx.Client,
+    method: str,
+    path: str,
+    *,
+    what: str,
+    body: dict[str, Any] | None = None,
+    headers: dict[str, str] | None = None,
+    report: PlayReport | None = None,
+    backoff_s: float,
+    max_backoff_s: float,
+    max_attempts: int,
+    sleep: Callable[[float], None],
+    max_retry_after_s: float = 120.0,
+) -> httpx.Response:
+    """Send one request until it gets an answer that is not retryable; return that answer.
+
+    Network errors, 5xx, 408 and 429 are retried with exponential back-off (at least the
+    ``Retry-After`` asked, at most ``max_retry_after_s``); ``what`` names the request in the
+    :class:`DeliveryError` raised for errors no retry can mend or after ``max_attempts``."""
+    delay = backoff_s
+    last: str = ""
+    for attempt in range(1, max_attempts + 1):
+        asked: float | None = None
+        try:
+            resp = client.request(method, path, json=body, headers=headers)
+        except PERMANENT_ERRORS as exc:
+            raise DeliveryError(f"{what}: {type(exc).__name__}: {exc} (not retried)") from None
+        except httpx.TransportError as exc:
+            last = f"{type(exc).__name__}: {exc}"
+        else:
+            if report is not None:
+                report.statuses[resp.status_code] = report.statuses.get(resp.status_code, 0) + 1
+            if not _is_retryable(resp.status_code):
+                return resp
+            last = f"HTTP {resp.status_code}"
+            asked = retry_after_s(resp)
+        if attempt < max_attempts:
+            if report is not None:
+                report.retries += 1
+            sleep(delay if asked is None else max(delay, min(asked, max_retry_after_s)))
+            delay = min(max_backoff_s, delay * 2)
+    raise DeliveryError(f"{what}: gave up after {max_attempts} tries ({last})")
+
+
 def _post_with_retry(
     client: httpx.Client,
     path: str,
@@ -111,36 +160,25 @@ def _post_with_retry(
     sleep: Callable[[float], None],
     max_retry_after_s: float = 120.0,
 ) -> int:
-    delay = backoff_s
-    last: str = ""
-    for attempt in range(1, max_attempts + 1):
-        asked: float | None = None
-        try:
-            resp = client.post(path, json=body)
-        except PERMANENT_ERRORS as exc:
-            raise DeliveryError(
-                f"event {body.get('event_id')}: {type(exc).__name__}: {exc} (not retried)"
-            ) from None
-        except httpx.TransportError as exc:
-            last = f"{type(exc).__name__}: {exc}"
-        else:
-            report.statuses[resp.status_code] = report.statuses.get(resp.status_code, 0) + 1
-            if resp.status_code in (200, 201):
-                return resp.status_code
-            if resp.status_code < 500 and resp.status_code not in RETRYABLE_STATUS:
-                raise DeliveryError(
-                    f"event {body.get('event_id')}: HTTP {resp.status_code}: {resp.text[:500]}",
-                    status_code=resp.status_code,
-                )
-            last = f"HTTP {resp.status_code}"
-            asked = retry_after_s(resp)
-        if attempt < max_attempts:
-            report.retries += 1
-            sleep(delay if asked is None else max(delay, min(asked, max_retry_after_s)))
-            delay = min(max_backoff_s, delay * 2)
-    raise DeliveryError(
-        f"event {body.get('event_id')}: gave up after {max_attempts} tries ({last})"
+    what = f"event {body.get('event_id')}"
+    resp = _request_with_retry(
+        client,
+        "POST",
+        path,
+        what=what,
+        body=body,
+        report=report,
+        backoff_s=backoff_s,
+        max_backoff_s=max_backoff_s,
+        max_attempts=max_attempts,
+        sleep=sleep,
+        max_retry_after_s=max_retry_after_s,
     )
+    if resp.status_code not in (200, 201):
+        raise DeliveryError(
+            f"{what}: HTTP {resp.status_code}: {resp.text[:500]}", status_code=resp.status_code
+        )
+    return resp.status_code
 
 
 def post_events(
@@ -223,20 +261,35 @@ def register_bridge(
     admin_token: str,
     replace: bool = False,
     warn: Callable[[str], None] | None = None,
+    backoff_s: float = 0.2,
+    max_backoff_s: float = 10.0,
+    max_attempts: int = 12,
+    sleep: Callable[[float], None] = time.sleep,
 ) -> int:
     """Register the scenario's bridge (``PUT /v1/bridges/{id}`` with the manifest's bridge plus
     ``baseline_events``) when it is not registered yet; return the status that decided it.
 
     A registered bridge is kept as it is (``GET`` 200), its operator's settings and all, and
     ``warn`` is told how it differs from the scenario's; ``replace`` overwrites it (the service
-    refuses that with 409 once processing has started)."""
+    refuses that with 409 once processing has started). Both requests are retried like the
+    events (network errors, 5xx, 408, 429; a PUT of the same body is idempotent)."""
     man = manifest(sc)
     body = {**man["bridge"], "baseline_events": man["baseline_events"]}
     body.pop("id")
     path = f"/v1/bridges/{sc.bridge_id}"
     headers = {"Authorization": f"Bearer {admin_token}"}
+    retry: dict[str, Any] = {
+        "headers": headers,
+        "backoff_s": backoff_s,
+        "max_backoff_s": max_backoff_s,
+        "max_attempts": max_attempts,
+        "sleep": sleep,
+    }
+    at = f"at {client.base_url}"
     try:
-        found = client.get(path, headers=headers)
+        found = _request_with_retry(
+            client, "GET", path, what=f"looking up bridge {sc.bridge_id} {at}", **retry
+        )
         if found.status_code == 200 and not replace:
             differences = registration_differences(found.json(), body)
             if differences and warn is not None:
@@ -251,11 +304,9 @@ def register_bridge(
                 f"looking up bridge {sc.bridge_id}: HTTP {found.status_code}: {found.text[:500]}",
                 status_code=found.status_code,
             )
-        resp = client.put(path, json=body, headers=headers)
-    except (httpx.TransportError, httpx.InvalidURL) as exc:
-        raise DeliveryError(
-            f"registering bridge {sc.bridge_id} at {client.base_url}: {type(exc).__name__}: {exc}"
-        ) from None
+        resp = _request_with_retry(
+            client, "PUT", path, what=f"registering bridge {sc.bridge_id} {at}", body=body, **retry
+        )
     except ValueError as exc:  # a 200 that is not JSON: not the service
         raise DeliveryError(f"looking up bridge {sc.bridge_id}: not JSON ({exc})") from None
     if resp.status_code >= 400:
@@ -298,7 +349,13 @@ def play(
     with httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s) as client:
         if admin_token:
             register_bridge(
-                client, sc, admin_token=admin_token, replace=replace_registration, warn=warn
+                client,
+                sc,
+                admin_token=admin_token,
+                replace=replace_registration,
+                warn=warn,
+                backoff_s=backoff_s,
+                max_attempts=max_attempts,
             )
         events = (event for event, _ in simulated)
         return post_events(

@@ -443,3 +443,42 @@ def test_a_rate_that_is_no_rate_is_refused_before_anything_is_posted(rate: str) 
     assert result.exit_code == 2, result.output
     assert "error: rate_events_per_s (--rate): must be > 0 events per second" in result.stderr
     assert registry.puts == [] and registry.events == []
+
+
+def test_registration_is_retried_like_the_events() -> None:
+    """With --admin-token, a service that was down or answered 503 at the start stopped play at
+    once ('registering bridge ...: ConnectError'), while the events are retried for a minute."""
+
+    class Starting(Registry):
+        def __init__(self) -> None:
+            super().__init__()
+            self.refused = {"GET": 1, "PUT": 1}
+
+        def handle(self, handler: BaseHTTPRequestHandler) -> None:
+            if self.refused.get(handler.command, 0) > 0:
+                self.refused[handler.command] -= 1
+                length = int(handler.headers.get("Content-Length") or 0)
+                handler.rfile.read(length)
+                handler.send_response(503)
+                handler.send_header("Content-Length", "0")
+                handler.end_headers()
+                return
+            super().handle(handler)
+
+    registry = Starting()
+    for url in _serve_registry(registry):
+        report = play(
+            SC, url=url, token="t", admin_token="admin", workers=1, backoff_s=0.001, timeout_s=5.0
+        )
+    assert len(registry.puts) == 1 and registry.refused == {"GET": 0, "PUT": 0}
+    assert report.created == 6 and registry.events == [f"flaky-{i:06d}" for i in range(1, 7)]
+    with pytest.raises(DeliveryError, match=r"looking up bridge flaky .*gave up after 2 tries"):
+        play(
+            SC,
+            url="http://127.0.0.1:9",
+            token="t",
+            admin_token="a",
+            backoff_s=0.001,
+            max_attempts=2,
+            workers=1,
+        )
