@@ -173,7 +173,14 @@ def build_scenario(
         n = spans if spans is not None else len(base.spans_m)
         length = span_length_m if span_length_m is not None else base.spans_m[0]
         changes["spans_m"] = (float(length),) * int(n)
-    return dataclasses.replace(base, **changes)
+    sc = dataclasses.replace(base, **changes)
+    if sc.onset_sequence is None and (pier_m is not None or severity is not None):
+        raise ScenarioError(
+            "onset_sequence",
+            "--pier-m and --severity describe a scour, but no --onset says from which event: "
+            "every crossing would be over the healthy bridge; give --onset K",
+        )
+    return sc
 
 
 @app.command()
@@ -197,6 +204,11 @@ def modes(
     """Natural frequencies of the bare bridge (the §2 model, no track), in Hz."""
     from simulator.bridge import BridgeParams, natural_frequencies_hz
 
+    if scour_pier_m is None and severity != 0:
+        raise _fail(
+            f"severity (--severity): {severity:g} needs --pier-m, the pier whose foundation loses "
+            "stiffness (without it the frequencies are the healthy bridge's)"
+        )
     try:
         params = BridgeParams(
             spans_m=(span_length_m,) * spans,

@@ -312,3 +312,31 @@ def test_a_bridge_id_with_a_trailing_newline_is_refused(tmp_path: Path) -> None:
     result = _simulate(tmp_path / "d", tmp_path / "k", "--bridge-id", "b1\n")
     _no_traceback(result)
     assert "bridge_id (--bridge-id)" in result.output
+
+
+def test_a_scour_without_an_onset_is_refused(tmp_path: Path) -> None:
+    """--pier-m 20 --severity 0.3 without --onset gave a healthy dataset, without a word."""
+    result = _simulate(tmp_path / "d", tmp_path / "k", "--pier-m", "20", "--severity", "0.3")
+    _no_traceback(result)
+    assert "error: onset_sequence (--onset): --pier-m and --severity describe a scour" in (
+        " ".join(result.output.split())
+    )
+    assert not (tmp_path / "d").exists()
+    # the preset has an onset: --pier-m alone moves its scour
+    preset = _simulate(
+        tmp_path / "d",
+        tmp_path / "k",
+        "--scenario",
+        "paper-blind-test",
+        "--pier-m",
+        "20",
+        "--no-track",
+    )
+    assert preset.exit_code == 0, preset.output
+
+
+def test_modes_refuses_a_severity_without_a_pier() -> None:
+    """modes --severity 0.3 printed the healthy frequencies (and "severity": 0.3 in --json)."""
+    result = runner.invoke(app, ["modes", "--severity", "0.3", "--json"])
+    _no_traceback(result)
+    assert "error: severity (--severity): 0.3 needs --pier-m" in result.output
