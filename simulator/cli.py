@@ -445,6 +445,7 @@ def play(
     quiet: Quiet = False,
 ) -> None:
     """Simulate crossings and post each one to the service as it is recorded."""
+    from simulator.dataset import onset_beyond_note
     from simulator.player import PlayReport
     from simulator.player import play as run_play
 
@@ -460,6 +461,9 @@ def play(
     try:
         sc = build_scenario(**options)
         n_events = sc.n_events
+        if not quiet and sc.onset_sequence is not None and sc.severity > 0:
+            if not sc.scour_in_dataset:
+                typer.echo(f"note: {onset_beyond_note(sc)}", err=True)
         progress = _progress_bar(quiet)
         if progress is None:
             run_play(

@@ -482,3 +482,27 @@ def test_registration_is_retried_like_the_events() -> None:
             max_attempts=2,
             workers=1,
         )
+
+
+def test_play_says_when_the_presets_onset_is_cut_off() -> None:
+    """simulate says so (docs/simulator.md); play posted a healthy blind test without a word."""
+    from typer.testing import CliRunner
+
+    from simulator.cli import app
+
+    registry = Registry()
+    for url in _serve_registry(registry):
+        result = CliRunner().invoke(
+            app,
+            [
+                *("play", "--url", url, "--token", "t", "--scenario", "paper-blind-test"),
+                *("--model", "quarter-car", "--no-track", "--spans", "2", "--pier-m", "20"),
+                *("--events", "2", "--baseline-events", "1", "--bridge-id", "flaky"),
+                *("--workers", "1", "--approach-m", "30", "--exit-m", "20"),
+            ],
+        )
+    assert result.exit_code == 0, result.output
+    assert "note: the scenario's scour onset (event 906) lies after the last event (2)" in (
+        result.stderr
+    )
+    assert registry.events == ["flaky-000001", "flaky-000002"]
