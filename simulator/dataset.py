@@ -94,8 +94,22 @@ def line_setup(sc: Scenario) -> LineSetup:
     behind, ahead = _vehicle_extent(sc)
     start = -approach - MAX_SPEED_M_S * sc.trigger_jitter_s - behind - TRACK_MARGIN_M
     end = sc.bridge_length_m + exit_ + ahead + TRACK_MARGIN_M
-    if start < profile.x0_m or end > profile.x_end_m:
-        raise ScenarioError("approach_m", "approach + bridge + exit exceed the generated profile")
+    if start < profile.x0_m:
+        jitter_m = MAX_SPEED_M_S * sc.trigger_jitter_s
+        raise ScenarioError(
+            "trigger_jitter_s" if start + jitter_m >= profile.x0_m else "approach_m",
+            f"the approach ({approach:g} m, plus {jitter_m:g} m of trigger jitter, the vehicle "
+            f"and a {TRACK_MARGIN_M:g} m margin) starts {-start:.0f} m before the bridge, "
+            f"beyond the rail profile ({-profile.x0_m:g} m before it)",
+        )
+    if end > profile.x_end_m:
+        too_long_bridge = sc.bridge_length_m + ahead + TRACK_MARGIN_M + 10.0 > profile.x_end_m
+        raise ScenarioError(
+            "spans_m" if too_long_bridge else "exit_m",
+            f"the bridge ({sc.bridge_length_m:g} m) and the exit ({exit_:g} m), plus the vehicle "
+            f"and a {TRACK_MARGIN_M:g} m margin, end {end:.0f} m after the bridge start, beyond "
+            f"the rail profile ({profile.x_end_m:g} m after it)",
+        )
     return LineSetup(
         approach_m=approach,
         exit_m=exit_,

@@ -340,3 +340,31 @@ def test_modes_refuses_a_severity_without_a_pier() -> None:
     result = runner.invoke(app, ["modes", "--severity", "0.3", "--json"])
     _no_traceback(result)
     assert "error: severity (--severity): 0.3 needs --pier-m" in result.output
+
+
+@pytest.mark.parametrize(
+    ("extra", "named"),
+    [
+        (["--approach-m", "5000"], "approach_m (--approach-m): the approach (5000 m"),
+        (["--exit-m", "5000"], "exit_m (--exit-m): the bridge (40 m) and the exit (5000 m)"),
+        (["--spans", "200"], "spans_m (--spans/--span-length-m): the bridge (4000 m)"),
+    ],
+)
+def test_a_line_longer_than_the_rail_profile_names_what_is_too_long(
+    tmp_path: Path, extra: list[str], named: str
+) -> None:
+    """Every case used to be blamed on --approach-m."""
+    result = _simulate(tmp_path / "d", tmp_path / "k", *extra)
+    _no_traceback(result)
+    assert named in result.output, result.output
+
+
+def test_a_jitter_that_pushes_the_line_off_the_profile_is_named() -> None:
+    result = _simulate(
+        Path("/nonexistent-never-created/d"),
+        Path("/nonexistent-never-created/k"),
+        "--jitter-s",
+        "100",
+    )
+    _no_traceback(result)
+    assert "trigger_jitter_s (--jitter-s): the approach" in result.output, result.output
