@@ -71,3 +71,19 @@ def test_postgres_fixture_gives_an_empty_database(postgres_url: str) -> None:
 @pytest.mark.parametrize("target", ["demo", "test", "bench", "lint"])
 def test_makefile_has_target(target: str) -> None:
     assert re.search(rf"^{target}:", (ROOT / "Makefile").read_text(), flags=re.MULTILINE)
+
+
+def test_the_tests_import_this_checkouts_packages() -> None:
+    """``tests/simulator`` was a package named ``simulator``: in the tests it shadowed the
+    project's ``simulator`` (its ``__init__`` was never run, and with a virtual environment
+    installed from another checkout the submodules came from that checkout). Every project
+    package must resolve to this checkout."""
+    import importlib
+
+    root = Path(__file__).resolve().parents[1]
+    for name in ("simulator", "simulator.cli", "service", "service.detection", "storage"):
+        module = importlib.import_module(name)
+        assert Path(str(module.__file__)).resolve().is_relative_to(root / name.split(".")[0]), (
+            name,
+            module.__file__,
+        )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
+from sim_support import TABLE_2_HZ
 
 from simulator.bridge import (
     BridgeParams,
@@ -15,8 +16,6 @@ from simulator.bridge import (
     rayleigh_coefficients,
 )
 from simulator.errors import ScenarioError
-
-TABLE_2_HZ = [3.69, 3.74, 3.83, 3.94, 4.07, 4.20, 4.29, 4.33, 8.64, 8.96]
 
 
 def test_table_2_frequencies_within_2_percent(eight_span: BridgeParams) -> None:

@@ -7,11 +7,10 @@ from pathlib import Path
 
 import pytest
 from click.testing import Result
+from sim_support import TABLE_2_HZ
 from typer.testing import CliRunner
 
 from simulator.cli import app
-
-from .test_bridge import TABLE_2_HZ
 
 runner = CliRunner()
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 from numpy.testing import assert_allclose
+from sim_support import QC_FS_HZ, qc_integrator
 
 from simulator.assembly import band_to_dense
 from simulator.bridge import BridgeParams, foundation_stiffnesses
@@ -20,8 +21,6 @@ from simulator.interaction import build_structure
 from simulator.profile import Profile, zero_profile
 from simulator.track import TrackParams
 from simulator.vehicle import CarriageParams, QuarterCarParams, carriage, quarter_car
-
-from .conftest import QC_FS_HZ, qc_integrator
 
 
 def _dof(structure, kind: str, x_m: float) -> int:  # type: ignore[no-untyped-def]
