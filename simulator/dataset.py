@@ -398,9 +398,18 @@ def write_dataset(
                     progress(i, sc.n_events)
             text.flush()
             text.detach()
+        # the manifest and the answer key too, before any file of an earlier dataset is
+        # replaced: an error leaves that dataset whole, never new events beside an old key
+        texts = {
+            out / "manifest.json": json.dumps(manifest(sc), indent=2) + "\n",
+            ans / "answer.json": json.dumps(answer_key(sc, line, truths), indent=1) + "\n",
+        }
+        for path, content in texts.items():
+            path.with_name(path.name + ".partial").write_text(content)
     except BaseException:  # an error or Ctrl-C: no half-written file is left behind
-        tmp.unlink(missing_ok=True)
+        for path in (tmp, out / "manifest.json.partial", ans / "answer.json.partial"):
+            path.unlink(missing_ok=True)
         raise
     tmp.replace(out / "events.jsonl.gz")
-    (out / "manifest.json").write_text(json.dumps(manifest(sc), indent=2) + "\n")
-    (ans / "answer.json").write_text(json.dumps(answer_key(sc, line, truths), indent=1) + "\n")
+    for path in texts:
+        path.with_name(path.name + ".partial").replace(path)

@@ -290,6 +290,37 @@ def test_a_failed_simulation_leaves_no_partial_file(
     assert list((tmp_path / "d").iterdir()) == []
 
 
+def test_an_error_after_the_events_leaves_the_earlier_dataset_whole(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With --overwrite the events were replaced first and the manifest and answer key after:
+    an error in between left the new events beside the old answer key. Now the three files
+    are all written aside first, and an error leaves the earlier dataset as it was."""
+    from simulator import dataset
+
+    sc = dataset.Scenario(model="quarter-car", n_events=2, baseline_events=1, spans_m=(20.0, 20.0))
+    dataset.write_dataset(sc, tmp_path / "d", tmp_path / "k", workers=1)
+    files = [tmp_path / "d" / "events.jsonl.gz", tmp_path / "d" / "manifest.json"]
+    files.append(tmp_path / "k" / "answer.json")
+    before = [p.read_bytes() for p in files]
+
+    def broken(*args: object, **kwargs: object) -> object:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(dataset, "answer_key", broken)
+    other = dataset.Scenario(
+        model="quarter-car", n_events=3, baseline_events=1, spans_m=(20.0, 20.0), seed=9
+    )
+    with pytest.raises(OSError):
+        dataset.write_dataset(other, tmp_path / "d", tmp_path / "k", workers=1)
+    assert [p.read_bytes() for p in files] == before
+    assert sorted(p.name for p in (tmp_path / "d").iterdir()) == [
+        "events.jsonl.gz",
+        "manifest.json",
+    ]
+    assert [p.name for p in (tmp_path / "k").iterdir()] == ["answer.json"]
+
+
 def test_ctrl_c_while_simulating_says_nothing_was_written(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
