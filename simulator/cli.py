@@ -9,6 +9,10 @@ import dataclasses
 import inspect
 import json
 import os
+import signal
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -391,6 +395,28 @@ def simulate(
         typer.echo(f"wrote {sc.n_events} events to {out_dir} (answer key in {answer_dir})")
 
 
+class _TerminatedError(BaseException):
+    """SIGTERM (``docker stop``, a service manager) while ``play`` runs."""
+
+
+@contextmanager
+def _sigterm_as_terminated() -> Iterator[None]:
+    """Turn SIGTERM into :class:`_TerminatedError` in the main thread, so that ``play`` says how far
+    it got (as on Ctrl-C) instead of dying without a word; the previous handler is restored."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def terminated(signum: int, frame: object) -> None:
+        raise _TerminatedError
+
+    previous = signal.signal(signal.SIGTERM, terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def _posted(report: Any, n_events: int | None) -> str:
     """``3 of 40 events posted (through b1-000003)``: how far ``play`` got."""
     of = "" if n_events is None else f" of {n_events}"
@@ -459,27 +485,14 @@ def play(
     report = PlayReport()  # filled as events go out: how far it got, if it stops early
     n_events: int | None = None
     try:
-        sc = build_scenario(**options)
-        n_events = sc.n_events
-        if not quiet and sc.onset_sequence is not None and sc.severity > 0:
-            if not sc.scour_in_dataset:
-                typer.echo(f"note: {onset_beyond_note(sc)}", err=True)
-        progress = _progress_bar(quiet)
-        if progress is None:
-            run_play(
-                sc,
-                url=url,
-                token=token,
-                rate_events_per_s=rate,
-                workers=workers,
-                admin_token=admin_token,
-                replace_registration=replace_registration,
-                warn=warn,
-                report=report,
-            )
-        else:
-            with progress:
-                task = progress.add_task("posting", total=sc.n_events)
+        with _sigterm_as_terminated():
+            sc = build_scenario(**options)
+            n_events = sc.n_events
+            if not quiet and sc.onset_sequence is not None and sc.severity > 0:
+                if not sc.scour_in_dataset:
+                    typer.echo(f"note: {onset_beyond_note(sc)}", err=True)
+            progress = _progress_bar(quiet)
+            if progress is None:
                 run_play(
                     sc,
                     url=url,
@@ -489,22 +502,39 @@ def play(
                     admin_token=admin_token,
                     replace_registration=replace_registration,
                     warn=warn,
-                    on_event=lambda event, status: progress.advance(task),
                     report=report,
                 )
+            else:
+                with progress:
+                    task = progress.add_task("posting", total=sc.n_events)
+                    run_play(
+                        sc,
+                        url=url,
+                        token=token,
+                        rate_events_per_s=rate,
+                        workers=workers,
+                        admin_token=admin_token,
+                        replace_registration=replace_registration,
+                        warn=warn,
+                        on_event=lambda event, status: progress.advance(task),
+                        report=report,
+                    )
     except ScenarioError as exc:
         raise _fail(exc) from exc
     except DeliveryError as exc:
         if report.sent:
             raise _fail(f"{exc} ({_posted(report, n_events)})") from exc
         raise _fail(exc) from exc
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, _TerminatedError) as exc:
+        what, code = (
+            ("terminated", 143) if isinstance(exc, _TerminatedError) else ("interrupted", 130)
+        )
         typer.echo(
-            f"interrupted: {_posted(report, n_events)}; the same command again resumes: the "
+            f"{what}: {_posted(report, n_events)}; the same command again resumes: the "
             "service answers the events it already has as duplicates",
             err=True,
         )
-        raise typer.Exit(code=130) from None
+        raise typer.Exit(code=code) from None
     if not quiet:
         typer.echo(
             f"posted {report.sent} events ({report.created} new, {report.duplicates} duplicates, "

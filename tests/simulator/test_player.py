@@ -424,6 +424,42 @@ def test_ctrl_c_says_how_far_play_got_and_how_to_resume(monkeypatch: pytest.Monk
     assert "the same command again resumes" in result.stderr
 
 
+def test_sigterm_says_how_far_play_got_like_ctrl_c(monkeypatch: pytest.MonkeyPatch) -> None:
+    """SIGTERM (``docker stop`` of the simulator's container) ended play without a word; it
+    now says how far it got and how to resume, with status 143, and the handler it replaced
+    is back afterwards."""
+    import os
+    import signal
+
+    from simulator import player
+
+    real = player._post_with_retry
+    calls: list[str] = []
+
+    def terminated_at_the_third(*args: Any, **kwargs: Any) -> int:
+        calls.append(args[2]["event_id"])
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(*args, **kwargs)
+
+    def fallback(signum: int, frame: object) -> None:
+        raise SystemExit(99)  # what the test would see were SIGTERM not handled by play
+
+    monkeypatch.setattr(player, "_post_with_retry", terminated_at_the_third)
+    previous = signal.signal(signal.SIGTERM, fallback)
+    try:
+        registry = Registry()
+        for url in _serve_registry(registry):
+            result = _play_cli(url, "--events", "4")
+        assert signal.getsignal(signal.SIGTERM) is fallback
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert result.exit_code == 143, result.output
+    assert registry.events == ["flaky-000001", "flaky-000002"]
+    assert "terminated: 2 of 4 events posted (through flaky-000002)" in result.stderr
+    assert "the same command again resumes" in result.stderr
+
+
 def test_a_refused_event_says_how_many_were_posted_before() -> None:
     store = FlakyStore(conflict_on="flaky-000002")
     for url in _serve(store):
