@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+import scipy.sparse
+import scipy.sparse.linalg
 from numpy.typing import NDArray
 
 from simulator.assembly import Assembler, band_to_dense, finish
@@ -288,10 +290,40 @@ def natural_frequencies_hz(
     if n_modes < 1:
         raise ScenarioError("n_modes", f"must be >= 1, not {n_modes}")
     kf = foundation_stiffnesses(params, scour_pier_m=scour_pier_m, severity=severity)
-    k, m = bridge_matrices(params, foundation_stiffness_n_m=kf)
-    n_modes = min(n_modes, k.shape[0])
-    eig = scipy.linalg.eigh(k, m, eigvals_only=True, subset_by_index=[0, n_modes - 1])
+    asm = Assembler()
+    add_bridge(asm, params, foundation_stiffness_n_m=np.asarray(kf, dtype=np.float64))
+    mats = finish(asm)
+    n = mats.stiffness.shape[1]
+    n_modes = min(n_modes, n)
+    if n <= DENSE_EIGEN_MAX_DOFS or n_modes >= n - 1:
+        k, m = band_to_dense(mats.stiffness), band_to_dense(mats.mass)
+        eig = scipy.linalg.eigh(k, m, eigvals_only=True, subset_by_index=[0, n_modes - 1])
+    else:
+        # a long viaduct: the dense solve is O(n³) time and O(n²) memory (60 spans took 15 s
+        # and 0.34 GB, 200 spans would take minutes and GBs); the banded matrices as sparse
+        # ones and shift-invert about 0 Hz (K is positive definite: every support is a spring
+        # or fixed) give the same lowest modes
+        k_s, m_s = _band_to_sparse(mats.stiffness), _band_to_sparse(mats.mass)
+        eig = scipy.sparse.linalg.eigsh(
+            k_s, k=n_modes, M=m_s, sigma=0.0, which="LM", return_eigenvectors=False, tol=1e-12
+        )
+        eig = np.sort(eig)
     return np.sqrt(np.maximum(eig, 0.0)) / (2 * np.pi)
+
+
+#: above this many DOFs (about 24 spans of 20 m) the modes come from a sparse eigensolver
+DENSE_EIGEN_MAX_DOFS = 1000
+
+
+def _band_to_sparse(band: FloatArray) -> scipy.sparse.csc_array:
+    """A symmetric lower-banded matrix, shape (b + 1, n), as a sparse (n, n) one."""
+    b1, n = band.shape
+    diagonals = [band[0]]
+    offsets = [0]
+    for k in range(1, b1):
+        diagonals += [band[k, : n - k], band[k, : n - k]]
+        offsets += [-k, k]
+    return scipy.sparse.diags_array(diagonals, offsets=offsets, shape=(n, n), format="csc")
 
 
 def rayleigh_coefficients(

@@ -92,3 +92,31 @@ def test_bad_parameters_name_the_field() -> None:
     with pytest.raises(ScenarioError) as err:
         BridgeParams(foundation_stiffness_n_m=0.0)
     assert err.value.field == "foundation_stiffness_n_m"
+
+
+def test_a_long_viaducts_modes_come_from_the_sparse_solver_and_match_the_dense_one(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The dense eigensolve is O(n³) time and O(n²) memory (60 spans: 15 s and 0.34 GB; a
+    200-span viaduct would take minutes and GBs): above DENSE_EIGEN_MAX_DOFS the banded
+    matrices are solved sparse by shift-invert, to the dense answer within 1e-8."""
+    from simulator import bridge
+
+    p = BridgeParams(spans_m=(20.0,) * 30)  # 1258 DOFs
+    for scour in ({}, {"scour_pier_m": 200.0, "severity": 0.3}):
+        sparse = natural_frequencies_hz(p, n_modes=12, **scour)  # type: ignore[arg-type]
+        monkeypatch.setattr(bridge, "DENSE_EIGEN_MAX_DOFS", 10**9)
+        dense = natural_frequencies_hz(p, n_modes=12, **scour)  # type: ignore[arg-type]
+        monkeypatch.setattr(bridge, "DENSE_EIGEN_MAX_DOFS", 1000)
+        assert_allclose(sparse, dense, rtol=1e-8)
+
+
+def test_a_200_span_viaduct_has_its_first_modes_just_below_the_8_span_bridges() -> None:
+    """A known answer for a long chain of equal spans on the same piers: its lowest modes
+    crowd at the bottom of the band whose first eight modes the 8-span bridge of Table 2
+    spreads over 3.69–4.33 Hz (the 8-span bridge's lowest: 3.675 Hz)."""
+    f = natural_frequencies_hz(BridgeParams(spans_m=(20.0,) * 200), n_modes=10)
+    lowest_8_span = natural_frequencies_hz(BridgeParams(), n_modes=1)[0]
+    assert np.all(np.diff(f) >= 0)
+    assert 3.6 < f[0] < lowest_8_span
+    assert f[-1] - f[0] < 0.01
