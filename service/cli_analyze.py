@@ -108,8 +108,8 @@ def analyze(
         if exc.field == "bridge_start_m":
             # the manifest's known bridge start, refused when the baseline is complete
             typer.echo(
-                f"error: bad dataset: {dataset_dir / 'manifest.json'}, field 'bridge.bridge_start_m': "
-                f"{exc}",
+                f"error: bad dataset: {dataset_dir / 'manifest.json'}, "
+                f"field 'bridge.bridge_start_m': {exc}",
                 err=True,
             )
         else:
