@@ -6,8 +6,10 @@ Processing runs per bridge in ``sequence`` order, each event exactly once:
   baseline, alarm changes, lost sequences, a checkpoint now and then) and the bridge's
   ``processed_through_sequence`` are written in **one** transaction that first locks the
   bridge's processing row (``SELECT … FOR UPDATE`` on PostgreSQL, ``BEGIN IMMEDIATE`` on SQLite)
-  and checks that ``processed_through_sequence`` is still what the computation started from.
-  A worker that lost the race discards its work.
+  and checks that ``processed_through_sequence`` is still what the computation started from
+  (and, for a gap that timed out, that none of its sequences has been stored since: ingest
+  takes the same row lock, ``FOR KEY SHARE``, before it checks for lost sequences). A worker
+  that lost the race discards its work.
 * A lease on the processing row keeps other workers/hosts from doing the same work twice; it is
   an optimisation only (it expires, and nothing depends on it for correctness).
 * The in-memory :class:`Engine` is a cache, valid only while its ``next_sequence`` is
@@ -622,6 +624,15 @@ class Processor:
                 or proc.last_error is not None
                 or _config_key(current) != _config_key(bridge)
             ):
+                session.rollback()
+                return None
+            gap = [o.sequence for o in outcomes if o.event is None]
+            if gap and repository.any_event_between(
+                session=session, bridge_id=bridge.id, first=gap[0], last=gap[-1]
+            ):
+                # an event of the gap was stored (and acknowledged) since the gap was found
+                # timed out: it is processed, not declared lost (ingest checks for lost
+                # sequences under the same row lock)
                 session.rollback()
                 return None
             prov_id = 0  # only results reference it (an engine that ran had valid settings)

@@ -151,12 +151,17 @@ def put_bridge(
 
 
 def get_processing(
-    *, session: Session, bridge_id: str, for_update: bool = False
+    *, session: Session, bridge_id: str, for_update: bool = False, key_share: bool = False
 ) -> BridgeProcessing | None:
-    """The processing row of a bridge (``for_update``: row-locked, PostgreSQL)."""
+    """The processing row of a bridge (PostgreSQL row locks; SQLite's ``BEGIN IMMEDIATE``
+    already serialises writers): ``for_update`` for the processing commit, ``key_share``
+    (``FOR KEY SHARE``) for ingest, which must not interleave with that commit but neither
+    with the lease updates nor with other ingests."""
     stmt = select(BridgeProcessing).where(BridgeProcessing.bridge_id == bridge_id)
     if for_update:
         stmt = stmt.with_for_update()
+    elif key_share:
+        stmt = stmt.with_for_update(read=True, key_share=True)
     return session.scalar(stmt)
 
 
@@ -414,6 +419,16 @@ def latest_lost_runs(*, session: Session, bridge_id: str, limit: int) -> list[tu
         .limit(limit)
     ).all()
     return [(int(a), int(b), str(r)) for a, b, r in reversed(rows)]
+
+
+def any_event_between(*, session: Session, bridge_id: str, first: int, last: int) -> bool:
+    """Whether an event with ``first <= sequence <= last`` is stored."""
+    found = session.scalar(
+        select(Event.sequence)
+        .where(Event.bridge_id == bridge_id, Event.sequence >= first, Event.sequence <= last)
+        .limit(1)
+    )
+    return found is not None
 
 
 def next_stored_sequence(*, session: Session, bridge_id: str, after: int) -> int | None:

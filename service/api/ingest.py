@@ -460,6 +460,10 @@ def _store_once(
         bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
         if bridge is None:
             raise NotFoundError(f"unknown bridge '{bridge_id}' (PUT /v1/bridges/{bridge_id})")
+        # not beside a processing commit (PostgreSQL; SQLite serialises writers anyway): a
+        # sequence is either declared lost before this reads the lost ones (409) or stored
+        # before the processor checks the gap for stored events (then processed)
+        repository.get_processing(session=session, bridge_id=bridge_id, key_share=True)
         prepared: list[Prepared | Invalid] = []
         needs = EngineNeeds.of(
             bridge, established=repository.baseline_end(session=session, bridge_id=bridge_id)

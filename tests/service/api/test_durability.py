@@ -1,0 +1,107 @@
+"""Durability under concurrency: an event acknowledged with 201 is never skipped or lost."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+from api_support import BRIDGE, Api, make_event
+
+from service.api import ingest
+from service.processing import Processor
+from service.schemas import WireEvent
+from storage import repository
+
+pytestmark = pytest.mark.anyio
+
+
+async def test_an_event_stored_while_its_gap_times_out_is_processed_not_lost(
+    api_factory: Callable[..., Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The processor decides a gap has timed out from one read and writes the lost sequences
+    in a later transaction. An event of the gap stored (201) in between used to be declared
+    lost all the same: acknowledged, stored, and never processed. The processor now re-checks
+    under its lock and discards its decision; the next pass processes the event."""
+    api: Api = await api_factory(gap_timeout_s=0.0)
+    await api.client.put("/v1/bridges/b1", json=BRIDGE, headers=api.auth())
+    for s in (1, 3):
+        r = await api.client.post(
+            "/v1/bridges/b1/events", json=make_event(s), headers=api.auth("ingest")
+        )
+        assert r.status_code == 201, r.text
+    stored: list[Any] = []
+    engine_for = Processor._engine_for
+
+    def late_arrival(self: Processor, bridge: Any, start: int, lost: list[int]) -> Any:
+        if start == 1 and not stored:  # the gap's decision is made: sequence 2 arrives now
+            item = WireEvent.model_validate(make_event(2))
+            stored.extend(
+                ingest.store(api.db, bridge_id="b1", items=[item], settings=api.app.state.settings)
+            )
+        return engine_for(self, bridge, start, lost)
+
+    monkeypatch.setattr(Processor, "_engine_for", late_arrival)
+    await asyncio.sleep(0.01)
+    api.process()
+    api.process()
+    assert [o.status for o in stored] == [201]
+    r = await api.client.get("/v1/bridges/b1/events/b1-000002", headers=api.auth("read"))
+    assert r.status_code == 200, r.text
+    assert r.json()["processing"] == "processed", r.json()
+    status = await api.status("b1")
+    assert status["lost_count"] == 0
+    assert status["processed_through_sequence"] == 3
+
+
+async def test_an_event_committed_beside_its_gap_timing_out_is_processed_not_lost(
+    api_factory: Callable[..., Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The same race with both transactions open at once: ingest has stored sequence 2 but not
+    committed yet while the processor writes the gap below 3 as lost. On PostgreSQL the
+    processor did not wait for the ingest (it saw no event 2, committed the gap, and the
+    ingest then committed and answered 201); ingest now holds the processing row
+    (``FOR KEY SHARE``), so the processor's commit waits, sees the event and discards."""
+    api: Api = await api_factory(gap_timeout_s=0.3)
+    await api.client.put("/v1/bridges/b1", json=BRIDGE, headers=api.auth())
+    for s in (1, 3):
+        r = await api.client.post(
+            "/v1/bridges/b1/events", json=make_event(s), headers=api.auth("ingest")
+        )
+        assert r.status_code == 201, r.text
+    assert api.process().processed == 1  # 2 is missing: 3 waits
+    await asyncio.sleep(0.35)  # until the gap times out
+    inside, release = threading.Event(), threading.Event()
+    add_event = repository.add_event
+
+    def slow_add_event(**kwargs: Any) -> Any:
+        row = add_event(**kwargs)
+        inside.set()
+        release.wait(10.0)  # the transaction stays open (uncommitted) meanwhile
+        return row
+
+    monkeypatch.setattr(repository, "add_event", slow_add_event)
+    stored: list[Any] = []
+    settings = api.app.state.settings
+    item = WireEvent.model_validate(make_event(2))
+    ingesting = threading.Thread(
+        target=lambda: stored.extend(
+            ingest.store(api.db, bridge_id="b1", items=[item], settings=settings)
+        )
+    )
+    ingesting.start()
+    assert inside.wait(10.0)
+    processing = threading.Thread(target=api.process)
+    processing.start()
+    processing.join(0.5)  # it may write the gap now (it must not)
+    release.set()
+    ingesting.join(10.0)
+    processing.join(10.0)
+    assert [o.status for o in stored] == [201]
+    api.process()
+    r = await api.client.get("/v1/bridges/b1/events/b1-000002", headers=api.auth("read"))
+    assert r.json()["processing"] == "processed", r.json()
+    status = await api.status("b1")
+    assert (status["lost_count"], status["processed_through_sequence"]) == (0, 3)
