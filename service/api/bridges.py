@@ -293,8 +293,10 @@ def _put_bridge(
         ) from None
     _sample_rate_problem(body, config, settings)
     with db.write() as session:
+        # locked first (PostgreSQL; SQLite serialises writers anyway): no processing commit
+        # may land between the checks below and this registration's commit
+        proc = repository.get_processing(session=session, bridge_id=bridge_id, for_update=True)
         existing = repository.get_bridge(session=session, bridge_id=bridge_id)
-        proc = repository.get_processing(session=session, bridge_id=bridge_id)
         changed = False
         if existing is not None:
             started = (proc.processed_through_sequence if proc else 0) > 0

@@ -9,11 +9,13 @@ from typing import Any
 
 import pytest
 from api_support import BRIDGE, Api, make_event
+from sqlalchemy import select
 
 from service.api import ingest
 from service.processing import Processor
 from service.schemas import WireEvent
 from storage import repository
+from storage.models import IndicatorPoint
 
 pytestmark = pytest.mark.anyio
 
@@ -105,3 +107,44 @@ async def test_an_event_committed_beside_its_gap_timing_out_is_processed_not_los
     assert r.json()["processing"] == "processed", r.json()
     status = await api.status("b1")
     assert (status["lost_count"], status["processed_through_sequence"]) == (0, 3)
+
+
+async def test_a_re_registration_beside_a_processing_commit_cannot_change_settings_in_use(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Settings are fixed once events are processed. The registration read the processing
+    row without a lock: on PostgreSQL a processing commit between that read and the
+    registration's commit left results of the old settings stored and the bridge registered
+    with new ones (200). Now one of the two waits: the registration is refused (409), or it
+    commits first and the processor discards its work and runs under the new settings."""
+    small = {**BRIDGE, "baseline_events": 3, "indicator": "paper", "batch_sizes": [2, 3]}
+    r = await api.client.put("/v1/bridges/c1", json=small, headers=api.auth())
+    assert r.status_code == 201, r.text
+    await api.post_events("c1", range(1, 9))
+    put_bridge = repository.put_bridge
+    processing = threading.Thread(target=api.process, args=("c1",))
+
+    def processing_meanwhile(**kwargs: Any) -> Any:
+        processing.start()
+        processing.join(2.0)  # it may commit now (it must not: the check above would be stale)
+        return put_bridge(**kwargs)
+
+    monkeypatch.setattr(repository, "put_bridge", processing_meanwhile)
+    r = await api.client.put(
+        "/v1/bridges/c1", json={**small, "batch_sizes": [2]}, headers=api.auth()
+    )
+    monkeypatch.setattr(repository, "put_bridge", put_bridge)
+    processing.join(10.0)
+    api.process("c1")
+    status = await api.status("c1")
+    with api.db.read() as session:
+        sizes = set(session.scalars(select(IndicatorPoint.batch_size).distinct()))
+    if r.status_code == 200:  # registered before any processing: its settings only
+        assert status["engine_config"]["batch_sizes"] == [2] and sizes == {2}, (
+            status["engine_config"]["batch_sizes"],
+            sizes,
+        )
+    else:
+        assert r.status_code == 409, r.text
+        assert status["engine_config"]["batch_sizes"] == [2, 3] and sizes == {2, 3}, sizes
+    assert status["processed_through_sequence"] == 8
