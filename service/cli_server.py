@@ -414,7 +414,9 @@ def _require_current(url: str, *, auto_upgrade: bool = False) -> None:
 
 def _migrate(url: str, revision: str, *, direction: str) -> None:
     """``migrate.upgrade`` or ``downgrade`` with messages for unknown revisions and failures."""
-    _current_revision(url)  # reachable?
+    too_new = migrate.too_new_message(_current_revision(url))  # reachable?
+    if too_new is not None:
+        _fail(too_new)
     step = migrate.upgrade if direction == "upgrade" else migrate.downgrade
     known = ", ".join(migrate.known_revisions())
     try:
@@ -848,9 +850,11 @@ def db_current(db: DbOption = None) -> None:
     _require_existing(url)
     current = _current_revision(url)
     head = migrate.head_revision()
-    typer.echo(
-        f"current {current or 'none'}, head {head}: {'ok' if current == head else 'OUT OF DATE'}"
-    )
+    too_new = migrate.too_new_message(current)
+    state = "ok" if current == head else "OUT OF DATE" if too_new is None else "NEWER"
+    typer.echo(f"current {current or 'none'}, head {head}: {state}")
+    if too_new is not None:
+        typer.echo(too_new, err=True)
     if current != head:
         raise typer.Exit(1)
 
@@ -876,6 +880,10 @@ def db_check(db: DbOption = None) -> None:
                     conn.rollback()
             typer.echo(f"integrity_check: {result}")
             ok = result == "ok"
+        too_new = migrate.too_new_message(current)
+        if too_new is not None:
+            typer.echo(too_new, err=True)
+            raise typer.Exit(1)
         if current != head:
             typer.echo(
                 f"the schema is at revision {current or 'none (empty database)'}, the service "

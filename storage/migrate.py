@@ -16,6 +16,11 @@ class SchemaOutOfDateError(RuntimeError):
     """The database schema is not at the migrations' head revision."""
 
 
+class SchemaTooNewError(SchemaOutOfDateError):
+    """The database schema is at a revision this release does not know (a newer release
+    migrated it): no migration of this release applies to it."""
+
+
 def alembic_config(url: str) -> Config:
     """The Alembic configuration of the installed package, pointed at ``url``."""
     config = Config(str(files("storage") / "alembic.ini"))
@@ -58,12 +63,37 @@ def downgrade(url: str, revision: str) -> None:
     command.downgrade(alembic_config(url), revision)
 
 
+def too_new_message(current: str | None) -> str | None:
+    """What to do about a schema at ``current``, a revision this release does not know (else
+    None)."""
+    if current is None or current in known_revisions():
+        return None
+    head = head_revision()
+    return (
+        f"database schema is at revision {current}, newer than this release knows (its newest "
+        f"is {head}): a newer scourwatch migrated it; run that release, or downgrade the "
+        f"database to {head} with it (`scourwatch db downgrade {head}`) first"
+    )
+
+
 def ensure_current(url: str, *, auto_upgrade: bool) -> None:
-    """Upgrade (``auto_upgrade``) or refuse an out-of-date schema with a clear message."""
+    """Upgrade (``auto_upgrade``) or refuse an out-of-date schema with a clear message.
+
+    Raises
+    ------
+    SchemaTooNewError
+        For a revision this release does not know (never touched, also with
+        ``auto_upgrade``).
+    SchemaOutOfDateError
+        For an older revision without ``auto_upgrade``.
+    """
     current = current_revision(url)
     head = head_revision()
     if current == head:
         return
+    too_new = too_new_message(current)
+    if too_new is not None:
+        raise SchemaTooNewError(too_new)
     if auto_upgrade:
         upgrade(url)
         return

@@ -42,6 +42,8 @@ async def readyz(request: Request) -> Response:
             current = migrate.current_revision(url)
         except Exception as exc:
             return f"database unreachable ({type(exc).__name__})"
+        if migrate.too_new_message(current) is not None:
+            return "database schema newer than this release"
         if current != migrate.head_revision():
             return "database schema out of date"
         return None
