@@ -3,7 +3,9 @@
 Every failure the API reports is a :class:`ServiceError` subclass with its HTTP status; the
 handlers installed by :func:`install_handlers` render them (and FastAPI's own validation errors)
 as ``application/problem+json`` bodies ``{"type", "title", "status", "detail", "instance",
-"errors": [{"field", "message"}]}``. Unexpected exceptions become a bare 500 without a trace.
+"errors": [{"field", "message"}]}``. A database that cannot be used (unreachable, read-only,
+full, locked past the busy timeout) is a 503 with ``Retry-After``; other unexpected exceptions
+become a bare 500 without a trace.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from sqlalchemy.exc import DBAPIError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import JSONResponse
 
@@ -98,6 +101,24 @@ class NotReadyError(ServiceError):
     """The service cannot serve yet (database unreachable or schema out of date)."""
 
     status, title, slug = 503, "Service Unavailable", "not-ready"
+
+
+#: seconds a client should wait before retrying while the database is unavailable
+DATABASE_RETRY_AFTER_S = 5
+
+#: SQLSTATE of a write in a read-only transaction (e.g. a PostgreSQL hot standby)
+_READ_ONLY_SQLSTATE = "25006"
+
+
+def database_unavailable(exc: BaseException) -> bool:
+    """Whether a database error means the database cannot be used now (worth a retry), not a
+    fault of the request or of the service: a lost or refused connection, a read-only, full or
+    locked database (SQLAlchemy's ``OperationalError``) or a read-only transaction."""
+    if isinstance(exc, OperationalError):
+        return True
+    if isinstance(exc, DBAPIError):
+        return getattr(exc.orig, "sqlstate", None) == _READ_ONLY_SQLSTATE
+    return False
 
 
 def field_path(loc: Iterable[Any]) -> str:
@@ -237,4 +258,33 @@ def install_handlers(app: FastAPI) -> None:
             detail="unexpected server error; it has been logged",
             instance=request.url.path,
             slug="internal",
+        )
+
+    @app.exception_handler(DBAPIError)
+    async def _database_error(request: Request, exc: DBAPIError) -> JSONResponse:
+        if not database_unavailable(exc):
+            return await _unexpected(request, exc)
+        logger.error(
+            "database unavailable (%s) on %s %s",
+            type(exc.orig).__name__,
+            request.method,
+            request.url.path,
+            extra={
+                "request_id": getattr(request.state, "request_id", None),
+                "method": request.method,
+                "path": request.url.path,
+                "error": type(exc.orig).__name__,
+            },
+        )
+        return problem(
+            status=503,
+            title="Service Unavailable",
+            detail=(
+                "the database is unavailable (unreachable, read-only, full or busy); this "
+                "request was not completed: retry it later (an event already stored is then "
+                "answered as a duplicate, 200)"
+            ),
+            instance=request.url.path,
+            slug="database-unavailable",
+            headers={"Retry-After": str(DATABASE_RETRY_AFTER_S)},
         )

@@ -148,3 +148,72 @@ async def test_a_re_registration_beside_a_processing_commit_cannot_change_settin
         assert r.status_code == 409, r.text
         assert status["engine_config"]["batch_sizes"] == [2, 3] and sizes == {2, 3}, sizes
     assert status["processed_through_sequence"] == 8
+
+
+@pytest.mark.parametrize(
+    "reason", ["database or disk is full", "attempt to write a readonly database"]
+)
+async def test_an_unusable_database_is_a_503_to_retry_and_keeps_what_is_stored(
+    api: Api, monkeypatch: pytest.MonkeyPatch, reason: str
+) -> None:
+    """A database that cannot be used (full disk, read-only file, unreachable server: the
+    driver's OperationalError) was an 'unexpected server error' 500; it is a 503 problem
+    with Retry-After, and nothing stored before is lost: once the database is back, the
+    client's retry stores the event."""
+    import sqlite3
+
+    from sqlalchemy.exc import OperationalError
+
+    await api.post_events("b1", range(1, 3))
+    add_event = repository.add_event
+
+    def unusable(**kwargs: Any) -> Any:
+        raise OperationalError("INSERT INTO events …", {}, sqlite3.OperationalError(reason))
+
+    monkeypatch.setattr(repository, "add_event", unusable)
+    headers = api.auth("ingest")
+    r = await api.client.post("/v1/bridges/b1/events", json=make_event(3), headers=headers)
+    assert r.status_code == 503, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    assert r.headers["retry-after"] == "5"
+    assert r.json()["type"].endswith("/database-unavailable")
+    assert "retry" in r.json()["detail"]
+    r = await api.client.post("/v1/bridges/b1/events:bulk", json=[make_event(3)], headers=headers)
+    assert r.status_code == 503, r.text
+    monkeypatch.setattr(repository, "add_event", add_event)
+    r = await api.client.post("/v1/bridges/b1/events", json=make_event(3), headers=headers)
+    assert r.status_code == 201, r.text
+    status = await api.status("b1")
+    assert (status["events_stored"], status["max_sequence"]) == (3, 3)
+
+
+async def test_a_read_only_postgresql_is_a_503_and_the_retry_is_stored(api: Api) -> None:
+    """The same with a real PostgreSQL turned read-only (as a hot standby after a fail-over
+    is): the write is refused by the server, 503, and stored once it is writable again."""
+    if not api.db.is_postgresql:
+        pytest.skip("PostgreSQL only")
+    from sqlalchemy import text
+
+    name = api.db.write_engine.url.database
+
+    def read_only(on: bool) -> None:
+        with api.db.write_engine.connect().execution_options(isolation_level="AUTOCOMMIT") as conn:
+            value = "on" if on else "off"
+            conn.execute(text("SET default_transaction_read_only = off"))  # this session
+            conn.execute(
+                text(f'ALTER DATABASE "{name}" SET default_transaction_read_only = {value}')
+            )
+        api.db.dispose()  # new connections take the setting
+
+    await api.post_events("b1", range(1, 3))
+    headers = api.auth("ingest")
+    read_only(True)
+    try:
+        r = await api.client.post("/v1/bridges/b1/events", json=make_event(3), headers=headers)
+        assert r.status_code == 503, r.text
+        assert r.headers["content-type"].startswith("application/problem+json")
+    finally:
+        read_only(False)
+    r = await api.client.post("/v1/bridges/b1/events", json=make_event(3), headers=headers)
+    assert r.status_code == 201, r.text
+    assert (await api.status("b1"))["events_stored"] == 3
