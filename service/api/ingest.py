@@ -477,11 +477,15 @@ def _store_once(
             except ServiceError as exc:
                 prepared.append(Invalid(exc, item.event_id, item.sequence))
         valid = [p for p in prepared if isinstance(p, Prepared)]
-        by_id = repository.find_events_by_event_ids(
-            session=session, bridge_id=bridge_id, event_ids=[p.event.event_id for p in valid]
-        )
+        # by sequence first, then by event_id: an event committed by a concurrent request
+        # between the two reads (PostgreSQL reads what is committed at each statement) is
+        # then found by its event_id, which is checked first (an exact duplicate: 200), not
+        # seen only as a taken sequence (it was a 409 naming the same event)
         by_seq = repository.find_sequences(
             session=session, bridge_id=bridge_id, sequences=[p.event.sequence for p in valid]
+        )
+        by_id = repository.find_events_by_event_ids(
+            session=session, bridge_id=bridge_id, event_ids=[p.event.event_id for p in valid]
         )
         lost = repository.lost_among(
             session=session, bridge_id=bridge_id, sequences=[p.event.sequence for p in valid]

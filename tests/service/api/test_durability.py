@@ -217,3 +217,46 @@ async def test_a_read_only_postgresql_is_a_503_and_the_retry_is_stored(api: Api)
     r = await api.client.post("/v1/bridges/b1/events", json=make_event(3), headers=headers)
     assert r.status_code == 201, r.text
     assert (await api.status("b1"))["events_stored"] == 3
+
+
+async def test_the_same_event_posted_twice_at_once_is_stored_once_and_a_duplicate(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A client retry after a timeout can arrive while the first attempt commits. On
+    PostgreSQL an exact duplicate committed between ingest's look-up by event_id and its
+    look-up by sequence was refused as 409 'sequence … already holds event <the same id>'
+    (observed once in 80 concurrent pairs): the client was told its stored event was refused.
+    It is a duplicate (200)."""
+    if api.db.is_sqlite:
+        pytest.skip("SQLite serialises ingest transactions (BEGIN IMMEDIATE)")
+    settings = api.app.state.settings
+    item = WireEvent.model_validate(make_event(1))
+    first: list[Any] = []
+    started = threading.Event()
+
+    def meanwhile() -> None:
+        if started.is_set():
+            return
+        started.set()
+        # the other attempt stores and commits now, between this one's two look-ups
+        other = threading.Thread(
+            target=lambda: first.extend(
+                ingest.store(api.db, bridge_id="b1", items=[item], settings=settings)
+            )
+        )
+        other.start()
+        other.join(10.0)
+
+    for name in ("find_events_by_event_ids", "find_sequences"):
+        look_up = getattr(repository, name)
+
+        def hooked(*, _look_up: Any = look_up, **kwargs: Any) -> Any:
+            out = _look_up(**kwargs)
+            meanwhile()
+            return out
+
+        monkeypatch.setattr(repository, name, hooked)
+    [outcome] = ingest.store(api.db, bridge_id="b1", items=[item], settings=settings)
+    assert [o.status for o in first] == [201]
+    assert (outcome.status, outcome.error) == (200, None), outcome.error
+    assert (await api.status("b1"))["events_stored"] == 1
