@@ -671,15 +671,26 @@ class Processor:
                     )
                 changes.extend((c, o.event) for c in o.result.alarm_changes)
             repository.add_points(session=session, rows=points)
-            notes: list[AlarmNote] = []
-            if changes:
-                cursor = repository.next_cursors(session=session, n=len(changes))
-                for i, (change, event) in enumerate(changes):
-                    note = self._store_change(session, bridge, change, event, prov_id, cursor + i)
-                    if note is not None:
-                        notes.append(note)
+            # every alarm row first (each locked as it is read: an ack or resolve committed
+            # meanwhile is read, not overwritten), the feed counter last, as ack and resolve
+            # take them: the two never wait for each other in opposite orders (a deadlock)
+            stored = [self._store_change(session, bridge, c, e, prov_id) for c, e in changes]
             for a in open_alarms:
                 self._relocate(session, bridge, a)
+            notes: list[AlarmNote] = []
+            feed = [x for x in stored if x is not None]
+            if feed:
+                cursor = repository.next_cursors(session=session, n=len(feed))
+                for i, (alarm, snapshot, note) in enumerate(feed):
+                    repository.add_alarm_change(
+                        session=session,
+                        cursor=cursor + i,
+                        alarm=alarm,
+                        kind=note.kind,
+                        sequence=note.sequence,
+                        snapshot=snapshot,
+                    )
+                    notes.append(note)
             proc.processed_through_sequence = last
             proc.updated_at = repository.utcnow()
             proc.lease_until = repository.utcnow() + dt.timedelta(seconds=self.lease_s)
@@ -744,8 +755,10 @@ class Processor:
 
     @staticmethod
     def _store_change(
-        session: Any, bridge: Bridge, change: Any, event: Event, prov_id: int, cursor: int
-    ) -> AlarmNote | None:
+        session: Any, bridge: Bridge, change: Any, event: Event, prov_id: int
+    ) -> tuple[Alarm, dict[str, Any], AlarmNote] | None:
+        """Write one alarm change to its alarm; the alarm, its feed snapshot (as it is right
+        after this change) and the note, or None (no stored alarm to clear)."""
         if change.kind == "raised":
             pier = None if change.nearest_pier_m is None else float(change.nearest_pier_m)
             alarm = Alarm(
@@ -793,23 +806,19 @@ class Processor:
             # the robust location over the whole episode (as ``scourwatch analyze`` reports)
             _locate(alarm, bridge, change.location_m, change.nearest_pier_m)
             session.flush()
-        repository.add_alarm_change(
-            session=session,
-            cursor=cursor,
-            alarm=alarm,
-            kind=str(change.kind),
-            sequence=change.sequence,
-            snapshot=alarm_document(alarm),
-        )
-        return AlarmNote(
-            kind=str(change.kind),
-            alarm_id=int(alarm.id),
-            sequence=int(change.sequence),
-            batch_size=int(change.batch_size),
-            indicator=str(change.indicator),
-            chart=str(change.chart),
-            location_m=float(alarm.location_m),
-            nearest_pier_m=alarm.nearest_pier_m,
+        return (
+            alarm,
+            alarm_document(alarm),
+            AlarmNote(
+                kind=str(change.kind),
+                alarm_id=int(alarm.id),
+                sequence=int(change.sequence),
+                batch_size=int(change.batch_size),
+                indicator=str(change.indicator),
+                chart=str(change.chart),
+                location_m=float(alarm.location_m),
+                nearest_pier_m=alarm.nearest_pier_m,
+            ),
         )
 
 
@@ -842,7 +851,8 @@ def _inspect(bridge: Bridge, nearest_pier_m: float | None) -> dict[str, str]:
 
 
 def _episode(session: Any, bridge: Bridge, key: AlarmChange | OpenAlarm) -> Alarm | None:
-    """The stored alarm of one engine episode (chart, batch size, raised-at sequence)."""
+    """The stored alarm of one engine episode (chart, batch size, raised-at sequence),
+    row-locked: an ack or resolve is not overwritten by what was read before it."""
     return repository.find_episode(
         session=session,
         bridge_id=bridge.id,
@@ -850,6 +860,7 @@ def _episode(session: Any, bridge: Bridge, key: AlarmChange | OpenAlarm) -> Alar
         indicator=key.indicator,
         chart=key.chart,
         raised_at_sequence=key.raised_at_sequence,
+        for_update=True,
     )
 
 

@@ -650,17 +650,19 @@ def find_episode(
     indicator: str,
     chart: str,
     raised_at_sequence: int,
+    for_update: bool = False,
 ) -> Alarm | None:
-    """The alarm of one engine episode."""
-    return session.scalar(
-        select(Alarm).where(
-            Alarm.bridge_id == bridge_id,
-            Alarm.batch_size == batch_size,
-            Alarm.indicator == indicator,
-            Alarm.chart == chart,
-            Alarm.raised_at_sequence == raised_at_sequence,
-        )
+    """The alarm of one engine episode (``for_update``: row-locked, PostgreSQL)."""
+    stmt = select(Alarm).where(
+        Alarm.bridge_id == bridge_id,
+        Alarm.batch_size == batch_size,
+        Alarm.indicator == indicator,
+        Alarm.chart == chart,
+        Alarm.raised_at_sequence == raised_at_sequence,
     )
+    if for_update:
+        stmt = stmt.with_for_update()
+    return session.scalar(stmt)
 
 
 def get_alarm(*, session: Session, alarm_id: int, for_update: bool = False) -> Alarm | None:

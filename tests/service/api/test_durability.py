@@ -260,3 +260,54 @@ async def test_the_same_event_posted_twice_at_once_is_stored_once_and_a_duplicat
     assert [o.status for o in first] == [201]
     assert (outcome.status, outcome.error) == (200, None), outcome.error
     assert (await api.status("b1"))["events_stored"] == 1
+
+
+async def test_an_ack_beside_a_processing_commit_neither_deadlocks_nor_loses_its_comment(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An engineer acknowledges an alarm while processing clears it (and moves it to the
+    episode's robust location). Processing took the feed counter before it touched the alarm
+    row, ack the alarm row before the counter: on PostgreSQL the two deadlocked and the
+    server aborted the ack (observed: DeadlockDetected, the alarm stayed 'firing', the
+    comment gone). Processing had also read the alarm without a lock, so an ack committed
+    between its read and its write lost its comment to the annotations written back. The
+    processor now locks each alarm row as it reads it, and the feed counter last."""
+    from service import processing
+    from service.api import alarms
+
+    events = [make_event(i, scour=0.3 if 20 < i <= 30 else 0.0) for i in range(1, 61)]
+    r = await api.client.post(
+        "/v1/bridges/b1/events:bulk", json=events[:30], headers=api.auth("ingest")
+    )
+    assert r.status_code == 200, r.text
+    api.process()
+    r = await api.client.post(
+        "/v1/bridges/b1/events:bulk", json=events[30:], headers=api.auth("ingest")
+    )
+    assert r.status_code == 200, r.text
+    acked: list[int] = []
+    failures: list[BaseException] = []
+    locate = processing._locate
+
+    def ack(alarm_id: int) -> None:
+        try:
+            alarms._act(api.db, alarm_id, "acknowledged", "diver", "pier 40 inspected")
+        except Exception as exc:
+            failures.append(exc)
+
+    def ack_meanwhile(alarm: Any, *args: Any) -> None:
+        if not acked:  # the alarm is read and about to move: the ack comes now
+            acked.append(int(alarm.id))
+            acking = threading.Thread(target=ack, args=(int(alarm.id),))
+            acking.start()
+            acking.join(1.0)  # it may commit now, before this processing commit
+        locate(alarm, *args)
+
+    monkeypatch.setattr(processing, "_locate", ack_meanwhile)
+    api.process()
+    await asyncio.sleep(0.2)
+    assert acked and not failures, failures
+    r = await api.client.get(f"/v1/alarms/{acked[0]}", headers=api.auth("read"))
+    doc = r.json()
+    assert doc["status"] == "acknowledged" and doc["acknowledged_by"] == "diver", doc
+    assert doc["annotations"].get("acknowledged_comment") == "pier 40 inspected", doc
