@@ -20,6 +20,28 @@ from storage.models import IndicatorPoint
 pytestmark = pytest.mark.anyio
 
 
+def _finished_or_waiting_for_a_lock(api: Api, thread: threading.Thread) -> None:
+    """Return when ``thread`` has ended or (PostgreSQL) another session waits for a row lock;
+    on SQLite, where a blocked writer cannot be seen, after 0.5 s."""
+    import time
+
+    from sqlalchemy import text
+
+    deadline = time.monotonic() + (20.0 if api.db.is_postgresql else 0.5)
+    while thread.is_alive() and time.monotonic() < deadline:
+        if api.db.is_postgresql:
+            with api.db.read() as session:
+                waiting = session.scalar(
+                    text(
+                        "SELECT count(*) FROM pg_stat_activity WHERE datname = "
+                        "current_database() AND wait_event_type = 'Lock'"
+                    )
+                )
+            if waiting:
+                return
+        thread.join(0.05)
+
+
 async def test_an_event_stored_while_its_gap_times_out_is_processed_not_lost(
     api_factory: Callable[..., Any], monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -66,7 +88,7 @@ async def test_an_event_committed_beside_its_gap_timing_out_is_processed_not_los
     processor did not wait for the ingest (it saw no event 2, committed the gap, and the
     ingest then committed and answered 201); ingest now holds the processing row
     (``FOR KEY SHARE``), so the processor's commit waits, sees the event and discards."""
-    api: Api = await api_factory(gap_timeout_s=0.3)
+    api: Api = await api_factory(gap_timeout_s=3600.0)
     await api.client.put("/v1/bridges/b1", json=BRIDGE, headers=api.auth())
     for s in (1, 3):
         r = await api.client.post(
@@ -74,7 +96,7 @@ async def test_an_event_committed_beside_its_gap_timing_out_is_processed_not_los
         )
         assert r.status_code == 201, r.text
     assert api.process().processed == 1  # 2 is missing: 3 waits
-    await asyncio.sleep(0.35)  # until the gap times out
+    api.app.state.processor.gap_timeout_s = 0.0  # now the gap times out
     inside, release = threading.Event(), threading.Event()
     add_event = repository.add_event
 
@@ -97,7 +119,7 @@ async def test_an_event_committed_beside_its_gap_timing_out_is_processed_not_los
     assert inside.wait(10.0)
     processing = threading.Thread(target=api.process)
     processing.start()
-    processing.join(0.5)  # it may write the gap now (it must not)
+    _finished_or_waiting_for_a_lock(api, processing)  # it may write the gap now (must not)
     release.set()
     ingesting.join(10.0)
     processing.join(10.0)
@@ -126,7 +148,8 @@ async def test_a_re_registration_beside_a_processing_commit_cannot_change_settin
 
     def processing_meanwhile(**kwargs: Any) -> Any:
         processing.start()
-        processing.join(2.0)  # it may commit now (it must not: the check above would be stale)
+        # it may commit now (it must not: the check above would be stale)
+        _finished_or_waiting_for_a_lock(api, processing)
         return put_bridge(**kwargs)
 
     monkeypatch.setattr(repository, "put_bridge", processing_meanwhile)
@@ -300,7 +323,7 @@ async def test_an_ack_beside_a_processing_commit_neither_deadlocks_nor_loses_its
             acked.append(int(alarm.id))
             acking = threading.Thread(target=ack, args=(int(alarm.id),))
             acking.start()
-            acking.join(1.0)  # it may commit now, before this processing commit
+            _finished_or_waiting_for_a_lock(api, acking)  # it may commit now (before this)
         locate(alarm, *args)
 
     monkeypatch.setattr(processing, "_locate", ack_meanwhile)
