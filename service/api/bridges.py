@@ -8,6 +8,7 @@ from typing import Annotated, Any, Literal
 import anyio.to_thread
 import numpy as np
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.api import ingest
@@ -292,6 +293,18 @@ def _put_bridge(
             f"engine settings refused: {exc}", errors=[{"field": field, "message": str(exc)}]
         ) from None
     _sample_rate_problem(body, config, settings)
+    try:
+        return _register(db, bridge_id, body, config)
+    except IntegrityError:
+        # a concurrent registration created the bridge first: this one is an update now
+        return _register(db, bridge_id, body, config)
+
+
+def _register(
+    db: Database, bridge_id: str, body: BridgeIn, config: dict[str, Any]
+) -> tuple[BridgeOut, bool]:
+    """Store a validated registration in one transaction (the checks against what is stored
+    and processed included)."""
     with db.write() as session:
         # locked first (PostgreSQL; SQLite serialises writers anyway): no processing commit
         # may land between the checks below and this registration's commit

@@ -334,3 +334,39 @@ async def test_an_ack_beside_a_processing_commit_neither_deadlocks_nor_loses_its
     doc = r.json()
     assert doc["status"] == "acknowledged" and doc["acknowledged_by"] == "diver", doc
     assert doc["annotations"].get("acknowledged_comment") == "pier 40 inspected", doc
+
+
+async def test_two_registrations_creating_one_bridge_at_once_both_succeed(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A deploy script run on two hosts registers a new bridge twice at once. On PostgreSQL
+    the second insert of the bridge failed on its primary key: a 500 (observed in 30 of 30
+    concurrent pairs). The registration that lost the race is now an update (200)."""
+    from sqlalchemy.orm import Session
+
+    from service.api import bridges
+    from storage.models import Bridge
+
+    other: list[Any] = []
+    add = Session.add
+
+    def created_meanwhile(self: Session, instance: object, *args: Any) -> None:
+        # this registration found no bridge and is about to insert it: the other one
+        # inserts and commits it now
+        if isinstance(instance, Bridge) and not other:
+            body = bridges.BridgeIn.model_validate(BRIDGE)
+            settings = api.app.state.settings
+            first = threading.Thread(
+                target=lambda: other.append(bridges._put_bridge(api.db, "n1", body, settings))
+            )
+            other.append(first)
+            first.start()
+            _finished_or_waiting_for_a_lock(api, first)
+        add(self, instance, *args)
+
+    monkeypatch.setattr(Session, "add", created_meanwhile)
+    r = await api.client.put("/v1/bridges/n1", json=BRIDGE, headers=api.auth())
+    other[0].join(10.0)
+    assert r.status_code in (200, 201), r.text
+    assert sorted([r.status_code == 201, other[1][1]]) == [False, True]  # one created it
+    assert (await api.status("n1"))["name"] == BRIDGE["name"]
