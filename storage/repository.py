@@ -151,12 +151,17 @@ def put_bridge(
 
 
 def get_processing(
-    *, session: Session, bridge_id: str, for_update: bool = False
+    *, session: Session, bridge_id: str, for_update: bool = False, key_share: bool = False
 ) -> BridgeProcessing | None:
-    """The processing row of a bridge (``for_update``: row-locked, PostgreSQL)."""
+    """The processing row of a bridge (PostgreSQL row locks; SQLite's ``BEGIN IMMEDIATE``
+    already serialises writers): ``for_update`` for the processing commit, ``key_share``
+    (``FOR KEY SHARE``) for ingest, which must not interleave with that commit but neither
+    with the lease updates nor with other ingests."""
     stmt = select(BridgeProcessing).where(BridgeProcessing.bridge_id == bridge_id)
     if for_update:
         stmt = stmt.with_for_update()
+    elif key_share:
+        stmt = stmt.with_for_update(read=True, key_share=True)
     return session.scalar(stmt)
 
 
@@ -416,6 +421,16 @@ def latest_lost_runs(*, session: Session, bridge_id: str, limit: int) -> list[tu
     return [(int(a), int(b), str(r)) for a, b, r in reversed(rows)]
 
 
+def any_event_between(*, session: Session, bridge_id: str, first: int, last: int) -> bool:
+    """Whether an event with ``first <= sequence <= last`` is stored."""
+    found = session.scalar(
+        select(Event.sequence)
+        .where(Event.bridge_id == bridge_id, Event.sequence >= first, Event.sequence <= last)
+        .limit(1)
+    )
+    return found is not None
+
+
 def next_stored_sequence(*, session: Session, bridge_id: str, after: int) -> int | None:
     """The lowest stored sequence above ``after`` (``None``: none is stored)."""
     value = session.scalar(
@@ -635,17 +650,19 @@ def find_episode(
     indicator: str,
     chart: str,
     raised_at_sequence: int,
+    for_update: bool = False,
 ) -> Alarm | None:
-    """The alarm of one engine episode."""
-    return session.scalar(
-        select(Alarm).where(
-            Alarm.bridge_id == bridge_id,
-            Alarm.batch_size == batch_size,
-            Alarm.indicator == indicator,
-            Alarm.chart == chart,
-            Alarm.raised_at_sequence == raised_at_sequence,
-        )
+    """The alarm of one engine episode (``for_update``: row-locked, PostgreSQL)."""
+    stmt = select(Alarm).where(
+        Alarm.bridge_id == bridge_id,
+        Alarm.batch_size == batch_size,
+        Alarm.indicator == indicator,
+        Alarm.chart == chart,
+        Alarm.raised_at_sequence == raised_at_sequence,
     )
+    if for_update:
+        stmt = stmt.with_for_update()
+    return session.scalar(stmt)
 
 
 def get_alarm(*, session: Session, alarm_id: int, for_update: bool = False) -> Alarm | None:
