@@ -614,8 +614,20 @@ class Processor:
         written).
         """
         last = outcomes[-1].sequence if outcomes else start
+        gap = [o.sequence for o in outcomes if o.event is None]
+        state: bytes | None = None  # the checkpoint, if one is due
+        if (
+            engine is not None
+            and last // self.checkpoint_every_events > start // self.checkpoint_every_events
+        ):
+            state = engine.snapshot()  # before the row lock: it takes a while (15 MB)
         with self.db.write() as session:
-            proc = repository.get_processing(session=session, bridge_id=bridge.id, for_update=True)
+            # only a commit that declares a gap lost must exclude ingest (FOR UPDATE against
+            # ingest's FOR KEY SHARE); the others exclude processing and registrations only,
+            # so that ingest never waits for them (PostgreSQL; SQLite serialises writers)
+            proc = repository.get_processing(
+                session=session, bridge_id=bridge.id, for_update=True, no_key_update=not gap
+            )
             current = repository.get_bridge(session=session, bridge_id=bridge.id)
             if (
                 proc is None
@@ -626,7 +638,6 @@ class Processor:
             ):
                 session.rollback()
                 return None
-            gap = [o.sequence for o in outcomes if o.event is None]
             if gap and repository.any_event_between(
                 session=session, bridge_id=bridge.id, first=gap[0], last=gap[-1]
             ):
@@ -696,16 +707,13 @@ class Processor:
             proc.lease_until = repository.utcnow() + dt.timedelta(seconds=self.lease_s)
             if halted is not None:
                 proc.last_error = halted
-            if (
-                engine is not None
-                and last // self.checkpoint_every_events > start // self.checkpoint_every_events
-            ):
+            if state is not None:
                 repository.save_checkpoint(
                     session=session,
                     bridge_id=bridge.id,
                     sequence=last,
                     engine_version=Engine.ENGINE_VERSION,
-                    data=engine.snapshot(),
+                    data=state,
                 )
         return notes
 

@@ -151,14 +151,23 @@ def put_bridge(
 
 
 def get_processing(
-    *, session: Session, bridge_id: str, for_update: bool = False, key_share: bool = False
+    *,
+    session: Session,
+    bridge_id: str,
+    for_update: bool = False,
+    key_share: bool = False,
+    no_key_update: bool = False,
 ) -> BridgeProcessing | None:
     """The processing row of a bridge (PostgreSQL row locks; SQLite's ``BEGIN IMMEDIATE``
     already serialises writers): ``for_update`` for the processing commit, ``key_share``
-    (``FOR KEY SHARE``) for ingest, which must not interleave with that commit but neither
-    with the lease updates nor with other ingests."""
+    (``FOR KEY SHARE``) for ingest, which must not interleave with a commit that declares
+    sequences lost but neither with the lease updates nor with other ingests;
+    ``no_key_update`` (``FOR NO KEY UPDATE``) for a processing commit that declares no gap
+    lost: it excludes other processing commits and registrations, not ingest."""
     stmt = select(BridgeProcessing).where(BridgeProcessing.bridge_id == bridge_id)
-    if for_update:
+    if for_update and no_key_update:
+        stmt = stmt.with_for_update(key_share=True)
+    elif for_update:
         stmt = stmt.with_for_update()
     elif key_share:
         stmt = stmt.with_for_update(read=True, key_share=True)

@@ -370,3 +370,53 @@ async def test_two_registrations_creating_one_bridge_at_once_both_succeed(
     assert r.status_code in (200, 201), r.text
     assert sorted([r.status_code == 201, other[1][1]]) == [False, True]  # one created it
     assert (await api.status("n1"))["name"] == BRIDGE["name"]
+
+
+async def test_ingest_does_not_wait_for_a_processing_commit_that_declares_nothing_lost(
+    api_factory: Callable[..., Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ingest holds the processing row FOR KEY SHARE, so that no gap is declared lost beside
+    it; every processing commit took the row FOR UPDATE, so on PostgreSQL every ingest waited
+    for every processing commit (a checkpoint's 15 MB included): single-event ingest at 50
+    events/s went from p50 53 ms to 2.4 s in `make bench`. A commit that declares no gap lost
+    now takes FOR NO KEY UPDATE, which excludes other processing commits and registrations
+    but not ingest."""
+    api: Api = await api_factory(gap_timeout_s=3600.0)
+    if not api.db.is_postgresql:
+        pytest.skip("SQLite serialises every writer")
+    await api.client.put("/v1/bridges/b1", json=BRIDGE, headers=api.auth())
+    await api.post_events("b1", range(1, 4))
+    inside, release = threading.Event(), threading.Event()
+    add_points = repository.add_points
+
+    def slow_add_points(**kwargs: Any) -> Any:
+        out = add_points(**kwargs)
+        inside.set()
+        release.wait(20.0)  # the processing commit stays open, holding its row lock
+        return out
+
+    monkeypatch.setattr(repository, "add_points", slow_add_points)
+    processing = threading.Thread(target=api.process)
+    processing.start()
+    try:
+        assert inside.wait(20.0)
+        stored: list[Any] = []
+        settings = api.app.state.settings
+        item = WireEvent.model_validate(make_event(4))
+        ingesting = threading.Thread(
+            target=lambda: stored.extend(
+                ingest.store(api.db, bridge_id="b1", items=[item], settings=settings)
+            )
+        )
+        ingesting.start()
+        ingesting.join(5.0)
+        assert not ingesting.is_alive(), "ingest waited for the processing commit"
+        assert processing.is_alive()  # still holding its lock
+        assert [o.status for o in stored] == [201]
+    finally:
+        release.set()
+        processing.join(20.0)
+    monkeypatch.setattr(repository, "add_points", add_points)
+    api.process()
+    status = await api.status("b1")
+    assert (status["processed_through_sequence"], status["lost_count"]) == (4, 0)
