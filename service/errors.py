@@ -195,6 +195,22 @@ _STATUS_SLUGS = {
 }
 
 
+def _log_failure(request: Request, what: str, error: str) -> None:
+    """Log a failed request as ``<what> on <METHOD> <path>``, with the request id."""
+    logger.error(
+        "%s on %s %s",
+        what,
+        request.method,
+        request.url.path,
+        extra={
+            "request_id": getattr(request.state, "request_id", None),
+            "method": request.method,
+            "path": request.url.path,
+            "error": error,
+        },
+    )
+
+
 def install_handlers(app: FastAPI) -> None:
     """Map every error to problem details, in one place."""
 
@@ -240,18 +256,7 @@ def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         # the type only: no trace, no message that might carry data or secrets
-        logger.error(
-            "unexpected %s on %s %s",
-            type(exc).__name__,
-            request.method,
-            request.url.path,
-            extra={
-                "request_id": getattr(request.state, "request_id", None),
-                "method": request.method,
-                "path": request.url.path,
-                "error": type(exc).__name__,
-            },
-        )
+        _log_failure(request, f"unexpected {type(exc).__name__}", type(exc).__name__)
         return problem(
             status=500,
             title="Internal Server Error",
@@ -264,18 +269,8 @@ def install_handlers(app: FastAPI) -> None:
     async def _database_error(request: Request, exc: DBAPIError) -> JSONResponse:
         if not database_unavailable(exc):
             return await _unexpected(request, exc)
-        logger.error(
-            "database unavailable (%s) on %s %s",
-            type(exc.orig).__name__,
-            request.method,
-            request.url.path,
-            extra={
-                "request_id": getattr(request.state, "request_id", None),
-                "method": request.method,
-                "path": request.url.path,
-                "error": type(exc.orig).__name__,
-            },
-        )
+        name = type(exc.orig).__name__
+        _log_failure(request, f"database unavailable ({name})", name)
         return problem(
             status=503,
             title="Service Unavailable",

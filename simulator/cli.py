@@ -5,6 +5,7 @@ The composition root (``scourwatch/cli.py``) copies the commands of ``app`` into
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import inspect
 import json
@@ -492,7 +493,11 @@ def play(
                 if not sc.scour_in_dataset:
                     typer.echo(f"note: {onset_beyond_note(sc)}", err=True)
             progress = _progress_bar(quiet)
-            if progress is None:
+            with progress if progress is not None else contextlib.nullcontext():
+                on_event = None
+                if progress is not None:
+                    task = progress.add_task("posting", total=sc.n_events)
+                    on_event = lambda event, status: progress.advance(task)  # noqa: E731
                 run_play(
                     sc,
                     url=url,
@@ -502,23 +507,9 @@ def play(
                     admin_token=admin_token,
                     replace_registration=replace_registration,
                     warn=warn,
+                    on_event=on_event,
                     report=report,
                 )
-            else:
-                with progress:
-                    task = progress.add_task("posting", total=sc.n_events)
-                    run_play(
-                        sc,
-                        url=url,
-                        token=token,
-                        rate_events_per_s=rate,
-                        workers=workers,
-                        admin_token=admin_token,
-                        replace_registration=replace_registration,
-                        warn=warn,
-                        on_event=lambda event, status: progress.advance(task),
-                        report=report,
-                    )
     except ScenarioError as exc:
         raise _fail(exc) from exc
     except DeliveryError as exc:
