@@ -18,6 +18,8 @@ import numpy as np
 
 from simulator.bridge import BridgeParams, not_a_pier
 from simulator.errors import ScenarioError
+from simulator.population import KMH_TO_M_S, CarriagePopulation, QuarterCarPopulation
+from simulator.track import TrackParams
 
 MODELS = ("carriage", "quarter-car")
 _ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # the whole id (fullmatch)
@@ -145,6 +147,7 @@ class Scenario:
             raise ScenarioError("bridge_id", "use [A-Za-z0-9._-], at most 64 characters")
         if self.substeps < 1:
             raise ScenarioError("substeps", "must be >= 1")
+        self._check_integration_step()
         if not -1.0 / 3.0 <= self.hht_alpha <= 0.0:
             raise ScenarioError("hht_alpha", "must be in [-1/3, 0]")
         if not self.event_interval_s > 0:
@@ -155,6 +158,34 @@ class Scenario:
             raise ScenarioError(
                 "start_time", "must be ISO-8601 UTC like 2026-01-01T06:00:00Z"
             ) from exc
+
+    def _check_integration_step(self) -> None:
+        """Refuse an integration step too long for the model to mean anything.
+
+        The fastest vehicle the population can draw must advance at most half the shortest
+        length the model resolves per step ``dt = 1 / (substeps sample_rate_hz)``: half a
+        sleeper spacing with the track (the sleeper-passing excitation, 48 Hz at 29 m/s, needs
+        two steps per sleeper), half a beam element without. The defaults (400 Hz, one substep)
+        advance 0.083 m at 120 km/h. A rate of 0.001 Hz was accepted and gave one-sample
+        records of a vehicle that jumped the whole bridge in one step.
+        """
+        population = CarriagePopulation() if self.model == "carriage" else QuarterCarPopulation()
+        v_max = population.speed_kmh.maximum * KMH_TO_M_S
+        if self.track:
+            half_m, what = 0.5 * TrackParams().sleeper_spacing_m, "half a sleeper spacing"
+        else:
+            half_m, what = 0.5 * BridgeParams(spans_m=self.spans_m).element_length_m, (
+                "half a beam element"
+            )
+        min_rate_hz = v_max / half_m / self.substeps
+        if self.sample_rate_hz < min_rate_hz:
+            raise ScenarioError(
+                "sample_rate_hz",
+                f"{self.sample_rate_hz:g} Hz with {self.substeps} substep(s) lets the fastest "
+                f"vehicle ({v_max:.1f} m/s) advance {v_max / (self.sample_rate_hz * self.substeps):.3g} m "
+                f"per integration step, more than {what} ({half_m:g} m): give at least "
+                f"{math.ceil(min_rate_hz)} Hz, or more substeps",
+            )
 
     @property
     def track(self) -> bool:

@@ -145,6 +145,22 @@ def test_bad_scenarios_name_the_field(changes: dict, field: str) -> None:  # typ
     assert err.value.field == field
 
 
+def test_an_integration_step_too_long_for_the_model_is_refused() -> None:
+    """``--sample-rate-hz 0.001`` was accepted and wrote one-sample records: the fastest
+    vehicle must advance at most half a sleeper (with the track) or half a beam element
+    (without) per integration step, and more substeps buy a lower output rate."""
+    with pytest.raises(ScenarioError) as err:
+        Scenario(sample_rate_hz=0.001)
+    assert err.value.field == "sample_rate_hz" and "at least 112 Hz" in str(err.value)
+    with pytest.raises(ScenarioError, match="at least 112 Hz"):
+        Scenario(sample_rate_hz=100.0)
+    Scenario(sample_rate_hz=112.0)
+    Scenario(sample_rate_hz=100.0, substeps=2)
+    with pytest.raises(ScenarioError, match="half a beam element"):
+        Scenario(model="quarter-car", sample_rate_hz=50.0)
+    Scenario(model="quarter-car", sample_rate_hz=63.0)
+
+
 def test_table_5_population_is_truncated_normal() -> None:
     rng = np.random.default_rng(0)
     pop = CarriagePopulation()
