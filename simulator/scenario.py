@@ -174,15 +174,17 @@ class Scenario:
         if self.track:
             half_m, what = 0.5 * TrackParams().sleeper_spacing_m, "half a sleeper spacing"
         else:
-            half_m, what = 0.5 * BridgeParams(spans_m=self.spans_m).element_length_m, (
-                "half a beam element"
+            half_m, what = (
+                0.5 * BridgeParams(spans_m=self.spans_m).element_length_m,
+                ("half a beam element"),
             )
         min_rate_hz = v_max / half_m / self.substeps
+        advance_m = v_max / (self.sample_rate_hz * self.substeps)
         if self.sample_rate_hz < min_rate_hz:
             raise ScenarioError(
                 "sample_rate_hz",
                 f"{self.sample_rate_hz:g} Hz with {self.substeps} substep(s) lets the fastest "
-                f"vehicle ({v_max:.1f} m/s) advance {v_max / (self.sample_rate_hz * self.substeps):.3g} m "
+                f"vehicle ({v_max:.1f} m/s) advance {advance_m:.3g} m "
                 f"per integration step, more than {what} ({half_m:g} m): give at least "
                 f"{math.ceil(min_rate_hz)} Hz, or more substeps",
             )
