@@ -23,23 +23,29 @@ Algorithm (all from the baseline records, no frequency given by hand):
 2. **The line along the track.** For a candidate ``k0``, each event's record is demodulated,
    ``z(t) = x(t) exp(-2πi k0 v t)``, smoothed by a Gaussian of ``smoothing_m`` in position and
    sampled every ``step_m`` metres from ``4 smoothing_m`` after the record start to as far
-   before its end (the records' end transients would dominate the eigenvector): ``z_e(x)``.
-   The line's complex amplitude along the track ``s(x)`` is the leading eigenvector of the
-   events' covariance ``(1/N) Σ_e z_e z_eᴴ`` (scaled by the root of its eigenvalue): a shift
-   of one record by a trigger error rotates all its ``z_e`` by the same phase, which this
-   estimate ignores, whereas a plain mean would cancel.
-3. **Box of the bridge's length.** ``s(x)`` modelled as three complex constants: approach,
-   ``[x0, x0 + L]``, exit. ``R²(x0) = 1 - SSE(x0) / SST``; the start maximises ``R²``
-   (0.5 m grid refined by a parabola). The FFT bin (1 / record length) is too coarse for the
-   line's frequency: a demodulation 0.002 cycles/m off turns its phase by 1.5 rad over 120 m.
-   Demodulating at ``k0 + δ`` multiplies ``s`` by ``exp(-2πi δ x)``, so ``δ`` within ±1 bin
-   (21 values) is chosen with the fit. The candidate line with the highest ``R²`` wins.
+   before its end (the records' end transients would dominate the fit): ``z_e(x)``. Its shape
+   along the track ``s(x)`` is the leading eigenvector of the events' covariance
+   ``(1/N) Σ_e z_e z_eᴴ`` (scaled by the root of its eigenvalue): a shift of one record by a
+   trigger error rotates all its ``z_e`` by the same phase, which this ignores, whereas a plain
+   mean would cancel.
+3. **Which line, and how box-like.** ``s(x)`` fitted by three complex constants (approach,
+   ``[x0, x0 + L]``, exit): ``R² = 1 - SSE / SST`` at the best ``x0``. The FFT bin
+   (1 / record length) is too coarse for the line's frequency: a demodulation 0.002 cycles/m
+   off turns its phase by 1.5 rad over 120 m. Demodulating at ``k0 + δ`` multiplies ``s`` by
+   ``exp(-2πi δ x)``, so ``δ`` within ±1 bin (21 values) is searched too. The candidate with
+   the highest ``R²`` is the line; the ``R²`` is reported (and flags a poor fit).
+4. **Where the box sits.** The start is the maximum-likelihood one for the events themselves,
+   ``z_e = a_e s + noise`` with an unknown complex gain ``a_e`` per event and ``s`` restricted
+   to the box: the ``(x0, δ)`` whose box captures most of the events' energy
+   (:func:`box_rank_one_energy`, 0.5 m grid refined by a parabola). The box fitted to the
+   eigenvector (step 3) lets the noise shape ``s`` first; on the eight development lines its
+   largest error was 2.58 m, this one's 0.53 m.
 
 It returns None (the caller falls back to the moduli box) when no candidate reaches
 ``min_fit_r2``: no track, a track whose support does not change on the deck, or records too
 short. Measured on our simulated lines (200 healthy carriage events each, random approach
-lengths): the blind test's 0.11 m off; 7 of the 8 development lines and 19 of 32 held-out lines
-within 1 m, 30 of the 32 within 3 m. The misses come from the measurement noise (the paper's
+lengths): the blind test's 0.05 m off; all 8 development lines and 21 of 32 held-out lines
+within 1 m, 31 of the 32 within 3 m. The misses come from the measurement noise (the paper's
 5 %): noise-free records of the same lines give 0.26-0.40 m (docs/algorithms.md §3a).
 """
 
@@ -160,7 +166,7 @@ def line_candidates(
     return [_Candidate(float(k[i]), float(contrast[i])) for i in chosen]
 
 
-def line_along_track(
+def demodulated_line(
     records: Sequence[Record],
     k0: float,
     *,
@@ -168,10 +174,11 @@ def line_along_track(
     step_m: float,
     margin_m: float = 0.0,
 ) -> tuple[NDArray[np.float64], NDArray[np.complex128]]:
-    """``(positions [m], s(x))``: the line's complex amplitude along the track (step 2).
+    """``(positions [m], z)``: each record demodulated at ``k0`` and smoothed (step 2),
+    ``z[e, i]`` the line's complex amplitude in event ``e`` at position ``i``.
 
-    Positions closer than ``margin_m`` to either record end are left out before the
-    eigenvector is taken: the records' end transients would otherwise dominate it.
+    Positions closer than ``margin_m`` to either record end are left out: the records' end
+    transients would otherwise dominate what is fitted to them.
     """
     length = common_length_m(records)
     xs = step_m * np.arange(math.floor(length / step_m) + 1)
@@ -185,16 +192,94 @@ def line_along_track(
         im = gaussian_filter1d(z.imag, sigma, mode="nearest")
         pos = v * t
         z_all[i] = np.interp(xs, pos, re) + 1j * np.interp(xs, pos, im)
+    return np.asarray(xs, dtype=np.float64), z_all
+
+
+def leading_component(z: NDArray[np.complex128]) -> tuple[NDArray[np.complex128], float]:
+    """``(s, λ)``: the leading eigenvector of the events' covariance ``(1/N) Σ_e z_e z_eᴴ``
+    scaled by the root of its eigenvalue ``λ``, the line's amplitude along the track."""
     # cov[i, j] = mean over events of z(x_i) conj(z(x_j)): its leading eigenvector is s itself
     # (the transposed product's is conj(s), whose δ shift below would run the wrong way and make
     # the reported frequency k0 - δ instead of k0 + δ; the fit is the same either way)
-    cov = (z_all.T @ z_all.conj()) / len(records)
+    cov = (z.T @ z.conj()) / z.shape[0]
     n = cov.shape[0]
     lam, vec = eigh(cov, subset_by_index=[n - 1, n - 1])
     s = vec[:, 0] * math.sqrt(max(float(lam[0]), 0.0))
     # fix the arbitrary phase (reports plot |s|; the fit is phase-invariant)
     s = s * np.exp(-1j * np.angle(s[np.argmax(np.abs(s))]))
-    return np.asarray(xs, dtype=np.float64), np.asarray(s, dtype=np.complex128)
+    return np.asarray(s, dtype=np.complex128), float(lam[0])
+
+
+def line_along_track(
+    records: Sequence[Record],
+    k0: float,
+    *,
+    smoothing_m: float,
+    step_m: float,
+    margin_m: float = 0.0,
+) -> tuple[NDArray[np.float64], NDArray[np.complex128]]:
+    """``(positions [m], s(x))``: the line's complex amplitude along the track (step 2)."""
+    xs, z = demodulated_line(records, k0, smoothing_m=smoothing_m, step_m=step_m, margin_m=margin_m)
+    return xs, leading_component(z)[0]
+
+
+def box_start_candidates(xs: NDArray[np.float64], length_m: float) -> NDArray[np.float64]:
+    """Bridge starts the box is tried at: the grid, 2 m clear of the data's ends."""
+    step = float(xs[1] - xs[0]) if xs.size > 1 else 1.0
+    if xs.size < 2:
+        return xs
+    return np.arange(xs[0] + 2.0, xs[-1] - length_m - 2.0 + 1e-9, step)
+
+
+def _refine_peak(cand: NDArray[np.float64], score: NDArray[np.float64]) -> tuple[float, int]:
+    """The argmax of ``score`` over ``cand``, refined by a parabola through the best three."""
+    j = int(np.argmax(score))
+    start = float(cand[j])
+    if 0 < j < score.size - 1:
+        y0, y1, y2 = score[j - 1], score[j], score[j + 1]
+        den = y0 - 2.0 * y1 + y2
+        if den < 0:
+            start += 0.5 * (y0 - y2) / den * float(cand[1] - cand[0])
+    return start, j
+
+
+def box_rank_one_energy(
+    xs: NDArray[np.float64],
+    z: NDArray[np.complex128],
+    *,
+    length_m: float,
+    delta_cycles_per_m: float = 0.0,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``(starts [m], λ_box)``: how much of the events' line one box-shaped amplitude explains.
+
+    For a start ``x0`` the line's amplitude is restricted to three complex constants
+    (approach, ``[x0, x0 + L]``, exit) times ``exp(-2πi δ x)``; ``λ_box(x0)`` is the largest
+    ``mean_e |sᴴ z_e|²`` over such unit ``s``, the leading eigenvalue of the 3 × 3 covariance of
+    the events' normalised block sums. Maximising it over ``x0`` is the maximum-likelihood
+    start for ``z_e = a_e s + white noise`` with an unknown complex ``a_e`` per event and ``s``
+    box-shaped; unlike the box fitted to the unconstrained leading eigenvector it does not
+    first let the noise shape ``s``.
+    """
+    cand = box_start_candidates(xs, length_m)
+    if cand.size == 0:
+        return cand, np.zeros(0)
+    zd = z * np.exp(-2j * np.pi * delta_cycles_per_m * xs)[None, :]
+    csum = np.concatenate(
+        [np.zeros((z.shape[0], 1), dtype=np.complex128), np.cumsum(zd, axis=1)], axis=1
+    )
+    n = xs.size
+    a = np.searchsorted(xs, cand)
+    b = np.searchsorted(xs, cand + length_m)
+    blocks = np.stack(
+        [
+            csum[:, a] / np.sqrt(np.maximum(a, 1)),
+            (csum[:, b] - csum[:, a]) / np.sqrt(np.maximum(b - a, 1)),
+            (csum[:, [n]] - csum[:, b]) / np.sqrt(np.maximum(n - b, 1)),
+        ],
+        axis=-1,
+    )  # (events, starts, 3)
+    m = np.einsum("eci,ecj->cij", blocks, blocks.conj()) / z.shape[0]
+    return cand, np.asarray(np.linalg.eigvalsh(m)[:, -1], dtype=np.float64)
 
 
 def fit_three_levels(
@@ -224,13 +309,7 @@ def fit_three_levels(
 
     total = sse(np.zeros_like(a), a) + sse(a, b) + sse(b, np.full_like(a, n_total))
     score = 1.0 - total / sst if sst > 0 else np.zeros(cand.size)
-    j = int(np.argmax(score))
-    start = float(cand[j])
-    if 0 < j < score.size - 1:
-        y0, y1, y2 = score[j - 1], score[j], score[j + 1]
-        den = y0 - 2.0 * y1 + y2
-        if den < 0:
-            start += 0.5 * (y0 - y2) / den * step
+    start, j = _refine_peak(cand, score)
     return start, float(score[j]), cand, np.asarray(score, dtype=np.float64)
 
 
@@ -265,33 +344,52 @@ def estimate_bridge_ends_track_line(
     if common_length_m(records) < length_m + 2 * margin + 4.0:
         return None
     k, power = mean_position_spectrum(records)
-    best: TrackLineEnds | None = None
     dk = float(k[1] - k[0])
+    deltas = np.linspace(-dk, dk, 21)
+    chosen: tuple[_Candidate, float, float, NDArray[np.float64], NDArray[np.complex128]] | None
+    chosen = None  # (candidate, R², λ of the eigenvector, positions, z)
     for c in line_candidates(records, k, power, n_lines=n_lines, min_contrast=min_contrast):
-        xs, s0 = line_along_track(
+        xs, z = demodulated_line(
             records, c.k_cycles_per_m, smoothing_m=smoothing_m, step_m=step_m, margin_m=margin
         )
-        # the FFT bin is coarse: 0.002 cycles/m off the line turns its phase by 1.5 rad over a
-        # 120 m bridge, which constant levels cannot follow; demodulating at k0 + δ is s0
-        # times exp(-2πi δ x), so δ is searched within ±1 bin with the fit.
-        fits = []
-        for delta in np.linspace(-dk, dk, 21):
-            s = s0 * np.exp(-2j * np.pi * delta * xs)
-            fits.append((fit_three_levels(xs, s, length_m=length_m, margin_m=0.0), delta, s))
-        (start, r2, cand, score), delta, s = max(fits, key=lambda f: f[0][1])
-        k0 = c.k_cycles_per_m + float(delta)
-        if not math.isfinite(start) or r2 < min_fit_r2:
-            continue
-        if best is None or r2 > best.fit_r2:
-            best = TrackLineEnds(
-                start_m=start,
-                end_m=start + length_m,
-                line_cycles_per_m=k0,
-                line_contrast=c.contrast,
-                fit_r2=r2,
-                positions_m=xs,
-                line_amplitude_m_s2=np.abs(s),
-                candidates_m=cand,
-                score=score,
-            )
-    return best
+        s0, lam1 = leading_component(z)
+        # which candidate is the line, and how well a box describes it: the R² of three levels
+        # fitted to the leading eigenvector. The FFT bin is coarse: 0.002 cycles/m off the line
+        # turns its phase by 1.5 rad over a 120 m bridge, which constant levels cannot follow;
+        # demodulating at k0 + δ is s0 times exp(-2πi δ x), so δ is searched within ±1 bin.
+        r2 = max(
+            fit_three_levels(
+                xs, s0 * np.exp(-2j * np.pi * d * xs), length_m=length_m, margin_m=0.0
+            )[1]
+            for d in deltas
+        )
+        if math.isfinite(r2) and r2 >= min_fit_r2 and (chosen is None or r2 > chosen[1]):
+            chosen = (c, r2, lam1, xs, z)
+    if chosen is None:
+        return None
+    c, r2, lam1, xs, z = chosen
+    # where the box sits: the maximum-likelihood start over (x0, δ) from the events themselves
+    # (box_rank_one_energy), not the box fitted to the eigenvector, which the noise has shaped:
+    # on the eight development lines the largest error fell from 2.58 m to 0.53 m
+    best_start, best_energy, best_delta = math.nan, -math.inf, 0.0
+    cand: NDArray[np.float64] = np.zeros(0)
+    score: NDArray[np.float64] = np.zeros(0)
+    for d in deltas:
+        starts, energy = box_rank_one_energy(xs, z, length_m=length_m, delta_cycles_per_m=float(d))
+        if energy.size < 3:
+            return None
+        start, j = _refine_peak(starts, energy)
+        if energy[j] > best_energy:
+            best_start, best_energy, best_delta = start, float(energy[j]), float(d)
+            cand, score = starts, energy / lam1 if lam1 > 0 else energy
+    return TrackLineEnds(
+        start_m=best_start,
+        end_m=best_start + length_m,
+        line_cycles_per_m=c.k_cycles_per_m + best_delta,
+        line_contrast=c.contrast,
+        fit_r2=r2,
+        positions_m=xs,
+        line_amplitude_m_s2=np.abs(leading_component(z)[0]),
+        candidates_m=cand,
+        score=np.asarray(score, dtype=np.float64),
+    )

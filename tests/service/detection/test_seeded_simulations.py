@@ -76,7 +76,7 @@ def healthy() -> dict[str, Any]:
 
 
 def test_blind_bridge_ends_within_1_m(blind: dict[str, Any]) -> None:
-    """Estimated from the track's sleeper-passing line (measured: 0.11 m late)."""
+    """Estimated from the track's sleeper-passing line (measured: 0.05 m late)."""
     ans = blind["answer"]
     r = blind["improved"]
     assert r["provenance"]["bridge_ends_estimator"] == "track-line"
@@ -160,8 +160,9 @@ def line_start_errors() -> dict[str, dict[int, float] | None]:
 def test_bridge_ends_on_eight_more_lines(
     line_start_errors: dict[str, dict[int, float] | None],
 ) -> None:
-    """Measured: 7 of 8 within 1 m (+0.28, +0.01, −0.20, +0.73, −0.18 with trigger jitter,
-    +2.58, −0.18, +0.52 m; median |error| 0.24 m). Held at median ≤ 1 m and every line within
+    """Measured: 8 of 8 within 1 m (−0.03, −0.36, −0.45, +0.48, −0.53 with trigger jitter,
+    +0.09, −0.40, +0.19 m; median |error| 0.38 m; the box fitted to the eigenvector, before
+    2026-12-20, had 7 of 8 and +2.58 m on seed 6). Held at median ≤ 1 m and every line within
     3 m so a regression fails (the moduli box was off by 8–66 m on such lines)."""
     dev = line_start_errors["development"]
     assert dev is not None
@@ -172,9 +173,9 @@ def test_bridge_ends_on_eight_more_lines(
 def test_bridge_ends_on_sixteen_held_out_lines(
     line_start_errors: dict[str, dict[int, float] | None],
 ) -> None:
-    """Measured on lines the estimator never saw: 7 of 16 within 1 m, 14 within 3 m, median
-    |error| 1.03 m, largest 6.77 m (seed 13). Held at median ≤ 1.5 m and 13 of 16 within
-    3 m so a regression fails."""
+    """Measured on lines the estimator was not developed on: 10 of 16 within 1 m, 15 within
+    3 m, median |error| 0.72 m, largest 5.47 m (seed 13; before 2026-12-20 7, 14, 1.03 m and
+    6.77 m). Held at median ≤ 1.5 m and 13 of 16 within 3 m so a regression fails."""
     held_out = line_start_errors["held_out"]
     _need(held_out is not None, "the set of held-out lines (seeds 9–24)")
     assert held_out is not None
@@ -187,8 +188,9 @@ def test_bridge_ends_on_sixteen_more_held_out_lines(
     line_start_errors: dict[str, dict[int, float] | None],
 ) -> None:
     """Measured on a second set of unseen lines (seeds 25–40, seed 33 with ±0.01 s trigger
-    jitter): 12 of 16 within 1 m, all 16 within 3 m, median |error| 0.44 m, largest 2.32 m
-    (seed 37). Held at median ≤ 0.75 m and every line within 3 m so a regression fails."""
+    jitter): 11 of 16 within 1 m, all 16 within 3 m, median |error| 0.41 m, largest 2.64 m
+    (seed 37; before 2026-12-20 12, 16, 0.44 m and 2.32 m). Held at median ≤ 0.75 m and every
+    line within 3 m so a regression fails."""
     second = line_start_errors["second_held_out"]
     _need(second is not None, "the second set of held-out lines (seeds 25–40)")
     assert second is not None
@@ -200,7 +202,7 @@ def test_bridge_ends_on_sixteen_more_held_out_lines(
 def test_without_measurement_noise_the_line_gives_the_start_within_half_a_metre() -> None:
     """Why the estimate misses by metres on some lines: the paper's measurement noise (Eq. 7,
     5 % of each record's standard deviation, white), not the track. The first 30 crossings of
-    seed 13's line (the held-out line 6.8 m off) simulated without noise: the sleeper line is a
+    seed 13's line (the held-out line 5.5 m off) simulated without noise: the sleeper line is a
     clean box, the start within 0.5 m (measured +0.28 m, R² 0.97); the same records with the
     paper's noise added: R² 0.46 and the start 1.4 m off."""
     from experiments.lines import line_scenario
@@ -225,8 +227,8 @@ def test_without_measurement_noise_the_line_gives_the_start_within_half_a_metre(
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known gap: 7 of 8 development lines and 19 of 32 held-out lines are within 1 m "
-    "(worst 2.6 m and 6.8 m): with 200 baseline events and the paper's 5 % noise the estimate "
+    reason="known gap: 8 of 8 development lines and 21 of 32 held-out lines are within 1 m "
+    "(worst 0.5 m and 5.5 m): with 200 baseline events and the paper's 5 % noise the estimate "
     "is noise-limited (noise-free records of the same lines give 0.26-0.40 m; "
     "docs/algorithms.md §3a)",
 )
@@ -299,7 +301,7 @@ def grid_points() -> dict[str, Any]:
 def test_grid_detects_every_case(grid_points: dict[str, Any], start: str) -> None:
     """§5.3, 5 piers × 7.5/15/22.5/30 %: the improved S.I. of 200 scoured events exceeds that of
     three healthy batches of 200 (measured, start given: healthy 2.7–3.1, smallest scoured 10.3;
-    estimated from the sleeper line, 0.11 m late: healthy 2.7–3.1, smallest 9.96)."""
+    estimated from the sleeper line, 0.05 m late: healthy 2.7–3.1, smallest 9.96)."""
     pts = grid_points[start]
     healthy_max = max(p.si for p in pts["healthy"])
     for case, pt in pts["cases"].items():

@@ -10,10 +10,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.ndimage import gaussian_filter1d
 
 from service.detection.errors import DetectionInputError
 from service.detection.pipeline import BridgeGeometry, Engine, EngineConfig, EventInput
-from service.detection.track_line import estimate_bridge_ends_track_line
+from service.detection.track_line import (
+    box_rank_one_energy,
+    estimate_bridge_ends_track_line,
+    fit_three_levels,
+    leading_component,
+)
 from tests.service.detection.conftest import synthetic_event
 
 _X = np.arange(0.0, 600.0, 0.02)
@@ -66,6 +72,41 @@ def test_the_bridge_ends_come_from_the_line_within_half_a_metre(approach_m: floa
         (ends.positions_m > 15) & (ends.positions_m < approach_m - 10)
     ]
     assert np.median(inside) > 1.6 * np.median(outside)
+
+
+def _box_events(
+    rng: np.random.Generator, xs: np.ndarray, x0: float, *, noise: float, n: int = 200
+) -> np.ndarray:
+    """Demodulated line of ``n`` events: a box (0.05 off the bridge, 0.10 e^i on it) times a
+    random complex gain per event, plus complex noise smoothed over 2 m (as the estimator's)."""
+    s = np.where((xs >= x0) & (xs < x0 + 120.0), 0.10 * np.exp(1j), 0.05)
+    gain = rng.normal(1.0, 0.2, n) * np.exp(1j * rng.uniform(-np.pi, np.pi, n))
+    w = rng.standard_normal((n, xs.size)) + 1j * rng.standard_normal((n, xs.size))
+    w = gaussian_filter1d(w.real, 4.0, axis=1) + 1j * gaussian_filter1d(w.imag, 4.0, axis=1)
+    return np.asarray(gain[:, None] * s[None, :] + noise * w)
+
+
+def test_the_box_start_from_the_events_beats_the_box_fitted_to_the_eigenvector() -> None:
+    """Known answer, and why the estimator fits the box to the events (maximum likelihood for
+    a box-shaped line under noise) rather than to their leading eigenvector: at the noise where
+    the eigenvector's box R² is about 0.65, as on the simulated lines, 20 seeded draws of 200
+    events put the maximum-likelihood start within 0.6 m every time (measured: largest 0.49 m,
+    RMS 0.32 m; the grid is 0.5 m), the eigenvector's box up to 1.10 m off (RMS 0.41 m; R² 0.66)."""
+    xs = np.arange(0.0, 300.0, 0.5)
+    ml, eig, r2s = [], [], []
+    for k in range(20):
+        rng = np.random.default_rng(k)
+        x0 = float(rng.uniform(70.0, 130.0))
+        z = _box_events(rng, xs, x0, noise=1.0)
+        starts, energy = box_rank_one_energy(xs, z, length_m=120.0)
+        ml.append(starts[int(np.argmax(energy))] - x0)
+        start, r2, _, _ = fit_three_levels(xs, leading_component(z)[0], length_m=120.0, margin_m=0)
+        eig.append(start - x0)
+        r2s.append(r2)
+    assert 0.55 < np.median(r2s) < 0.8, np.median(r2s)
+    assert np.max(np.abs(ml)) < 0.6, ml
+    assert np.max(np.abs(eig)) > 1.0, eig
+    assert np.sqrt(np.mean(np.square(ml))) < np.sqrt(np.mean(np.square(eig)))
 
 
 def test_no_line_means_no_estimate() -> None:
