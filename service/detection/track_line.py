@@ -20,10 +20,11 @@ Algorithm (all from the baseline records, no frequency given by hand):
    slowest record's spatial Nyquist ``fs / 2v``); candidate lines are local maxima where the
    running median of ``P`` (±0.1 cycles/m) is below twice the floor (outside the profile's band)
    ranked by their contrast with the spectrum on either side.
-2. **The line along the track.** For a candidate ``k0``, each event's record is demodulated,
-   ``z(t) = x(t) exp(-2πi k0 v t)``, smoothed by a Gaussian of ``smoothing_m`` in position and
-   sampled every ``step_m`` metres from ``4 smoothing_m`` after the record start to as far
-   before its end (the records' end transients would dominate the fit): ``z_e(x)``. Its shape
+2. **The line along the track** (:func:`demodulated_line`). For a candidate ``k0``, each
+   event's record is demodulated, ``z(t) = x(t) exp(-2πi k0 v t)``, smoothed by a Gaussian
+   of ``smoothing_m`` in position and sampled every ``step_m`` metres from ``4 smoothing_m``
+   after the record start to as far before its end (the records' end transients would
+   dominate the fit): ``z_e(x)``. Its shape
    along the track ``s(x)`` is the leading eigenvector of the events' covariance
    ``(1/N) Σ_e z_e z_eᴴ`` (scaled by the root of its eigenvalue): a shift of one record by a
    trigger error rotates all its ``z_e`` by the same phase, which this ignores, whereas a plain
@@ -210,25 +211,13 @@ def leading_component(z: NDArray[np.complex128]) -> tuple[NDArray[np.complex128]
     return np.asarray(s, dtype=np.complex128), float(lam[0])
 
 
-def line_along_track(
-    records: Sequence[Record],
-    k0: float,
-    *,
-    smoothing_m: float,
-    step_m: float,
-    margin_m: float = 0.0,
-) -> tuple[NDArray[np.float64], NDArray[np.complex128]]:
-    """``(positions [m], s(x))``: the line's complex amplitude along the track (step 2)."""
-    xs, z = demodulated_line(records, k0, smoothing_m=smoothing_m, step_m=step_m, margin_m=margin_m)
-    return xs, leading_component(z)[0]
-
-
-def box_start_candidates(xs: NDArray[np.float64], length_m: float) -> NDArray[np.float64]:
-    """Bridge starts the box is tried at: the grid, 2 m clear of the data's ends."""
-    step = float(xs[1] - xs[0]) if xs.size > 1 else 1.0
-    if xs.size < 2:
+def box_start_candidates(
+    xs: NDArray[np.float64], length_m: float, step_m: float
+) -> NDArray[np.float64]:
+    """Bridge starts the box is tried at: every ``step_m``, 2 m clear of the data's ends."""
+    if xs.size == 0:
         return xs
-    return np.arange(xs[0] + 2.0, xs[-1] - length_m - 2.0 + 1e-9, step)
+    return np.arange(xs[0] + 2.0, xs[-1] - length_m - 2.0 + 1e-9, step_m)
 
 
 def _refine_peak(cand: NDArray[np.float64], score: NDArray[np.float64]) -> tuple[float, int]:
@@ -260,7 +249,7 @@ def box_rank_one_energy(
     box-shaped; unlike the box fitted to the unconstrained leading eigenvector it does not
     first let the noise shape ``s``.
     """
-    cand = box_start_candidates(xs, length_m)
+    cand = box_start_candidates(xs, length_m, float(xs[1] - xs[0]) if xs.size > 1 else 1.0)
     if cand.size == 0:
         return cand, np.zeros(0)
     zd = z * np.exp(-2j * np.pi * delta_cycles_per_m * xs)[None, :]
@@ -292,8 +281,7 @@ def fit_three_levels(
     """``(start, R², candidates, R² curve)``: approach / bridge / exit as constants (step 3)."""
     keep = (xs >= margin_m) & (xs <= xs[-1] - margin_m)
     x, y = xs[keep], s[keep]
-    step = float(xs[1] - xs[0])
-    cand = np.arange(x[0] + 2.0, x[-1] - length_m - 2.0 + 1e-9, step) if x.size else x
+    cand = box_start_candidates(x, length_m, float(xs[1] - xs[0]))
     if cand.size < 3:
         return math.nan, -math.inf, cand, np.zeros(0)
     csum = np.concatenate([[0.0], np.cumsum(y)])
