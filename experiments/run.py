@@ -452,7 +452,9 @@ def lines_section() -> list[str]:
         "estimator was developed on; seeds 9–24 were simulated after it was fixed, so they "
         "measure it without that bias; seeds 25–40 were simulated and first looked at to judge "
         "a change to it (a phase-aligned mean instead of the eigenvector, chosen on seeds 1–24, "
-        "which did worse on them and was not adopted: docs/algorithms.md §3a).",
+        "which did worse on them and was not adopted: docs/algorithms.md §3a). The start's "
+        "maximum-likelihood box (step 4 of §3a, 2026-12-20) was chosen on seeds 1–8 alone and "
+        "then run once on seeds 9–40.",
         "",
     ]
     for title, seeds in (
@@ -825,8 +827,9 @@ def grid_section(fig_dir: Path, *, severities: tuple[float, ...]) -> list[str]:
         "twice: with the bridge start **given** (the true one, `bridge_start_m` in the geometry) "
         f"and **estimated** from the baseline ({ends[0]:.2f} m against the true "
         f"{true_start:.2f} m: every estimated-start location carries that "
-        f"{ends[0] - true_start:+.2f} m offset, and the bridge grid then stops "
-        f"{true_start + 120.0 - ends[1]:.1f} m short of the true bridge end).",
+        f"{ends[0] - true_start:+.2f} m offset, and the bridge grid then ends "
+        f"{abs(ends[1] - true_start - 120.0):.2f} m "
+        f"{'past' if ends[1] > true_start + 120.0 else 'short of'} the true bridge end).",
         "",
         "### 6a. Bridge start given",
         "",

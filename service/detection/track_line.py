@@ -65,10 +65,11 @@ from service.detection.errors import DetectionInputError
 
 #: The box fit's R² below which an estimate is flagged as unreliable (the service's
 #: ``bridge_ends.warning``): on the blind test's line the estimates from 8, 12 and 25 events
-#: had R² 0.31-0.45 and were 33-50 m off, those from 50-200 events R² 0.61-0.82 and within
-#: 0.6 m; set there, then measured on 40 lines for 10-200 events (docs/results.md §7c: it
-#: flags most far-off estimates, not all). Not a rejection threshold (``min_fit_r2``): such an
-#: estimate is still the best the records give.
+#: had R² 0.31-0.45 and were 33-50 m off (with the first estimator, the eigenvector's box; with
+#: the maximum-likelihood start 68, 7.1 and 0.64 m), those from 50-200 events R² 0.61-0.82 and
+#: within 0.6 m; set there, then measured on 40 lines for 10-200 events (docs/results.md §7c:
+#: it flags most far-off estimates, not all). Not a rejection threshold (``min_fit_r2``): such
+#: an estimate is still the best the records give.
 CONFIDENT_FIT_R2 = 0.5
 
 #: One baseline record: (sample_rate_hz, speed_m_s, acceleration samples [m/s²]).

@@ -301,7 +301,7 @@ def grid_points() -> dict[str, Any]:
 def test_grid_detects_every_case(grid_points: dict[str, Any], start: str) -> None:
     """§5.3, 5 piers × 7.5/15/22.5/30 %: the improved S.I. of 200 scoured events exceeds that of
     three healthy batches of 200 (measured, start given: healthy 2.7–3.1, smallest scoured 10.3;
-    estimated from the sleeper line, 0.05 m late: healthy 2.7–3.1, smallest 9.96)."""
+    estimated from the sleeper line, 0.05 m late: healthy 2.7–3.1, smallest 10.1)."""
     pts = grid_points[start]
     healthy_max = max(p.si for p in pts["healthy"])
     for case, pt in pts["cases"].items():
