@@ -128,9 +128,9 @@ def _ends(bridge: Bridge, baseline: Baseline | None, data: dict[str, Any]) -> Br
             warning = (
                 f"the sleeper line fits the baseline poorly (R² {fit_r2:.2f} < "
                 f"{CONFIDENT_FIT_R2:g}), as with too few baseline events "
-                f"({bridge.baseline_events} here): such estimates were tens of metres off on "
-                "our simulated lines (docs/results.md §7c); give bridge_start_m or use 200 "
-                "baseline events (a new bridge id)"
+                f"({bridge.baseline_events} here): such estimates were often metres, at worst "
+                "over 100 m off on our simulated lines (docs/results.md §7c); give "
+                "bridge_start_m or use 200 baseline events (a new bridge id)"
             )
     return BridgeEnds(
         bridge_start_m=baseline.bridge_start_m,

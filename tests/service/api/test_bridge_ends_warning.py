@@ -59,8 +59,9 @@ async def test_a_poor_sleeper_line_fit_is_flagged(
     dataset, truth = twelve_events
     ends = (await _status(api, dataset))["bridge_ends"]
     assert ends["method"] == "estimated" and ends["estimator"] == "track-line", ends
-    # what the warning is for: 12 events put this line's start tens of metres off
-    assert abs(ends["bridge_start_m"] - truth) > 10.0, (ends, truth)
+    # what the warning is for: 12 events put this line's start metres off (measured 7.1 m;
+    # 48 m with the eigenvector's box before the maximum-likelihood start)
+    assert abs(ends["bridge_start_m"] - truth) > 3.0, (ends, truth)
     assert ends["fit_r2"] < CONFIDENT_FIT_R2
     assert ends["warning"] is not None and f"R² {ends['fit_r2']:.2f}" in ends["warning"]
     assert "12 here" in ends["warning"] and "bridge_start_m" in ends["warning"]
