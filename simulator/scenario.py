@@ -174,10 +174,8 @@ class Scenario:
         if self.track:
             half_m, what = 0.5 * TrackParams().sleeper_spacing_m, "half a sleeper spacing"
         else:
-            half_m, what = (
-                0.5 * BridgeParams(spans_m=self.spans_m).element_length_m,
-                ("half a beam element"),
-            )
+            half_m = 0.5 * BridgeParams(spans_m=self.spans_m).element_length_m
+            what = "half a beam element"
         min_rate_hz = v_max / half_m / self.substeps
         advance_m = v_max / (self.sample_rate_hz * self.substeps)
         if self.sample_rate_hz < min_rate_hz:

@@ -24,11 +24,10 @@ Algorithm (all from the baseline records, no frequency given by hand):
    event's record is demodulated, ``z(t) = x(t) exp(-2πi k0 v t)``, smoothed by a Gaussian
    of ``smoothing_m`` in position and sampled every ``step_m`` metres from ``4 smoothing_m``
    after the record start to as far before its end (the records' end transients would
-   dominate the fit): ``z_e(x)``. Its shape
-   along the track ``s(x)`` is the leading eigenvector of the events' covariance
-   ``(1/N) Σ_e z_e z_eᴴ`` (scaled by the root of its eigenvalue): a shift of one record by a
-   trigger error rotates all its ``z_e`` by the same phase, which this ignores, whereas a plain
-   mean would cancel.
+   dominate the fit): ``z_e(x)``. Its shape along the track ``s(x)`` is the leading
+   eigenvector of the events' covariance ``(1/N) Σ_e z_e z_eᴴ`` (scaled by the root of its
+   eigenvalue): a shift of one record by a trigger error rotates all its ``z_e`` by the same
+   phase, which this ignores, whereas a plain mean would cancel.
 3. **Which line, and how box-like.** ``s(x)`` fitted by three complex constants (approach,
    ``[x0, x0 + L]``, exit): ``R² = 1 - SSE / SST`` at the best ``x0``. The FFT bin
    (1 / record length) is too coarse for the line's frequency: a demodulation 0.002 cycles/m
@@ -335,8 +334,18 @@ def estimate_bridge_ends_track_line(
     k, power = mean_position_spectrum(records)
     dk = float(k[1] - k[0])
     deltas = np.linspace(-dk, dk, 21)
-    chosen: tuple[_Candidate, float, float, NDArray[np.float64], NDArray[np.complex128]] | None
-    chosen = None  # (candidate, R², λ of the eigenvector, positions, z)
+    chosen: (
+        tuple[
+            _Candidate,
+            float,
+            NDArray[np.complex128],
+            float,
+            NDArray[np.float64],
+            NDArray[np.complex128],
+        ]
+        | None
+    )
+    chosen = None  # (candidate, R², eigenvector s0 and its λ, positions, z)
     for c in line_candidates(records, k, power, n_lines=n_lines, min_contrast=min_contrast):
         xs, z = demodulated_line(
             records, c.k_cycles_per_m, smoothing_m=smoothing_m, step_m=step_m, margin_m=margin
@@ -353,10 +362,10 @@ def estimate_bridge_ends_track_line(
             for d in deltas
         )
         if math.isfinite(r2) and r2 >= min_fit_r2 and (chosen is None or r2 > chosen[1]):
-            chosen = (c, r2, lam1, xs, z)
+            chosen = (c, r2, s0, lam1, xs, z)
     if chosen is None:
         return None
-    c, r2, lam1, xs, z = chosen
+    c, r2, s0, lam1, xs, z = chosen
     # where the box sits: the maximum-likelihood start over (x0, δ) from the events themselves
     # (box_rank_one_energy), not the box fitted to the eigenvector, which the noise has shaped:
     # on the eight development lines the largest error fell from 2.58 m to 0.53 m
@@ -378,7 +387,7 @@ def estimate_bridge_ends_track_line(
         line_contrast=c.contrast,
         fit_r2=r2,
         positions_m=xs,
-        line_amplitude_m_s2=np.abs(leading_component(z)[0]),
+        line_amplitude_m_s2=np.abs(s0),
         candidates_m=cand,
         score=np.asarray(score, dtype=np.float64),
     )
