@@ -11,7 +11,9 @@ Processing runs per bridge in ``sequence`` order, each event exactly once:
   takes the same row lock, ``FOR KEY SHARE``, before it checks for lost sequences). A worker
   that lost the race discards its work.
 * A lease on the processing row keeps other workers/hosts from doing the same work twice; it is
-  an optimisation only (it expires, and nothing depends on it for correctness).
+  an optimisation only (it expires, and nothing depends on it for correctness). A worker on
+  the same host takes the lease of a process that no longer runs at once
+  (:mod:`service.process_identity`), so a restart after a crash does not wait for the expiry.
 * The in-memory :class:`Engine` is a cache, valid only while its ``next_sequence`` is
   ``processed_through_sequence + 1`` of the database and the bridge's settings are the ones it
   was built with; otherwise it is rebuilt from the newest stored checkpoint
@@ -69,6 +71,7 @@ from service.detection.pipeline import (
     validate_config,
     validate_resources,
 )
+from service.process_identity import lease_owner, owner_is_gone
 from storage import repository
 from storage.db import Database
 from storage.models import Alarm, Baseline, Bridge, Event
@@ -323,7 +326,7 @@ class Processor:
         self.checkpoint_every_events = checkpoint_every_events
         self.gap_timeout_s = gap_timeout_s
         self.lease_s = lease_s
-        self.owner = f"{uuid.uuid4().hex[:12]}"
+        self.owner = lease_owner(uuid.uuid4().hex[:12])
         self._on_processed = on_processed
         self._on_rebuild = on_rebuild
         self._cache: dict[str, _Cached] = {}
@@ -429,10 +432,16 @@ class Processor:
             return PassResult(0, 0, 0, -1)
         try:
             with self.db.write() as session:
-                if repository.get_processing(session=session, bridge_id=bridge_id) is None:
+                proc = repository.get_processing(session=session, bridge_id=bridge_id)
+                if proc is None:
                     return PassResult(0, 0, 0, 0)
+                holder = proc.lease_owner
                 if not repository.try_take_lease(
-                    session=session, bridge_id=bridge_id, owner=self.owner, seconds=self.lease_s
+                    session=session,
+                    bridge_id=bridge_id,
+                    owner=self.owner,
+                    seconds=self.lease_s,
+                    from_owner=holder if owner_is_gone(holder) else None,
                 ):
                     return PassResult(0, 0, 0, -1)
             try:

@@ -174,18 +174,32 @@ def get_processing(
     return session.scalar(stmt)
 
 
-def try_take_lease(*, session: Session, bridge_id: str, owner: str, seconds: float) -> bool:
-    """Take (or renew) the processing lease of a bridge; an optimisation, not the guarantee."""
+def try_take_lease(
+    *,
+    session: Session,
+    bridge_id: str,
+    owner: str,
+    seconds: float,
+    from_owner: str | None = None,
+) -> bool:
+    """Take (or renew) the processing lease of a bridge; an optimisation, not the guarantee.
+
+    The lease is free, expired or already ``owner``'s; or it is held by ``from_owner`` (a
+    holder the caller knows to be gone), taken only if that one still holds it."""
     now = utcnow()
+    free = (
+        (BridgeProcessing.lease_owner.is_(None))
+        | (BridgeProcessing.lease_owner == owner)
+        | (BridgeProcessing.lease_until < now)
+    )
+    if from_owner is not None:
+        free = free | (BridgeProcessing.lease_owner == from_owner)
     result = session.execute(
         update(BridgeProcessing)
-        .where(
-            BridgeProcessing.bridge_id == bridge_id,
-            (BridgeProcessing.lease_owner.is_(None))
-            | (BridgeProcessing.lease_owner == owner)
-            | (BridgeProcessing.lease_until < now),
-        )
+        .where(BridgeProcessing.bridge_id == bridge_id, free)
         .values(lease_owner=owner, lease_until=now + dt.timedelta(seconds=seconds))
+        # not evaluated on the session's objects: SQLite gives their lease_until back naive
+        .execution_options(synchronize_session=False)
     )
     return bool(result.rowcount)  # type: ignore[attr-defined]
 

@@ -105,8 +105,9 @@ def _run(*args: str) -> str:
 class Server:
     """``scourwatch serve`` in a subprocess."""
 
-    def __init__(self, db_url: str, log: Path, *, workers: int = 1) -> None:
+    def __init__(self, db_url: str, log: Path, *, workers: int = 1, lease_s: float = 5) -> None:
         self.db_url = db_url
+        self.lease_s = lease_s
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.workers = workers
@@ -119,7 +120,7 @@ class Server:
             "SCOURWATCH_SWEEP_INTERVAL_S": "0.2",
             "SCOURWATCH_CHECKPOINT_EVENTS": "40",
             "SCOURWATCH_CHECKPOINT_EVERY_EVENTS": "40",
-            "SCOURWATCH_LEASE_S": "5",
+            "SCOURWATCH_LEASE_S": str(self.lease_s),
         }
         with self.log.open("ab") as log:
             self.proc = subprocess.Popen(
@@ -168,10 +169,11 @@ class Server:
 def server_factory(tmp_path: Path) -> Iterator[Any]:
     servers: list[Server] = []
 
-    def make(db_url: str, *, workers: int = 1) -> tuple[Server, str]:
+    def make(db_url: str, *, workers: int = 1, lease_s: float = 5) -> tuple[Server, str]:
         _run("db", "upgrade", "--db", db_url)
         token = _run("token", "create", "--role", "admin", "--db", db_url).strip()
-        server = Server(db_url, tmp_path / f"server-{len(servers)}.log", workers=workers)
+        log = tmp_path / f"server-{len(servers)}.log"
+        server = Server(db_url, log, workers=workers, lease_s=lease_s)
         servers.append(server)
         server.start()
         return server, token
@@ -372,7 +374,9 @@ def test_kill_9_during_replay_loses_and_duplicates_nothing(
             fh.write(json.dumps(ev) + "\n")
     db_path = tmp_path / "crash.db"
     db_url = f"sqlite:///{db_path}"
-    server, token = server_factory(db_url)
+    # a lease far longer than the test: a kill that leaves it held (a pass was running) is
+    # survived only because the restarted server sees its holder is gone and takes it
+    server, token = server_factory(db_url, lease_s=3600)
     _register_small(server.url, token, manifest, "qc")
 
     rng = np.random.default_rng(seed)
@@ -397,13 +401,18 @@ def test_kill_9_during_replay_loses_and_duplicates_nothing(
 
     thread = threading.Thread(target=run_replay, daemon=True)
     thread.start()
-    kills = 0
+    kills = held = 0
     deadline = time.monotonic() + 180
     while kills < 3 and time.monotonic() < deadline:
         time.sleep(float(rng.uniform(0.3, 1.5)))
         server.kill9()
         kills += 1
+        with sqlite3.connect(db_path) as conn:
+            held += conn.execute(
+                "SELECT count(*) FROM bridge_processing WHERE lease_owner IS NOT NULL"
+            ).fetchone()[0]
         server.start()
+    print(f"seed {seed}: {held} of {kills} kills left the processing lease held")
     thread.join(timeout=240)
     assert done.is_set() and not errors, errors
     status = _wait_processed(server.url, token, "qc", len(events))
