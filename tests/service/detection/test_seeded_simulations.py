@@ -235,10 +235,15 @@ def test_without_measurement_noise_the_line_gives_the_start_within_half_a_metre(
 def test_bridge_ends_within_1_m_on_every_line(
     line_start_errors: dict[str, dict[int, float] | None],
 ) -> None:
+    if line_start_errors["held_out"] is None or line_start_errors["second_held_out"] is None:
+        # the development lines alone are all within 1 m: judged on them, the gap would pass
+        pytest.skip(
+            "the 32 held-out lines are not cached (make experiments, SCOURWATCH_SIMULATE=1)"
+        )
     errors = {
         **(line_start_errors["development"] or {}),
-        **(line_start_errors["held_out"] or {}),
-        **(line_start_errors["second_held_out"] or {}),
+        **line_start_errors["held_out"],
+        **line_start_errors["second_held_out"],
     }
     assert all(abs(e) <= 1.0 for e in errors.values()), errors
 
