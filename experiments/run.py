@@ -454,7 +454,9 @@ def lines_section() -> list[str]:
         "a change to it (a phase-aligned mean instead of the eigenvector, chosen on seeds 1–24, "
         "which did worse on them and was not adopted: docs/algorithms.md §3a). The start's "
         "maximum-likelihood box (step 4 of §3a, 2026-12-20) was chosen on seeds 1–8 alone and "
-        "then run once on seeds 9–40.",
+        "then run once on seeds 9–40. The interval is the start's 90 % event-bootstrap "
+        "interval (step 5, added later the same day; §7d), relative to the true start like "
+        "the error.",
         "",
     ]
     for title, seeds in (
@@ -465,9 +467,9 @@ def lines_section() -> list[str]:
         rows += [
             f"### {title}",
             "",
-            "| seed | true start [m] | sleeper line: error [m] | line [cycles/m] | R² "
-            "| moduli box: error [m] |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: |",
+            "| seed | true start [m] | sleeper line: error [m] | its 90 % interval [m] "
+            "| line [cycles/m] | R² | moduli box: error [m] |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         errors: list[float] = []
         for seed in seeds:
@@ -516,11 +518,15 @@ def _line_row(seed: int, *, jitter: bool) -> tuple[str, float | None]:
     )
     name = f"{seed} (jitter)" if jitter else str(seed)
     if line is None:
-        return f"| {name} | {truth:.2f} | none found | – | – | {box.start_m - truth:+.2f} |", None
+        return (
+            f"| {name} | {truth:.2f} | none found | – | – | – | {box.start_m - truth:+.2f} |",
+            None,
+        )
     err = line.start_m - truth
+    lo, hi = line.start_interval_m
     return (
-        f"| {name} | {truth:.2f} | {err:+.2f} | {line.line_cycles_per_m:.4f} | "
-        f"{line.fit_r2:.2f} | {box.start_m - truth:+.2f} |",
+        f"| {name} | {truth:.2f} | {err:+.2f} | {lo - truth:+.2f} to {hi - truth:+.2f} | "
+        f"{line.line_cycles_per_m:.4f} | {line.fit_r2:.2f} | {box.start_m - truth:+.2f} |",
         err,
     )
 
@@ -533,7 +539,12 @@ def small_baseline_section() -> list[str]:
     """§7c: the sleeper-line estimate of the bridge start from the first N baseline events of
     every line, and what its fit R² says about it (``track_line.CONFIDENT_FIT_R2``)."""
     from experiments.lines import HELD_OUT_SEEDS, SECOND_HELD_OUT_SEEDS, SEEDS, line_dataset
-    from service.detection.track_line import CONFIDENT_FIT_R2, estimate_bridge_ends_track_line
+    from service.detection.pipeline import START_BOOTSTRAP_REPLICATES
+    from service.detection.track_line import (
+        CONFIDENT_FIT_R2,
+        UNCERTAIN_START_HALF_WIDTH_M,
+        estimate_bridge_ends_track_line,
+    )
 
     groups = {
         "development (1–8)": SEEDS,
@@ -541,6 +552,8 @@ def small_baseline_section() -> list[str]:
     }
     # (group, N) -> [(error [m] or None when no line is found, R²)]
     found: dict[tuple[str, int], list[tuple[float | None, float]]] = {}
+    # (group, N) -> [(error, 90 % interval low − truth, high − truth, R²)] of the lines found
+    intervals: dict[tuple[str, int], list[tuple[float, float, float, float]]] = {}
     for group, seeds in groups.items():
         for seed in seeds:
             d, a = line_dataset(seed)
@@ -553,10 +566,17 @@ def small_baseline_section() -> list[str]:
                     (e.sample_rate_hz, e.speed_m_s, np.asarray(e.accel_m_s2, dtype=np.float64))
                 )
             for n in SMALL_BASELINE_SIZES:
-                line = estimate_bridge_ends_track_line(records[:n], length_m=length)
+                line = estimate_bridge_ends_track_line(
+                    records[:n], length_m=length, bootstrap_replicates=START_BOOTSTRAP_REPLICATES
+                )
                 found.setdefault((group, n), []).append(
                     (None, math.nan) if line is None else (line.start_m - truth, line.fit_r2)
                 )
+                if line is not None:
+                    lo, hi = line.start_interval_m
+                    intervals.setdefault((group, n), []).append(
+                        (line.start_m - truth, lo - truth, hi - truth, line.fit_r2)
+                    )
     rows = [
         "### 7c. Small baselines: how many events the blind bridge ends need",
         "",
@@ -605,6 +625,43 @@ def small_baseline_section() -> list[str]:
                 f"| {group} | {label} | {errs.size} | {int(np.sum(errs <= 1.0))} | "
                 f"{int(np.sum(errs <= 3.0))} | " + (f"{errs.max():.2f} |" if errs.size else "– |")
             )
+    return [*rows, "", *_interval_rows(intervals, UNCERTAIN_START_HALF_WIDTH_M)]
+
+
+def _interval_rows(
+    intervals: dict[tuple[str, int], list[tuple[float, float, float, float]]], flag_m: float
+) -> list[str]:
+    """§7d: how often the start's 90 % bootstrap interval holds the true start, and what its
+    width says about estimates that are far off."""
+    from service.detection.track_line import CONFIDENT_FIT_R2
+
+    rows = [
+        "### 7d. How sure the start is: its 90 % interval",
+        "",
+        "The same estimates with the start's 90 % event-bootstrap interval (step 5 of §3a in "
+        "docs/algorithms.md: 200 replicates, the 5th and 95th percentiles of their starts; in "
+        "the bridge status as `bridge_ends.start_interval_m`). The service warns when the "
+        f"interval is wider than ±{flag_m:g} m, the §5.3 location tolerance (a rule fixed "
+        "before these lines were run with it). *Far off*: more than 3 m from the true start.",
+        "",
+        "| lines | N | lines found | interval holds the truth | median half-width [m] "
+        f"| far off | far off, warned (±{flag_m:g} m) | far off, warned (R² < "
+        f"{CONFIDENT_FIT_R2:g}) | within 3 m, warned (±{flag_m:g} m) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for (group, n), res in intervals.items():
+        err = np.array([e for e, _, _, _ in res])
+        lo = np.array([a for _, a, _, _ in res])
+        hi = np.array([b for _, _, b, _ in res])
+        r2 = np.array([r for _, _, _, r in res])
+        held = int(np.sum((lo <= 0.0) & (hi >= 0.0)))
+        wide = (hi - lo) / 2.0 > flag_m
+        far = np.abs(err) > 3.0
+        rows.append(
+            f"| {group} | {n} | {len(res)} | {held} of {len(res)} | "
+            f"{np.median((hi - lo) / 2.0):.2f} | {int(far.sum())} | {int((far & wide).sum())} | "
+            f"{int((far & (r2 < CONFIDENT_FIT_R2)).sum())} | {int((~far & wide).sum())} |"
+        )
     return [*rows, ""]
 
 

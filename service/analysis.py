@@ -145,6 +145,11 @@ def analyze_events(
         "bridge_start_m": ends[0] if ends else None,
         "bridge_end_m": ends[1] if ends else None,
         "bridge_ends_method": "given" if geometry.bridge_start_m is not None else "estimated",
+        "bridge_start_interval_m": (
+            (collector.baseline.provenance or {}).get("track_line_start_interval_m")
+            if collector.baseline is not None
+            else None
+        ),
         "events": collector.events,
         "indicator": config.indicator,
         "alarms": collector.alarms,

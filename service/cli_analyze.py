@@ -23,6 +23,9 @@ def _summary(result: dict[str, Any]) -> str:
     estimator = (result.get("provenance") or {}).get("bridge_ends_estimator")
     if method == "estimated" and estimator:
         method = f"estimated: {estimator}"
+    interval = result.get("bridge_start_interval_m")
+    if interval:
+        method += f"; start's 90 % interval {interval[0]:.2f} to {interval[1]:.2f} m"
     lines = [
         f"events: {result['events']}",
         f"bridge: {result['bridge_start_m']:.2f} m to {result['bridge_end_m']:.2f} m "

@@ -25,7 +25,7 @@ from service.api.queries import Chart, computed_batch_size
 from service.auth import Principal, require_admin, require_ingest, require_read
 from service.config import Settings
 from service.detection.pipeline import BridgeGeometry, EngineConfig, minimum_sample_rate_hz
-from service.detection.track_line import CONFIDENT_FIT_R2
+from service.detection.track_line import CONFIDENT_FIT_R2, UNCERTAIN_START_HALF_WIDTH_M
 from service.errors import (
     ConflictError,
     InvalidContentError,
@@ -116,6 +116,8 @@ def _ends(bridge: Bridge, baseline: Baseline | None, data: dict[str, Any]) -> Br
     estimator = data.get("bridge_ends_estimator")
     r2 = data.get("track_line_fit_r2")
     fit_r2 = float(r2) if isinstance(r2, int | float) else None
+    iv = data.get("track_line_start_interval_m")
+    interval = [float(iv[0]), float(iv[1])] if isinstance(iv, list) and len(iv) == 2 else None
     warning = None
     if data.get("bridge_ends_method") == "estimated":
         if estimator == "moduli-box":
@@ -132,12 +134,20 @@ def _ends(bridge: Bridge, baseline: Baseline | None, data: dict[str, Any]) -> Br
                 "over 100 m off on our simulated lines (docs/results.md §7c); give "
                 "bridge_start_m or use 200 baseline events (a new bridge id)"
             )
+        elif interval is not None and interval[1] - interval[0] > 2 * UNCERTAIN_START_HALF_WIDTH_M:
+            warning = (
+                f"the estimated start is uncertain: its 90 % interval runs from {interval[0]:.1f} "
+                f"to {interval[1]:.1f} m, wider than ±{UNCERTAIN_START_HALF_WIDTH_M:g} m, so "
+                "locations may be off by as much (docs/results.md §7d); give bridge_start_m or "
+                f"use more baseline events ({bridge.baseline_events} here; a new bridge id)"
+            )
     return BridgeEnds(
         bridge_start_m=baseline.bridge_start_m,
         bridge_end_m=baseline.bridge_end_m,
         method=ends_method(bridge),
         estimator=estimator if isinstance(estimator, str) else None,
         fit_r2=fit_r2,
+        start_interval_m=interval,
         warning=warning,
     )
 

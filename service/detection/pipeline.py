@@ -191,6 +191,10 @@ def engine_provenance(config: EngineConfig) -> dict[str, object]:
     }
 
 
+#: Event bootstrap replicates of the estimated bridge start (its 90 % interval, reported in
+#: the provenance as ``track_line_start_interval_m``; about 0.7 s at baseline completion for
+#: 200 events). Seeded: the interval is deterministic.
+START_BOOTSTRAP_REPLICATES = 200
 #: Highest polynomial degree of the speed model: a monomial basis in the standardised speed is
 #: ill-conditioned beyond it (the calibration works in float32), and the paper's speed effect
 #: is smooth.
@@ -781,13 +785,21 @@ class Engine:
             self._provenance_extra["bridge_ends_method"] = "given"
         else:
             self._provenance_extra["bridge_ends_method"] = "estimated"
-            line = estimate_bridge_ends_track_line(self._raw, length_m=self.geometry.total_length_m)
+            line = estimate_bridge_ends_track_line(
+                self._raw,
+                length_m=self.geometry.total_length_m,
+                bootstrap_replicates=START_BOOTSTRAP_REPLICATES,
+            )
             if line is not None:
                 self._track_line = line
                 self._bridge_start_m, self._bridge_end_m = line.start_m, line.end_m
                 self._provenance_extra["bridge_ends_estimator"] = "track-line"
                 self._provenance_extra["track_line_cycles_per_m"] = round(line.line_cycles_per_m, 6)
                 self._provenance_extra["track_line_fit_r2"] = round(line.fit_r2, 4)
+                lo, hi = line.start_interval_m
+                if math.isfinite(lo) and math.isfinite(hi):
+                    interval = [round(lo, 3), round(hi, 3)]
+                    self._provenance_extra["track_line_start_interval_m"] = interval
             else:
                 ends = estimate_bridge_ends(
                     mean,

@@ -40,6 +40,11 @@ Algorithm (all from the baseline records, no frequency given by hand):
    (:func:`box_rank_one_energy`, 0.5 m grid refined by a parabola). The box fitted to the
    eigenvector (step 3) lets the noise shape ``s`` first; on the eight development lines its
    largest error was 2.58 m, this one's 0.53 m.
+5. **How sure.** Step 4 repeated on event bootstrap replicates (the events drawn with
+   replacement, :func:`box_start_bootstrap`); the 5th and 95th percentiles of their starts are
+   the start's 90 % interval (``TrackLineEnds.start_interval_m``). Measured on the 40 lines of
+   docs/results.md §7 (200 events): it held the true start on 36 (median half-width 2.2 m),
+   with 100 events on 36 of 40 (5.1 m), with 50 on 31 of 31 that found the line (12 m).
 
 It returns None (the caller falls back to the moduli box) when no candidate reaches
 ``min_fit_r2``: no track, a track whose support does not change on the deck, or records too
@@ -51,6 +56,7 @@ within 1 m, 31 of the 32 within 3 m. The misses come from the measurement noise 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -71,6 +77,10 @@ from service.detection.errors import DetectionInputError
 #: an estimate is still the best the records give.
 CONFIDENT_FIT_R2 = 0.5
 
+#: Half-width of the start's 90 % interval (step 5) above which the service warns [m]: the
+#: §5.3 location target's tolerance, so a start that uncertain can move a location out of it.
+UNCERTAIN_START_HALF_WIDTH_M = 3.0
+
 #: One baseline record: (sample_rate_hz, speed_m_s, acceleration samples [m/s²]).
 Record = tuple[float, float, NDArray[np.float64]]
 
@@ -88,6 +98,18 @@ class TrackLineEnds:
     line_amplitude_m_s2: NDArray[np.float64]
     candidates_m: NDArray[np.float64]
     score: NDArray[np.float64]
+    #: the start of each event bootstrap replicate (step 5; empty when none were asked for) [m]
+    start_bootstrap_m: NDArray[np.float64] = dataclasses.field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def start_interval_m(self) -> tuple[float, float]:
+        """The start's 90 % event-bootstrap interval (5th and 95th percentiles of the
+        replicates) [m]; ``(nan, nan)`` without replicates."""
+        boot = self.start_bootstrap_m[np.isfinite(self.start_bootstrap_m)]
+        if boot.size == 0:
+            return math.nan, math.nan
+        lo, hi = np.quantile(boot, [0.05, 0.95])
+        return float(lo), float(hi)
 
 
 @dataclass(frozen=True)
@@ -249,9 +271,45 @@ def box_rank_one_energy(
     box-shaped; unlike the box fitted to the unconstrained leading eigenvector it does not
     first let the noise shape ``s``.
     """
-    cand = box_start_candidates(xs, length_m, float(xs[1] - xs[0]) if xs.size > 1 else 1.0)
+    cand, blocks = _box_blocks(xs, z, length_m=length_m, delta_cycles_per_m=delta_cycles_per_m)
     if cand.size == 0:
         return cand, np.zeros(0)
+    m = np.einsum("eci,ecj->cij", blocks, blocks.conj()) / z.shape[0]
+    return cand, largest_eigenvalue_3x3(m)
+
+
+def largest_eigenvalue_3x3(m: NDArray[np.complex128]) -> NDArray[np.float64]:
+    """The largest eigenvalue of each Hermitian 3 × 3 matrix ``m[..., 3, 3]``, in closed form
+    (the trigonometric solution of the characteristic cubic; ~20× faster than
+    ``numpy.linalg.eigvalsh`` on many small matrices)."""
+    d = m.diagonal(axis1=-2, axis2=-1).real
+    q = d.mean(axis=-1)
+    off = np.abs(m[..., 0, 1]) ** 2 + np.abs(m[..., 0, 2]) ** 2 + np.abs(m[..., 1, 2]) ** 2
+    p = np.sqrt((((d - q[..., None]) ** 2).sum(axis=-1) + 2.0 * off) / 6.0)
+    b = m - q[..., None, None] * np.eye(3)
+    det = (
+        b[..., 0, 0] * (b[..., 1, 1] * b[..., 2, 2] - b[..., 1, 2] * b[..., 2, 1])
+        - b[..., 0, 1] * (b[..., 1, 0] * b[..., 2, 2] - b[..., 1, 2] * b[..., 2, 0])
+        + b[..., 0, 2] * (b[..., 1, 0] * b[..., 2, 1] - b[..., 1, 1] * b[..., 2, 0])
+    ).real
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(p > 0, det / (2.0 * p**3), 0.0)
+    phi = np.arccos(np.clip(r, -1.0, 1.0)) / 3.0
+    return np.asarray(q + 2.0 * p * np.cos(phi), dtype=np.float64)
+
+
+def _box_blocks(
+    xs: NDArray[np.float64],
+    z: NDArray[np.complex128],
+    *,
+    length_m: float,
+    delta_cycles_per_m: float,
+) -> tuple[NDArray[np.float64], NDArray[np.complex128]]:
+    """``(starts [m], blocks[e, c, 3])``: each event's normalised sums of its line over the
+    approach, the box ``[x0, x0 + L]`` and the exit, for every candidate start ``x0``."""
+    cand = box_start_candidates(xs, length_m, float(xs[1] - xs[0]) if xs.size > 1 else 1.0)
+    if cand.size == 0:
+        return cand, np.zeros((z.shape[0], 0, 3), dtype=np.complex128)
     zd = z * np.exp(-2j * np.pi * delta_cycles_per_m * xs)[None, :]
     csum = np.concatenate(
         [np.zeros((z.shape[0], 1), dtype=np.complex128), np.cumsum(zd, axis=1)], axis=1
@@ -267,8 +325,50 @@ def box_rank_one_energy(
         ],
         axis=-1,
     )  # (events, starts, 3)
-    m = np.einsum("eci,ecj->cij", blocks, blocks.conj()) / z.shape[0]
-    return cand, np.asarray(np.linalg.eigvalsh(m)[:, -1], dtype=np.float64)
+    return cand, np.asarray(blocks, dtype=np.complex128)
+
+
+def box_start_bootstrap(
+    xs: NDArray[np.float64],
+    z: NDArray[np.complex128],
+    *,
+    length_m: float,
+    deltas_cycles_per_m: NDArray[np.float64],
+    replicates: int = 200,
+    seed: int = 0,
+) -> NDArray[np.float64]:
+    """Maximum-likelihood box starts [m] of ``replicates`` event bootstraps (step 5).
+
+    Each replicate draws the events with replacement and repeats step 4 over every start and
+    every ``δ``: resampling only reweights the events' block products, so each ``δ`` costs one
+    matrix product for all replicates. Deterministic for a given ``seed``.
+    """
+    n = z.shape[0]
+    rng = np.random.default_rng(seed)
+    weights = rng.multinomial(n, np.full(n, 1.0 / n), size=replicates) / n  # (B, events)
+    best_energy = np.full(replicates, -np.inf)
+    best_start = np.full(replicates, np.nan)
+    rows = np.arange(replicates)
+    for d in deltas_cycles_per_m:
+        cand, blocks = _box_blocks(xs, z, length_m=length_m, delta_cycles_per_m=float(d))
+        if cand.size < 3:
+            return best_start
+        outer = blocks[:, :, :, None] * blocks[:, :, None, :].conj()  # (events, starts, 3, 3)
+        m = (weights @ outer.reshape(n, -1)).reshape(replicates, cand.size, 3, 3)
+        energy = largest_eigenvalue_3x3(m)  # (B, starts)
+        j = np.argmax(energy, axis=1)
+        y1 = energy[rows, j]
+        # the parabola through the best three, as _refine_peak does (not at the grid's ends)
+        jj = np.clip(j, 1, cand.size - 2)
+        y0, y2 = energy[rows, jj - 1], energy[rows, jj + 1]
+        den = y0 - 2.0 * y1 + y2
+        interior = (j == jj) & (den < 0)
+        shift = np.where(interior, 0.5 * (y0 - y2) / np.where(interior, den, -1.0), 0.0)
+        start = cand[j] + shift * float(cand[1] - cand[0])
+        better = y1 > best_energy
+        best_energy[better] = y1[better]
+        best_start[better] = start[better]
+    return best_start
 
 
 def fit_three_levels(
@@ -310,6 +410,7 @@ def estimate_bridge_ends_track_line(
     n_lines: int = 3,
     min_contrast: float = 1.5,
     min_fit_r2: float = 0.3,
+    bootstrap_replicates: int = 0,
 ) -> TrackLineEnds | None:
     """Bridge (start, end) from the sleeper-passing line, or None (see the module notes).
 
@@ -323,6 +424,8 @@ def estimate_bridge_ends_track_line(
         Gaussian standard deviation of the line's envelope along the track [m].
     min_fit_r2 : float
         Smallest fraction of the line's variance the box must explain to be trusted.
+    bootstrap_replicates : int
+        Event bootstrap replicates of the start (step 5; 0: none).
     """
     if not records:
         raise DetectionInputError("no baseline records", field="baseline_events")
@@ -380,7 +483,15 @@ def estimate_bridge_ends_track_line(
         if energy[j] > best_energy:
             best_start, best_energy, best_delta = start, float(energy[j]), float(d)
             cand, score = starts, energy / lam1 if lam1 > 0 else energy
+    boot = (
+        box_start_bootstrap(
+            xs, z, length_m=length_m, deltas_cycles_per_m=deltas, replicates=bootstrap_replicates
+        )
+        if bootstrap_replicates > 0
+        else np.zeros(0)
+    )
     return TrackLineEnds(
+        start_bootstrap_m=boot,
         start_m=best_start,
         end_m=best_start + length_m,
         line_cycles_per_m=c.k_cycles_per_m + best_delta,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -41,6 +42,11 @@ def test_analyze_json_with_answer_and_plot(
     assert out["indicator"] == "improved"
     truth = json.loads((answer / "answer.json").read_text())
     assert out["bridge_end_m"] - out["bridge_start_m"] == pytest.approx(truth["bridge_length_m"])
+    if out["provenance"]["bridge_ends_estimator"] == "track-line":
+        lo, hi = out["bridge_start_interval_m"]
+        assert lo <= out["bridge_start_m"] <= hi
+    else:
+        assert out["bridge_start_interval_m"] is None
     assert set(out["score"]) >= {
         "detected",
         "delay_events",
@@ -69,7 +75,12 @@ def test_analyze_human_summary(small_dataset: tuple[Path, Path]) -> None:
     )
     assert result.exit_code == 0, result.output
     assert "bridge:" in result.stdout
-    assert "(estimated: track-line)" in result.stdout or "(estimated: moduli-box)" in result.stdout
+    # the sleeper line gives a start with its 90 % interval; the moduli box has none
+    assert re.search(
+        r"\(estimated: track-line; start's 90 % interval -?[0-9.]+ to -?[0-9.]+ m\)"
+        r"|\(estimated: moduli-box\)",
+        result.stdout,
+    ), result.stdout
     assert "indicator driving the alarms: paper" in result.stdout
 
 

@@ -67,6 +67,11 @@
       text += "; bridge " + (ends.method === "given" ? "given" : "estimated") + " from " +
         fmt(ends.bridge_start_m, 1) + " m to " + fmt(ends.bridge_end_m, 1) +
         " m after the recording start";
+      if (ends.start_interval_m) {
+        text += " (start's 90 % interval " + fmt(ends.start_interval_m[0], 1) + "–" +
+          fmt(ends.start_interval_m[1], 1) + " m)";
+      }
+      if (ends.warning) text += "; " + ends.warning;
     } else if (doc.bridge_start_m !== null && doc.bridge_start_m !== undefined) {
       text += "; bridge start given at " + fmt(doc.bridge_start_m, 1) +
         " m after the recording start";

@@ -75,6 +75,7 @@ async def test_round_trip_given_and_estimated(api_factory: Any) -> None:
         "method": "given",
         "estimator": None,
         "fit_r2": None,
+        "start_interval_m": None,
         "warning": None,
     }
     assert estimated["bridge_ends"]["method"] == "estimated"
@@ -172,6 +173,7 @@ async def test_start_beyond_the_records_halts_then_resumes(api_factory: Any) -> 
         "method": "given",
         "estimator": None,
         "fit_r2": None,
+        "start_interval_m": None,
         "warning": None,
     }
     assert _events(api, "h")[:15] == stored

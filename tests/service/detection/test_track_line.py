@@ -15,9 +15,13 @@ from scipy.ndimage import gaussian_filter1d
 from service.detection.errors import DetectionInputError
 from service.detection.pipeline import BridgeGeometry, Engine, EngineConfig, EventInput
 from service.detection.track_line import (
+    UNCERTAIN_START_HALF_WIDTH_M,
+    _refine_peak,
     box_rank_one_energy,
+    box_start_bootstrap,
     estimate_bridge_ends_track_line,
     fit_three_levels,
+    largest_eigenvalue_3x3,
     leading_component,
 )
 from tests.service.detection.conftest import synthetic_event
@@ -109,6 +113,56 @@ def test_the_box_start_from_the_events_beats_the_box_fitted_to_the_eigenvector()
     assert np.sqrt(np.mean(np.square(ml))) < np.sqrt(np.mean(np.square(eig)))
 
 
+def test_a_wide_start_interval_warns_of_a_far_off_start() -> None:
+    """Known answer for step 5 (the start's 90 % bootstrap interval): at a noise where the box
+    start is sometimes metres off (a box line as above, noise 1.5), 40 seeded draws of 200
+    events. Measured: 4 starts more than 3 m off, every one with an interval wider than ±3 m
+    (the service's warning), and the interval held the true start 35 times. A bootstrap of a
+    change point's location is not guaranteed to cover (wider than needed here, too narrow
+    where the 0.5 m grid dominates), so the test holds what the warning relies on."""
+    xs = np.arange(0.0, 300.0, 0.5)
+    far = warned_far = held = 0
+    for k in range(40):
+        rng = np.random.default_rng(k)
+        x0 = float(rng.uniform(70.0, 130.0))
+        z = _box_events(rng, xs, x0, noise=1.5)
+        starts, energy = box_rank_one_energy(xs, z, length_m=120.0)
+        start, _ = _refine_peak(starts, energy)
+        boot = box_start_bootstrap(
+            xs, z, length_m=120.0, deltas_cycles_per_m=np.zeros(1), replicates=200, seed=k
+        )
+        lo, hi = np.quantile(boot, [0.05, 0.95])
+        held += int(lo <= x0 <= hi)
+        if abs(start - x0) > 3.0:
+            far += 1
+            warned_far += int((hi - lo) / 2 > UNCERTAIN_START_HALF_WIDTH_M)
+    assert far >= 3 and warned_far == far, (far, warned_far)
+    assert held >= 32, held
+
+
+def test_the_bootstrap_is_seeded_and_centred_on_the_estimate() -> None:
+    rng = np.random.default_rng(1)
+    xs = np.arange(0.0, 300.0, 0.5)
+    z = _box_events(rng, xs, 101.3, noise=1.0, n=100)
+    a = box_start_bootstrap(xs, z, length_m=120.0, deltas_cycles_per_m=np.zeros(1), seed=3)
+    b = box_start_bootstrap(xs, z, length_m=120.0, deltas_cycles_per_m=np.zeros(1), seed=3)
+    assert a.shape == (200,) and np.array_equal(a, b)
+    start = _refine_peak(*box_rank_one_energy(xs, z, length_m=120.0))[0]
+    assert abs(float(np.median(a)) - start) < 0.5, (np.median(a), start)
+
+
+def test_the_closed_form_eigenvalue_equals_eigvalsh() -> None:
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((5000, 3, 3)) + 1j * rng.standard_normal((5000, 3, 3))
+    m = a @ a.conj().transpose(0, 2, 1)
+    m[:3] = np.eye(3)  # a triple eigenvalue
+    m[3:6] = 0.0
+    m[6:9] = np.diag([3.0, 1.0, 1.0])  # a double one below the largest
+    m[9:12] = np.diag([1.0, 3.0, 3.0])  # a double largest
+    ref = np.linalg.eigvalsh(m)[:, -1]
+    np.testing.assert_allclose(largest_eigenvalue_3x3(m), ref, rtol=1e-12, atol=1e-12)
+
+
 def test_no_line_means_no_estimate() -> None:
     rng = np.random.default_rng(3)
     records = [_record(rng, approach_m=90.0, line=False) for _ in range(120)]
@@ -149,6 +203,8 @@ def test_the_engine_uses_the_line_and_says_so() -> None:
     assert prov["bridge_ends_method"] == "estimated"
     assert prov["bridge_ends_estimator"] == "track-line"
     assert abs(float(prov["track_line_cycles_per_m"]) - 1 / SPACING_M) < 0.005
+    lo, hi = prov["track_line_start_interval_m"]
+    assert lo <= start <= hi and hi - lo < 2.0, (lo, start, hi)
 
 
 def test_without_a_line_the_engine_falls_back_to_the_moduli_box() -> None:
