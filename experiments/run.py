@@ -649,7 +649,9 @@ def _interval_rows(
         f"{CONFIDENT_FIT_R2:g}) | within 3 m, warned (±{flag_m:g} m) |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
-    for (group, n), res in intervals.items():
+    groups = list(dict.fromkeys(group for group, _ in intervals))
+    for group, n in sorted(intervals, key=lambda k: (groups.index(k[0]), k[1])):
+        res = intervals[(group, n)]
         err = np.array([e for e, _, _, _ in res])
         lo = np.array([a for _, a, _, _ in res])
         hi = np.array([b for _, _, b, _ in res])

@@ -43,8 +43,9 @@ Algorithm (all from the baseline records, no frequency given by hand):
 5. **How sure.** Step 4 repeated on event bootstrap replicates (the events drawn with
    replacement, :func:`box_start_bootstrap`); the 5th and 95th percentiles of their starts are
    the start's 90 % interval (``TrackLineEnds.start_interval_m``). Measured on the 40 lines of
-   docs/results.md §7 (200 events): it held the true start on 36 (median half-width 2.2 m),
-   with 100 events on 36 of 40 (5.1 m), with 50 on 31 of 31 that found the line (12 m).
+   docs/results.md §7d (200 events): it held the true start on 36 (median half-width 2.2 m on
+   the held-out ones), with 100 events on 36 of 40 (5.0 m), with 50 on 38 of the 39 that found
+   the line (16 m).
 
 It returns None (the caller falls back to the moduli box) when no candidate reaches
 ``min_fit_r2``: no track, a track whose support does not change on the deck, or records too
