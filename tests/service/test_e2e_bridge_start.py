@@ -70,11 +70,13 @@ def test_replay_with_a_given_bridge_start_equals_analyze(
         "method": "given",
         "estimator": None,
         "fit_r2": None,
+        "start_interval_m": None,
         "warning": None,
     }
 
     offline = json.loads(_run("analyze", str(data), "--json", "--quiet"))
     assert offline["bridge_ends_method"] == "given"
+    assert offline["bridge_start_interval_m"] is None  # only an estimated start has one
     assert offline["bridge_start_m"] == status["bridge_ends"]["bridge_start_m"]
     assert offline["bridge_end_m"] == status["bridge_ends"]["bridge_end_m"]
     assert offline["alarms"]
