@@ -175,8 +175,18 @@ class Scheduler:
             await asyncio.gather(*tasks, return_exceptions=True)
 
 
+#: the two routes that read (and limit) their own bodies, with the larger event limits
+_EVENT_ROUTE = re.compile(r"^/v1/bridges/[^/]+/events(:bulk)?$")
+
+
 class BodyLimitMiddleware:
-    """413 for any body over ``limit_bytes`` (declared or streamed/chunked)."""
+    """413 for any body over its limit (declared or streamed/chunked).
+
+    The event routes (``POST /v1/bridges/{id}/events`` and ``…/events:bulk``) stream their
+    bodies and apply their own limits; every other body (at most ``limit_bytes``) is read here
+    before the route runs, so an oversized chunked body is a 413 rather than FastAPI's 400 for
+    a body it could not read.
+    """
 
     def __init__(self, app: ASGIApp, *, limit_bytes: int, events_limit_bytes: int) -> None:
         self.app = app
@@ -188,14 +198,16 @@ class BodyLimitMiddleware:
             await self.app(scope, receive, send)
             return
         path = str(scope.get("path", ""))
-        # event routes enforce their own (larger) limits while reading the body
-        events = path.endswith("/events") or path.endswith("/events:bulk")
+        events = scope.get("method") == "POST" and _EVENT_ROUTE.match(path) is not None
         limit = self.events_limit_bytes if events else self.limit_bytes
         too_large = PayloadTooLargeError(f"body is over the limit of {limit} bytes")
         for name, value in scope.get("headers", []):
             if name == b"content-length" and value.isdigit() and int(value) > limit:
-                await error_response(too_large, instance=scope["path"])(scope, receive, send)
+                await error_response(too_large, instance=path)(scope, receive, send)
                 return
+        if not events:
+            await self._buffered(scope, receive, send, too_large)
+            return
         received = 0
         started = False
 
@@ -219,7 +231,36 @@ class BodyLimitMiddleware:
         except PayloadTooLargeError as exc:
             if started:
                 raise
-            await error_response(exc, instance=scope["path"])(scope, receive, send)
+            await error_response(exc, instance=path)(scope, receive, send)
+
+    async def _buffered(
+        self, scope: Scope, receive: Receive, send: Send, too_large: PayloadTooLargeError
+    ) -> None:
+        """Read the whole (small) body, 413 past the limit, then run the app on it."""
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":  # the client went away
+                return
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.limit_bytes:
+                await error_response(too_large, instance=scope["path"])(scope, receive, send)
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+            return await receive()  # http.disconnect, for long polls and streams
+
+        await self.app(scope, replay, send)
 
 
 class ContentEncodingMiddleware:

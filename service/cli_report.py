@@ -71,6 +71,17 @@ def report(
             fail("with --url give only OUT.pdf|OUT.html (the data come from the service)")
         if not bridge:
             fail("--bridge is required with --url")
+        if batch_sizes is not None:
+            fail(
+                "--batch-sizes is for a dataset only: with --url the figures are the bridge's "
+                "own batch sizes"
+            )
+        from service.cli_server import ReplayError, check_service_url
+
+        try:
+            check_service_url(url)
+        except ReplayError as exc:
+            fail(str(exc))
         out = Path(args[0])
     if out.suffix.lower() not in (".pdf", ".html", ".htm"):
         fail(f"OUT must end in .pdf or .html, not {out.name!r}")

@@ -179,6 +179,11 @@ def check_service_url(url: str) -> None:
         raise ReplayError(f"--url {url!r} has no host ({example})")
     if port is not None and not 1 <= port <= 65535:
         raise ReplayError(f"--url {url!r}: port {port} is not in 1-65535")
+    if parsed.path not in ("", "/") or parsed.query or parsed.fragment:
+        raise ReplayError(
+            f"--url {url!r} must be the service's root, without a path, query or fragment "
+            f"({example}; the client adds /v1/…)"
+        )
 
 
 def _request(
@@ -289,7 +294,13 @@ def replay(
                 )
             with lock:
                 stats.requests += 1
-                for item in r.json()["results"]:
+                results = _json_of(r, f"POST /v1/bridges/{bid}/events:bulk")
+                if not isinstance(results, dict) or not isinstance(results.get("results"), list):
+                    raise ReplayError(
+                        f"POST /v1/bridges/{bid}/events:bulk: the answer has no results list "
+                        "(is --url the scourwatch service?)"
+                    )
+                for item in results["results"]:
                     if item["status"] == 201:
                         stats.stored += 1
                     elif item["status"] == 200:
@@ -333,7 +344,7 @@ def _register(
         raise ReplayError(f"GET /v1/bridges/{bid}: HTTP {r.status_code}: {_detail(r)}")
     if r.status_code == 200 and not replace:
         stats.registration = "kept"
-        differences = registration_differences(r.json(), body)
+        differences = registration_differences(_json_of(r, f"GET /v1/bridges/{bid}"), body)
         if differences and warn is not None:
             warn(
                 f"bridge {bid} is already registered and is kept as it is, which differs from "
@@ -350,6 +361,18 @@ def _register(
     if r.status_code >= 400:
         raise ReplayError(f"PUT /v1/bridges/{bid}: HTTP {r.status_code}: {_detail(r)}")
     stats.registration = "created" if r.status_code == 201 else "replaced"
+
+
+def _json_of(response: httpx.Response, what: str) -> Any:
+    """The answer's JSON, or a :class:`ReplayError` saying it is not the service's."""
+    try:
+        return response.json()
+    except ValueError:
+        kind = response.headers.get("content-type", "no Content-Type")
+        raise ReplayError(
+            f"{what}: HTTP {response.status_code} answered with {kind}, not JSON (is --url the "
+            "scourwatch service?)"
+        ) from None
 
 
 def _detail(response: httpx.Response) -> str:

@@ -143,7 +143,14 @@ def _get(client: httpx.Client, path: str, **params: Any) -> Any:
         except ValueError:
             detail = r.text[:200]
         raise ReportError(f"GET {path}: HTTP {r.status_code}: {detail}")
-    return r.json()
+    try:
+        return r.json()
+    except ValueError:
+        kind = r.headers.get("content-type", "no Content-Type")
+        raise ReportError(
+            f"GET {path}: HTTP {r.status_code} answered with {kind}, not JSON (is --url the "
+            "scourwatch service?)"
+        ) from None
 
 
 def report_data_from_api(

@@ -335,8 +335,8 @@ class BridgeIn(BaseModel):
             )
         ]
         if self.f_min_hz is not None and self.f_max_hz is not None:
-            if self.f_min_hz >= self.f_max_hz:
-                problems.append(("f_max_hz", "f_min_hz must be below f_max_hz", self.f_max_hz))
+            if self.f_min_hz > self.f_max_hz:
+                problems.append(("f_min_hz", "f_min_hz must not exceed f_max_hz", self.f_min_hz))
         if problems:
             raise _field_errors(type(self).__name__, problems)
         return self

@@ -223,6 +223,9 @@ MIN_F_MIN_HZ = 0.01
 MAX_F_MAX_HZ = 1_000.0
 #: finest position_step_m and record_step_m [m] (the defaults' 1 m / 100 and 0.25 m / 25)
 MIN_GRID_STEP_M = 0.01
+#: coarsest position_step_m and record_step_m [m] (the defaults' 1 m × 5 and 0.25 m × 20: a
+#: quarter of the shortest common span, and five times the bridge ends' 1 m target)
+MAX_GRID_STEP_M = 5.0
 #: most points of the monitoring grid over the bridge (the defaults' 121 × 165; a 20 km
 #: bridge at 1 m)
 MAX_BRIDGE_POSITIONS = 20_001
@@ -322,9 +325,10 @@ def validate_config(config: EngineConfig) -> None:
     morlet_parameters(config.wavelet)  # a complex Morlet with positive B and C
     for name in ("position_step_m", "record_step_m"):
         _positive(getattr(config, name), name, "m")
-        if getattr(config, name) < MIN_GRID_STEP_M:
+        if not MIN_GRID_STEP_M <= getattr(config, name) <= MAX_GRID_STEP_M:
             raise DetectionInputError(
-                f"{name} must be at least {MIN_GRID_STEP_M:g} m, got {getattr(config, name):g}",
+                f"{name} must be between {MIN_GRID_STEP_M:g} m and {MAX_GRID_STEP_M:g} m, got "
+                f"{getattr(config, name):g}",
                 field=name,
             )
     if not isinstance(config.indicator, str) or config.indicator not in INDICATORS:

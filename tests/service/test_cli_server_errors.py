@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -189,7 +190,14 @@ def test_a_connect_error_is_still_retried() -> None:
 
 @pytest.mark.parametrize(
     ("url", "reason"),
-    [("notaurl", "must start with http:// or https://"), ("http://:80", "has no host")],
+    [
+        ("notaurl", "must start with http:// or https://"),
+        ("http://:80", "has no host"),
+        # these reached the dashboard at / (HTML) and ended in a traceback, or a late 404
+        ("http://127.0.0.1:9?x=1", "must be the service's root"),
+        ("http://127.0.0.1:9/#x", "must be the service's root"),
+        ("http://127.0.0.1:9/v1", "must be the service's root"),
+    ],
 )
 def test_replay_refuses_a_url_that_can_never_work_at_once(
     tmp_path: Path, url: str, reason: str
@@ -238,3 +246,73 @@ def test_token_create_from_env_checks_the_token(
     assert "was revoked" in refused(create("ingest", good))
     listed = CliRunner().invoke(cli_app, ["token", "list", "--db", sqlite_url]).stdout
     assert listed.count("\n") == 1 and "revoked" in listed
+
+
+@pytest.fixture
+def html_server() -> Iterator[str]:
+    """Another web server at the address: every answer is an HTML page."""
+    import http.server
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def _page(self) -> None:
+            length = int(self.headers.get("Content-Length") or 0)
+            self.rfile.read(length)
+            body = b"<html><body>not the service</body></html>"
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        do_GET = do_PUT = do_POST = _page  # noqa: N815 (http.server names them so)
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}"
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+def test_replay_and_report_say_when_the_answer_is_not_json(
+    tmp_path: Path, html_server: str
+) -> None:
+    """A server that answers HTML (not the service) is named as such, with no traceback."""
+    from simulator.dataset import write_dataset
+    from simulator.scenario import Scenario
+
+    sc = Scenario(model="quarter-car", n_events=2, seed=1, spans_m=(20.0, 20.0), baseline_events=1)
+    write_dataset(sc, tmp_path / "data", tmp_path / "answer", workers=1)
+    err = _refused(
+        _run("replay", str(tmp_path / "data"), "--url", html_server, "--token", "x", timeout=60)
+    )
+    assert "not JSON (is --url the scourwatch service?)" in err and "Traceback" not in err
+    out = tmp_path / "r.html"
+    err = _refused(
+        _run("report", "--url", html_server, "--bridge", "b1", "--token", "x", str(out), timeout=60)
+    )
+    assert "not JSON (is --url the scourwatch service?)" in err and "Traceback" not in err
+    assert not out.exists()
+    err = _refused(
+        _run("report", "--url", html_server + "/v1", "--bridge", "b1", str(out), timeout=60)
+    )
+    assert "must be the service's root" in err
+    err = _refused(
+        _run(
+            "report",
+            "--url",
+            html_server,
+            "--bridge",
+            "b1",
+            "--batch-sizes",
+            "7",
+            str(out),
+            timeout=60,
+        )
+    )
+    assert "--batch-sizes is for a dataset only" in err

@@ -327,7 +327,7 @@ BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
     ({"spans_m": [1e308, 1e308], "pier_positions_m": [1e308]}, "spans_m"),  # sum overflows
     ({"length_m": 130.0}, "length_m"),
     ({"length_m": 110.0}, "length_m"),
-    ({"f_min_hz": 5.0, "f_max_hz": 4.0}, "f_max_hz"),
+    ({"f_min_hz": 5.0, "f_max_hz": 4.0}, "f_min_hz"),
     ({"engine_options": {"no_such_setting": 1}}, "engine_options.no_such_setting"),
     ({"batch_sizes": [5, 5]}, "batch_sizes"),
     ({"colour": "red"}, "colour"),
@@ -385,6 +385,12 @@ BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
     ({"target_arl_trains": 1e308}, "target_arl_trains"),
     ({"engine_options": {"position_step_m": 1e-6}}, "engine_options.position_step_m"),
     ({"engine_options": {"record_step_m": 1e-6}}, "engine_options.record_step_m"),
+    # coarse steps: 1e308 was a 201 and then a 500 (an overflow) on every event; 1e300 asked
+    # every event for 10^300 samples
+    ({"engine_options": {"record_step_m": 1e308}}, "engine_options.record_step_m"),
+    ({"engine_options": {"record_step_m": 1e300}}, "engine_options.record_step_m"),
+    ({"engine_options": {"position_step_m": 1e300}}, "engine_options.position_step_m"),
+    ({"engine_options": {"record_step_m": 5.01}}, "engine_options.record_step_m"),
     (
         {"engine_options": {"calibration_replicates": 10**8}},
         "engine_options.calibration_replicates",
@@ -475,6 +481,14 @@ async def test_numbers_of_the_right_type_are_accepted(api: Api) -> None:
     assert r.json()["engine_config"]["ewma_lambda"] == 1
 
 
+async def test_a_single_frequency_band_is_accepted(api: Api) -> None:
+    """f_min_hz = f_max_hz is one CWT frequency, which the engine accepts (the schema refused
+    it with f_min_hz and f_max_hz given, and accepted it with f_min_hz alone at 15 Hz)."""
+    for band in ({"f_min_hz": 10.0, "f_max_hz": 10.0}, {"f_min_hz": 15.0}):
+        r = await api.client.put("/v1/bridges/b3", json={**_bridge(), **band}, headers=api.auth())
+        assert r.status_code in (200, 201), r.text
+
+
 async def test_alarm_actions_refuse_nul(api: Api) -> None:
     """The ack body is validated before the alarm is looked up (no alarm needed)."""
     for body in ({"by": "in\x00spector"}, {"comment": "ok\x00"}):
@@ -495,3 +509,61 @@ async def test_other_bodies_have_their_own_limit(api_factory: Callable[..., Any]
     big = {**_bridge(), "name": "x" * 150, "spans_m": [1.0] * 190, "pier_positions_m": []}
     r = await api.client.put("/v1/bridges/b9", json=big, headers=api.auth())
     await _expect_problem(api, r, 413, None, before)
+
+
+async def test_other_bodies_chunked_over_the_limit_are_413(api_factory: Callable[..., Any]) -> None:
+    """Without a Content-Length the body is streamed: over the limit it is a 413 on every JSON
+    route, as with a declared length (FastAPI turned the middleware's refusal into a 400)."""
+    api: Api = await api_factory(max_other_bytes=1_000)
+    failures = []
+    for method, path, body in JSON_BODY_ROUTES:
+        data = json.dumps({**body, "comment": "x" * 2_000}).encode()
+
+        async def chunks(data: bytes = data) -> AsyncIterator[bytes]:
+            for i in range(0, len(data), 300):
+                yield data[i : i + 300]
+
+        before = api.stored_state()
+        r = await api.client.request(
+            method,
+            path,
+            content=chunks(),
+            headers={**api.auth(), "Content-Type": "application/json"},
+        )
+        try:
+            await _expect_problem(api, r, 413, None, before)
+        except AssertionError as exc:
+            failures.append(f"{method} {path}: {exc}")
+    assert failures == []
+    # a chunked body within the limit still reaches the route
+    data = json.dumps(JSON_BODY_ROUTES[0][2]).encode()
+
+    async def small() -> AsyncIterator[bytes]:
+        for i in range(0, len(data), 50):
+            yield data[i : i + 50]
+
+    r = await api.client.put(
+        "/v1/bridges/b2",
+        content=small(),
+        headers={**api.auth(), "Content-Type": "application/json"},
+    )
+    assert r.status_code == 201, r.text
+
+
+async def test_a_bridge_named_events_has_the_ordinary_limit(
+    api_factory: Callable[..., Any],
+) -> None:
+    """The event limit is for POST …/{id}/events and …/events:bulk only: PUT of a bridge whose
+    id is ``events`` (or ``events:bulk``) was read under the 128 MiB event limit."""
+    api: Api = await api_factory(max_other_bytes=1_000)
+    big = {**_bridge(), "name": "x" * 150, "spans_m": [1.0] * 190, "pier_positions_m": []}
+    for bridge_id in ("events", "events:bulk"):
+        before = api.stored_state()
+        r = await api.client.put(f"/v1/bridges/{bridge_id}", json=big, headers=api.auth())
+        await _expect_problem(api, r, 413, None, before)
+    r = await api.client.put("/v1/bridges/events", json=_bridge(), headers=api.auth())
+    assert r.status_code == 201, r.text
+    r = await api.client.post(
+        "/v1/bridges/events/events", json=make_event(1), headers=api.auth("ingest")
+    )
+    assert r.status_code == 201, r.text
