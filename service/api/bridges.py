@@ -223,16 +223,29 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
     )
 
 
-def _refuse_stranding(session: Session, bridge: Bridge, processed: int) -> None:
+def _refuse_stranding(
+    session: Session, bridge: Bridge, after_sequence: int, processed: int
+) -> None:
     """Refuse (409, rolling the registration back) new settings under which the engine would
-    refuse an event already stored and not yet processed: accepted events are never lost to
-    a re-registration."""
+    refuse an event already stored that it has yet to process, or to process again:
+    accepted events are never lost to a re-registration.
+
+    ``after_sequence``: the events the engine keeps (``processed_through_sequence``, or 0 when
+    the new settings make it rebuild from the first event, as a new ``bridge_start_m`` while
+    the baseline is collecting does); ``processed``: ``processed_through_sequence``.
+    Sequences already skipped as lost stay skipped.
+    """
     needs = ingest.EngineNeeds.of(
         bridge, established=repository.baseline_end(session=session, bridge_id=bridge.id)
     )
+    lost = set(
+        repository.lost_sequence_numbers(session=session, bridge_id=bridge.id, after=after_sequence)
+    )
     for row in repository.pending_event_metadata(
-        session=session, bridge_id=bridge.id, after_sequence=processed
+        session=session, bridge_id=bridge.id, after_sequence=after_sequence
     ):
+        if int(row.sequence) in lost:
+            continue
         refusal = ingest.stored_event_refusal(
             sequence=int(row.sequence),
             sample_rate_hz=float(row.sample_rate_hz),
@@ -243,10 +256,15 @@ def _refuse_stranding(session: Session, bridge: Bridge, processed: int) -> None:
         )
         if refusal is not None:
             field, why = refusal
+            state = (
+                "processed, and to be processed again from the first event with these settings"
+                if row.sequence <= processed
+                else "not processed yet"
+            )
             raise ConflictError(
                 f"bridge '{bridge.id}': with these settings the engine would refuse the stored "
-                f"event '{row.event_id}' (sequence {row.sequence}, not processed yet): {field}: "
-                f"{why}; keep settings that suit the stored events, or register a new bridge id",
+                f"event '{row.event_id}' (sequence {row.sequence}, {state}): {field}: {why}; "
+                "keep settings that suit the stored events, or register a new bridge id",
                 errors=[{"field": "body", "message": f"stored event {row.sequence}: {field}"}],
             )
 
@@ -310,6 +328,17 @@ def _put_bridge(
         return _register(db, bridge_id, body, config)
 
 
+def _same_engine(stored: dict[str, Any], given: dict[str, Any]) -> bool:
+    """Whether two registrations' engine settings are the same once the defaults are filled
+    in (a default spelled out changes nothing)."""
+
+    def effective(values: dict[str, Any]) -> EngineConfig:
+        kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+        return EngineConfig(**kwargs)  # type: ignore[arg-type] # both validated when given
+
+    return stored == given or effective(stored) == effective(given)
+
+
 def _register(
     db: Database, bridge_id: str, body: BridgeIn, config: dict[str, Any]
 ) -> tuple[BridgeOut, bool]:
@@ -320,16 +349,20 @@ def _register(
         # may land between the checks below and this registration's commit
         proc = repository.get_processing(session=session, bridge_id=bridge_id, for_update=True)
         existing = repository.get_bridge(session=session, bridge_id=bridge_id)
-        changed = False
+        changed = start_changed = False
         if existing is not None:
+            # a new bridge_start_m (only while collecting) replays the processed events too
+            start_changed = existing.bridge_start_m != body.bridge_start_m
             started = (proc.processed_through_sequence if proc else 0) > 0
             same_but_start = (
                 list(existing.spans_m) == list(body.spans_m)
                 and list(existing.pier_positions_m) == list(body.pier_positions_m)
                 and existing.length_m == body.bridge_length_m()
-                and dict(existing.engine_config) == config
+                and _same_engine(dict(existing.engine_config), config)
             )
-            changed = not same_but_start or existing.bridge_start_m != body.bridge_start_m
+            if _same_engine(dict(existing.engine_config), config):
+                config = dict(existing.engine_config)  # e.g. defaults spelled out: kept as is
+            changed = not same_but_start or start_changed
             # nothing derived depends on bridge_start_m before the baseline is complete, so it
             # may still change then (e.g. to resume processing halted by a start beyond the
             # records); everything else is fixed once processing has started
@@ -354,7 +387,8 @@ def _register(
             bridge_start_m=body.bridge_start_m,
         )
         if changed and existing is not None:
-            _refuse_stranding(session, bridge, proc.processed_through_sequence if proc else 0)
+            processed = proc.processed_through_sequence if proc is not None else 0
+            _refuse_stranding(session, bridge, 0 if start_changed else processed, processed)
         if changed and proc is not None and proc.last_error is not None:
             proc.last_error = None  # a new registration: processing resumes
             proc.updated_at = repository.utcnow()

@@ -119,6 +119,15 @@ async def test_processing_gives_the_engine_results_on_stored_samples(api: Api) -
     changed = {**BRIDGE, "batch_sizes": [5, 20]}
     r = await api.client.put("/v1/bridges/b1", json=changed, headers=api.auth())
     assert r.status_code == 409
+    # ... but spelling out defaults changes nothing: 200, the stored settings kept as they were
+    stored_config = status["engine_config"]
+    spelled = {**BRIDGE, "f_max_hz": 15.0, "indicator": "improved", "name": "renamed",
+               "engine_options": {**BRIDGE["engine_options"], "ewma_lambda": 0.2}}  # fmt: skip
+    r = await api.client.put("/v1/bridges/b1", json=spelled, headers=api.auth())
+    assert r.status_code == 200, r.text
+    assert r.json()["engine_config"] == stored_config and r.json()["name"] == "renamed"
+    after = (await api.client.get("/v1/bridges/b1", headers=api.auth("read"))).json()
+    assert after["processed_through_sequence"] == 20 and after["last_error"] is None
 
 
 async def test_gap_holds_later_events_until_it_arrives(api: Api) -> None:

@@ -67,3 +67,47 @@ async def test_settings_that_suit_the_stored_events_are_taken(api: Api) -> None:
     )
     assert r.status_code == 200, r.text
     assert r.json()["name"] == "renamed" and r.json()["engine_config"]["f_max_hz"] == 12.0
+
+
+async def test_a_new_bridge_start_may_not_strand_processed_baseline_events(api: Api) -> None:
+    """While the baseline collects, ``bridge_start_m`` may change, and the engine then
+    processes every stored event again: a change under which it would refuse one already
+    processed (here: given start -> estimated start, which needs margins either side of the
+    bridge that a 125 m record lacks) is a 409, and processing goes on as before."""
+    bridge = {**SMALL, "bridge_start_m": 0.0}
+    r = await api.client.put("/v1/bridges/c1", json=bridge, headers=api.auth())
+    assert r.status_code == 201, r.text
+    event = make_event(1, bridge_id="c1")
+    n = int(125.0 / 30.0 * 400.0)  # 125 m at 30 m/s: enough for the given start's 120 m
+    event["accel_m_s2"] = event["accel_m_s2"][:n]
+    r = await api.client.post("/v1/bridges/c1/events", json=event, headers=api.auth("ingest"))
+    assert r.status_code == 201, r.text
+    api.process("c1")
+    before = await api.status("c1")
+    assert before["processed_through_sequence"] == 1 and before["last_error"] is None
+    stored = api.stored_state()
+    r = await api.client.put(
+        "/v1/bridges/c1", json={**bridge, "bridge_start_m": None}, headers=api.auth()
+    )
+    assert r.status_code == 409, r.text
+    detail = r.json()["detail"]
+    assert "stored event 'c1-000001' (sequence 1, processed, and to be processed again" in detail
+    assert "accel_m_s2:" in detail
+    assert await api.status("c1") == before
+    assert api.stored_state() == stored
+    # another given start suits the stored event: taken, and the baseline completes
+    r = await api.client.put(
+        "/v1/bridges/c1", json={**bridge, "bridge_start_m": 2.0}, headers=api.auth()
+    )
+    assert r.status_code == 200, r.text
+    for seq in (2, 3, 4):
+        r = await api.client.post(
+            "/v1/bridges/c1/events",
+            json=make_event(seq, bridge_id="c1"),
+            headers=api.auth("ingest"),
+        )
+        assert r.status_code == 201, r.text
+    api.process("c1")
+    status = await api.status("c1")
+    assert status["processed_through_sequence"] == 4 and status["last_error"] is None
+    assert status["lost_sequences"] == []
