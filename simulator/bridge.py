@@ -29,6 +29,9 @@ from simulator.errors import ScenarioError
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
+#: most beam elements of one bridge model (a 5 km viaduct at the 1 m element)
+MAX_BRIDGE_ELEMENTS = 5000
+
 
 @dataclass(frozen=True)
 class BridgeParams:
@@ -78,6 +81,15 @@ class BridgeParams:
             raise ScenarioError("spans_m", "every span length must be > 0 m")
         if not 0 <= self.damping_ratio < 1:
             raise ScenarioError("damping_ratio", "must be in [0, 1)")
+        elements = sum(s / self.element_length_m for s in self.spans_m)
+        if not elements <= MAX_BRIDGE_ELEMENTS:
+            raise ScenarioError(
+                "spans_m",
+                f"the bridge ({self.length_m:g} m) would be {elements:.3g} beam elements of "
+                f"{self.element_length_m:g} m; at most {MAX_BRIDGE_ELEMENTS} (the FE model and "
+                "its eigen-solve grow faster than the bridge: 200 spans of 20 m take 8 s, 1000 "
+                "take minutes)",
+            )
 
     @property
     def length_m(self) -> float:

@@ -398,3 +398,15 @@ def test_a_jitter_that_pushes_the_line_off_the_profile_is_named() -> None:
     )
     _no_traceback(result)
     assert "trigger_jitter_s (--jitter-s): the approach" in result.output, result.output
+
+
+@pytest.mark.parametrize(
+    "extra", [["--span-length-m", "1e200"], ["--spans", "100000"], ["--spans", "251"]]
+)
+def test_modes_refuses_a_bridge_too_big_to_solve(extra: list[str]) -> None:
+    """These ran for minutes (or overflowed) before: the model is capped at 5000 elements."""
+    result = runner.invoke(app, ["modes", *extra, "--n-modes", "2"])
+    _no_traceback(result)
+    assert result.exit_code == 2, result.output
+    assert "spans_m (--spans/--span-length-m)" in result.output
+    assert "at most 5000" in result.output
