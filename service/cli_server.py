@@ -849,6 +849,10 @@ def db_upgrade(
 ) -> None:
     """Apply migrations (SQLite and PostgreSQL)."""
     url = _db_url(db)
+    if not migrate.is_known_revision(revision):
+        # before connecting: SQLite would create an empty file for a migration never applied
+        known = ", ".join(migrate.known_revisions())
+        _fail(f"unknown revision {revision!r}; the known revisions are {known} (or head, base)")
     _ensure_parent(url)
     _migrate(url, revision, direction="upgrade")
     typer.echo(f"database {_redact(url)} at revision {_current_revision(url)}")

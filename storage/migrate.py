@@ -8,6 +8,8 @@ from alembic import command
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
+from alembic.script.revision import RevisionError
+from alembic.util import CommandError
 
 from storage.db import make_engine
 
@@ -39,6 +41,29 @@ def known_revisions() -> list[str]:
     """Every migration revision, oldest first."""
     script = ScriptDirectory.from_config(alembic_config("sqlite://"))
     return [str(r.revision) for r in reversed(list(script.walk_revisions()))]
+
+
+def is_known_revision(revision: str) -> bool:
+    """Whether ``revision`` names a revision of these migrations (``head``, ``base``, an id or
+    a unique prefix of one, or a relative step such as ``+1`` or ``head-1``), checked without
+    any database."""
+    if revision in ("head", "heads", "base"):
+        return True
+    script = ScriptDirectory.from_config(alembic_config("sqlite://"))
+    relative = revision.lstrip("+-")
+    if relative.isdigit() and revision[:1] in "+-":
+        return True
+    for sep in ("+", "-"):
+        anchor, found, step = revision.rpartition(sep)
+        if found and anchor and step.isdigit():
+            revision = anchor
+            break
+    if revision in ("head", "heads", "base"):
+        return True
+    try:
+        return bool(script.get_revisions(revision))
+    except (RevisionError, CommandError):  # unknown, or a prefix of several
+        return False
 
 
 def current_revision(url: str) -> str | None:

@@ -151,9 +151,23 @@ def test_serve_follows_scourwatch_auto_upgrade(tmp_path: Path) -> None:
 def test_unknown_revisions_are_named_with_the_known_ones(database_url: str) -> None:
     known = ", ".join(migrate.known_revisions())
     assert known.startswith("0001, 0002")
+    migrate.upgrade(database_url)  # downgrade needs a database (upgrade no longer makes one)
     for args in (("db", "upgrade", "--revision", "9999"), ("db", "downgrade", "9999")):
         err = _refused(_run(*args, "--db", database_url))
         assert f"unknown revision '9999'; the known revisions are {known}" in err
+
+
+def test_an_unknown_revision_creates_no_sqlite_file(tmp_path: Path) -> None:
+    """The refused upgrade left an empty file behind, which later commands then took for a
+    database at revision none instead of saying there is none at that path."""
+    target = tmp_path / "sub" / "new.db"
+    err = _refused(_run("db", "upgrade", "--revision", "9999", "--db", f"sqlite:///{target}"))
+    assert "unknown revision '9999'" in err
+    assert not target.exists()
+    err = _refused(_run("db", "current", "--db", f"sqlite:///{target}"))
+    assert "no SQLite database" in err, err
+    assert _run("db", "upgrade", "--revision", "0001", "--db", f"sqlite:///{target}").returncode == 0
+    assert target.exists()
 
 
 def test_db_check_on_an_older_schema_says_to_upgrade(database_url: str) -> None:
