@@ -166,7 +166,9 @@ def test_an_unknown_revision_creates_no_sqlite_file(tmp_path: Path) -> None:
     assert not target.exists()
     err = _refused(_run("db", "current", "--db", f"sqlite:///{target}"))
     assert "no SQLite database" in err, err
-    assert _run("db", "upgrade", "--revision", "0001", "--db", f"sqlite:///{target}").returncode == 0
+    assert (
+        _run("db", "upgrade", "--revision", "0001", "--db", f"sqlite:///{target}").returncode == 0
+    )
     assert target.exists()
 
 
