@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from service.dataset import iter_events, read_manifest
+from service.detection.errors import DetectionInputError
 from service.detection.pipeline import (
     AlarmChange,
     BridgeGeometry,
@@ -135,7 +136,13 @@ def analyze_events(
     engine = Engine(geometry, config)
     collector = ResultCollector()
     for ev in events:
-        collector.add(engine.process(event_input(ev)))
+        try:
+            collector.add(engine.process(event_input(ev)))
+        except DetectionInputError as exc:  # say which event (the same type and field)
+            raise type(exc)(
+                f"event sequence {ev.get('sequence')} ({ev.get('event_id')!r}): {exc}",
+                field=exc.field,
+            ) from exc
         if progress is not None:
             progress(1)
 

@@ -73,7 +73,15 @@ def analyze(
     ] = None,
 ) -> None:
     """Run the scour detection pipeline over a dataset directory (bridge ends, S.I., alarms)."""
-    from service.analysis import analyze_dataset, config_from_manifest, plot_analysis, read_answer
+    from service.analysis import (
+        analyze_dataset,
+        config_from_manifest,
+        geometry_from_manifest,
+        plot_analysis,
+        read_answer,
+    )
+    from service.detection.errors import BaselineError
+    from service.detection.pipeline import validate_config, validate_resources
 
     if plot is not None:
         # before the analysis, which may take minutes
@@ -92,6 +100,17 @@ def analyze(
                 raise typer.Exit(2)
             overrides["indicator"] = indicator
         config = config_from_manifest(manifest, **overrides)
+        try:  # the manifest's settings, named as such before any event is read
+            validate_config(config)
+            validate_resources(geometry_from_manifest(manifest), config)
+        except DetectionInputError as exc:
+            geometry_fields = ("length_m", "spans_m", "pier_positions_m")
+            where = f"bridge.{exc.field}" if exc.field in geometry_fields else exc.field
+            typer.echo(
+                f"error: bad dataset: {dataset_dir / 'manifest.json'}, field '{where}': {exc}",
+                err=True,
+            )
+            raise typer.Exit(2) from exc
         if answer_dir is not None and not (answer_dir / "answer.json").is_file():
             typer.echo(f"error: {answer_dir / 'answer.json'}: answer file is missing", err=True)
             raise typer.Exit(2)
@@ -115,6 +134,8 @@ def analyze(
                 f"field 'bridge.bridge_start_m': {exc}",
                 err=True,
             )
+        elif isinstance(exc, BaselineError):
+            typer.echo(f"error: {exc} (field '{exc.field}')", err=True)
         else:
             typer.echo(f"error: unusable event (field '{exc.field}'): {exc}", err=True)
         raise typer.Exit(2) from exc

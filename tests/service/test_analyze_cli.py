@@ -142,6 +142,44 @@ def test_bad_manifest_field(small_dataset: tuple[Path, Path], tmp_path: Path) ->
     assert "baseline_events" in result.output
 
 
+def test_a_baseline_the_engine_cannot_use_is_named_as_the_manifest_s(
+    small_dataset: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """baseline_events 2 is a valid manifest (the first two events are healthy) but too few
+    for the engine: it was reported as an "unusable event"."""
+    data, _ = small_dataset
+    bad = tmp_path / "two"
+    bad.mkdir()
+    m = json.loads((data / "manifest.json").read_text())
+    m["baseline_events"] = 2
+    (bad / "manifest.json").write_text(json.dumps(m))
+    shutil.copy(data / "events.jsonl.gz", bad / "events.jsonl.gz")
+    result = CliRunner().invoke(build_app(), ["analyze", str(bad), "--quiet"])
+    assert result.exit_code == 2, result.output
+    assert f"error: bad dataset: {bad / 'manifest.json'}, field 'baseline_events'" in result.stderr
+    assert "unusable event" not in result.stderr
+
+
+def test_an_event_the_engine_refuses_is_named_by_its_sequence(
+    small_dataset: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """A record sampled below the engine's least rate passes the dataset reader (any positive
+    rate is valid there) and is refused by the engine: the message names that event."""
+    data, _ = small_dataset
+    bad = tmp_path / "slow"
+    bad.mkdir()
+    shutil.copy(data / "manifest.json", bad / "manifest.json")
+    with gzip.open(data / "events.jsonl.gz", "rt") as fh:
+        events = [json.loads(fh.readline()) for _ in range(3)]
+    events[1]["sample_rate_hz"] = 50.0
+    with gzip.open(bad / "events.jsonl.gz", "wt") as fh:
+        fh.writelines(json.dumps(e) + "\n" for e in events)
+    result = CliRunner().invoke(build_app(), ["analyze", str(bad), "--quiet"])
+    assert result.exit_code == 2, result.output
+    assert "error: unusable event (field 'sample_rate_hz'): event sequence 2" in result.stderr
+    assert repr(events[1]["event_id"]) in result.stderr
+
+
 def _with_bridge_start(data: Path, out: Path, start_text: str) -> Path:
     """A copy of the dataset whose manifest says ``"bridge_start_m": <start_text>`` (raw JSON
     text, so that NaN and strings can be written)."""
