@@ -634,7 +634,7 @@ def replay_command(
     concurrency: Annotated[int, typer.Option(min=1, help="Requests in flight.")] = 2,
     batch: Annotated[int, typer.Option(min=1, help="Events per bulk request.")] = 50,
     retry_for: Annotated[
-        float, typer.Option(help="Keep retrying network errors/5xx this long. [s]")
+        float, typer.Option(min=0.0, help="Keep retrying network errors/5xx this long. [s]")
     ] = 300.0,
     quiet: Annotated[
         bool, typer.Option("--quiet", help="No progress bar and no summary (errors only).")

@@ -332,3 +332,12 @@ def test_replay_and_report_say_when_the_answer_is_not_json(
         )
     )
     assert "--batch-sizes is for a dataset only" in err
+
+
+@pytest.mark.parametrize("value", ["-1", "nan"])
+def test_replay_refuses_a_negative_retry_time(tmp_path: Path, value: str) -> None:
+    result = CliRunner().invoke(
+        cli_app, ["replay", str(tmp_path), "--retry-for", value, "--token", "x"]
+    )
+    assert result.exit_code == 2, result.output
+    assert "--retry-for" in result.output
