@@ -144,7 +144,10 @@ class Scenario:
         if not self.trigger_jitter_s >= 0:
             raise ScenarioError("trigger_jitter_s", "must be >= 0 s")
         if not _ID_RE.fullmatch(self.bridge_id) or len(self.bridge_id) > 64:
-            raise ScenarioError("bridge_id", "use [A-Za-z0-9._-], beginning with a letter or digit, at most 64 characters")
+            raise ScenarioError(
+                "bridge_id",
+                "use [A-Za-z0-9._-], beginning with a letter or digit, at most 64 characters",
+            )
         if self.substeps < 1:
             raise ScenarioError("substeps", "must be >= 1")
         self._check_integration_step()
