@@ -136,6 +136,13 @@ def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
 def _open_events(d: Path) -> tuple[IO[str], str]:
     gz = d / "events.jsonl.gz"
     plain = d / "events.jsonl"
+    if gz.is_file() and plain.is_file():
+        # e.g. one unpacked beside the other and then edited: which is the dataset is not ours
+        # to guess
+        raise DatasetError(
+            "both events.jsonl.gz and events.jsonl exist; keep the one that is the dataset",
+            file=str(plain),
+        )
     if gz.is_file():
         return gzip.open(gz, "rt", encoding="utf-8"), str(gz)
     if plain.is_file():

@@ -62,3 +62,15 @@ def test_a_repeated_event_id_is_refused(tmp_path: Path) -> None:
         list(iter_events(tmp_path))
     assert (info.value.field, info.value.line) == ("event_id", 3)
     assert "'b1-000002'" in str(info.value) and "line 2" in str(info.value)
+
+
+def test_both_event_files_are_refused(tmp_path: Path) -> None:
+    """A directory holding events.jsonl.gz and events.jsonl is ambiguous: the .gz was used
+    without a word, whatever the plain file held."""
+    import gzip
+
+    d = _write(tmp_path, ["2026-01-01T06:00:00Z", "2026-01-01T06:00:01Z"])  # events.jsonl
+    assert len(list(iter_events(d))) == 2
+    (d / "events.jsonl.gz").write_bytes(gzip.compress((d / "events.jsonl").read_bytes()))
+    with pytest.raises(DatasetError, match="both events.jsonl.gz and events.jsonl exist"):
+        list(iter_events(d))
