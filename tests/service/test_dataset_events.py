@@ -72,5 +72,5 @@ def test_both_event_files_are_refused(tmp_path: Path) -> None:
     d = _write(tmp_path, ["2026-01-01T06:00:00Z", "2026-01-01T06:00:01Z"])  # events.jsonl
     assert len(list(iter_events(d))) == 2
     (d / "events.jsonl.gz").write_bytes(gzip.compress((d / "events.jsonl").read_bytes()))
-    with pytest.raises(DatasetError, match="both events.jsonl.gz and events.jsonl exist"):
+    with pytest.raises(DatasetError, match=r"both events\.jsonl\.gz and events\.jsonl exist"):
         list(iter_events(d))
