@@ -211,6 +211,10 @@ def _log_failure(request: Request, what: str, error: str) -> None:
     )
 
 
+#: FastAPI's 400 detail for a body its JSON parser raised on (other than a syntax error)
+_FASTAPI_BODY_PARSE_ERROR = "There was an error parsing the body"
+
+
 def install_handlers(app: FastAPI) -> None:
     """Map every error to problem details, in one place."""
 
@@ -244,6 +248,18 @@ def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         title, slug = _STATUS_SLUGS.get(exc.status_code, ("Error", "error"))
+        if exc.status_code == 400 and exc.detail == _FASTAPI_BODY_PARSE_ERROR:
+            # JSON that the parser refuses beyond its syntax (an integer of more than 4300
+            # digits, nesting deeper than the recursion limit): named as the body's fault
+            return problem(
+                status=400,
+                title="Bad Request",
+                detail="the body is not valid JSON, or beyond the parser's limits (an integer "
+                "of more than 4300 digits, nesting deeper than about 1000 levels)",
+                instance=request.url.path,
+                slug="bad-request",
+                errors=[{"field": "body", "message": "malformed JSON"}],
+            )
         return problem(
             status=exc.status_code,
             title=title,

@@ -567,3 +567,33 @@ async def test_a_bridge_named_events_has_the_ordinary_limit(
         "/v1/bridges/events/events", json=make_event(1), headers=api.auth("ingest")
     )
     assert r.status_code == 201, r.text
+
+
+async def test_json_beyond_the_parser_s_limits_names_the_body(seeded: Api) -> None:
+    """Valid JSON that Python's parser refuses (an integer of 5000 digits, 5000 nested lists)
+    was a bare 400 without ``errors`` on the routes FastAPI parses."""
+    huge_int = (
+        b'{"name": "x", "spans_m": [20], "pier_positions_m": [], "baseline_events": '
+        + (b"9" * 5000)
+        + b"}"
+    )
+    deep = b'{"by": ' + b"[" * 5000 + b"]" * 5000 + b"}"
+    failures = []
+    for method, path, body in (
+        ("PUT", "/v1/bridges/b2", huge_int),
+        ("POST", "/v1/bridges/b1/score", huge_int),
+        ("POST", "/v1/alarms/1/ack", deep),
+        ("PUT", "/v1/bridges/b2", deep),
+    ):
+        before = seeded.stored_state()
+        r = await seeded.client.request(
+            method,
+            path,
+            content=body,
+            headers={**seeded.auth(), "Content-Type": "application/json"},
+        )
+        try:
+            await _expect_problem(seeded, r, 400, "body", before)
+        except AssertionError as exc:
+            failures.append(f"{method} {path}: {exc}")
+    assert failures == []
