@@ -332,11 +332,17 @@ def _same_engine(stored: dict[str, Any], given: dict[str, Any]) -> bool:
     """Whether two registrations' engine settings are the same once the defaults are filled
     in (a default spelled out changes nothing)."""
 
-    def effective(values: dict[str, Any]) -> EngineConfig:
+    def effective(values: dict[str, Any]) -> EngineConfig | None:
         kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
-        return EngineConfig(**kwargs)  # type: ignore[arg-type] # both validated when given
+        try:
+            return EngineConfig(**kwargs)  # type: ignore[arg-type]
+        except TypeError:  # a stored setting this release does not know
+            return None
 
-    return stored == given or effective(stored) == effective(given)
+    if stored == given:
+        return True
+    before = effective(stored)
+    return before is not None and before == effective(given)
 
 
 def _register(
