@@ -223,15 +223,21 @@ def location_rows(
 
 
 def location_from_scores(
-    z: NDArray[np.float64], positions_m: NDArray[np.float64], rows: NDArray[np.bool_]
+    z: NDArray[np.float64],
+    positions_m: NDArray[np.float64],
+    rows: NDArray[np.bool_],
+    *,
+    profile: NDArray[np.float64] | None = None,
 ) -> float:
     """The improved indicator's location [m]: the median over the selected rows of the
     position where each row's z² peaks, when at least one cell of those rows reaches
     ``LOCATION_MIN_Z2`` (a 5 σ change); else the argmax of ``T_x`` over all rows (the change,
-    if any, is only in the long rows)."""
+    if any, is only in the long rows). ``profile``, when given, must be
+    ``profile_from_scores(z)`` (the caller has it already)."""
     short_z2 = z[rows] ** 2
     if not short_z2.size or float(short_z2.max()) < LOCATION_MIN_Z2:
-        return float(positions_m[int(np.argmax(profile_from_scores(z)))])
+        t = profile_from_scores(z) if profile is None else profile
+        return float(positions_m[int(np.argmax(t))])
     return float(np.median(positions_m[np.argmax(short_z2, axis=1)]))
 
 

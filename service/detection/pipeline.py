@@ -907,7 +907,7 @@ class Engine:
                 ),
                 "improved": (
                     float(t_imp.max()),
-                    location_from_scores(z_map, self._positions_m, rows),
+                    location_from_scores(z_map, self._positions_m, rows, profile=t_imp),
                 ),
             }
             for ind, (si, loc) in located.items():

@@ -296,6 +296,8 @@ class MorletFilterBank:
             response = np.sqrt(scales[rows, np.newaxis]) * np.exp(
                 -(math.pi**2) * self.f_b * (u - self.f_c) ** 2
             )
+            # single precision (see moduli_at): computed in float64, rounded once
+            response = response.astype(np.float32)
             groups.append(_Group(rows=rows, nfft=nfft, response=response))
         plan = (q, pad_w, n_w, groups)
         if len(self._cache) > 64:
@@ -374,10 +376,14 @@ class MorletFilterBank:
         idx = (
             np.minimum(np.floor(pos).astype(np.intp), hi - 1) if hi > lo else np.full(pos.shape, lo)
         )
-        frac = pos - idx
+        frac32 = (pos - idx).astype(np.float32)
         out = np.empty((self.frequencies_hz.size, pos.size))
+        # The filtering runs in single precision (complex64): a third of the float64 time on
+        # 2 cores, and a relative error near 1e-7 of each row's maximum, far below the
+        # decimation's 1e-3 and the float32 the ring buffer stores anyway (docs/algorithms.md §1).
+        x_w32 = x_w.astype(np.float32)
         for g in groups:
-            xf = scipy.fft.fft(x_w, g.nfft)
+            xf = scipy.fft.fft(x_w32, g.nfft)
             # in place on the temporary product: the same arithmetic, no copy (a third of the
             # CWT's time)
             w = scipy.fft.ifft(g.response * xf[np.newaxis, :], axis=-1, overwrite_x=True)[
@@ -386,10 +392,12 @@ class MorletFilterBank:
             if hi > lo:
                 # Interpolate the demodulated coefficient W·exp(-2πi f t): between two samples
                 # it only turns by the constant angle 2π f / fs_w, and it is far smoother than W.
-                turn = np.exp(-2j * np.pi * self.frequencies_hz[g.rows] / fs_w)[:, np.newaxis]
+                turn = np.exp(-2j * np.pi * self.frequencies_hz[g.rows] / fs_w).astype(
+                    np.complex64
+                )[:, np.newaxis]
                 w0 = w[:, idx - lo]
                 w1 = w[:, idx - lo + 1] * turn
-                out[g.rows] = np.abs(w0 * (1.0 - frac) + w1 * frac)
+                out[g.rows] = np.abs(w0 * (1.0 - frac32) + w1 * frac32)
             else:
                 out[g.rows] = np.abs(w[:, idx - lo])
         return out
