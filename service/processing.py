@@ -301,7 +301,9 @@ class Processor:
     checkpoint_every_events : int
         Engine snapshot interval. [events]
     gap_timeout_s : float
-        How long a missing sequence may hold later events back. [s]
+        How long a missing sequence may hold later events back [s], counted from the later
+        event's arrival or from this processor's start, whichever is later: time the service
+        was down, when nothing could be delivered, does not count.
     lease_s : float
         Processing lease duration. [s]
     on_processed : callable, optional
@@ -325,6 +327,9 @@ class Processor:
         self.chunk_events = chunk_events
         self.checkpoint_every_events = checkpoint_every_events
         self.gap_timeout_s = gap_timeout_s
+        # the gap clock starts no earlier than this: after an outage, clients still retrying
+        # the events in flight get the whole timeout to deliver them
+        self.started_at = repository.utcnow()
         self.lease_s = lease_s
         self.owner = lease_owner(uuid.uuid4().hex[:12])
         self._on_processed = on_processed
@@ -490,7 +495,8 @@ class Processor:
             if not run:
                 if waiting_since is None or next_stored is None:
                     break  # nothing beyond: all done
-                age = (repository.utcnow() - waiting_since).total_seconds()
+                since = max(waiting_since, self.started_at)  # downtime does not count
+                age = (repository.utcnow() - since).total_seconds()
                 if age < self.gap_timeout_s:
                     break  # hold later events back
                 # the whole gap below the next stored event timed out together: declare it
@@ -763,10 +769,13 @@ class Processor:
 
     @staticmethod
     def _relocate(session: Any, bridge: Bridge, a: OpenAlarm) -> None:
-        """An active alarm's location follows the batches since it was raised (no feed change:
-        the feed's snapshots keep the location each change reported)."""
+        """An open, active alarm's location follows the batches since it was raised (no feed
+        change: the feed's snapshots keep the location each change reported). A resolved one
+        keeps the location it was resolved on: that is what a person inspected."""
         alarm = _episode(session, bridge, a)
         if alarm is None or alarm.engine_state != "active" or alarm.location_m == a.location_m:
+            return
+        if alarm.status == "resolved":
             return
         _locate(alarm, bridge, a.location_m, a.nearest_pier_m)
 
@@ -820,8 +829,10 @@ class Processor:
             alarm = found
             alarm.engine_state = "cleared"
             alarm.cleared_at_sequence = change.sequence
-            # the robust location over the whole episode (as ``scourwatch analyze`` reports)
-            _locate(alarm, bridge, change.location_m, change.nearest_pier_m)
+            # the robust location over the whole episode (as ``scourwatch analyze`` reports),
+            # unless a person resolved the alarm on the location it had then
+            if alarm.status != "resolved":
+                _locate(alarm, bridge, change.location_m, change.nearest_pier_m)
             session.flush()
         return (
             alarm,

@@ -78,6 +78,42 @@ async def _post_bulk(api: Api, sequences: list[int]) -> None:
     assert r.status_code == 200 and r.json()["stored"] == len(sequences), r.text
 
 
+async def test_time_the_service_was_down_does_not_count_towards_the_gap_timeout(
+    api_factory: Callable[..., Any],
+) -> None:
+    """An outage longer than the gap timeout (the bug hunt's case): events 6 … 8 were in
+    flight when the service died, 9 was stored. The restarted service (a new processor) gives
+    the clients still retrying the whole timeout from its start, instead of declaring the
+    hole lost at its first sweep; a processor that was up all along times it out as before."""
+    from service.processing import Processor
+
+    api: Api = await api_factory(gap_timeout_s=0.3)
+    await api.client.put("/v1/bridges/b1", json=BRIDGE, headers=api.auth())
+    await _post_bulk(api, [1, 2, 3, 4, 5, 9])
+    await asyncio.sleep(0.5)  # the outage: longer than the timeout since 9 arrived
+    restarted = Processor(api.app.state.processor.db, gap_timeout_s=0.3)
+    result = restarted.process_bridge("b1")
+    assert (result.processed, result.lost) == (5, 0)  # 6 … 8 still awaited
+    await _post_bulk(api, [6, 7])  # the retries land within the timeout
+    await asyncio.sleep(0.4)  # 8 never comes
+    result = restarted.process_bridge("b1")
+    assert (result.processed, result.lost) == (3, 1), result  # 6, 7, 9 processed; 8 lost
+    status = await api.status("b1")
+    assert [x["sequence"] for x in status["lost_sequences"]] == [8]
+    assert status["processed_through_sequence"] == 9
+
+
+async def test_a_processor_that_stayed_up_times_the_gap_out(
+    api_factory: Callable[..., Any],
+) -> None:
+    api: Api = await api_factory(gap_timeout_s=0.3)
+    await api.client.put("/v1/bridges/b1", json=BRIDGE, headers=api.auth())
+    await _post_bulk(api, [1, 2, 3, 4, 5, 9])
+    await asyncio.sleep(0.5)
+    result = api.process()  # the app's processor, started before event 9 arrived
+    assert (result.processed, result.lost) == (6, 3)
+
+
 async def test_a_long_gap_is_declared_lost_in_one_transaction(
     api_factory: Callable[..., Any], caplog: pytest.LogCaptureFixture
 ) -> None:
