@@ -435,16 +435,24 @@ def _require_current(url: str, *, auto_upgrade: bool = False) -> None:
         _fail(str(exc))
 
 
-def _migrate(url: str, revision: str, *, direction: str) -> None:
-    """``migrate.upgrade`` or ``downgrade`` with messages for unknown revisions and failures."""
+def _migrate(url: str, revision: str, *, direction: str, discard_data: bool = False) -> None:
+    """``migrate.upgrade`` or ``downgrade`` with messages for unknown revisions, data a
+    downgrade would delete, and failures."""
     too_new = migrate.too_new_message(_current_revision(url))  # reachable?
     if too_new is not None:
         _fail(too_new)
-    step = migrate.upgrade if direction == "upgrade" else migrate.downgrade
     known = ", ".join(migrate.known_revisions())
     try:
         with _database_errors(url, doing=f"db {direction} {revision}"):
-            step(url, revision)
+            if direction == "upgrade":
+                migrate.upgrade(url, revision)
+            else:
+                migrate.downgrade(url, revision, discard_data=discard_data)
+    except migrate.DataLossError as exc:
+        _fail(
+            f"db downgrade {revision} would delete {'; and '.join(exc.losses)}. Nothing was "
+            "changed: back the database up first, then pass --discard-data to go ahead"
+        )
     except CommandError as exc:
         if "Can't locate revision" in str(exc):
             _fail(f"unknown revision {revision!r}; the known revisions are {known} (or head, base)")
@@ -860,13 +868,23 @@ def db_upgrade(
 
 @db_app.command("downgrade")
 def db_downgrade(
-    revision: Annotated[str, typer.Argument(help="Target revision (e.g. base).")],
+    revision: Annotated[
+        str, typer.Argument(help="Target revision (e.g. 0001; base drops every table).")
+    ],
     db: DbOption = None,
+    discard_data: Annotated[
+        bool,
+        typer.Option(
+            "--discard-data",
+            help="Go ahead although the downgrade deletes stored data (refused otherwise).",
+        ),
+    ] = False,
 ) -> None:
-    """Revert migrations."""
+    """Revert migrations. A downgrade that would delete stored data (every table for base;
+    the given bridge starts for 0001) is refused unless --discard-data."""
     url = _db_url(db)
     _require_existing(url)
-    _migrate(url, revision, direction="downgrade")
+    _migrate(url, revision, direction="downgrade", discard_data=discard_data)
     typer.echo(f"database {_redact(url)} at revision {_current_revision(url)}")
 
 

@@ -83,8 +83,83 @@ def upgrade(url: str, revision: str = "head") -> None:
     command.upgrade(alembic_config(url), revision)
 
 
-def downgrade(url: str, revision: str) -> None:
-    """Migrate the database at ``url`` down to ``revision``."""
+class DataLossError(RuntimeError):
+    """A downgrade would delete stored data, and was not told to (``discard_data``)."""
+
+    def __init__(self, losses: list[str]) -> None:
+        super().__init__("; ".join(losses))
+        self.losses = losses
+
+
+def reverted_revisions(url: str, revision: str) -> list[str]:
+    """The revisions a downgrade of the database at ``url`` to ``revision`` would revert,
+    newest first (alembic's own plan; empty when there is nothing to revert)."""
+    current = current_revision(url)
+    if current is None:
+        return []
+    script = ScriptDirectory.from_config(alembic_config(url))
+    # the same plan ``command.downgrade`` follows (it resolves base, ids, -N, head-N)
+    steps = script._downgrade_revs(revision, current)
+    return [str(step.revision.revision) for step in steps]
+
+
+def downgrade_losses(url: str, revision: str) -> list[str]:
+    """What a downgrade to ``revision`` would delete, one phrase per kind of row (empty: it
+    deletes nothing stored)."""
+    reverted = reverted_revisions(url, revision)
+    if not reverted:
+        return []
+    losses: list[str] = []
+    engine = make_engine(url, write=False)
+    try:
+        with engine.connect() as conn:
+            if "0001" in reverted:  # drops every table
+                counts = {
+                    label: int(conn.exec_driver_sql(f"SELECT count(*) FROM {table}").scalar() or 0)
+                    for table, label in (
+                        ("bridges", "bridges"),
+                        ("events", "events"),
+                        ("alarms", "alarms"),
+                        ("api_tokens", "API tokens"),
+                    )
+                }
+                held = [f"{n} {label}" for label, n in counts.items() if n]
+                if held:
+                    losses.append("every table, with " + ", ".join(held))
+            elif "0002" in reverted:  # drops bridges.bridge_start_m
+                ids = [
+                    str(r[0])
+                    for r in conn.exec_driver_sql(
+                        "SELECT id FROM bridges WHERE bridge_start_m IS NOT NULL ORDER BY id"
+                    )
+                ]
+                if ids:
+                    more = f" and {len(ids) - 5} more" if len(ids) > 5 else ""
+                    shown = ", ".join(ids[:5]) + more
+                    losses.append(
+                        f"the given bridge_start_m of {len(ids)} bridge(s) ({shown}): their "
+                        "baselines and results were computed with it, and once a baseline is "
+                        "established a bridge cannot be registered with it again"
+                    )
+            conn.rollback()
+    finally:
+        engine.dispose()
+    return losses
+
+
+def downgrade(url: str, revision: str, *, discard_data: bool = False) -> None:
+    """Migrate the database at ``url`` down to ``revision``.
+
+    Raises
+    ------
+    DataLossError
+        When the downgrade would delete stored data (:func:`downgrade_losses`) and
+        ``discard_data`` is false; nothing is changed then.
+    """
+    if not discard_data:
+        losses = downgrade_losses(url, revision)
+        if losses:
+            raise DataLossError(losses)
     command.downgrade(alembic_config(url), revision)
 
 

@@ -157,6 +157,22 @@ def test_unknown_revisions_are_named_with_the_known_ones(database_url: str) -> N
         assert f"unknown revision '9999'; the known revisions are {known}" in err
 
 
+def test_a_downgrade_that_would_delete_data_is_refused_until_told(database_url: str) -> None:
+    """`db downgrade base` dropped every table and exited 0 (the bug hunt's case): with data
+    it now stops with exit 2, says what would go and how to go ahead, and changes nothing."""
+    migrate.upgrade(database_url)
+    assert _run("token", "create", "--role", "read", "--db", database_url).returncode == 0
+    err = _refused_in_process("db", "downgrade", "base", "--db", database_url)
+    assert "db downgrade base would delete every table, with 1 API tokens" in err, err
+    assert "Nothing was changed" in err and "--discard-data" in err
+    assert migrate.current_revision(database_url) == migrate.head_revision()
+    result = CliRunner().invoke(
+        cli_app, ["db", "downgrade", "base", "--discard-data", "--db", database_url]
+    )
+    assert result.exit_code == 0, result.output
+    assert migrate.current_revision(database_url) is None
+
+
 def test_an_unknown_revision_creates_no_sqlite_file(tmp_path: Path) -> None:
     """The refused upgrade left an empty file behind, which later commands then took for a
     database at revision none instead of saying there is none at that path."""

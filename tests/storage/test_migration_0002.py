@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import datetime as dt
 
+import pytest
 import sqlalchemy as sa
 
 from storage import migrate
@@ -129,9 +130,43 @@ def test_upgrade_from_0001_keeps_rows_and_adds_a_null_bridge_start(database_url:
     finally:
         db.dispose()
 
+    # back: the given start would be lost, so the downgrade is refused and changes nothing
+    # (also spelt -1 and head-1), unless told to discard it
+    for target in ("0001", "-1", "head-1"):
+        with pytest.raises(migrate.DataLossError, match=r"bridge_start_m of 1 bridge\(s\) \(b1\)"):
+            migrate.downgrade(database_url, target)
+    assert migrate.current_revision(database_url) == "0002"
+    assert _rows(database_url)[0][0]["bridge_start_m"] == 61.5
     # and back: the column goes, the bridge, its processing row and its event stay
-    migrate.downgrade(database_url, "0001")
+    migrate.downgrade(database_url, "0001", discard_data=True)
     assert migrate.current_revision(database_url) == "0001"
     again, n_events, n_proc, columns = _rows(database_url)
     assert "bridge_start_m" not in columns
     assert (len(again), n_events, n_proc) == (1, 1, 1)
+
+
+def test_a_downgrade_without_given_starts_loses_nothing_and_goes_ahead(database_url: str) -> None:
+    """Bridges that estimate their ends (NULL start) lose nothing when the column goes."""
+    migrate.upgrade(database_url, "0001")
+    _fill_0001(database_url)
+    migrate.upgrade(database_url)
+    assert migrate.downgrade_losses(database_url, "0001") == []
+    migrate.downgrade(database_url, "0001")
+    assert migrate.current_revision(database_url) == "0001"
+    assert _rows(database_url)[1] == 1
+
+
+def test_a_downgrade_to_base_with_data_is_refused_unless_discarded(database_url: str) -> None:
+    """``base`` drops every table: with rows in them it is refused (nothing changed) and names
+    what it would delete; ``discard_data`` goes ahead. An empty schema goes down freely
+    (tests/storage/test_storage.py)."""
+    migrate.upgrade(database_url, "0001")
+    _fill_0001(database_url)
+    migrate.upgrade(database_url)
+    for target in ("base", "-2"):
+        with pytest.raises(migrate.DataLossError, match="every table, with 1 bridges, 1 events"):
+            migrate.downgrade(database_url, target)
+    assert migrate.current_revision(database_url) == "0002"
+    assert _rows(database_url)[1] == 1
+    migrate.downgrade(database_url, "base", discard_data=True)
+    assert migrate.current_revision(database_url) is None
