@@ -294,10 +294,16 @@ def _too_short(
 ) -> str | None:
     """Why a record of ``n`` samples at ``fs`` [Hz] and ``v`` [m/s] is too short for the
     bridge's engine, or None."""
-    if needs.established is not None and sequence > needs.established[0]:
+    known_end = needs.established
+    given = needs.geometry.bridge_start_m
+    if known_end is None and given is not None and needs.config is not None:
+        # a given start: the bridge end is known from the registration, and every record
+        # after the baseline's must reach it (those of the baseline: below)
+        known_end = (needs.config.baseline_events, given + needs.geometry.total_length_m)
+    if known_end is not None and sequence > known_end[0]:
         # after the baseline the engine maps every record onto the established bridge: it
         # refuses one that stops short of the bridge end (Engine._validate, the same test)
-        end_m = needs.established[1]
+        end_m = known_end[1]
         if record_length_m(n_samples=n, sample_rate_hz=fs, speed_m_s=v) >= end_m:
             return None
 
@@ -310,10 +316,14 @@ def _too_short(
         while needed - 1 > n and reaches(needed - 1):  # float rounding: the least count
             needed -= 1
         covered_m = record_length_m(n_samples=n, sample_rate_hz=fs, speed_m_s=v)
+        why = (
+            f"its baseline was established at sequence {needs.established[0]}"
+            if needs.established is not None
+            else f"bridge_start_m {given:g} m as registered"
+        )
         return (
             f"{n} samples at {fs:g} Hz and {v:g} m/s cover {covered_m:.2f} m; the bridge ends "
-            f"{end_m:.2f} m from the recording start (its baseline was established at sequence "
-            f"{needs.established[0]}): at least {needed} samples"
+            f"{end_m:.2f} m from the recording start ({why}): at least {needed} samples"
         )
     if needs.config is None:  # settings the engine refuses: the bridge's length at least
         needed = math.ceil(bridge.length_m / v * fs)
@@ -340,7 +350,8 @@ def _too_short(
         needed += 1
     covered_m = baseline_coverage_m(n_samples=n, sample_rate_hz=fs, speed_m_s=v, config=config)
     why = (
-        f"the bridge's {needs.geometry.total_length_m:g} m"
+        f"the bridge given at {needs.geometry.bridge_start_m:g} m and "
+        f"{needs.geometry.total_length_m:g} m long, as registered"
         if needs.geometry.bridge_start_m is not None
         else f"the bridge's {needs.geometry.total_length_m:g} m, {MIN_OUTSIDE_M:g} m on either "
         "side to estimate its ends and the wavelet's edge zone at either record end"

@@ -491,13 +491,13 @@ def minimum_record_length_m(
     With the bridge ends to estimate (no ``bridge_start_m``): the bridge, the margins of the
     box fit (:data:`bridge_ends.MIN_OUTSIDE_M` either side) and the edge zones of the shortest
     wavelet (:func:`bridge_ends.min_record_length_m`). With a given ``bridge_start_m`` the
-    bridge's length: whether the records reach ``bridge_start_m + length`` is the
-    registration's question, answered when the baseline completes. ``config`` must pass
-    :func:`validate_config`.
+    bridge end, ``bridge_start_m + length`` from the recording start: a baseline that does
+    not reach it cannot be formed (:class:`BaselineError` naming ``bridge_start_m``).
+    ``config`` must pass :func:`validate_config`.
     """
     length = geometry.total_length_m
     if geometry.bridge_start_m is not None:
-        return length
+        return geometry.bridge_start_m + length
     frequencies_hz = frequency_grid_hz(
         f_min_hz=config.f_min_hz, f_max_hz=config.f_max_hz, f_step_hz=config.f_step_hz
     )

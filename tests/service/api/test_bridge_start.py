@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from api_support import BRIDGE, Api
+from api_support import BRIDGE, Api, make_event
 from sqlalchemy import text
 
 from storage import repository
@@ -138,10 +138,23 @@ async def test_start_beyond_the_records_halts_then_resumes(api_factory: Any) -> 
     # small chunks and checkpoints: the halted pass starts from a checkpoint made with the
     # refused start, which the resumed processing must not restore
     api: Api = await api_factory(process_chunk_events=5, checkpoint_every_events=5)
-    # 200 m + 120 m lies beyond the 240 m records
+    # 200 m + 120 m lies beyond the 240 m records: ingest refuses them for that start
     far = {**BRIDGE, "bridge_start_m": 200.0}
     assert (await api.client.put("/v1/bridges/h", json=far, headers=api.auth())).status_code == 201
+    r = await api.client.post(
+        "/v1/bridges/h/events:bulk",
+        json=[make_event(i, bridge_id="h") for i in (1, 12)],
+        headers=api.auth("ingest"),
+    )
+    assert [x["status"] for x in r.json()["results"]] == [422, 422], r.text
+    assert all("320" in x["errors"][0]["message"] for x in r.json()["results"]), r.text
+    # records stored before the start was (as an older release let a registration strand
+    # them): the baseline cannot be formed with it
+    est = {**BRIDGE}
+    assert (await api.client.put("/v1/bridges/h", json=est, headers=api.auth())).status_code == 200
     await api.post_events("h", range(1, 16))
+    with api.db.write() as session:
+        session.execute(text("UPDATE bridges SET bridge_start_m = 200.0 WHERE id = 'h'"))
     stored = _events(api, "h")
     result = api.process("h")
     assert result.halted is not None and "bridge_start_m" in result.halted
@@ -152,8 +165,11 @@ async def test_start_beyond_the_records_halts_then_resumes(api_factory: Any) -> 
     assert status["last_error"] == result.halted
     assert "sequence 10" in status["last_error"] and "320.0 m" in status["last_error"]
     assert status["events_stored"] == 15 and _events(api, "h") == stored
-    # halted: another pass does nothing, an event posted meanwhile is stored and waits
-    await api.post_events("h", range(16, 17))
+    # halted: another pass does nothing; an event posted meanwhile is refused for that start
+    r = await api.client.post(
+        "/v1/bridges/h/events", json=make_event(16, bridge_id="h"), headers=api.auth("ingest")
+    )
+    assert r.status_code == 422 and "320" in r.text, r.text
     again = api.process("h")
     assert (again.processed, again.lost, again.halted) == (0, 0, None)
     assert (await api.status("h"))["processed_through_sequence"] == 9
@@ -164,6 +180,7 @@ async def test_start_beyond_the_records_halts_then_resumes(api_factory: Any) -> 
     r = await api.client.put("/v1/bridges/h", json=GIVEN, headers=api.auth())
     assert r.status_code == 200, r.text
     assert r.json()["last_error"] is None
+    await api.post_events("h", range(16, 17))  # accepted for the start the records cover
     api.process("h")
     status = await api.status("h")
     assert status["processed_through_sequence"] == 16 and status["lost_sequences"] == []

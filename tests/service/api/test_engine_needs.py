@@ -80,16 +80,28 @@ async def test_records_too_short_for_the_bridge_ends_are_refused(api: Api) -> No
     assert status["baseline_state"] == "established"
 
 
-async def test_a_given_bridge_start_needs_only_the_bridge_length(api: Api) -> None:
+async def test_a_given_bridge_start_needs_records_that_reach_the_bridge_end(api: Api) -> None:
+    """Given at 5 m, the bridge ends 125 m from the recording start: every record must reach
+    that (it used to be the bridge's 120 m only, and a baseline record between the two halted
+    processing when the baseline was formed), the least stated count is accepted."""
     r = await api.client.put(
         "/v1/bridges/g", json={**BRIDGE, "bridge_start_m": 5.0}, headers=api.auth()
     )
     assert r.status_code == 201, r.text
     message = await _refused(api, "g", _cut(make_event(1, bridge_id="g"), 1600), "accel_m_s2")
-    assert "needs 120.00 m" in message, message
-    ok = _cut(make_event(1, bridge_id="g"), 1602)
-    r = await api.client.post("/v1/bridges/g/events", json=ok, headers=api.auth("ingest"))
-    assert r.status_code == 201, r.text
+    assert "needs 125.00 m" in message and "given at 5 m" in message, message
+    least = _least_samples(message)
+    await _refused(api, "g", _cut(make_event(1, bridge_id="g"), least - 1), "accel_m_s2")
+    # after the baseline's sequences: the engine's own test (the record's length)
+    later = await _refused(api, "g", _cut(make_event(11, bridge_id="g"), 1600), "accel_m_s2")
+    assert "the bridge ends 125.00 m" in later and "bridge_start_m 5 m" in later, later
+    events = [_cut(make_event(i, bridge_id="g"), least) for i in range(1, 12)]
+    r = await api.client.post("/v1/bridges/g/events:bulk", json=events, headers=api.auth("ingest"))
+    assert r.status_code == 200 and r.json()["stored"] == 11, r.text
+    api.process("g")
+    status = await api.status("g")
+    assert status["last_error"] is None and status["lost_sequences"] == []
+    assert status["processed_through_sequence"] == 11
 
 
 async def test_a_baseline_that_cannot_be_formed_halts_with_the_reason(api: Api) -> None:
@@ -155,3 +167,24 @@ async def test_after_the_baseline_records_must_reach_its_bridge_end(
     status = await api.status("e")
     assert status["processed_through_sequence"] == 11 and status["lost_sequences"] == []
     assert status["last_error"] is None
+
+
+async def test_a_start_the_stored_records_do_not_reach_past_is_refused(api: Api) -> None:
+    """Records of 165 m (enough for an estimated start) are stored while the baseline
+    collects; re-registering with a start of 60 m (bridge end 180 m) would halt the baseline,
+    so it is a 409 naming a stored event, and the registration stays as it was; 40 m (end
+    160 m) is accepted."""
+    events = [_cut(make_event(i), 2200) for i in range(1, 6)]
+    r = await api.client.post("/v1/bridges/b1/events:bulk", json=events, headers=api.auth("ingest"))
+    assert r.status_code == 200 and r.json()["stored"] == 5, r.text
+    before = api.stored_state()
+    r = await api.client.put(
+        "/v1/bridges/b1", json={**BRIDGE, "bridge_start_m": 60.0}, headers=api.auth()
+    )
+    assert r.status_code == 409, r.text
+    assert "b1-000001" in r.text and "180" in r.text, r.text
+    assert api.stored_state() == before
+    r = await api.client.put(
+        "/v1/bridges/b1", json={**BRIDGE, "bridge_start_m": 40.0}, headers=api.auth()
+    )
+    assert r.status_code == 200, r.text
