@@ -63,7 +63,7 @@ REQUEST_REJECTION_REASONS = {
 #: ``state`` of ``scourwatch_alarms`` (the alarm's ``status``; open = firing + acknowledged)
 ALARM_STATES = ("firing", "acknowledged", "resolved")
 #: ``kind`` of ``scourwatch_alarm_changes_total`` (the feed's ``change``)
-ALARM_CHANGE_KINDS = ("raised", "cleared", "acknowledged", "resolved")
+ALARM_CHANGE_KINDS = ("raised", "cleared", "relocated", "acknowledged", "resolved")
 
 
 def field_label(field_path: str | None) -> str:

@@ -701,8 +701,7 @@ class Processor:
             # meanwhile is read, not overwritten), the feed counter last, as ack and resolve
             # take them: the two never wait for each other in opposite orders (a deadlock)
             stored = [self._store_change(session, bridge, c, e, prov_id) for c, e in changes]
-            for a in open_alarms:
-                self._relocate(session, bridge, a)
+            stored.extend(self._relocate(session, bridge, a, last) for a in open_alarms)
             notes: list[AlarmNote] = []
             feed = [x for x in stored if x is not None]
             if feed:
@@ -768,16 +767,36 @@ class Processor:
         )
 
     @staticmethod
-    def _relocate(session: Any, bridge: Bridge, a: OpenAlarm) -> None:
-        """An open, active alarm's location follows the batches since it was raised (no feed
-        change: the feed's snapshots keep the location each change reported). A resolved one
-        keeps the location it was resolved on: that is what a person inspected."""
+    def _relocate(
+        session: Any, bridge: Bridge, a: OpenAlarm, sequence: int
+    ) -> tuple[Alarm, dict[str, Any], AlarmNote] | None:
+        """An open, active alarm's location follows the batches since it was raised. When it
+        comes to name another pier, that is a ``relocated`` change of the feed (returned as
+        ``_store_change`` returns one; ``sequence``: the last event processed); a move that
+        keeps the pier is not (the feed's snapshots keep the location each change reported).
+        A resolved alarm keeps the location it was resolved on: that is what a person
+        inspected."""
         alarm = _episode(session, bridge, a)
         if alarm is None or alarm.engine_state != "active" or alarm.location_m == a.location_m:
-            return
+            return None
         if alarm.status == "resolved":
-            return
+            return None
+        moved_pier = a.nearest_pier_m is not None and alarm.nearest_pier_m != a.nearest_pier_m
         _locate(alarm, bridge, a.location_m, a.nearest_pier_m)
+        if not moved_pier:
+            return None
+        session.flush()
+        note = AlarmNote(
+            kind="relocated",
+            alarm_id=int(alarm.id),
+            sequence=int(sequence),
+            batch_size=int(alarm.batch_size),
+            indicator=str(alarm.indicator),
+            chart=str(alarm.chart),
+            location_m=float(alarm.location_m),
+            nearest_pier_m=alarm.nearest_pier_m,
+        )
+        return alarm, alarm_document(alarm), note
 
     @staticmethod
     def _store_change(

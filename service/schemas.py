@@ -578,7 +578,7 @@ class AlarmChangeOut(BaseModel):
     """One entry of the alarm feed."""
 
     cursor: int
-    change: Literal["raised", "cleared", "acknowledged", "resolved"]
+    change: Literal["raised", "cleared", "relocated", "acknowledged", "resolved"]
     at: str
     sequence: int | None
     bridge_id: str

@@ -230,7 +230,7 @@
     const source = new EventSource("/v1/alarms/stream?" + params.toString());
     source.onopen = () => { live.textContent = "● live"; live.classList.add("on"); };
     source.onerror = () => { live.textContent = "○ reconnecting"; live.classList.remove("on"); };
-    for (const kind of ["raised", "cleared", "acknowledged", "resolved"]) {
+    for (const kind of ["raised", "cleared", "relocated", "acknowledged", "resolved"]) {
       source.addEventListener(kind, ev => {
         const change = JSON.parse(ev.data);
         upsertAlarm(change.alarm, kind === "raised");

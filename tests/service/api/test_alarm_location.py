@@ -4,6 +4,7 @@ name another pier, as if that pier had been inspected)."""
 
 from __future__ import annotations
 
+import itertools
 from typing import Any
 
 import anyio.to_thread
@@ -72,6 +73,16 @@ async def test_a_resolved_alarm_keeps_its_location_while_an_open_one_follows(api
     still_open = await _alarm(api, open_id)
     assert still_open["engine_state"] == "active" and still_open["status"] == "firing"
     assert still_open["nearest_pier_m"] == 40.0  # the open alarm follows the change
+    # and says so in the feed (a pager following it learns the pier to inspect now); the
+    # resolved one does not
+    r = await api.client.get("/v1/alarms?limit=1000", headers=api.auth("read"))
+    moves = [c for c in r.json()["changes"] if c["change"] == "relocated"]
+    assert {c["alarm"]["id"] for c in moves} == {open_id}, moves
+    assert moves[-1]["alarm"]["nearest_pier_m"] == 40.0
+    assert moves[-1]["alarm"]["annotations"]["inspect"].startswith("the pier at 40 m first")
+    assert all(41 <= c["sequence"] <= 120 for c in moves)
+    piers = [c["alarm"]["nearest_pier_m"] for c in moves]
+    assert all(a != b for a, b in itertools.pairwise(piers)), piers  # only moves
     assert resolved["engine_state"] == "active"  # its chart is still out of control
     assert _where(resolved) == at_resolve  # but what was resolved stays as it was
     assert resolved["resolved_by"] == "diver"
