@@ -7,7 +7,7 @@ PYTEST_ARGS ?=
 ## pytest-xdist: one worker per core; tests/conftest.py groups and orders the work
 XDIST ?= -n auto --dist loadgroup --no-loadscope-reorder
 
-.PHONY: all install demo test test-fast bench lint experiments clean browser
+.PHONY: all install demo test test-fast bench lint experiments false-alarms clean browser
 
 all: test
 
@@ -62,3 +62,7 @@ clean:
 ## Regenerate docs/results.md and its figures from seeded simulations.
 experiments: $(STAMP)
 	$(PY) -m experiments.run --output docs/results.md
+
+## The false-alarm rate on a 10,000-train healthy run (docs/false-alarms.md; ~30 min cold).
+false-alarms: $(STAMP)
+	$(PY) -m experiments.false_alarms --output docs/false-alarms.md
