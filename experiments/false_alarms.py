@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import platform
 import time
 from pathlib import Path
 from typing import Any
+
+from scipy import stats
 
 from experiments import datasets as ds
 from service.analysis import analyze_events, geometry_from_manifest
@@ -30,14 +31,6 @@ from service.dataset import iter_events, read_manifest
 from service.detection.pipeline import EngineConfig
 
 TARGET_ARL_TRAINS = EngineConfig().target_arl_trains
-
-
-def _poisson_tail(k: int, mean: float) -> float:
-    """P(X >= k) for X ~ Poisson(mean)."""
-    if k <= 0:
-        return 1.0
-    below = sum(math.exp(-mean) * mean**j / math.factorial(j) for j in range(k))
-    return max(0.0, 1.0 - below)
 
 
 def run(n_events: int) -> tuple[list[str], dict[str, Any]]:
@@ -93,7 +86,7 @@ def run(n_events: int) -> tuple[list[str], dict[str, Any]]:
         where = ", ".join(
             f"{a['chart']} {a['batch_size']}: {a['raised_at_sequence']}" for a in alarms
         )
-        p = _poisson_tail(len(alarms), mean)
+        p = float(stats.poisson.sf(len(alarms) - 1, mean))  # P(count >= this)
         rows.append(f"| {ind} | {len(alarms)} | {where or '–'} | {p:.2f} |")
         summary[ind] = [
             (a["chart"], a["batch_size"], a["raised_at_sequence"], a["cleared_at_sequence"])

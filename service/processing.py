@@ -207,6 +207,21 @@ class AlarmNote:
     location_m: float
     nearest_pier_m: float | None
 
+    @classmethod
+    def of(cls, kind: str, alarm: Alarm, sequence: int) -> AlarmNote:
+        """The note of a change of kind ``kind`` at event ``sequence`` to the stored ``alarm``
+        (as it is after the change)."""
+        return cls(
+            kind=kind,
+            alarm_id=int(alarm.id),
+            sequence=int(sequence),
+            batch_size=int(alarm.batch_size),
+            indicator=str(alarm.indicator),
+            chart=str(alarm.chart),
+            location_m=float(alarm.location_m),
+            nearest_pier_m=alarm.nearest_pier_m,
+        )
+
 
 @dataclass(frozen=True)
 class ChunkReport:
@@ -786,17 +801,7 @@ class Processor:
         if not moved_pier:
             return None
         session.flush()
-        note = AlarmNote(
-            kind="relocated",
-            alarm_id=int(alarm.id),
-            sequence=int(sequence),
-            batch_size=int(alarm.batch_size),
-            indicator=str(alarm.indicator),
-            chart=str(alarm.chart),
-            location_m=float(alarm.location_m),
-            nearest_pier_m=alarm.nearest_pier_m,
-        )
-        return alarm, alarm_document(alarm), note
+        return alarm, alarm_document(alarm), AlarmNote.of("relocated", alarm, sequence)
 
     @staticmethod
     def _store_change(
@@ -853,20 +858,7 @@ class Processor:
             if alarm.status != "resolved":
                 _locate(alarm, bridge, change.location_m, change.nearest_pier_m)
             session.flush()
-        return (
-            alarm,
-            alarm_document(alarm),
-            AlarmNote(
-                kind=str(change.kind),
-                alarm_id=int(alarm.id),
-                sequence=int(change.sequence),
-                batch_size=int(change.batch_size),
-                indicator=str(change.indicator),
-                chart=str(change.chart),
-                location_m=float(alarm.location_m),
-                nearest_pier_m=alarm.nearest_pier_m,
-            ),
-        )
+        return alarm, alarm_document(alarm), AlarmNote.of(str(change.kind), alarm, change.sequence)
 
 
 def _summary(bridge: Bridge, location_m: float, nearest_pier_m: float | None) -> str:

@@ -212,7 +212,9 @@ def cwt_moduli_exact(
 class _Group:
     rows: NDArray[np.intp]
     nfft: int
-    response: NDArray[np.float64]  # (n_rows, nfft) real analytic Morlet response
+    response: NDArray[np.float32]  # (n_rows, nfft) real analytic Morlet response
+    #: (n_rows, 1) exp(-2πi f / fs_w): the turn of each row's coefficient per working sample
+    turn: NDArray[np.complex64]
 
 
 @dataclass
@@ -298,7 +300,8 @@ class MorletFilterBank:
             )
             # single precision (see moduli_at): computed in float64, rounded once
             response = response.astype(np.float32)
-            groups.append(_Group(rows=rows, nfft=nfft, response=response))
+            turn = np.exp(-2j * np.pi * self.frequencies_hz[rows] / fs_w).astype(np.complex64)
+            groups.append(_Group(rows=rows, nfft=nfft, response=response, turn=turn[:, None]))
         plan = (q, pad_w, n_w, groups)
         if len(self._cache) > 64:
             self._cache.clear()
@@ -392,11 +395,8 @@ class MorletFilterBank:
             if hi > lo:
                 # Interpolate the demodulated coefficient W·exp(-2πi f t): between two samples
                 # it only turns by the constant angle 2π f / fs_w, and it is far smoother than W.
-                turn = np.exp(-2j * np.pi * self.frequencies_hz[g.rows] / fs_w).astype(
-                    np.complex64
-                )[:, np.newaxis]
                 w0 = w[:, idx - lo]
-                w1 = w[:, idx - lo + 1] * turn
+                w1 = w[:, idx - lo + 1] * g.turn
                 out[g.rows] = np.abs(w0 * (1.0 - frac32) + w1 * frac32)
             else:
                 out[g.rows] = np.abs(w[:, idx - lo])

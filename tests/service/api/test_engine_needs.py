@@ -62,6 +62,21 @@ def _least_samples(message: str) -> int:
     return int(message.rsplit("at least ", 1)[1].split()[0])
 
 
+async def _stored_and_processed(api: Api, bridge_id: str, n_samples: int) -> dict[str, Any]:
+    """Events 1 … 11 cut to ``n_samples`` are all stored and processed, none lost; the
+    bridge's status after."""
+    events = [_cut(make_event(i, bridge_id=bridge_id), n_samples) for i in range(1, 12)]
+    r = await api.client.post(
+        f"/v1/bridges/{bridge_id}/events:bulk", json=events, headers=api.auth("ingest")
+    )
+    assert r.status_code == 200 and r.json()["stored"] == 11, r.text
+    api.process(bridge_id)
+    status = await api.status(bridge_id)
+    assert status["last_error"] is None and status["lost_sequences"] == []
+    assert status["processed_through_sequence"] == 11
+    return status
+
+
 async def test_records_too_short_for_the_bridge_ends_are_refused(api: Api) -> None:
     # 1600 samples at 400 Hz and 30 m/s: the bridge's 120 m / 30 m/s x 400 Hz, all the ingest
     # checked, but only 119.75 m of record: the engine cannot place the bridge in it
@@ -70,13 +85,7 @@ async def test_records_too_short_for_the_bridge_ends_are_refused(api: Api) -> No
     least = _least_samples(message)
     await _refused(api, "b1", _cut(make_event(1), least - 1), "accel_m_s2")
     # records of exactly the stated minimum are stored and make a baseline
-    events = [_cut(make_event(i), least) for i in range(1, 12)]
-    r = await api.client.post("/v1/bridges/b1/events:bulk", json=events, headers=api.auth("ingest"))
-    assert r.status_code == 200 and r.json()["stored"] == 11, r.text
-    api.process("b1")
-    status = await api.status("b1")
-    assert status["last_error"] is None and status["lost_sequences"] == []
-    assert status["processed_through_sequence"] == 11
+    status = await _stored_and_processed(api, "b1", least)
     assert status["baseline_state"] == "established"
 
 
@@ -95,13 +104,7 @@ async def test_a_given_bridge_start_needs_records_that_reach_the_bridge_end(api:
     # after the baseline's sequences: the engine's own test (the record's length)
     later = await _refused(api, "g", _cut(make_event(11, bridge_id="g"), 1600), "accel_m_s2")
     assert "the bridge ends 125.00 m" in later and "bridge_start_m 5 m" in later, later
-    events = [_cut(make_event(i, bridge_id="g"), least) for i in range(1, 12)]
-    r = await api.client.post("/v1/bridges/g/events:bulk", json=events, headers=api.auth("ingest"))
-    assert r.status_code == 200 and r.json()["stored"] == 11, r.text
-    api.process("g")
-    status = await api.status("g")
-    assert status["last_error"] is None and status["lost_sequences"] == []
-    assert status["processed_through_sequence"] == 11
+    await _stored_and_processed(api, "g", least)
 
 
 async def test_a_baseline_that_cannot_be_formed_halts_with_the_reason(api: Api) -> None:
