@@ -1,12 +1,26 @@
-"""Control-chart arithmetic against Monte Carlo and known normal quantiles."""
+"""Control-chart arithmetic against Monte Carlo, known normal quantiles and the indicators'
+definitions."""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import pytest
 
-from service.detection.control_chart import ewma_arl, ewma_limit_factor, upcrossing_limit
+from service.detection.control_chart import (
+    bootstrap_streams,
+    draw_baseline,
+    ewma_arl,
+    ewma_limit_factor,
+    upcrossing_limit,
+)
+from service.detection.indicator import (
+    Z2_CLIP,
+    fit_speed_model,
+    improved_scores,
+    speed_features,
+)
 
 
 def test_ewma_arl_matches_monte_carlo() -> None:
@@ -43,3 +57,71 @@ def test_upcrossing_limit_on_white_noise_is_near_the_normal_quantile() -> None:
     # iid N(0,1): the rate of upcrossings of u is ≈ P(X > u) = 1e-5 at u = 4.26; a log-linear
     # tail fit is conservative for the Gaussian tail, so the limit is a little higher.
     assert 4.0 < limit < 5.5, (limit, fit)
+
+
+def test_the_bootstrap_streams_are_the_indicators_of_their_resampled_batches() -> None:
+    """The vectorised float32 bootstrap against the definitions, batch by batch: each
+    replicate's baseline fits its own speed model and mean, and the stream's trains are scored
+    against them as the engine scores a batch (Eqs. 9-11 and the improved z map), also those
+    faster or slower than any train the replicate's baseline drew."""
+    rng = np.random.default_rng(11)
+    n_pool, shape = 30, (3, 4)
+    speeds = np.linspace(18.0, 34.0, n_pool)
+    u = (speeds - 26.0) / 4.0
+    pool = (
+        1.0 + 0.3 * u[:, None, None] + 0.2 * u[:, None, None] ** 2 * np.ones(shape)
+    ) + 0.05 * rng.normal(size=(n_pool, *shape))
+    pool = pool.astype(np.float32)
+    real = fit_speed_model(pool.astype(np.float64), speeds, degree=2)
+    b, stream = 5, 20
+    streams = bootstrap_streams(
+        pool,
+        speeds,
+        n_baseline=12,
+        batch_sizes=(b,),
+        speed_model=real,
+        stream_events=stream,
+        replicates=1,
+        rng=np.random.default_rng(2),
+    )
+    # the same draws, in the order bootstrap_streams makes them
+    again = np.random.default_rng(2)
+    features = ((speeds - real.center_m_s) / real.scale_m_s)[:, None] ** np.arange(3)[None, :]
+    counts = draw_baseline(again, n_pool=n_pool, n_baseline=12, features=features)
+    model = fit_speed_model(
+        pool.astype(np.float64),
+        speeds,
+        degree=2,
+        weights=counts,
+        center_m_s=real.center_m_s,
+        scale_m_s=real.scale_m_s,
+    )
+    idx = again.integers(0, n_pool, 4 * b + b)
+    m_h = (counts @ pool.reshape(n_pool, -1).astype(np.float64)).reshape(shape) / counts.sum()
+    n_points = max(stream, 4 * b)
+    outside = 0
+    for k in range(n_points):
+        batch = idx[b + k - b + 1 : b + k + 1]
+        mats = pool[batch].astype(np.float64)
+        v = speeds[batch]
+        drawn = speeds[counts > 0]
+        outside += int(np.sum((v < drawn.min()) | (v > drawn.max())))
+        z = improved_scores(
+            model,
+            batch_sum=mats.sum(axis=0),
+            feature_sum=np.sum(
+                [
+                    speed_features(
+                        float(x), center_m_s=model.center_m_s, scale_m_s=model.scale_m_s, degree=2
+                    )
+                    for x in v
+                ],
+                axis=0,
+            ),
+            batch_size=b,
+        )
+        improved = float(np.minimum(z * z, Z2_CLIP).mean(axis=0).max())
+        paper = float(np.abs(mats.mean(axis=0) - m_h).sum(axis=0).max())
+        assert streams[(b, "improved")][0][k] == pytest.approx(improved, rel=1e-4)
+        assert streams[(b, "paper")][0][k] == pytest.approx(paper, rel=1e-4)
+    assert outside > 0  # the stream holds trains outside the replicate baseline's speeds
