@@ -87,15 +87,17 @@ async def test_time_the_service_was_down_does_not_count_towards_the_gap_timeout(
     hole lost at its first sweep; a processor that was up all along times it out as before."""
     from service.processing import Processor
 
-    api: Api = await api_factory(gap_timeout_s=0.3)
+    # The timeout is generous: the restarted processor's first pass and the retries must
+    # land within it also on a loaded machine (0.3 s was not, with every core busy).
+    api: Api = await api_factory(gap_timeout_s=2.0)
     await api.client.put("/v1/bridges/b1", json=BRIDGE, headers=api.auth())
     await _post_bulk(api, [1, 2, 3, 4, 5, 9])
-    await asyncio.sleep(0.5)  # the outage: longer than the timeout since 9 arrived
-    restarted = Processor(api.app.state.processor.db, gap_timeout_s=0.3)
+    await asyncio.sleep(2.2)  # the outage: longer than the timeout since 9 arrived
+    restarted = Processor(api.app.state.processor.db, gap_timeout_s=2.0)
     result = restarted.process_bridge("b1")
     assert (result.processed, result.lost) == (5, 0)  # 6 … 8 still awaited
     await _post_bulk(api, [6, 7])  # the retries land within the timeout
-    await asyncio.sleep(0.4)  # 8 never comes
+    await asyncio.sleep(2.2)  # 8 never comes
     result = restarted.process_bridge("b1")
     assert (result.processed, result.lost) == (3, 1), result  # 6, 7, 9 processed; 8 lost
     status = await api.status("b1")
