@@ -181,11 +181,7 @@ def demo(
             raise typer.Exit(_fail("writing the answer key failed: " + _stderr(sealed)))
         shutil.rmtree(data_dir / "external-party-copy", ignore_errors=True)
         answer = json.loads((data_dir / "answer" / "answer.json").read_text())
-        _say(
-            f"answer key revealed: scour from event {answer['onset_sequence']} at the "
-            f"{answer['pier_position_m']:g} m pier, {100 * answer['severity']:.0f} % stiffness "
-            f"loss; true bridge start {answer['bridge_start_m']:.1f} m"
-        )
+        _say("answer key revealed: " + _answer_line(answer))
         r = httpx.post(
             f"{url}/v1/bridges/{BRIDGE_ID}/score",
             json=answer,
@@ -210,6 +206,18 @@ def demo(
         f"done in {time.monotonic() - started:.0f} s. Data: {data_dir} (database, tokens.txt, "
         f"answer/answer.json, service.log). Restart the service with `scourwatch serve --db "
         f"{db_url}` and browse http://127.0.0.1:8000/docs; docs/api.md describes the API."
+    )
+
+
+def _answer_line(answer: dict[str, Any]) -> str:
+    """What the answer key says, also for a healthy one (no onset, no pier)."""
+    start = f"true bridge start {answer['bridge_start_m']:.1f} m"
+    if answer.get("onset_sequence") is None:
+        why = f" ({answer['note']})" if answer.get("note") else ""
+        return f"no crossing was over a scoured bridge{why}; {start}"
+    return (
+        f"scour from event {answer['onset_sequence']} at the {answer['pier_position_m']:g} m "
+        f"pier, {100 * answer['severity']:.0f} % stiffness loss; {start}"
     )
 
 

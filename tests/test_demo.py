@@ -30,3 +30,24 @@ def test_short_demo_runs_and_scores(tmp_path: Path) -> None:
     assert "score: detected=" in out and "false alarms before onset=" in out
     assert (data / "scourwatch.db").is_file() and (data / "answer" / "answer.json").is_file()
     assert "Traceback" not in (data / "service.log").read_text()
+
+
+def test_the_demo_reveals_a_healthy_answer_key_without_a_pier() -> None:
+    """A demo whose onset lies after its last event (or with --severity 0) plays a healthy
+    dataset: its answer key has no onset and no pier (the bug hunt's traceback)."""
+    from scourwatch.demo import _answer_line
+
+    healthy = {
+        "onset_sequence": None,
+        "pier_position_m": None,
+        "severity": 0.0,
+        "bridge_start_m": 88.49,
+        "note": "the scenario's scour onset (event 100) lies after the last event (30)",
+    }
+    line = _answer_line(healthy)
+    assert line.startswith("no crossing was over a scoured bridge (the scenario's scour onset")
+    assert line.endswith("true bridge start 88.5 m")
+    scoured = {**healthy, "onset_sequence": 40, "pier_position_m": 40.0, "severity": 0.3}
+    assert _answer_line(scoured) == (
+        "scour from event 40 at the 40 m pier, 30 % stiffness loss; true bridge start 88.5 m"
+    )
