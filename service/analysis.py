@@ -26,7 +26,7 @@ from service.detection.pipeline import (
     EventResult,
     OpenAlarm,
 )
-from service.scoring import AnswerError, score, validate_answer
+from service.scoring import AnswerError, check_answer_fits, coverage, score, validate_answer
 
 
 def geometry_from_manifest(manifest: dict[str, Any]) -> BridgeGeometry:
@@ -174,26 +174,37 @@ def analyze_events(
     return result, engine
 
 
-def read_answer(answer_dir: str | Path) -> dict[str, Any]:
-    """``answer.json`` of an answer directory.
+def read_answer(
+    answer_dir: str | Path, *, manifest: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """``answer.json`` of an answer directory (UTF-8, a byte-order mark allowed, as
+    ``POST …/score`` allows it), checked against the ``manifest``'s bridge when given.
 
     Raises
     ------
     service.scoring.AnswerError
-        Not readable, not JSON, or not a valid answer key (the message names the file and the
-        field).
+        Not readable, not JSON, not a valid answer key, or one for another bridge (the message
+        names the file and the field).
     """
     path = Path(answer_dir) / "answer.json"
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(path.read_text(encoding="utf-8-sig"))
     except OSError as exc:
         raise AnswerError(f"{path}: cannot read it ({exc.strerror or exc})", field="body") from None
     except ValueError as exc:  # also UnicodeDecodeError
         raise AnswerError(f"{path}: not valid JSON ({exc})", field="body") from None
     try:
-        return validate_answer(data)
+        answer = validate_answer(data)
+        if manifest is not None:
+            geometry = geometry_from_manifest(manifest)
+            check_answer_fits(
+                answer,
+                length_m=geometry.total_length_m,
+                pier_positions_m=geometry.pier_positions_m,
+            )
     except AnswerError as exc:
         raise AnswerError(f"{path}, {exc}", field=exc.field) from None
+    return answer
 
 
 def config_from_manifest(manifest: dict[str, Any], **overrides: Any) -> EngineConfig:
@@ -219,15 +230,22 @@ def analyze_dataset(
     """
     manifest = read_manifest(dataset_dir)
     cfg = config or config_from_manifest(manifest)
+    answer = None if answer_dir is None else read_answer(answer_dir, manifest=manifest)
     events: Iterator[dict[str, Any]] = iter_events(dataset_dir)
     result, _ = analyze_events(
         events, geometry=geometry_from_manifest(manifest), config=cfg, progress=progress
     )
-    if answer_dir is not None:
-        answer = read_answer(answer_dir)
-        result["score"] = score(
-            result["alarms"], answer, bridge_start_m_estimate=result["bridge_start_m"]
-        )
+    if answer is not None:
+        assert answer_dir is not None
+        try:
+            covered = coverage(answer, events_analysed=int(result["events"]))
+        except AnswerError as exc:
+            path = Path(answer_dir) / "answer.json"
+            raise AnswerError(f"{path}, {exc}", field=exc.field) from None
+        result["score"] = {
+            **score(result["alarms"], answer, bridge_start_m_estimate=result["bridge_start_m"]),
+            **covered,
+        }
     return result
 
 

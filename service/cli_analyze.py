@@ -115,7 +115,8 @@ def analyze(
             typer.echo(f"error: {answer_dir / 'answer.json'}: answer file is missing", err=True)
             raise typer.Exit(2)
         if answer_dir is not None:
-            read_answer(answer_dir)  # a bad answer key is named before the analysis
+            # a bad answer key, or another bridge's, is named before the analysis
+            read_answer(answer_dir, manifest=manifest)
         with progress_bar("events", quiet=quiet, transient=True) as bar:
             result = analyze_dataset(
                 dataset_dir, answer_dir=answer_dir, config=config, progress=bar.advance

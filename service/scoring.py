@@ -13,6 +13,11 @@
 ``bridge_start_error_m``
     estimate minus the true ``bridge_start_m`` [m] (when both are known).
 
+The callers add :func:`coverage`: ``answer_events``, ``events_analysed`` and ``complete``
+(false while fewer events than the key describes are analysed, e.g. the service still
+processing, or a dataset cut short: the score is provisional). A key that contradicts itself
+(:func:`check_answer`) or the bridge (:func:`check_answer_fits`) is refused.
+
 ``alarms`` are the raised alarms, as mappings (the ``--json`` shape: ``raised_at_sequence``,
 ``location_m``, …) or objects with those attributes (``AlarmChange``); ``answer`` an answer key
 checked by :func:`validate_answer` (``POST …/score`` checks it with the same model).
@@ -41,7 +46,7 @@ class AnswerError(ValueError):
 def validate_answer(data: Any) -> dict[str, Any]:
     """``data`` (a decoded ``answer.json``) if it is a valid answer key, else
     :class:`AnswerError` naming the first bad field (strict JSON types, see
-    :class:`service.schemas.AnswerKey`)."""
+    :class:`service.schemas.AnswerKey`, then :func:`check_answer`)."""
     try:
         AnswerKey.model_validate(data)
     except ValidationError as exc:
@@ -49,7 +54,115 @@ def validate_answer(data: Any) -> dict[str, Any]:
         field = field_path(first["loc"])
         message = "expected a JSON object" if first["type"] == "model_type" else first["msg"]
         raise AnswerError(f"field '{field}': {message}", field=field) from None
+    check_answer(data)
     return dict(data)
+
+
+def _refuse(field: str, message: str) -> AnswerError:
+    return AnswerError(f"field '{field}': {message}", field=field)
+
+
+def check_answer(answer: Mapping[str, Any]) -> None:
+    """:class:`AnswerError` unless the key agrees with itself as the simulator writes it.
+
+    The events are sequences 1, 2, … in order; a scoured key (``onset_sequence`` set) names a
+    pier and a severity above 0, and an onset among its events; a healthy key (onset null)
+    names neither; ``events[].scoured`` is true exactly from the onset on.
+    """
+    events = answer["events"]
+    for i, ev in enumerate(events):
+        if ev["sequence"] != i + 1:
+            raise _refuse(
+                f"events[{i}].sequence",
+                f"{ev['sequence']}: the key's events are sequences 1, 2, … in order, so "
+                f"events[{i}] is sequence {i + 1}",
+            )
+    onset, pier, severity = (
+        answer["onset_sequence"],
+        answer["pier_position_m"],
+        answer["severity"],
+    )
+    if onset is None:
+        if pier is not None:
+            raise _refuse(
+                "pier_position_m",
+                f"{pier:g} m, but onset_sequence is null (no event is scoured): a healthy key "
+                "names no pier",
+            )
+        if severity != 0:
+            raise _refuse(
+                "severity",
+                f"{severity:g}, but onset_sequence is null (no event is scoured): a healthy key "
+                "has severity 0",
+            )
+    else:
+        if pier is None:
+            raise _refuse(
+                "pier_position_m", f"null, but onset_sequence {onset} says a pier is scoured"
+            )
+        if severity == 0:
+            raise _refuse(
+                "severity", f"0, but onset_sequence {onset} says a pier is scoured (loss > 0)"
+            )
+        if onset > len(events):
+            raise _refuse(
+                "onset_sequence",
+                f"{onset}, after the key's last event ({len(events)}): a scour onset after "
+                "the last event is written as null",
+            )
+    for i, ev in enumerate(events):
+        expected = onset is not None and ev["sequence"] >= onset
+        if ev["scoured"] != expected:
+            raise _refuse(
+                f"events[{i}].scoured",
+                f"{str(ev['scoured']).lower()} for event {ev['sequence']}, but onset_sequence "
+                f"{onset if onset is not None else 'null'} makes it {str(expected).lower()}",
+            )
+
+
+#: how far the key's bridge length and pier may be from the analysed bridge's [m]
+GEOMETRY_TOLERANCE_M = 1e-6
+
+
+def check_answer_fits(
+    answer: Mapping[str, Any], *, length_m: float, pier_positions_m: Iterable[float]
+) -> None:
+    """:class:`AnswerError` unless the key describes a bridge of this length, scoured (if at
+    all) at one of its piers: a key for another bridge is refused, not scored."""
+    key_length = float(answer["bridge_length_m"])
+    if abs(key_length - float(length_m)) > GEOMETRY_TOLERANCE_M:
+        raise _refuse(
+            "bridge_length_m",
+            f"{key_length:g} m, but the bridge analysed is {float(length_m):g} m long: "
+            "this is another bridge's answer key",
+        )
+    pier = answer["pier_position_m"]
+    piers = [float(p) for p in pier_positions_m]
+    if pier is not None and not any(abs(float(pier) - p) <= GEOMETRY_TOLERANCE_M for p in piers):
+        listed = ", ".join(f"{p:g}" for p in piers) or "none"
+        raise _refuse(
+            "pier_position_m",
+            f"{float(pier):g} m is not a pier of the bridge analysed (piers at {listed} m "
+            "from its start)",
+        )
+
+
+def coverage(answer: Mapping[str, Any], *, events_analysed: int) -> dict[str, Any]:
+    """``answer_events`` (how many events the key describes), ``events_analysed`` and
+    ``complete`` (every one of them analysed: the score is final); :class:`AnswerError` when
+    more events were analysed than the key describes (it is not this dataset's key)."""
+    n_key = len(answer["events"])
+    if events_analysed > n_key:
+        raise _refuse(
+            "events",
+            f"the key describes events 1 to {n_key}, but {events_analysed} events were "
+            "analysed: this is not their answer key",
+        )
+    return {
+        "answer_events": n_key,
+        "events_analysed": int(events_analysed),
+        "complete": events_analysed == n_key,
+    }
 
 
 def _get(alarm: Any, key: str) -> Any:

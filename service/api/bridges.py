@@ -843,12 +843,25 @@ async def get_baseline(
 
 
 def _score(db: Database, bridge_id: str, answer: AnswerKey) -> dict[str, Any]:
-    from service.scoring import score
+    from service.scoring import AnswerError, check_answer, check_answer_fits, coverage, score
 
+    key = answer.model_dump()
     with db.read() as session:
         bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
         if bridge is None:
             raise NotFoundError(f"unknown bridge '{bridge_id}'")
+        stored_through = repository.max_sequence(session=session, bridge_id=bridge_id)
+        try:
+            check_answer(key)
+            check_answer_fits(
+                key, length_m=bridge.length_m, pier_positions_m=bridge.pier_positions_m
+            )
+            # the key must describe every stored event, also those not yet processed
+            coverage(key, events_analysed=stored_through)
+        except AnswerError as exc:
+            raise InvalidContentError(
+                f"answer key refused: {exc}", errors=[{"field": exc.field, "message": str(exc)}]
+            ) from None
         baseline = repository.get_baseline(session=session, bridge_id=bridge_id)
         alarms = [
             {
@@ -867,7 +880,9 @@ def _score(db: Database, bridge_id: str, answer: AnswerKey) -> dict[str, Any]:
         bridge_start_m_estimate=None if baseline is None else baseline.bridge_start_m,
     )
     result["alarms"] = len(alarms)
-    result["processed_through_sequence"] = proc.processed_through_sequence if proc else 0
+    through = proc.processed_through_sequence if proc else 0
+    result["processed_through_sequence"] = through
+    result.update(coverage(key, events_analysed=through))
     return result
 
 
@@ -885,6 +900,8 @@ async def score_bridge(
 ) -> dict[str, Any]:
     """``scourwatch analyze --answer-dir`` semantics (``service.scoring.score``) over the
     alarms this service raised: detected, delay, location error, false alarms, bridge-start
-    error. The body is the simulator's ``answer.json``, checked with strict JSON types (422
-    naming the field)."""
+    error, and ``complete`` (false while processing has not reached the key's last event:
+    the score is provisional). The body is the simulator's ``answer.json``, checked with
+    strict JSON types and against itself and this bridge (422 naming the field: another
+    bridge's length or pier, or events beyond the key's)."""
     return await anyio.to_thread.run_sync(_score, _db(request), bridge_id, answer)

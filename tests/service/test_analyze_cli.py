@@ -282,6 +282,10 @@ def test_an_unwritable_plot_path_is_refused_before_the_analysis(
         ({"bridge_start_m": {}}, "field 'bridge_start_m'"),
         ({"pier_position_m": "x"}, "field 'pier_position_m'"),
         (None, "not valid JSON"),
+        # another bridge's key (the dataset's is 120 m long and stays healthy)
+        ({"bridge_length_m": 160.0}, "field 'bridge_length_m': 160 m, but the bridge analysed"),
+        # a key that contradicts itself: a healthy key has severity 0
+        ({"severity": 0.3}, "field 'severity'"),
     ],
 )
 def test_a_bad_answer_key_is_named_before_the_analysis(
@@ -314,3 +318,62 @@ def test_a_bad_answer_key_is_named_before_the_analysis(
     assert isinstance(result.exception, SystemExit)
     assert "bad answer key: " in result.stderr and message in result.stderr
     assert str(bad / "answer.json") in result.stderr
+
+
+def _cut(data: Path, out: Path, n_events: int) -> Path:
+    """A copy of the dataset with its first ``n_events`` events."""
+    out.mkdir()
+    shutil.copy(data / "manifest.json", out / "manifest.json")
+    with gzip.open(data / "events.jsonl.gz", "rt") as fh:
+        lines = fh.readlines()[:n_events]
+    with gzip.open(out / "events.jsonl.gz", "wt") as fh:
+        fh.writelines(lines)
+    return out
+
+
+def test_a_dataset_cut_short_is_scored_as_provisional(
+    small_dataset: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """Fewer events than the answer key describes: the score says it is not complete (it read
+    like a final one); a key that describes fewer events than the dataset holds is refused."""
+    data, answer = small_dataset
+    cut = _cut(data, tmp_path / "cut", 40)
+    result = CliRunner().invoke(
+        build_app(), ["analyze", str(cut), "--json", "--answer-dir", str(answer)]
+    )
+    assert result.exit_code == 0, result.output
+    score = json.loads(result.stdout)["score"]
+    assert (score["answer_events"], score["events_analysed"], score["complete"]) == (
+        40 + 5,
+        40,
+        False,
+    )
+    full = CliRunner().invoke(
+        build_app(), ["analyze", str(data), "--json", "--answer-dir", str(answer)]
+    )
+    assert json.loads(full.stdout)["score"]["complete"] is True
+    short = tmp_path / "short"
+    short.mkdir()
+    key = json.loads((answer / "answer.json").read_text())
+    key["events"] = key["events"][:40]
+    (short / "answer.json").write_text(json.dumps(key))
+    result = CliRunner().invoke(build_app(), ["analyze", str(data), "--answer-dir", str(short)])
+    assert result.exit_code == 2, result.output
+    assert "field 'events': the key describes events 1 to 40, but 45 events were analysed" in (
+        result.stderr
+    )
+
+
+def test_an_answer_key_with_a_byte_order_mark_is_read(
+    small_dataset: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """UTF-8 with a BOM, as some editors save it: POST …/score takes it, and so does analyze."""
+    data, answer = small_dataset
+    bom = tmp_path / "bom"
+    bom.mkdir()
+    (bom / "answer.json").write_bytes(b"\xef\xbb\xbf" + (answer / "answer.json").read_bytes())
+    result = CliRunner().invoke(
+        build_app(), ["analyze", str(data), "--json", "--answer-dir", str(bom)]
+    )
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["score"]["complete"] is True

@@ -175,6 +175,5 @@ async def test_equal_keys_in_different_objects_are_fine(api: Api) -> None:
         headers=api.auth("ingest"),
     )
     assert r.status_code == 200 and r.json()["stored"] == 2, r.text
-    answer = {**ANSWER, "events": ANSWER["events"] * 3}
-    r = await api.client.post("/v1/bridges/b1/score", json=answer, headers=api.auth("read"))
+    r = await api.client.post("/v1/bridges/b1/score", json=ANSWER, headers=api.auth("read"))
     assert r.status_code == 200, r.text

@@ -34,6 +34,32 @@ def _event(**changes: Any) -> dict[str, Any]:
     return _with(events=[{**ANSWER["events"][0], **changes}])
 
 
+def _healthy() -> dict[str, Any]:
+    """The key of a bridge that stays healthy, as the simulator writes it."""
+    out = _with(onset_sequence=None, pier_position_m=None, severity=0)
+    for ev in out["events"]:
+        ev["scoured"] = False
+    return out
+
+
+def _healthy_but_last_scoured() -> dict[str, Any]:
+    out = _healthy()
+    out["events"][-1]["scoured"] = True
+    return out
+
+
+def _flip(i: int) -> dict[str, Any]:
+    out = _with()
+    out["events"][i]["scoured"] = not out["events"][i]["scoured"]
+    return out
+
+
+def _renumber(i: int, sequence: int) -> dict[str, Any]:
+    out = _with()
+    out["events"][i]["sequence"] = sequence
+    return out
+
+
 # (name, raw JSON body, field named in the 422)
 BAD: list[tuple[str, str, str]] = [
     ("onset a string", json.dumps(_with(onset_sequence="abc")), "onset_sequence"),
@@ -63,6 +89,21 @@ BAD: list[tuple[str, str, str]] = [
     ("wrong format", json.dumps(_with(format="scour-events-answer/2")), "format"),
     ("format alone", json.dumps({"format": "scour-events-answer/1"}), "onset_sequence"),
     ("not an object", json.dumps([ANSWER]), "body"),
+    # keys that contradict themselves (the simulator never writes one)
+    ("onset without a pier", json.dumps(_with(pier_position_m=None)), "pier_position_m"),
+    ("onset with severity 0", json.dumps(_with(severity=0)), "severity"),
+    ("onset after the last event", json.dumps(_with(onset_sequence=31)), "onset_sequence"),
+    ("healthy with a pier", json.dumps({**_healthy(), "pier_position_m": 40.0}),
+     "pier_position_m"),
+    ("healthy with a severity", json.dumps({**_healthy(), "severity": 0.3}), "severity"),
+    ("scoured before the onset", json.dumps(_flip(23)), "events[23].scoured"),
+    ("healthy from the onset", json.dumps(_flip(24)), "events[24].scoured"),
+    ("healthy key, a scoured event", json.dumps(_healthy_but_last_scoured()),
+     "events[29].scoured"),
+    ("events out of order", json.dumps(_renumber(3, 5)), "events[3].sequence"),
+    # another bridge's key (b1 is 120 m, piers at 20 … 100 m)
+    ("another bridge's length", json.dumps(_with(bridge_length_m=160.0)), "bridge_length_m"),
+    ("a pier not on this bridge", json.dumps(_with(pier_position_m=45.0)), "pier_position_m"),
 ]  # fmt: skip
 
 
@@ -89,10 +130,50 @@ async def test_a_valid_answer_is_scored(api: Api) -> None:
     """No alarms yet: a scoured answer is not detected; a healthy one (onset and pier null, as
     the simulator writes it) has no false alarm; integers are valid numbers."""
     schema = json.loads((SCHEMAS / "scour-events-1.answer.schema.json").read_text())
-    for answer in (ANSWER, _with(onset_sequence=None, pier_position_m=None, severity=0)):
+    for answer in (ANSWER, _healthy()):
         r = await api.client.post("/v1/bridges/b1/score", json=answer, headers=api.auth("read"))
         jsonschema.Draft202012Validator(schema).validate(answer)  # what the schema describes
         assert r.status_code == 200, r.text
         doc = r.json()
         assert doc["detected"] is False and doc["false_alarms_before_onset"] == 0
         assert doc["alarms"] == 0 and doc["bridge_start_error_m"] is None
+        # nothing processed yet: provisional
+        assert (doc["answer_events"], doc["events_analysed"], doc["complete"]) == (30, 0, False)
+
+
+async def test_the_score_is_provisional_until_processing_reaches_the_keys_last_event(
+    api: Api,
+) -> None:
+    """A score asked for while events are still being processed says so (the bug hunt's
+    replay-then-score case read as final), and the key must describe every stored event."""
+    from api_support import make_event
+
+    async def post(sequences: range) -> None:
+        r = await api.client.post(
+            "/v1/bridges/b1/events:bulk",
+            json=[make_event(i) for i in sequences],
+            headers=api.auth("ingest"),
+        )
+        assert r.status_code == 200 and r.json()["stored"] == len(sequences), r.text
+
+    async def score(answer: dict[str, Any]) -> Any:
+        return await api.client.post("/v1/bridges/b1/score", json=answer, headers=api.auth("read"))
+
+    await post(range(1, 13))
+    api.process()
+    await post(range(13, 31))  # stored, not processed yet
+    doc = (await score(ANSWER)).json()
+    assert (doc["processed_through_sequence"], doc["complete"]) == (12, False), doc
+    assert (doc["answer_events"], doc["events_analysed"]) == (30, 12)
+    api.process()
+    doc = (await score(ANSWER)).json()
+    assert (doc["processed_through_sequence"], doc["complete"]) == (30, True), doc
+    # a key of 24 events for a bridge that stored 30 is not its key
+    short = _healthy()
+    short["events"] = short["events"][:24]
+    before = api.stored_state()
+    r = await score(short)
+    assert r.status_code == 422 and r.headers["content-type"].startswith(PROBLEM), r.text
+    assert [e["field"] for e in r.json()["errors"]] == ["events"], r.json()
+    assert "describes events 1 to 24, but 30 events" in r.json()["errors"][0]["message"]
+    assert api.stored_state() == before
