@@ -25,7 +25,13 @@ def _event(sequence: int, recorded_at: str) -> dict[str, Any]:
 
 @pytest.mark.parametrize(
     "recorded_at",
-    ["2026-02-30T00:00:00Z", "2026-01-01T25:61:99Z", "2026-01-01T06:00:60Z", "2026-01-01 06:00"],
+    [
+        "2026-02-30T00:00:00Z",
+        "2026-01-01T25:61:99Z",
+        "2026-01-01T06:00:60Z",
+        "2026-01-01 06:00",
+        "\uff12026-01-01T06:00:00Z",  # a fullwidth 2
+    ],
 )
 def test_unreal_recorded_at_is_refused(recorded_at: str) -> None:
     with pytest.raises(DatasetError) as info:

@@ -86,6 +86,18 @@ CASES: list[tuple[str, Callable[[dict[str, Any]], bytes], int, str | None]] = [
     ("recorded_at month 13", _with(recorded_at="2026-13-01T06:00:00Z"), 422, "recorded_at"),
     ("recorded_at day 00", _with(recorded_at="2026-01-00T06:00:00Z"), 422, "recorded_at"),
     ("recorded_at year 0", _with(recorded_at="0000-01-01T06:00:00Z"), 422, "recorded_at"),
+    (
+        "recorded_at fullwidth digit",
+        _with(recorded_at="\uff12026-01-01T06:00:00Z"),
+        422,
+        "recorded_at",
+    ),
+    (
+        "recorded_at Arabic-Indic digits",
+        _with(recorded_at="\u0662\u0660\u0662\u0666-01-01T06:00:00Z"),
+        422,
+        "recorded_at",
+    ),
     ("missing event_id", _with(event_id=_DROP), 422, "event_id"),
     ("bad event_id", _with(event_id="../etc/passwd"), 422, "event_id"),
     ("sequence zero", _with(sequence=0), 422, "sequence"),
