@@ -595,15 +595,22 @@ class AlarmFeed(BaseModel):
     next_cursor: int
 
 
+def _name(value: str) -> str | None:
+    """A person's name without surrounding blanks; only blanks: none given (the token's name
+    is used), never a name of spaces."""
+    return value.strip() or None
+
+
+_PersonName = Annotated[str, Field(max_length=200), AfterValidator(_no_nul), AfterValidator(_name)]
+
+
 class AlarmAction(BaseModel):
     """Body of ack/resolve (optional)."""
 
     model_config = ConfigDict(extra="forbid")
 
     # the length inside the optional type, so that it is checked (and named) as a string's
-    by: Annotated[str, Field(max_length=200), AfterValidator(_no_nul)] | None = Field(
-        default=None, description="Who acts."
-    )
+    by: _PersonName | None = Field(default=None, description="Who acts (blank: the token's name).")
     comment: Annotated[str, Field(max_length=2000), AfterValidator(_no_nul)] | None = None
 
 
