@@ -188,18 +188,25 @@ class BodyLimitMiddleware:
     a body it could not read.
     """
 
-    def __init__(self, app: ASGIApp, *, limit_bytes: int, events_limit_bytes: int) -> None:
+    def __init__(
+        self, app: ASGIApp, *, limit_bytes: int, event_limit_bytes: int, bulk_limit_bytes: int
+    ) -> None:
         self.app = app
         self.limit_bytes = limit_bytes
-        self.events_limit_bytes = events_limit_bytes
+        self.event_limit_bytes = event_limit_bytes
+        self.bulk_limit_bytes = bulk_limit_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
         path = str(scope.get("path", ""))
-        events = scope.get("method") == "POST" and _EVENT_ROUTE.match(path) is not None
-        limit = self.events_limit_bytes if events else self.limit_bytes
+        route = _EVENT_ROUTE.match(path) if scope.get("method") == "POST" else None
+        events = route is not None
+        if route is None:
+            limit = self.limit_bytes
+        else:  # each event route's own limit, so that a 413 names the one that applies
+            limit = self.bulk_limit_bytes if route.group(1) else self.event_limit_bytes
         too_large = PayloadTooLargeError(f"body is over the limit of {limit} bytes")
         for name, value in scope.get("headers", []):
             if name == b"content-length" and value.isdigit() and int(value) > limit:
@@ -434,7 +441,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(
         BodyLimitMiddleware,
         limit_bytes=settings.max_other_bytes,
-        events_limit_bytes=max(settings.max_bulk_bytes, settings.max_event_bytes),
+        event_limit_bytes=settings.max_event_bytes,
+        bulk_limit_bytes=settings.max_bulk_bytes,
     )
     app.add_middleware(ContentEncodingMiddleware)
 

@@ -279,6 +279,28 @@ async def test_too_large_declared(api_factory: Callable[..., Any]) -> None:
     await _expect_problem(api, r, 413, None, before)
 
 
+async def test_a_declared_length_over_every_limit_names_the_routes_own(
+    api_factory: Callable[..., Any],
+) -> None:
+    """A Content-Length far over both event limits: the single-event route's 413 names its
+    own limit, not the bulk route's larger one (the bug hunt's 99999999999 bytes)."""
+    api: Api = await api_factory(max_event_bytes=10_000, max_bulk_bytes=50_000)
+    await api.client.put("/v1/bridges/b1", json=_bridge(), headers=api.auth())
+    before = api.stored_state()
+    for path, limit in (("/v1/bridges/b1/events", 10_000), ("/v1/bridges/b1/events:bulk", 50_000)):
+        r = await api.client.post(
+            path,
+            content=b"{}",
+            headers={
+                **api.auth("ingest"),
+                "Content-Type": "application/json",
+                "Content-Length": str(99_999_999_999),
+            },
+        )
+        await _expect_problem(api, r, 413, None, before)
+        assert f"over the limit of {limit} bytes" in r.json()["detail"], (path, r.json())
+
+
 async def test_too_large_chunked(api_factory: Callable[..., Any]) -> None:
     api: Api = await api_factory(max_event_bytes=10_000)
     await api.client.put("/v1/bridges/b1", json=_bridge(), headers=api.auth())
