@@ -33,7 +33,7 @@ from sqlalchemy import make_url
 from sqlalchemy.exc import DBAPIError, SQLAlchemyError
 
 from service.auth import ROLES, new_token
-from service.config import Settings
+from service.config import Settings, SettingsError, settings_from_environment
 from storage import migrate, repository
 from storage.db import UnsupportedDatabaseError, check_database_url, open_database
 
@@ -390,9 +390,17 @@ def _detail(response: httpx.Response) -> str:
 _LOOPBACK = {"127.0.0.1", "::1", "localhost"}
 
 
+def _settings() -> Settings:
+    """The environment's settings, or exit 2 naming the bad ``SCOURWATCH_*`` variable."""
+    try:
+        return settings_from_environment()
+    except SettingsError as exc:
+        _fail(str(exc))
+
+
 def _db_url(db: str | None) -> str:
     """The database URL of a command (``--db`` or the settings), refused if unsupported."""
-    settings = Settings()
+    settings = _settings()
     url = db or settings.resolved_database_url()
     try:
         check_database_url(url)
@@ -536,13 +544,13 @@ def serve(
 
     from service.logs import LOG_FORMATS, JsonFormatter, logging_config
 
-    fmt = log_format or Settings().log_format
+    fmt = log_format or _settings().log_format
     if fmt not in LOG_FORMATS:
         _fail(f"--log-format must be one of {', '.join(LOG_FORMATS)}, not {fmt!r}")
     if log_level.lower() not in ("critical", "error", "warning", "info", "debug", "trace"):
         _fail(f"--log-level must be debug, info, warning or error, not {log_level!r}")
     url = _db_url(db)
-    auto_upgrade = Settings().auto_upgrade if upgrade is None else upgrade
+    auto_upgrade = _settings().auto_upgrade if upgrade is None else upgrade
     if auto_upgrade:
         _ensure_parent(url)
     else:

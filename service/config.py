@@ -9,14 +9,16 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ENV_PREFIX = "SCOURWATCH_"
 
 
 class Settings(BaseSettings):
     """Service configuration; every field can be set as ``SCOURWATCH_<NAME>``."""
 
-    model_config = SettingsConfigDict(env_prefix="SCOURWATCH_", extra="ignore")
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, extra="ignore")
 
     data_dir: Path = Field(
         default=Path("data"),
@@ -44,14 +46,18 @@ class Settings(BaseSettings):
         default=4_000_000, gt=0, description="Most samples in one event's accel_m_s2."
     )
     max_speed_m_s: float = Field(
-        default=150.0, gt=0, description="Highest plausible train speed. [m/s]"
+        default=150.0, gt=0, allow_inf_nan=False, description="Highest plausible train speed. [m/s]"
     )
     max_sample_rate_hz: float = Field(
-        default=100_000.0, gt=0, description="Highest accepted sampling rate. [Hz]"
+        default=100_000.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="Highest accepted sampling rate. [Hz]",
     )
     gap_timeout_s: float = Field(
         default=300.0,
         gt=0,
+        allow_inf_nan=False,
         description="How long a missing sequence holds later events back before it is "
         "declared lost. [s]",
     )
@@ -70,14 +76,18 @@ class Settings(BaseSettings):
     sweep_interval_s: float = Field(
         default=1.0,
         gt=0,
+        allow_inf_nan=False,
         description="How often the processor looks for work from other workers. [s]",
     )
     lease_s: float = Field(
         default=30.0,
         gt=0,
+        allow_inf_nan=False,
         description="Processing lease of a worker on a bridge (optimisation). [s]",
     )
-    long_poll_max_s: float = Field(default=60.0, gt=0, description="Longest alarm long-poll. [s]")
+    long_poll_max_s: float = Field(
+        default=60.0, gt=0, allow_inf_nan=False, description="Longest alarm long-poll. [s]"
+    )
     background_processing: bool = Field(
         default=True, description="Process stored events in the background (off: only on demand)."
     )
@@ -92,3 +102,29 @@ class Settings(BaseSettings):
         if self.database_url:
             return self.database_url
         return f"sqlite:///{(self.data_dir / 'scourwatch.db').resolve()}"
+
+
+class SettingsError(ValueError):
+    """A ``SCOURWATCH_*`` environment variable the service cannot use; ``variable`` names it."""
+
+    def __init__(self, message: str, *, variable: str) -> None:
+        super().__init__(message)
+        self.variable = variable
+
+
+def settings_from_environment() -> Settings:
+    """``Settings()``, or :class:`SettingsError` naming the first bad variable and its value
+    (for a message that says what to fix, instead of pydantic's traceback)."""
+    try:
+        return Settings()
+    except ValidationError as exc:
+        first = exc.errors(include_url=False)[0]
+        name = str(first["loc"][0]) if first["loc"] else ""
+        variable = ENV_PREFIX + name.upper()
+        given = first.get("input")
+        shown = f"={given!r}" if isinstance(given, str) else ""
+        raise SettingsError(
+            f"environment variable {variable}{shown}: {first['msg']} (set a valid value, or "
+            "unset it for the default; docs/operations.md lists them)",
+            variable=variable,
+        ) from None

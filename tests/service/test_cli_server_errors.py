@@ -357,3 +357,29 @@ def test_replay_refuses_a_negative_retry_time(tmp_path: Path, value: str) -> Non
     )
     assert result.exit_code == 2, result.output
     assert "--retry-for" in result.output
+
+
+@pytest.mark.parametrize(
+    ("variable", "value", "command"),
+    [
+        ("SCOURWATCH_MAX_BULK_EVENTS", "abc", ("db", "current")),
+        ("SCOURWATCH_GAP_TIMEOUT_S", "-1", ("token", "list")),
+        ("SCOURWATCH_MAX_SPEED_M_S", "inf", ("db", "upgrade")),
+        ("SCOURWATCH_LOG_FORMAT", "xml", ("serve", "--port", "18999")),
+        ("SCOURWATCH_AUTO_UPGRADE", "perhaps", ("serve", "--port", "18999")),
+    ],
+)
+def test_a_bad_environment_variable_is_named_not_a_traceback(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    variable: str,
+    value: str,
+    command: tuple[str, ...],
+) -> None:
+    """A bad SCOURWATCH_* value stopped every command with pydantic's traceback (exit 1);
+    infinity was taken as a speed limit."""
+    monkeypatch.setenv(variable, value)
+    stderr = _refused_in_process(*command, "--db", f"sqlite:///{tmp_path / 'x.db'}")
+    assert stderr.startswith(f"error: environment variable {variable}='{value}': "), stderr
+    assert "unset it for the default" in stderr
+    assert not (tmp_path / "x.db").exists()  # stopped before touching the database
