@@ -61,6 +61,11 @@ def check_service_url(url: str) -> None:
         raise DeliveryError(f"service URL {url!r} has no host ({example})")
     if port is not None and not 1 <= port <= 65535:
         raise DeliveryError(f"service URL {url!r}: port {port} is not in 1-65535")
+    if parsed.path not in ("", "/") or parsed.query or parsed.fragment:
+        raise DeliveryError(
+            f"service URL {url!r} must be the service's root, without a path, query or "
+            f"fragment ({example}; the player adds /v1/…)"
+        )
 
 
 @dataclass

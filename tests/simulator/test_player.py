@@ -196,6 +196,8 @@ def test_rate_limit_and_cli(flaky: tuple[str, FlakyStore]) -> None:
         ("ftp://127.0.0.1", "http:// or https://"),
         ("http://", "no host"),
         ("http://127.0.0.1:99999", "port 99999"),
+        ("http://127.0.0.1:8000/x", "the service's root"),  # it posted to /x/v1/… (a 404)
+        ("http://127.0.0.1:8000/?q=1", "the service's root"),
     ],
 )
 def test_a_url_that_can_never_work_is_refused_at_once(url: str, reason: str) -> None:
