@@ -255,7 +255,7 @@ def report_data_from_api(
         pier_positions_m=[float(p) for p in bridge["pier_positions_m"]],
         baseline_events=int(bridge["baseline_events"]),
         indicator=indicator,
-        events_processed=int(bridge["processed_through_sequence"]),
+        events_processed=int(bridge["events_processed"]),
         source=f"{url.rstrip('/')} (service)",
         series=series,
         alarms=alarms,

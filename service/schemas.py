@@ -446,6 +446,11 @@ class BridgeOut(BaseModel):
     engine_config: dict[str, Any]
     events_stored: int
     processed_through_sequence: int
+    events_processed: int = Field(
+        default=0,
+        description="Events the engine has taken in: processed_through_sequence minus the "
+        "skipped (lost or refused) sequences, none of which is part of the baseline or a batch.",
+    )
     max_sequence: int
     lost_sequences: list[dict[str, Any]] = Field(
         description="The most recent skipped sequences (at most LOST_LISTED, the highest, "

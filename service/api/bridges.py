@@ -168,6 +168,7 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
     baseline = repository.get_baseline(session=session, bridge_id=bridge.id)
     provenance = _baseline_provenance(session, baseline)
     top = repository.max_sequence(session=session, bridge_id=bridge.id)
+    lost = repository.count_lost(session=session, bridge_id=bridge.id)
     waiting = None
     if top > processed:
         stored_next = repository.find_sequences(
@@ -187,12 +188,13 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
         engine_config=dict(bridge.engine_config),
         events_stored=repository.count_events(session=session, bridge_id=bridge.id),
         processed_through_sequence=processed,
+        events_processed=max(processed - lost, 0),
         max_sequence=top,
         lost_sequences=[
             {"sequence": r.sequence, "reason": r.reason}
             for r in repository.latest_lost(session=session, bridge_id=bridge.id, limit=LOST_LISTED)
         ],
-        lost_count=repository.count_lost(session=session, bridge_id=bridge.id),
+        lost_count=lost,
         lost_ranges=[
             LostRange(first=first, last=last, reason=reason)
             for first, last, reason in repository.latest_lost_runs(

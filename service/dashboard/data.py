@@ -95,7 +95,9 @@ def _baseline_or_409(session: Any, bridge: Bridge) -> Any:
     baseline = repository.get_baseline(session=session, bridge_id=bridge.id)
     if baseline is None:
         proc = repository.get_processing(session=session, bridge_id=bridge.id)
-        done = proc.processed_through_sequence if proc else 0
+        through = proc.processed_through_sequence if proc else 0
+        # the baseline is the first events taken in: a skipped sequence is not one of them
+        done = max(through - repository.count_lost(session=session, bridge_id=bridge.id), 0)
         raise ConflictError(
             f"bridge '{bridge.id}' is still collecting its baseline "
             f"({done} of {bridge.baseline_events} events processed)"

@@ -60,8 +60,7 @@
   // the records and whether that was given (registered bridge_start_m) or estimated from the
   // baseline, lost sequences, charts that can never alarm, and why processing is halted.
   function bridgeStateText(doc) {
-    let text = doc.events_stored + " events stored, " + doc.processed_through_sequence +
-      " processed";
+    let text = doc.events_stored + " events stored, " + doc.events_processed + " processed";
     const ends = doc.bridge_ends;
     if (ends) {
       text += "; bridge " + (ends.method === "given" ? "given" : "estimated") + " from " +
@@ -120,7 +119,7 @@
     if (doc.baseline_state !== "established") {
       return { className: "verdict waiting",
                text: "Collecting the healthy baseline: " +
-                 Math.min(doc.processed_through_sequence, doc.baseline_events) + " of " +
+                 Math.min(doc.events_processed, doc.baseline_events) + " of " +
                  doc.baseline_events + " events" };
     }
     const out = chartsOutOfControl(doc);
@@ -245,7 +244,7 @@
     tbody.replaceChildren();
     for (const b of doc.bridges) {
       piersOf[b.id] = b.pier_positions_m;
-      const done = Math.min(b.processed_through_sequence, b.baseline_events);
+      const done = Math.min(b.events_processed, b.baseline_events);
       const pct = Math.round(100 * done / b.baseline_events);
       const baseline = b.baseline_state === "established"
         ? el("span", { text: "established (" + b.baseline_events + " events)" })

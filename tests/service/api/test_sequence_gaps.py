@@ -114,6 +114,12 @@ async def test_a_processor_that_stayed_up_times_the_gap_out(
     await asyncio.sleep(0.5)
     result = api.process()  # the app's processor, started before event 9 arrived
     assert (result.processed, result.lost) == (6, 3)
+    # the status and the baseline's progress count the events taken in, not the sequences
+    status = await api.status("b1")
+    assert (status["processed_through_sequence"], status["events_processed"]) == (9, 6)
+    r = await api.client.get("/v1/bridges/b1/baseline/moduli", headers=api.auth("read"))
+    assert r.status_code == 409, r.text
+    assert f"(6 of {BRIDGE['baseline_events']} events processed)" in r.json()["detail"], r.json()
 
 
 async def test_a_long_gap_is_declared_lost_in_one_transaction(

@@ -60,6 +60,7 @@ def _doc(**changes: Any) -> dict[str, Any]:
     doc: dict[str, Any] = {
         "events_stored": 30,
         "processed_through_sequence": 30,
+        "events_processed": 30,
         "bridge_start_m": None,
         "bridge_ends_method": "estimated",
         "bridge_ends": None,
@@ -86,8 +87,13 @@ def test_given_and_estimated_bridge_ends() -> None:
                 },
                 lost_sequences=[{"sequence": 3, "reason": "gap timeout"}],
             ),
-            _doc(processed_through_sequence=4, bridge_start_m=60.0, bridge_ends_method="given"),
-            _doc(processed_through_sequence=4),
+            _doc(
+                processed_through_sequence=4,
+                events_processed=4,
+                bridge_start_m=60.0,
+                bridge_ends_method="given",
+            ),
+            _doc(processed_through_sequence=4, events_processed=4),
             _doc(bridge_start_m=900.0, last_error="processing halted at sequence 10: …"),
         ]
     )
@@ -166,7 +172,26 @@ def test_the_banner_never_says_in_control_while_a_chart_is_above_its_limit() -> 
 
 
 def test_the_lost_count_is_the_status_count_not_the_listed_ones() -> None:
-    """``lost_sequences`` lists at most the 100 highest; ``lost_count`` counts them all."""
-    listed = [{"sequence": s, "reason": "gap timeout"} for s in range(4901, 5001)]
-    (text,) = bridge_state_texts([_doc(lost_sequences=listed, lost_count=5000)])
+    """``lost_sequences`` lists at most the 100 highest; ``lost_count`` counts them all; the
+    events processed are those taken in, not the sequences processed through."""
+    listed = [{"sequence": s, "reason": "gap timeout"} for s in range(4931, 5031)]
+    doc = _doc(
+        lost_sequences=listed, lost_count=5000, processed_through_sequence=5030, events_processed=30
+    )
+    (text,) = bridge_state_texts([doc])
     assert text == "30 events stored, 30 processed; 5000 sequences lost"
+
+
+def test_the_baseline_progress_counts_events_taken_in_not_sequences() -> None:
+    """A bridge of baseline 80 that took in 2 events, sequences 1 and 10001 (the gap between
+    declared lost): collecting, 2 of 80, not 80 of 80 (the bug hunt's case)."""
+    doc = _doc(
+        events_stored=2,
+        processed_through_sequence=10001,
+        events_processed=2,
+        lost_count=9999,
+        baseline_events=80,
+        baseline_state="collecting",
+    )
+    (verdict,) = _run_js([{"verdict_of": {"doc": doc, "open": [], "piers": []}}])
+    assert verdict["text"] == "Collecting the healthy baseline: 2 of 80 events"

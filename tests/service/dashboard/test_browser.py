@@ -222,7 +222,9 @@ def test_report_from_the_service(service: LiveService, tmp_path: Path) -> None:
     with service.client("read") as c:
         bridge = c.get(f"/v1/bridges/{service.bridge_id}").json()
         alarms = c.get("/v1/dashboard/alarms").json()["alarms"]
-    assert data.events_processed == bridge["processed_through_sequence"]
+    assert (
+        data.events_processed == bridge["events_processed"] == bridge["processed_through_sequence"]
+    )
     assert sorted(data.series) == [10, 25]
     assert len(data.alarms) == len(alarms)
     assert data.baseline is not None and data.delta is not None
