@@ -102,25 +102,69 @@ def _describe(change: dict[str, Any]) -> str:
     return f"ALARM {kind} #{a['id']} at event {change['sequence']}: {what}, {where}"
 
 
+def _refuse(message: str) -> typer.Exit:
+    """Bad options: say what to fix, exit status 2 (before anything is wiped or started)."""
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(2)
+
+
+class _TerminatedError(Exception):
+    """SIGTERM, turned into an exception so that the service and the players are stopped."""
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise _TerminatedError
+
+
+def _fresh_data_dir(data_dir: Path) -> None:
+    """Wipe and recreate ``data_dir`` (with ``answer/``), or exit 2 saying why it cannot be."""
+    try:
+        if data_dir.exists():
+            if not data_dir.is_dir():
+                raise _refuse(f"--data-dir {data_dir} is a file, not a directory")
+            shutil.rmtree(data_dir)
+        (data_dir / "answer").mkdir(parents=True)
+        probe = data_dir / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise _refuse(
+            f"--data-dir {data_dir}: cannot create it ({exc.strerror or exc}); give a "
+            "directory you can write to"
+        ) from None
+
+
 def demo(
-    events: Annotated[int, typer.Option(help="Crossings of the shortened blind test.")] = 650,
-    baseline: Annotated[int, typer.Option(help="Events declared healthy.")] = 200,
-    onset: Annotated[int, typer.Option(help="First scoured event (sealed in the answer).")] = 400,
-    severity: Annotated[float, typer.Option(help="Foundation stiffness loss. [-]")] = 0.30,
+    events: Annotated[
+        int, typer.Option(min=2, help="Crossings of the shortened blind test.")
+    ] = 650,
+    baseline: Annotated[int, typer.Option(min=1, help="Events declared healthy.")] = 200,
+    onset: Annotated[
+        int, typer.Option(min=1, help="First scoured event (sealed in the answer).")
+    ] = 400,
+    severity: Annotated[
+        float, typer.Option(min=0.0, help="Foundation stiffness loss, below 1. [-]")
+    ] = 0.30,
     pier_m: Annotated[float, typer.Option(help="Scoured pier from the bridge start. [m]")] = 40.0,
-    seed: Annotated[int, typer.Option(help="Seed of the blind test.")] = 2019,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the blind test.")] = 2019,
     data_dir: Annotated[
         Path, typer.Option(help="Where the database and the answer key go (wiped first).")
     ] = Path("data/demo"),
-    port: Annotated[int, typer.Option(help="Service port (0: a free one).")] = 0,
+    port: Annotated[int, typer.Option(min=0, max=65535, help="Service port (0: a free one).")] = 0,
 ) -> None:
     """Run the shortened blind test: service on SQLite, simulator as the live external party,
     alarms as they arrive, then the answer key and the score."""
     started = time.monotonic()
+    if not severity < 1.0:
+        raise _refuse(f"--severity {severity:g} must be below 1 (a fraction of the stiffness)")
+    if baseline >= events:
+        raise _refuse(
+            f"--baseline {baseline} must be below --events {events}: the baseline is the "
+            "healthy start of the crossings, and the rest are monitored"
+        )
     data_dir = data_dir.resolve()
-    if data_dir.exists():
-        shutil.rmtree(data_dir)
-    (data_dir / "answer").mkdir(parents=True)
+    _fresh_data_dir(data_dir)
+    signal.signal(signal.SIGTERM, _on_sigterm)
     db_url = f"sqlite:///{data_dir / 'scourwatch.db'}"
     port = port or _free_port()
     url = f"http://127.0.0.1:{port}"
@@ -138,6 +182,7 @@ def demo(
         start_new_session=True,
     )
     poller: _Poller | None = None
+    children: list[subprocess.Popen[bytes]] = []  # the simulator's two programs
     try:
         _wait_ready(url, server)
         _say(f"service up at {url}  (API docs {url}/docs, OpenAPI {url}/openapi.json)")
@@ -159,12 +204,14 @@ def demo(
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
         )  # fmt: skip
+        children.append(sealed)
         player = subprocess.Popen(
             [_exe(), "play", "--url", url, "--token", ingest, "--admin-token", admin,
              *scenario, "--workers", "1", "--quiet"],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
         )  # fmt: skip
+        children.append(player)
         _follow(url, reader, events, player)
         if player.wait() != 0:
             raise typer.Exit(_fail("the player failed: " + _stderr(player)))
@@ -192,9 +239,19 @@ def demo(
         score = r.json()
         _say("score: " + _score_line(score))
         _say(f"{len(poller.changes)} alarm changes seen by the poller")
+    except _TerminatedError:
+        typer.echo("demo: terminated; the service and the simulator are stopped", err=True)
+        raise typer.Exit(143) from None
     finally:
         if poller is not None:
             poller.stop.set()
+        for child in children:
+            if child.poll() is None:
+                child.terminate()
+                try:
+                    child.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    child.kill()
         if server.poll() is None:
             os.killpg(server.pid, signal.SIGINT)
             try:

@@ -51,3 +51,33 @@ def test_the_demo_reveals_a_healthy_answer_key_without_a_pier() -> None:
     assert _answer_line(scoured) == (
         "scour from event 40 at the 40 m pier, 30 % stiffness loss; true bridge start 88.5 m"
     )
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("--events", "0"), "--events"),
+        (("--baseline", "700"), "--baseline 700 must be below --events 650"),
+        (("--severity", "1.5"), "--severity"),
+        (("--port", "70000"), "--port"),
+        (("--data-dir", "/proc/scourwatch-demo"), "--data-dir /proc/scourwatch-demo: cannot"),
+    ],
+)
+def test_bad_demo_options_are_refused_before_anything_starts(
+    tmp_path: Path, args: tuple[str, ...], message: str
+) -> None:
+    """They were refused only after the data directory was wiped and the service started
+    (30-40 s), or with a traceback (an unwritable --data-dir)."""
+    from typer.testing import CliRunner
+
+    from scourwatch.cli import build_app
+
+    keep = tmp_path / "keep"
+    keep.mkdir()
+    (keep / "note.txt").write_text("mine")
+    data_dir = () if "--data-dir" in args else ("--data-dir", str(keep))
+    result = CliRunner().invoke(build_app(), ["demo", *args, *data_dir])
+    assert result.exit_code == 2, result.output
+    assert message in result.output, result.output
+    assert "Traceback" not in result.output
+    assert (keep / "note.txt").read_text() == "mine"  # nothing wiped
