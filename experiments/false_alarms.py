@@ -11,7 +11,9 @@ once), so the table gives that mean and the probability of a count at least as l
 
 ``python -m experiments.false_alarms [--events N] [--output docs/false-alarms.md]``
 (``make false-alarms``). Simulating 10,000 events takes about 30 min on 2 cores the first time
-(cached afterwards, in ``SCOURWATCH_SIM_CACHE``).
+(cached afterwards, in ``SCOURWATCH_SIM_CACHE``). The improved indicator is then run again with
+other bootstrap seeds of the calibration (``EngineConfig.seed``): how much the false alarms
+depend on the calibration's random draws.
 """
 
 from __future__ import annotations
@@ -94,6 +96,7 @@ def run(n_events: int) -> tuple[list[str], dict[str, Any]]:
         ]
     analysis_s = time.perf_counter() - t1
     rows += headroom
+    rows += seed_rows(d, geometry=geometry, baseline=baseline, mean=mean, summary=summary)
     rows += [
         "",
         f"Simulated (or read from the cache) in {sim_s:.0f} s, analysed twice in "
@@ -106,6 +109,63 @@ def run(n_events: int) -> tuple[list[str], dict[str, Any]]:
         "",
     ]
     return rows, summary
+
+
+#: bootstrap seeds of the calibration (``EngineConfig.seed``; the service's default is 0)
+SEEDS = tuple(range(6))
+
+
+def seed_rows(
+    d: Path, *, geometry: Any, baseline: int, mean: float, summary: dict[str, Any]
+) -> list[str]:
+    """The same run and engine with other bootstrap seeds: the limits are a Monte Carlo
+    estimate from the baseline's events, and the false alarms they give vary with its draws."""
+    rows = [
+        "",
+        "## The calibration's draws",
+        "",
+        "The limits are estimated by resampling the baseline's 200 events "
+        f"({EngineConfig().calibration_replicates} bootstrap replicates). The same run, "
+        "baseline and improved indicator, calibrated with other bootstrap seeds "
+        "(`EngineConfig.seed`; the service's default is 0); the S.I. series are the same, only "
+        "the limits differ:",
+        "",
+        "| bootstrap seed | false alarms (chart batch: raised at) | P(count ≥ this) under the "
+        "target | moving limits B = 20, 50, 100, 200 | EWMA limits |",
+        "| ---: | --- | ---: | --- | --- |",
+    ]
+    counts = []
+    for seed in SEEDS:
+        cfg = EngineConfig(baseline_events=baseline, indicator="improved", seed=seed)
+        result, _ = analyze_events(iter_events(d), geometry=geometry, config=cfg)
+        alarms = result["alarms"]
+        counts.append(len(alarms))
+        where = ", ".join(
+            f"{a['chart']} {a['batch_size']}: {a['raised_at_sequence']}" for a in alarms
+        )
+        limits = {
+            chart: ", ".join(
+                f"{result['series'][f'improved/{chart}/{b}']['limit']:.3g}" for b in cfg.batch_sizes
+            )
+            for chart in ("moving", "ewma")
+        }
+        p = float(stats.poisson.sf(len(alarms) - 1, mean))
+        rows.append(
+            f"| {seed} | {len(alarms)}{': ' + where if where else ''} | {p:.3f} | "
+            f"{limits['moving']} | {limits['ewma']} |"
+        )
+    summary["false_alarms_by_seed"] = dict(zip(SEEDS, counts, strict=True))
+    rows += [
+        "",
+        f"In all {sum(counts)} false alarms over {len(SEEDS)} × "
+        f"{round(mean * TARGET_ARL_TRAINS):,} monitored trains, against "
+        f"{len(SEEDS) * mean:.1f} expected at the target. The limits "
+        "are only as good as the baseline's speed range lets the bootstrap see: the trains "
+        "slower or faster than every baseline train (the largest healthy S.I. come from them) "
+        "are represented only by the replicates whose resampled baselines happened to miss the "
+        "pool's extremes (docs/algorithms.md §7).",
+    ]
+    return rows
 
 
 def main(argv: list[str] | None = None) -> None:
