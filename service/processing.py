@@ -834,6 +834,7 @@ class Processor:
                 nearest_pier_m=pier,
                 annotations={
                     **_inspect(bridge, pier),
+                    **_speeds(session, bridge, change.raised_at_sequence, change.batch_size),
                     "summary": _summary(bridge, change.location_m, pier),
                     "description": (
                         f"{change.indicator} scour indicator ({change.chart} chart, batches of "
@@ -867,6 +868,43 @@ def _summary(bridge: Bridge, location_m: float, nearest_pier_m: float | None) ->
     if nearest_pier_m is not None:
         where += f", nearest pier at {float(nearest_pier_m):g} m"
     return f"Possible scour on {bridge.name}: {where}"
+
+
+def _speeds(session: Any, bridge: Bridge, raised_at: int, batch_size: int) -> dict[str, str]:
+    """The ``speeds`` annotation of a raised alarm whose first out-of-control batch holds trains
+    slower or faster than every baseline train; empty otherwise.
+
+    The speed compensation is extrapolated for such trains, and on a 10,000-train healthy run
+    every false alarm was raised while its batch held one (docs/algorithms.md §7): before a
+    diver goes, the person on call should know.
+    """
+    baseline = repository.taken_in_speeds(
+        session=session,
+        bridge_id=bridge.id,
+        through=raised_at,
+        limit=bridge.baseline_events,
+        newest=False,
+    )
+    batch = repository.taken_in_speeds(
+        session=session, bridge_id=bridge.id, through=raised_at, limit=batch_size, newest=True
+    )
+    if len(baseline) < bridge.baseline_events or not batch:
+        return {}
+    lo = min(v for _, v in baseline)
+    hi = max(v for _, v in baseline)
+    outside = [(q, v) for q, v in batch if v < lo or v > hi]
+    if not outside:
+        return {}
+    listed = ", ".join(f"event {q} at {v:.2f} m/s" for q, v in outside[:5])
+    more = f" and {len(outside) - 5} more" if len(outside) > 5 else ""
+    return {
+        "speeds": (
+            f"{len(outside)} of the {len(batch)} trains of the batch that raised this alarm "
+            f"ran outside the baseline's speeds ({lo:.2f} to {hi:.2f} m/s): {listed}{more}. "
+            "Their speed compensation is extrapolated, and such trains raised false alarms on "
+            "healthy bridges: look at the following batches before sending a diver"
+        )
+    }
 
 
 def _inspect(bridge: Bridge, nearest_pier_m: float | None) -> dict[str, str]:

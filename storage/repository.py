@@ -399,6 +399,26 @@ def lost_sequence_numbers(
     return [int(s) for s in session.scalars(query.order_by(LostSequence.sequence))]
 
 
+def taken_in_speeds(
+    *, session: Session, bridge_id: str, through: int, limit: int, newest: bool
+) -> list[tuple[int, float]]:
+    """``(sequence, speed_m_s)`` of the stored events at or below ``through`` that were not
+    skipped (lost or refused): the ``limit`` newest (``newest``) or oldest, ascending."""
+    skipped = select(LostSequence.sequence).where(LostSequence.bridge_id == bridge_id)
+    order = Event.sequence.desc() if newest else Event.sequence.asc()
+    rows = session.execute(
+        select(Event.sequence, Event.speed_m_s)
+        .where(
+            Event.bridge_id == bridge_id,
+            Event.sequence <= through,
+            Event.sequence.not_in(skipped),
+        )
+        .order_by(order)
+        .limit(limit)
+    ).all()
+    return sorted((int(q), float(v)) for q, v in rows)
+
+
 def count_lost(*, session: Session, bridge_id: str) -> int:
     """How many sequences of a bridge were skipped."""
     return int(
