@@ -71,9 +71,11 @@ def run(n_events: int) -> tuple[list[str], dict[str, Any]]:
         "| --- | --- | ---: | ---: | ---: |",
     ]
     t1 = time.perf_counter()
+    results: dict[str, dict[str, Any]] = {}
     for ind in ("improved", "paper"):
         cfg = EngineConfig(baseline_events=baseline, indicator=ind)
         result, _ = analyze_events(iter_events(d), geometry=geometry, config=cfg)
+        results[ind] = result
         for chart in ("moving", "ewma"):
             for b in cfg.batch_sizes:
                 series = result["series"].get(f"{ind}/{chart}/{b}")
@@ -96,7 +98,14 @@ def run(n_events: int) -> tuple[list[str], dict[str, Any]]:
         ]
     analysis_s = time.perf_counter() - t1
     rows += headroom
-    rows += seed_rows(d, geometry=geometry, baseline=baseline, mean=mean, summary=summary)
+    rows += seed_rows(
+        d,
+        geometry=geometry,
+        baseline=baseline,
+        mean=mean,
+        summary=summary,
+        default_seed_result=results["improved"],
+    )
     rows += [
         "",
         f"Simulated (or read from the cache) in {sim_s:.0f} s, analysed twice in "
@@ -116,10 +125,17 @@ SEEDS = tuple(range(6))
 
 
 def seed_rows(
-    d: Path, *, geometry: Any, baseline: int, mean: float, summary: dict[str, Any]
+    d: Path,
+    *,
+    geometry: Any,
+    baseline: int,
+    mean: float,
+    summary: dict[str, Any],
+    default_seed_result: dict[str, Any],
 ) -> list[str]:
     """The same run and engine with other bootstrap seeds: the limits are a Monte Carlo
-    estimate from the baseline's events, and the false alarms they give vary with its draws."""
+    estimate from the baseline's events, and the false alarms they give vary with its draws.
+    ``default_seed_result``: the improved indicator's run with the default seed (not repeated)."""
     rows = [
         "",
         "## The calibration's draws",
@@ -137,7 +153,10 @@ def seed_rows(
     counts = []
     for seed in SEEDS:
         cfg = EngineConfig(baseline_events=baseline, indicator="improved", seed=seed)
-        result, _ = analyze_events(iter_events(d), geometry=geometry, config=cfg)
+        if seed == EngineConfig().seed:
+            result = default_seed_result
+        else:
+            result, _ = analyze_events(iter_events(d), geometry=geometry, config=cfg)
         alarms = result["alarms"]
         counts.append(len(alarms))
         where = ", ".join(

@@ -7,12 +7,14 @@ Nothing is created at import time: build ``Settings()`` (reads the environment) 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ENV_PREFIX = "SCOURWATCH_"
+#: a positive, finite number of the setting's unit (``inf`` or ``nan`` is no limit or duration)
+_Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 
 
 class Settings(BaseSettings):
@@ -45,19 +47,15 @@ class Settings(BaseSettings):
     max_samples: int = Field(
         default=4_000_000, gt=0, description="Most samples in one event's accel_m_s2."
     )
-    max_speed_m_s: float = Field(
-        default=150.0, gt=0, allow_inf_nan=False, description="Highest plausible train speed. [m/s]"
+    max_speed_m_s: _Positive = Field(
+        default=150.0, description="Highest plausible train speed. [m/s]"
     )
-    max_sample_rate_hz: float = Field(
+    max_sample_rate_hz: _Positive = Field(
         default=100_000.0,
-        gt=0,
-        allow_inf_nan=False,
         description="Highest accepted sampling rate. [Hz]",
     )
-    gap_timeout_s: float = Field(
+    gap_timeout_s: _Positive = Field(
         default=300.0,
-        gt=0,
-        allow_inf_nan=False,
         description="How long a missing sequence holds later events back before it is "
         "declared lost. [s]",
     )
@@ -73,21 +71,15 @@ class Settings(BaseSettings):
     process_chunk_events: int = Field(
         default=25, gt=0, description="Events processed per database transaction (at most)."
     )
-    sweep_interval_s: float = Field(
+    sweep_interval_s: _Positive = Field(
         default=1.0,
-        gt=0,
-        allow_inf_nan=False,
         description="How often the processor looks for work from other workers. [s]",
     )
-    lease_s: float = Field(
+    lease_s: _Positive = Field(
         default=30.0,
-        gt=0,
-        allow_inf_nan=False,
         description="Processing lease of a worker on a bridge (optimisation). [s]",
     )
-    long_poll_max_s: float = Field(
-        default=60.0, gt=0, allow_inf_nan=False, description="Longest alarm long-poll. [s]"
-    )
+    long_poll_max_s: _Positive = Field(default=60.0, description="Longest alarm long-poll. [s]")
     background_processing: bool = Field(
         default=True, description="Process stored events in the background (off: only on demand)."
     )

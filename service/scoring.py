@@ -70,13 +70,6 @@ def check_answer(answer: Mapping[str, Any]) -> None:
     names neither; ``events[].scoured`` is true exactly from the onset on.
     """
     events = answer["events"]
-    for i, ev in enumerate(events):
-        if ev["sequence"] != i + 1:
-            raise _refuse(
-                f"events[{i}].sequence",
-                f"{ev['sequence']}: the key's events are sequences 1, 2, … in order, so "
-                f"events[{i}] is sequence {i + 1}",
-            )
     onset, pier, severity = (
         answer["onset_sequence"],
         answer["pier_position_m"],
@@ -111,6 +104,12 @@ def check_answer(answer: Mapping[str, Any]) -> None:
                 "the last event is written as null",
             )
     for i, ev in enumerate(events):
+        if ev["sequence"] != i + 1:
+            raise _refuse(
+                f"events[{i}].sequence",
+                f"{ev['sequence']}: the key's events are sequences 1, 2, … in order, so "
+                f"events[{i}] is sequence {i + 1}",
+            )
         expected = onset is not None and ev["sequence"] >= onset
         if ev["scoured"] != expected:
             raise _refuse(
