@@ -64,12 +64,15 @@ class ResultCollector:
         self.baseline: Any = None
         self.series: dict[str, dict[str, Any]] = {}
         self.alarms: list[dict[str, Any]] = []
+        self.excluded: list[dict[str, Any]] = []
         self._open: dict[tuple[int, str], dict[str, Any]] = {}
 
     def add(self, result: EventResult) -> None:
         self.events += 1
         if result.baseline is not None:
             self.baseline = result.baseline
+        if result.excluded is not None:
+            self.excluded.append({"sequence": result.sequence, "reason": result.excluded})
         for p in result.points:
             key = f"{p.indicator}/{p.chart}/{p.batch_size}"
             s = self.series.setdefault(
@@ -158,6 +161,11 @@ def analyze_events(
             else None
         ),
         "events": collector.events,
+        "events_excluded": len(collector.excluded),
+        "excluded": collector.excluded,
+        "baseline_speed_range_m_s": (
+            list(engine.speed_range_m_s) if engine.speed_range_m_s is not None else None
+        ),
         "indicator": config.indicator,
         "alarms": collector.alarms,
         "limits": (

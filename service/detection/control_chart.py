@@ -214,6 +214,7 @@ def bootstrap_streams(
     replicates: int,
     rng: np.random.Generator,
     chunk: int = 96,
+    in_range_streams: bool = False,
 ) -> dict[tuple[int, str], list[NDArray[np.float64]]]:
     """In-control S.I. series of both indicators from resampled healthy events.
 
@@ -228,6 +229,12 @@ def bootstrap_streams(
         The real model (its centre, scale and degree are reused).
     stream_events : int
         Points per replicate and batch size.
+    in_range_streams : bool
+        Draw each replicate's stream only from pool events whose speed lies within that
+        replicate's bootstrap baseline's speeds: the engine's ``out_of_range_speeds``
+        "exclude" keeps the other trains out of the batches, so the bootstrap must too (a
+        replicate's baseline misses the pool's extremes more often than not, and streaming
+        them would calibrate on extrapolated trains the charts never see).
 
     Returns
     -------
@@ -266,7 +273,13 @@ def bootstrap_streams(
         inv_sigma = (1.0 / model.sigma.reshape(-1)).astype(np.float32)
         gram_inv = model.gram_inv.astype(np.float32)
         longest = max(stream_events, 4 * b_max)
-        idx = rng.integers(0, n_pool, longest + b_max)
+        if in_range_streams:
+            speeds = np.asarray(pool_speeds_m_s, dtype=np.float64)
+            drawn = speeds[counts > 0]
+            allowed = np.flatnonzero((speeds >= drawn.min()) & (speeds <= drawn.max()))
+            idx = allowed[rng.integers(0, allowed.size, longest + b_max)]
+        else:
+            idx = rng.integers(0, n_pool, longest + b_max)
         for b in batch_sizes:
             n_points = max(stream_events, 4 * b)  # at least four batch lengths per replicate
             paper = np.empty(n_points)
@@ -451,8 +464,10 @@ def calibrate(
     stream_events: int,
     replicates: int,
     rng: np.random.Generator,
+    in_range_streams: bool = False,
 ) -> ChartCalibration:
-    """Limits of every (batch size, indicator, chart) from healthy events (module notes)."""
+    """Limits of every (batch size, indicator, chart) from healthy events (module notes;
+    ``in_range_streams``: :func:`bootstrap_streams`)."""
     streams = bootstrap_streams(
         pool,
         pool_speeds_m_s,
@@ -462,6 +477,7 @@ def calibrate(
         stream_events=stream_events,
         replicates=replicates,
         rng=rng,
+        in_range_streams=in_range_streams,
     )
     arl_chart = target_arl_trains * n_alarm_charts
     limits: dict[tuple[int, str, str], float] = {}
@@ -471,6 +487,7 @@ def calibrate(
         "replicates": replicates,
         "arl_per_chart_trains": arl_chart,
         "ewma_lambda": ewma_lambda,
+        "in_range_streams": in_range_streams,
     }
     for (b, ind), series in streams.items():
         logs = [np.log(np.maximum(x, 1e-300)) for x in series]

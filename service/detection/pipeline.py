@@ -11,9 +11,13 @@
 3. after the optional calibration window (``calibration_events`` more healthy events, which
    join the bootstrap pool), the control limits (:mod:`control_chart`); the event that
    completes this emits the :class:`BaselineResult`;
-4. then every event: its matrix enters the moving batches, every batch size gives a point of
+4. then every event whose speed lies within the baseline's speeds (``out_of_range_speeds``
+   "exclude", the default; see :data:`OUT_OF_RANGE_SPEEDS`): its matrix enters the moving
+   batches, every batch size gives a point of
    each indicator on the moving chart, every B events a point on the EWMA chart; the driving
-   indicator's charts raise and clear alarms.
+   indicator's charts raise and clear alarms. An event outside the baseline's speeds is
+   validated and counted but enters no batch and the bootstrap pool neither: its
+   :class:`EventResult` has no points and says why in ``excluded``.
 
 Memory per bridge (defaults: 146 frequencies, 1 m grid over a 120 m bridge = 121 positions,
 B_max = 200): ring buffer 200 × 146 × 121 float32 = 14.1 MB, four running sums 0.57 MB, speed
@@ -62,6 +66,18 @@ from service.detection.wavelet import (
 
 INDICATORS = ("paper", "improved")
 CHARTS = ("moving", "ewma")
+#: What the engine does with a train after the baseline whose speed lies outside the
+#: baseline's speeds (below the slowest or above the fastest baseline train):
+#:
+#: ``"exclude"`` (default)
+#:     leave it out of the batches (and of the calibration's bootstrap pool): the improved
+#:     indicator's speed model would be extrapolated for it. Each bootstrap replicate then
+#:     also streams only pool events within its own resampled baseline's speeds, so the
+#:     limits are calibrated on what the charts will see. On the 9,800-train healthy run this
+#:     took the false alarms over bootstrap seeds 0-5 from 20 to about 1 (docs/algorithms.md §7).
+#: ``"include"``
+#:     every train enters the batches (the engine of scourwatch-detection/1.1).
+OUT_OF_RANGE_SPEEDS = ("exclude", "include")
 
 
 @dataclass(frozen=True)
@@ -104,6 +120,8 @@ class EngineConfig:
     #: improved indicator's location: rows whose wavelet envelope (standard deviation along the
     #: track at the baseline's mean speed) is at most this long [m] (indicator.py)
     location_footprint_m: float = 5.0
+    #: trains outside the baseline's speed range after the baseline (OUT_OF_RANGE_SPEEDS)
+    out_of_range_speeds: str = "exclude"
 
 
 @dataclass(frozen=True)
@@ -168,6 +186,8 @@ class EventResult:
     baseline: BaselineResult | None
     points: tuple[IndicatorPoint, ...]
     alarm_changes: tuple[AlarmChange, ...]
+    #: why the event entered no batch (its speed outside the baseline's), else None
+    excluded: str | None = None
 
 
 def engine_provenance(config: EngineConfig) -> dict[str, object]:
@@ -188,6 +208,7 @@ def engine_provenance(config: EngineConfig) -> dict[str, object]:
         "speed_degree": config.speed_degree,
         "ewma_lambda": config.ewma_lambda,
         "location_footprint_m": config.location_footprint_m,
+        "out_of_range_speeds": config.out_of_range_speeds,
     }
 
 
@@ -378,6 +399,15 @@ def validate_config(config: EngineConfig) -> None:
             field="working_rate_factor",
         )
     _positive(config.location_footprint_m, "location_footprint_m", "m")
+    if (
+        not isinstance(config.out_of_range_speeds, str)
+        or config.out_of_range_speeds not in OUT_OF_RANGE_SPEEDS
+    ):
+        raise DetectionInputError(
+            f"out_of_range_speeds must be one of {OUT_OF_RANGE_SPEEDS}, got "
+            f"{config.out_of_range_speeds!r}",
+            field="out_of_range_speeds",
+        )
     if config.indicator == "improved":
         least = config.speed_degree + 1 + MIN_IMPROVED_RESIDUAL_DOF
         if config.baseline_events < least:
@@ -534,7 +564,7 @@ class _Alarm:
 class Engine:
     """Incremental scour detection for one bridge (see the module notes)."""
 
-    ENGINE_VERSION = "scourwatch-detection/1.1"
+    ENGINE_VERSION = "scourwatch-detection/1.2"
 
     def __init__(self, geometry: BridgeGeometry, config: EngineConfig) -> None:
         validate_config(config)
@@ -573,6 +603,10 @@ class Engine:
         self._pool_speeds: list[float] = []
         self._calibration: ChartCalibration | None = None
         self._calibrated_at: int | None = None
+        self._calibrated_count = 0  # events in the batches when the limits were set
+        #: (slowest, fastest) baseline speed [m/s], once the baseline is complete
+        self._speed_range_m_s: tuple[float, float] | None = None
+        self._excluded = 0  # events left out of the batches (out_of_range_speeds "exclude")
         self._ewma: dict[tuple[int, str], float] = {}
         self._alarms: dict[tuple[int, str], _Alarm] = {
             (b, c): _Alarm() for b in config.batch_sizes for c in CHARTS
@@ -606,6 +640,32 @@ class Engine:
                     )
                 )
         return out
+
+    @property
+    def speed_range_m_s(self) -> tuple[float, float] | None:
+        """(slowest, fastest) baseline train [m/s], once the baseline is complete."""
+        return self._speed_range_m_s
+
+    @property
+    def events_excluded(self) -> int:
+        """How many events after the baseline entered no batch (their speed outside the
+        baseline's, ``out_of_range_speeds`` "exclude")."""
+        return self._excluded
+
+    def excluded_reason(self, speed_m_s: float) -> str | None:
+        """Why an event at ``speed_m_s`` would enter no batch now, else None."""
+        rng = self._speed_range_m_s
+        if self.config.out_of_range_speeds != "exclude" or rng is None:
+            return None
+        lo, hi = rng
+        if lo <= speed_m_s <= hi:
+            return None
+        side = "slower" if speed_m_s < lo else "faster"
+        return (
+            f"speed_m_s {speed_m_s:.2f} is {side} than every baseline train "
+            f"({lo:.2f} to {hi:.2f} m/s): the speed compensation would be extrapolated, so "
+            "the event enters no batch (out_of_range_speeds: exclude)"
+        )
 
     @property
     def positions_m(self) -> NDArray[np.float64]:
@@ -685,6 +745,7 @@ class Engine:
         baseline: BaselineResult | None = None
         points: list[IndicatorPoint] = []
         changes: list[AlarmChange] = []
+        excluded: str | None = None
         if seq <= cfg.baseline_events:
             self._accumulate_baseline(x, fs, v)
             if seq == cfg.baseline_events:
@@ -693,22 +754,34 @@ class Engine:
                     if cfg.calibration_events == 0:
                         baseline = self._calibrate(seq)
         else:
-            matrix = self._bridge_matrix(x, fs, v)
             assert self._batches is not None and self._model is not None
-            self._batches.push(matrix, self._features(v))
+            excluded = self.excluded_reason(v)
+            if excluded is None:
+                self._batches.push(self._bridge_matrix(x, fs, v), self._features(v))
+            else:
+                self._excluded += 1
             if self._calibration is None:
-                self._pool.append(
-                    self._batches.ring[(self._batches.count - 1) % self._batches.b_max].copy()
-                )
-                self._pool_speeds.append(v)
+                if excluded is None:
+                    self._pool.append(
+                        self._batches.ring[(self._batches.count - 1) % self._batches.b_max].copy()
+                    )
+                    self._pool_speeds.append(v)
                 if seq == cfg.baseline_events + cfg.calibration_events:
                     with _forming_baseline():
                         baseline = self._calibrate(seq)
-        if self._batches is not None and seq >= cfg.baseline_events:
+        if (
+            self._batches is not None
+            and seq >= cfg.baseline_events
+            and (excluded is None or baseline is not None)
+        ):
             points, changes = self._indicators(seq)
         self._next = seq + 1
         return EventResult(
-            sequence=seq, baseline=baseline, points=tuple(points), alarm_changes=tuple(changes)
+            sequence=seq,
+            baseline=baseline,
+            points=tuple(points),
+            alarm_changes=tuple(changes),
+            excluded=excluded,
         )
 
     # ------------------------------------------------------------------ steps
@@ -831,6 +904,7 @@ class Engine:
             self._batches.push(mats[i], self._features(float(speeds[i])))
         self._pool = [mats[i] for i in range(n_b)]
         self._pool_speeds = [float(s) for s in speeds]
+        self._speed_range_m_s = (float(speeds.min()), float(speeds.max()))
         self._raw = []
         self._fine_sum = self._fine_sum[:, :0]
         self._fine_count = self._fine_count[:0]
@@ -867,8 +941,11 @@ class Engine:
             stream_events=cfg.calibration_stream_events,
             replicates=cfg.calibration_replicates,
             rng=rng,
+            in_range_streams=cfg.out_of_range_speeds == "exclude",
         )
         self._calibrated_at = seq
+        assert self._batches is not None
+        self._calibrated_count = self._batches.count
         self._pool = []
         self._pool_speeds = []
         for b in cfg.batch_sizes:
@@ -878,6 +955,8 @@ class Engine:
         prov.update(self._provenance_extra)
         prov["calibration"] = self._calibration.details
         prov["calibrated_at_sequence"] = seq
+        if self._speed_range_m_s is not None:
+            prov["baseline_speed_range_m_s"] = [round(v, 4) for v in self._speed_range_m_s]
         return BaselineResult(
             bridge_start_m=self._bridge_start_m,
             bridge_end_m=self._bridge_end_m,
@@ -917,7 +996,9 @@ class Engine:
                 if cal is not None and ind == cfg.indicator:
                     changes.extend(self._alarm_moving(pt))
                 if cal is not None and self._calibrated_at is not None:
-                    since = seq - self._calibrated_at
+                    # batches of B events taken in since the limits were set (an excluded
+                    # event is no part of any batch)
+                    since = batches.count - self._calibrated_count
                     if since > 0 and since % b == 0:
                         lam = cfg.ewma_lambda
                         z = lam * math.log(max(si, 1e-300)) + (1 - lam) * self._ewma[(b, ind)]
@@ -1011,6 +1092,9 @@ class Engine:
             "bridge_start_m": self._bridge_start_m,
             "bridge_end_m": self._bridge_end_m,
             "calibrated_at": self._calibrated_at,
+            "calibrated_count": self._calibrated_count,
+            "speed_range_m_s": self._speed_range_m_s,
+            "excluded": self._excluded,
             "raw": [[fs, v] for fs, v, _ in self._raw],
             "pool_speeds": self._pool_speeds,
             "ewma": [[b, ind, z] for (b, ind), z in self._ewma.items()],
@@ -1080,6 +1164,10 @@ class Engine:
         eng._bridge_start_m = meta["bridge_start_m"]
         eng._bridge_end_m = meta["bridge_end_m"]
         eng._calibrated_at = meta["calibrated_at"]
+        eng._calibrated_count = int(meta["calibrated_count"])
+        rng_m_s = meta["speed_range_m_s"]
+        eng._speed_range_m_s = None if rng_m_s is None else (float(rng_m_s[0]), float(rng_m_s[1]))
+        eng._excluded = int(meta["excluded"])
         eng._raw = [(fs, v, np.array(z[f"raw_{i}"])) for i, (fs, v) in enumerate(meta["raw"])]
         eng._fine_sum = np.array(z["fine_sum"])
         eng._fine_count = np.array(z["fine_count"])

@@ -59,11 +59,15 @@ def test_upcrossing_limit_on_white_noise_is_near_the_normal_quantile() -> None:
     assert 4.0 < limit < 5.5, (limit, fit)
 
 
-def test_the_bootstrap_streams_are_the_indicators_of_their_resampled_batches() -> None:
+@pytest.mark.parametrize("in_range", [False, True])
+def test_the_bootstrap_streams_are_the_indicators_of_their_resampled_batches(
+    in_range: bool,
+) -> None:
     """The vectorised float32 bootstrap against the definitions, batch by batch: each
     replicate's baseline fits its own speed model and mean, and the stream's trains are scored
-    against them as the engine scores a batch (Eqs. 9-11 and the improved z map), also those
-    faster or slower than any train the replicate's baseline drew."""
+    against them as the engine scores a batch (Eqs. 9-11 and the improved z map). Without
+    ``in_range_streams`` the stream holds trains faster or slower than any the replicate's
+    baseline drew; with it (the engine's ``out_of_range_speeds`` "exclude") none."""
     rng = np.random.default_rng(11)
     n_pool, shape = 30, (3, 4)
     speeds = np.linspace(18.0, 34.0, n_pool)
@@ -83,6 +87,7 @@ def test_the_bootstrap_streams_are_the_indicators_of_their_resampled_batches() -
         stream_events=stream,
         replicates=1,
         rng=np.random.default_rng(2),
+        in_range_streams=in_range,
     )
     # the same draws, in the order bootstrap_streams makes them
     again = np.random.default_rng(2)
@@ -96,7 +101,13 @@ def test_the_bootstrap_streams_are_the_indicators_of_their_resampled_batches() -
         center_m_s=real.center_m_s,
         scale_m_s=real.scale_m_s,
     )
-    idx = again.integers(0, n_pool, 4 * b + b)
+    drawn = speeds[counts > 0]
+    if in_range:
+        allowed = np.flatnonzero((speeds >= drawn.min()) & (speeds <= drawn.max()))
+        assert allowed.size < n_pool  # this replicate's baseline missed the pool's extremes
+        idx = allowed[again.integers(0, allowed.size, 4 * b + b)]
+    else:
+        idx = again.integers(0, n_pool, 4 * b + b)
     m_h = (counts @ pool.reshape(n_pool, -1).astype(np.float64)).reshape(shape) / counts.sum()
     n_points = max(stream, 4 * b)
     outside = 0
@@ -104,7 +115,6 @@ def test_the_bootstrap_streams_are_the_indicators_of_their_resampled_batches() -
         batch = idx[b + k - b + 1 : b + k + 1]
         mats = pool[batch].astype(np.float64)
         v = speeds[batch]
-        drawn = speeds[counts > 0]
         outside += int(np.sum((v < drawn.min()) | (v > drawn.max())))
         z = improved_scores(
             model,
@@ -124,4 +134,7 @@ def test_the_bootstrap_streams_are_the_indicators_of_their_resampled_batches() -
         paper = float(np.abs(mats.mean(axis=0) - m_h).sum(axis=0).max())
         assert streams[(b, "improved")][0][k] == pytest.approx(improved, rel=1e-4)
         assert streams[(b, "paper")][0][k] == pytest.approx(paper, rel=1e-4)
-    assert outside > 0  # the stream holds trains outside the replicate baseline's speeds
+    if in_range:
+        assert outside == 0
+    else:
+        assert outside > 0  # the stream holds trains outside the replicate baseline's speeds
