@@ -55,7 +55,8 @@ def run(n_events: int) -> tuple[list[str], dict[str, Any]]:
         f"{TARGET_ARL_TRAINS:,.0f} trains for the whole alarm system of the driving indicator: "
         "4 batch sizes × moving and EWMA charts). Every alarm is a false alarm. Under the "
         f"target the count is about Poisson with mean {monitored:,} / {TARGET_ARL_TRAINS:,.0f} = "
-        f"{mean:.2f}.",
+        f"{mean:.2f}. Trains outside the baseline's speeds enter no batch "
+        '(`out_of_range_speeds` "exclude", the default).',
         "",
         "| driving indicator | false alarms | by chart (batch: raised at) | P(count ≥ this) "
         "under the target |",
@@ -135,30 +136,38 @@ def seed_rows(
 ) -> list[str]:
     """The same run and engine with other bootstrap seeds: the limits are a Monte Carlo
     estimate from the baseline's events, and the false alarms they give vary with its draws.
-    ``default_seed_result``: the improved indicator's run with the default seed (not repeated)."""
+    Both policies for the trains outside the baseline's speeds (``out_of_range_speeds``: the
+    default "exclude", and "include", the engine before 1.2). ``default_seed_result``: the
+    improved indicator's run with the default seed and policy (not repeated)."""
+    default = EngineConfig()
     rows = [
         "",
         "## The calibration's draws",
         "",
         "The limits are estimated by resampling the baseline's 200 events "
-        f"({EngineConfig().calibration_replicates} bootstrap replicates). The same run, "
+        f"({default.calibration_replicates} bootstrap replicates). The same run, "
         "baseline and improved indicator, calibrated with other bootstrap seeds "
-        "(`EngineConfig.seed`; the service's default is 0); the S.I. series are the same, only "
-        "the limits differ:",
+        "(`EngineConfig.seed`; the service's default is 0), with the trains outside the "
+        'baseline\'s speeds left out of the batches (`out_of_range_speeds` "exclude", the '
+        'default since engine 1.2) and taken in ("include", the engine before 1.2); for '
+        "each policy the S.I. series are the same over the seeds, only the limits differ:",
         "",
-        "| bootstrap seed | false alarms (chart batch: raised at) | P(count ≥ this) under the "
-        "target | moving limits B = 20, 50, 100, 200 | EWMA limits |",
-        "| ---: | --- | ---: | --- | --- |",
+        "| out_of_range_speeds | bootstrap seed | trains excluded | false alarms (chart batch: "
+        "raised at) | P(count ≥ this) under the target | moving limits B = 20, 50, 100, 200 "
+        "| EWMA limits |",
+        "| --- | ---: | ---: | --- | ---: | --- | --- |",
     ]
-    counts = []
-    for seed in SEEDS:
-        cfg = EngineConfig(baseline_events=baseline, indicator="improved", seed=seed)
-        if seed == EngineConfig().seed:
+    counts: dict[str, list[int]] = {}
+    for policy, seed in ((p, q) for p in ("exclude", "include") for q in SEEDS):
+        cfg = EngineConfig(
+            baseline_events=baseline, indicator="improved", seed=seed, out_of_range_speeds=policy
+        )
+        if seed == default.seed and policy == default.out_of_range_speeds:
             result = default_seed_result
         else:
             result, _ = analyze_events(iter_events(d), geometry=geometry, config=cfg)
         alarms = result["alarms"]
-        counts.append(len(alarms))
+        counts.setdefault(policy, []).append(len(alarms))
         where = ", ".join(
             f"{a['chart']} {a['batch_size']}: {a['raised_at_sequence']}" for a in alarms
         )
@@ -170,19 +179,28 @@ def seed_rows(
         }
         p = float(stats.poisson.sf(len(alarms) - 1, mean))
         rows.append(
-            f"| {seed} | {len(alarms)}{': ' + where if where else ''} | {p:.3f} | "
+            f"| {policy} | {seed} | {result['events_excluded']} | "
+            f"{len(alarms)}{': ' + where if where else ''} | {p:.3f} | "
             f"{limits['moving']} | {limits['ewma']} |"
         )
-    summary["false_alarms_by_seed"] = dict(zip(SEEDS, counts, strict=True))
+    summary["false_alarms_by_seed"] = {
+        policy: dict(zip(SEEDS, n, strict=True)) for policy, n in counts.items()
+    }
     rows += [
         "",
-        f"In all {sum(counts)} false alarms over {len(SEEDS)} × "
-        f"{round(mean * TARGET_ARL_TRAINS):,} monitored trains, against "
-        f"{len(SEEDS) * mean:.1f} expected at the target. The limits "
-        "are only as good as the baseline's speed range lets the bootstrap see: the trains "
-        "slower or faster than every baseline train (the largest healthy S.I. come from them) "
-        "are represented only by the replicates whose resampled baselines happened to miss the "
-        "pool's extremes (docs/algorithms.md §7).",
+        *(
+            f"With {policy}: {sum(n)} false alarms in all over {len(SEEDS)} × "
+            f"{round(mean * TARGET_ARL_TRAINS):,} monitored trains, against "
+            f"{len(SEEDS) * mean:.1f} expected at the target."
+            for policy, n in counts.items()
+        ),
+        "",
+        "Taken in, the trains slower or faster than every baseline train give the largest "
+        "healthy S.I. (their speed compensation is extrapolated), and the bootstrap sees them "
+        "only in the replicates whose resampled baselines happened to miss the pool's extremes: "
+        "the limits then follow those few replicates' luck. Left out, and the bootstrap's "
+        "streams restricted to each replicate's own speed range, the calibration sees what the "
+        "charts see (docs/algorithms.md §7).",
     ]
     return rows
 

@@ -313,6 +313,7 @@ def _record_chunk(metrics: Metrics, report: ChunkReport) -> None:
     """Count and log one committed processing transaction."""
     metrics.events_processed.inc(report.processed)
     metrics.events_lost.inc(len(report.lost))
+    metrics.events_excluded.inc(report.excluded)
     for delay_s in report.delays_s:
         metrics.event_delay_seconds.observe(delay_s)
     for note in report.alarm_changes:
@@ -326,6 +327,7 @@ def _record_chunk(metrics: Metrics, report: ChunkReport) -> None:
             "events": report.processed,
             "sequence": report.processed_through_sequence,
             "lost": len(report.lost),
+            "excluded": report.excluded,
             "alarm_changes": len(report.alarm_changes),
             "max_delay_s": round(max(report.delays_s, default=0.0), 3),
         },

@@ -223,6 +223,12 @@ class Metrics:
         self.events_processed = Counter(
             "scourwatch_events_processed", "Events processed by the engine.", registry=r
         )
+        self.events_excluded = Counter(
+            "scourwatch_events_excluded",
+            "Events processed but left out of the batches: their train ran outside the "
+            "baseline's speeds.",
+            registry=r,
+        )
         self.events_lost = Counter(
             "scourwatch_sequences_lost", "Sequences declared lost or refused.", registry=r
         )

@@ -235,6 +235,8 @@ class ChunkReport:
     #: from each processed event's receipt to this commit, in sequence order [s]
     delays_s: tuple[float, ...]
     processed_through_sequence: int
+    #: processed events that entered no batch (speed outside the baseline's)
+    excluded: int = 0
 
 
 @dataclass(frozen=True)
@@ -619,6 +621,11 @@ class Processor:
                             if o.result is not None and o.event is not None
                         ),
                         processed_through_sequence=outcomes[-1].sequence,
+                        excluded=sum(
+                            1
+                            for o in outcomes
+                            if o.result is not None and o.result.excluded is not None
+                        ),
                     )
                 )
             if halted is not None:
@@ -712,6 +719,17 @@ class Processor:
                     )
                 changes.extend((c, o.event) for c in o.result.alarm_changes)
             repository.add_points(session=session, rows=points)
+            repository.add_excluded_events(
+                session=session,
+                bridge_id=bridge.id,
+                rows=[
+                    (o.sequence, float(o.event.speed_m_s), o.result.excluded)
+                    for o in outcomes
+                    if o.result is not None
+                    and o.result.excluded is not None
+                    and o.event is not None
+                ],
+            )
             # every alarm row first (each locked as it is read: an ack or resolve committed
             # meanwhile is read, not overwritten), the feed counter last, as ack and resolve
             # take them: the two never wait for each other in opposite orders (a deadlock)

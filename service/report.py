@@ -75,6 +75,8 @@ class ReportData:
     #: Fig. 9: batch_size, first_sequence, last_sequence, positions_m (from the bridge start),
     #: frequencies_hz, delta_moduli
     delta: dict[str, Any] | None
+    #: processed events left out of the batches (their train outside the baseline's speeds)
+    events_excluded: int = 0
     generated_at: str = field(
         default_factory=lambda: dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     )
@@ -256,6 +258,7 @@ def report_data_from_api(
         baseline_events=int(bridge["baseline_events"]),
         indicator=indicator,
         events_processed=int(bridge["events_processed"]),
+        events_excluded=int(bridge.get("events_excluded", 0)),
         source=f"{url.rstrip('/')} (service)",
         series=series,
         alarms=alarms,
@@ -297,7 +300,9 @@ def report_data_from_dataset(
     geometry = geometry_from_manifest(manifest)
     b_max = max(config.batch_sizes)
     first: list[figures.Record] = []
-    last: deque[tuple[int, figures.Record]] = deque(maxlen=b_max)
+    # the newest batch is the newest b_max events taken in: excluded ones (out of the
+    # baseline's speeds) are dropped after the analysis, so keep twice as many
+    last: deque[tuple[int, figures.Record]] = deque(maxlen=2 * b_max)
 
     def tee() -> Iterator[dict[str, Any]]:
         for ev in iter_events(dataset_dir):
@@ -356,14 +361,16 @@ def report_data_from_dataset(
         healthy = figures.bridge_mean_moduli(
             first, bank=bank, bridge_start_m=ends[0], positions_m=positions, ref_rate_hz=ref
         )
-        batch = [r for _, r in last]
+        left_out = {int(x["sequence"]) for x in result["excluded"]}
+        taken = [(q, r) for q, r in last if q not in left_out][-b_max:]
+        batch = [r for _, r in taken]
         current = figures.bridge_mean_moduli(
             batch, bank=bank, bridge_start_m=ends[0], positions_m=positions, ref_rate_hz=ref
         )
         delta = {
             "batch_size": b_max,
-            "first_sequence": last[0][0],
-            "last_sequence": last[-1][0],
+            "first_sequence": taken[0][0],
+            "last_sequence": taken[-1][0],
             "positions_m": positions,
             "frequencies_hz": bank.frequencies_hz,
             "delta_moduli": figures.delta_moduli(healthy, current),
@@ -377,6 +384,7 @@ def report_data_from_dataset(
         baseline_events=config.baseline_events,
         indicator=config.indicator,
         events_processed=int(result["events"]),
+        events_excluded=int(result["events_excluded"]),
         source=f"{Path(dataset_dir).resolve()} (offline analysis)",
         series=series,
         alarms=[{**a, "status": "firing"} for a in result["alarms"]],
@@ -629,7 +637,14 @@ def _summary_lines(data: ReportData) -> list[str]:
         f"Bridge: {data.name} ({data.bridge_id}), {data.length_m:g} m, piers at "
         + ", ".join(f"{p:g}" for p in data.pier_positions_m)
         + " m",
-        f"Source: {data.source}; {data.events_processed} events processed; baseline "
+        f"Source: {data.source}; {data.events_processed} events processed"
+        + (
+            f" ({data.events_excluded} left out of the batches, their train outside the "
+            "baseline's speeds)"
+            if data.events_excluded
+            else ""
+        )
+        + f"; baseline "
         f"{data.baseline_events} events; alarms driven by the {data.indicator} indicator",
         f"Generated {data.generated_at} by scourwatch",
     ]

@@ -417,6 +417,20 @@ class AlarmOut(BaseModel):
 
 #: most entries of the bridge status's ``lost_sequences`` and ``lost_ranges`` (the highest)
 LOST_LISTED = 100
+#: most entries of the bridge status's ``excluded_recent`` (the highest)
+EXCLUDED_LISTED = 20
+#: the status warns (``speed_warning``) when at least EXCLUDED_WARN_FRACTION of the last
+#: EXCLUDED_WARN_WINDOW processed events after the baseline entered no batch (a healthy run of
+#: the blind test's fleet excludes 0.6 %; a new timetable or a speed restriction, far more)
+EXCLUDED_WARN_WINDOW = 100
+EXCLUDED_WARN_FRACTION = 0.1
+
+
+class ExcludedOut(BaseModel):
+    """A processed event that entered no batch: its train ran outside the baseline's speeds."""
+
+    sequence: int
+    speed_m_s: float = Field(description="The train's speed. [m/s]")
 
 
 class LostRange(BaseModel):
@@ -468,6 +482,29 @@ class BridgeOut(BaseModel):
     waiting_for_sequence: int | None = Field(
         description="The missing sequence holding later events back, if any."
     )
+    baseline_speed_range_m_s: list[float] | None = Field(
+        default=None,
+        description="The slowest and fastest baseline train, once the baseline is established; "
+        "with out_of_range_speeds 'exclude' (the default) later trains outside it enter no "
+        "batch. [m/s]",
+    )
+    events_excluded: int = Field(
+        default=0,
+        description="Processed events after the baseline that entered no batch: their train "
+        "ran slower or faster than every baseline train (out_of_range_speeds 'exclude'). They "
+        "count in events_processed.",
+    )
+    excluded_recent: list[ExcludedOut] = Field(
+        default_factory=list,
+        description="The most recent excluded events (at most EXCLUDED_LISTED, the highest, "
+        "ascending).",
+    )
+    speed_warning: str | None = Field(
+        default=None,
+        description="Set when many recent trains ran outside the baseline's speeds (at least "
+        "EXCLUDED_WARN_FRACTION of the last EXCLUDED_WARN_WINDOW processed): the charts then "
+        "watch only the trains within them, and too few of those leave the bridge unwatched.",
+    )
     baseline_state: Literal["collecting", "established"]
     bridge_ends: BridgeEnds | None
     charts_that_cannot_alarm: list[str] = Field(
@@ -514,6 +551,11 @@ class EventOut(BaseModel):
     speed_m_s: float = Field(description="Train speed. [m/s]")
     n_samples: int = Field(description="Number of stored samples.")
     content_sha256: str = Field(description="SHA-256 of the canonical received content.")
+    excluded_reason: str | None = Field(
+        default=None,
+        description="Why a processed event entered no batch (its train ran outside the "
+        "baseline's speeds), else null.",
+    )
     processing: Literal["pending", "processed", "lost"] = Field(
         description="pending: not processed yet (waiting for earlier sequences, or processing "
         "is halted, see the bridge's last_error); processed: the engine has used it; lost: "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from importlib.resources import files
 
 from alembic import command
@@ -141,10 +142,38 @@ def downgrade_losses(url: str, revision: str) -> list[str]:
                         "baselines and results were computed with it, and once a baseline is "
                         "established a bridge cannot be registered with it again"
                     )
+            if "0003" in reverted and "0001" not in reverted:
+                # removes engine_config.out_of_range_speeds, which the older engine cannot run
+                ids = sorted(
+                    str(bridge_id)
+                    for bridge_id, config, processed, baseline in conn.exec_driver_sql(
+                        "SELECT b.id, b.engine_config, p.processed_through_sequence - ("
+                        "SELECT count(*) FROM lost_sequences l WHERE l.bridge_id = b.id AND "
+                        "l.sequence <= p.processed_through_sequence), b.baseline_events "
+                        "FROM bridges b JOIN bridge_processing p ON p.bridge_id = b.id"
+                    )
+                    if processed >= baseline
+                    and _json(config).get("out_of_range_speeds", "exclude") == "exclude"
+                )
+                if ids:
+                    more = f" and {len(ids) - 5} more" if len(ids) > 5 else ""
+                    shown = ", ".join(ids[:5]) + more
+                    losses.append(
+                        f"the out_of_range_speeds 'exclude' of {len(ids)} bridge(s) ({shown}) "
+                        "with results past their baseline: the older engine takes every train "
+                        "in and cannot continue those results"
+                    )
             conn.rollback()
     finally:
         engine.dispose()
     return losses
+
+
+def _json(value: object) -> dict[str, object]:
+    """A JSON column's value as read by a raw query (text on SQLite, decoded on PostgreSQL)."""
+    if isinstance(value, str | bytes):
+        value = json.loads(value)
+    return dict(value) if isinstance(value, dict) else {}
 
 
 def downgrade(url: str, revision: str, *, discard_data: bool = False) -> None:

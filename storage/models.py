@@ -114,6 +114,20 @@ class LostSequence(Base):
     declared_at: Mapped[dt.datetime]
 
 
+class ExcludedEvent(Base):
+    """A processed event after the baseline that entered no batch: its train ran slower or
+    faster than every baseline train (the engine's ``out_of_range_speeds`` "exclude")."""
+
+    __tablename__ = "excluded_events"
+
+    bridge_id: Mapped[str] = mapped_column(
+        String(64), ForeignKey("bridges.id", ondelete="CASCADE"), primary_key=True
+    )
+    sequence: Mapped[int] = mapped_column(Integer, primary_key=True)
+    speed_m_s: Mapped[float] = mapped_column(Float)
+    reason: Mapped[str] = mapped_column(Text)
+
+
 class Provenance(Base):
     """How a derived result was made: engine version, wavelet, band, batch sizes, ..."""
 

@@ -25,6 +25,7 @@ from storage.models import (
     BridgeProcessing,
     Checkpoint,
     Event,
+    ExcludedEvent,
     FeedCounter,
     IndicatorPoint,
     LostSequence,
@@ -400,23 +401,88 @@ def lost_sequence_numbers(
 
 
 def taken_in_speeds(
-    *, session: Session, bridge_id: str, through: int, limit: int, newest: bool
+    *,
+    session: Session,
+    bridge_id: str,
+    through: int,
+    limit: int,
+    newest: bool,
+    batch_only: bool = True,
 ) -> list[tuple[int, float]]:
     """``(sequence, speed_m_s)`` of the stored events at or below ``through`` that were not
-    skipped (lost or refused): the ``limit`` newest (``newest``) or oldest, ascending."""
+    skipped (lost or refused) and, with ``batch_only``, not excluded from the batches (speed
+    outside the baseline's): the ``limit`` newest (``newest``) or oldest, ascending."""
     skipped = select(LostSequence.sequence).where(LostSequence.bridge_id == bridge_id)
+    left_out = select(ExcludedEvent.sequence).where(ExcludedEvent.bridge_id == bridge_id)
     order = Event.sequence.desc() if newest else Event.sequence.asc()
+    where = [
+        Event.bridge_id == bridge_id,
+        Event.sequence <= through,
+        Event.sequence.not_in(skipped),
+    ]
+    if batch_only:
+        where.append(Event.sequence.not_in(left_out))
     rows = session.execute(
-        select(Event.sequence, Event.speed_m_s)
-        .where(
-            Event.bridge_id == bridge_id,
-            Event.sequence <= through,
-            Event.sequence.not_in(skipped),
-        )
-        .order_by(order)
-        .limit(limit)
+        select(Event.sequence, Event.speed_m_s).where(*where).order_by(order).limit(limit)
     ).all()
     return sorted((int(q), float(v)) for q, v in rows)
+
+
+def add_excluded_events(
+    *, session: Session, bridge_id: str, rows: Sequence[tuple[int, float, str]]
+) -> None:
+    """Record each ``(sequence, speed_m_s, reason)`` of ``rows`` as processed but left out of
+    the batches (one bulk insert)."""
+    if not rows:
+        return
+    session.execute(
+        insert(ExcludedEvent),
+        [
+            {"bridge_id": bridge_id, "sequence": q, "speed_m_s": v, "reason": reason}
+            for q, v, reason in rows
+        ],
+    )
+
+
+def count_excluded(*, session: Session, bridge_id: str, after: int = 0) -> int:
+    """How many processed events of a bridge above sequence ``after`` entered no batch."""
+    return int(
+        session.scalar(
+            select(func.count())
+            .select_from(ExcludedEvent)
+            .where(ExcludedEvent.bridge_id == bridge_id, ExcludedEvent.sequence > after)
+        )
+        or 0
+    )
+
+
+def latest_excluded(*, session: Session, bridge_id: str, limit: int) -> list[ExcludedEvent]:
+    """The ``limit`` highest excluded events of a bridge, ascending."""
+    rows = session.scalars(
+        select(ExcludedEvent)
+        .where(ExcludedEvent.bridge_id == bridge_id)
+        .order_by(ExcludedEvent.sequence.desc())
+        .limit(limit)
+    ).all()
+    return list(reversed(rows))
+
+
+def excluded_between(*, session: Session, bridge_id: str, first: int, last: int) -> set[int]:
+    """The excluded sequences in ``[first, last]``."""
+    return {
+        int(q)
+        for q in session.scalars(
+            select(ExcludedEvent.sequence).where(
+                ExcludedEvent.bridge_id == bridge_id,
+                ExcludedEvent.sequence >= first,
+                ExcludedEvent.sequence <= last,
+            )
+        )
+    }
+
+
+def get_excluded(*, session: Session, bridge_id: str, sequence: int) -> ExcludedEvent | None:
+    return session.get(ExcludedEvent, (bridge_id, sequence))
 
 
 def count_lost(*, session: Session, bridge_id: str) -> int:

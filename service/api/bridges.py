@@ -36,6 +36,9 @@ from service.metrics import Metrics
 from service.processing import alarm_document, engine_config_kwargs
 from service.schemas import (
     BRIDGE_ID_PATTERN,
+    EXCLUDED_LISTED,
+    EXCLUDED_WARN_FRACTION,
+    EXCLUDED_WARN_WINDOW,
     LOST_LISTED,
     AnswerKey,
     BaselineOut,
@@ -46,6 +49,7 @@ from service.schemas import (
     BulkItem,
     BulkResult,
     EventStored,
+    ExcludedOut,
     IndicatorSample,
     IndicatorSeries,
     LatestIndicator,
@@ -161,6 +165,47 @@ def _cannot_alarm(bridge: Bridge, data: dict[str, Any]) -> list[str]:
     return [str(c) for c in listed if str(c).split("/", 1)[0] == indicator]
 
 
+def _speed_range(data: dict[str, Any]) -> list[float] | None:
+    """The baseline's (slowest, fastest) train from its provenance ``data`` [m/s]."""
+    rng = data.get("baseline_speed_range_m_s")
+    if isinstance(rng, list) and len(rng) == 2 and all(isinstance(v, int | float) for v in rng):
+        return [float(rng[0]), float(rng[1])]
+    return None
+
+
+def _speed_warning(
+    session: Session, bridge: Bridge, processed: int, speeds: list[float] | None
+) -> str | None:
+    """The status's ``speed_warning``: many of the last processed trains after the baseline
+    (at most EXCLUDED_WARN_WINDOW, at least a fifth of it; lost sequences are no trains)
+    entered no batch."""
+    if speeds is None:
+        return None  # no baseline yet: nothing is excluded
+    recent = repository.taken_in_speeds(
+        session=session,
+        bridge_id=bridge.id,
+        through=processed,
+        limit=bridge.baseline_events + EXCLUDED_WARN_WINDOW,
+        newest=True,
+        batch_only=False,
+    )
+    window = min(EXCLUDED_WARN_WINDOW, len(recent) - bridge.baseline_events)
+    if window < EXCLUDED_WARN_WINDOW // 5:
+        return None
+    first = recent[-window][0]
+    n = repository.count_excluded(session=session, bridge_id=bridge.id, after=first - 1)
+    if n < EXCLUDED_WARN_FRACTION * window:
+        return None
+    where = f" ({speeds[0]:.2f} to {speeds[1]:.2f} m/s)" if speeds is not None else ""
+    return (
+        f"{n} of the last {window} processed trains ran outside the baseline's speeds{where} "
+        "and entered no batch: the charts watch only the trains within them. If the timetable "
+        "or a speed restriction changed the speeds for good, register a new bridge id whose "
+        "baseline holds the new service (the engine setting out_of_range_speeds 'include' takes "
+        "every train in, with more false alarms: docs/algorithms.md §7)"
+    )
+
+
 def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
     """The status of one bridge."""
     proc = repository.get_processing(session=session, bridge_id=bridge.id)
@@ -202,6 +247,15 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
             )
         ],
         waiting_for_sequence=waiting,
+        baseline_speed_range_m_s=_speed_range(provenance),
+        events_excluded=repository.count_excluded(session=session, bridge_id=bridge.id),
+        excluded_recent=[
+            ExcludedOut(sequence=r.sequence, speed_m_s=r.speed_m_s)
+            for r in repository.latest_excluded(
+                session=session, bridge_id=bridge.id, limit=EXCLUDED_LISTED
+            )
+        ],
+        speed_warning=_speed_warning(session, bridge, processed, _speed_range(provenance)),
         baseline_state="established" if baseline is not None else "collecting",
         bridge_ends=_ends(bridge, baseline, provenance),
         charts_that_cannot_alarm=_cannot_alarm(bridge, provenance),
@@ -330,6 +384,10 @@ def _put_bridge(
         return _register(db, bridge_id, body, config)
 
 
+#: the engine setting a re-registration that leaves it out keeps as stored
+OUT_OF_RANGE_KEY = "out_of_range_speeds"
+
+
 def _same_engine(stored: dict[str, Any], given: dict[str, Any]) -> bool:
     """Whether two registrations' engine settings are the same once the defaults are filled
     in (a default spelled out changes nothing)."""
@@ -362,6 +420,11 @@ def _register(
             # a new bridge_start_m (only while collecting) replays the processed events too
             start_changed = existing.bridge_start_m != body.bridge_start_m
             started = (proc.processed_through_sequence if proc else 0) > 0
+            stored_policy = dict(existing.engine_config).get(OUT_OF_RANGE_KEY)
+            if stored_policy is not None and OUT_OF_RANGE_KEY not in config:
+                # left out: kept as stored (migration 0003 wrote "include" into the bridges
+                # analysed before engine 1.2, whose clients re-register the body they had)
+                config = {**config, OUT_OF_RANGE_KEY: stored_policy}
             same_but_start = (
                 list(existing.spans_m) == list(body.spans_m)
                 and list(existing.pier_positions_m) == list(body.pier_positions_m)

@@ -44,6 +44,9 @@ def _event(db: Database, bridge_id: str, event_id: str) -> EventOut:
         )
         proc = repository.get_processing(session=session, bridge_id=bridge_id)
         processed = proc.processed_through_sequence if proc else 0
+        excluded = repository.get_excluded(
+            session=session, bridge_id=bridge_id, sequence=event.sequence
+        )
         state: Literal["pending", "processed", "lost"] = (
             "lost"
             if lost is not None
@@ -63,6 +66,7 @@ def _event(db: Database, bridge_id: str, event_id: str) -> EventOut:
             content_sha256=event.content_sha256,
             processing=state,
             lost_reason=lost.reason if lost is not None else None,
+            excluded_reason=excluded.reason if excluded is not None else None,
         )
 
 

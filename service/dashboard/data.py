@@ -75,13 +75,21 @@ def _records(events: list[Event]) -> list[figures.Record]:
     ]
 
 
-def _usable(session: Any, bridge_id: str, first: int, last: int) -> list[Event]:
-    """Stored events in ``[first, last]`` that the engine processed (lost ones skipped)."""
-    lost = {r.sequence for r in repository.lost_sequences(session=session, bridge_id=bridge_id)}
+def _usable(
+    session: Any, bridge_id: str, first: int, last: int, *, batch_only: bool = False
+) -> list[Event]:
+    """Stored events in ``[first, last]`` that the engine processed (lost ones skipped); with
+    ``batch_only`` also without those that entered no batch (their speed outside the
+    baseline's)."""
+    skip = {r.sequence for r in repository.lost_sequences(session=session, bridge_id=bridge_id)}
+    if batch_only:
+        skip |= repository.excluded_between(
+            session=session, bridge_id=bridge_id, first=first, last=last
+        )
     rows = repository.events_from(
         session=session, bridge_id=bridge_id, first_sequence=first, last_sequence=last
     )
-    return [e for e in rows if e.sequence not in lost]
+    return [e for e in rows if e.sequence not in skip]
 
 
 def _ref_rate_hz(session: Any, bridge_id: str) -> float:
@@ -175,7 +183,9 @@ def delta_moduli(
         key = ("delta", bridge_id, b, last, baseline.provenance_id)
 
         def compute() -> dict[str, Any]:
-            events = _usable(session, bridge_id, max(1, last - 2 * b - 10), last)[-b:]
+            events = _usable(session, bridge_id, max(1, last - 2 * b - 10), last, batch_only=True)[
+                -b:
+            ]
             bank = figures.filter_bank(config)
             positions = np.frombuffer(baseline.positions_m, "<f8")
             healthy = np.frombuffer(baseline.mean_moduli, "<f8").reshape(

@@ -769,11 +769,9 @@ class Engine:
                 if seq == cfg.baseline_events + cfg.calibration_events:
                     with _forming_baseline():
                         baseline = self._calibrate(seq)
-        if (
-            self._batches is not None
-            and seq >= cfg.baseline_events
-            and (excluded is None or baseline is not None)
-        ):
+        if self._batches is not None and seq >= cfg.baseline_events and excluded is None:
+            # an excluded event changed no batch: no point (also when it closed the
+            # calibration window: the limits then apply from the next event taken in)
             points, changes = self._indicators(seq)
         self._next = seq + 1
         return EventResult(

@@ -108,8 +108,8 @@ def test_upgrade_from_0001_keeps_rows_and_adds_a_null_bridge_start(database_url:
     before, _, _, columns = _rows(database_url)
     assert "bridge_start_m" not in columns
 
-    migrate.upgrade(database_url)
-    assert migrate.current_revision(database_url) == migrate.head_revision() == "0002"
+    migrate.upgrade(database_url, "0002")
+    assert migrate.current_revision(database_url) == "0002"
     after, n_events, n_proc, columns = _rows(database_url)
     assert "bridge_start_m" in columns
     assert (n_events, n_proc) == (1, 1)
@@ -131,8 +131,8 @@ def test_upgrade_from_0001_keeps_rows_and_adds_a_null_bridge_start(database_url:
         db.dispose()
 
     # back: the given start would be lost, so the downgrade is refused and changes nothing
-    # (also spelt -1 and head-1), unless told to discard it
-    for target in ("0001", "-1", "head-1"):
+    # (also spelt -1), unless told to discard it
+    for target in ("0001", "-1"):
         with pytest.raises(migrate.DataLossError, match=r"bridge_start_m of 1 bridge\(s\) \(b1\)"):
             migrate.downgrade(database_url, target)
     assert migrate.current_revision(database_url) == "0002"
@@ -149,7 +149,7 @@ def test_a_downgrade_without_given_starts_loses_nothing_and_goes_ahead(database_
     """Bridges that estimate their ends (NULL start) lose nothing when the column goes."""
     migrate.upgrade(database_url, "0001")
     _fill_0001(database_url)
-    migrate.upgrade(database_url)
+    migrate.upgrade(database_url, "0002")
     assert migrate.downgrade_losses(database_url, "0001") == []
     migrate.downgrade(database_url, "0001")
     assert migrate.current_revision(database_url) == "0001"
@@ -162,7 +162,7 @@ def test_a_downgrade_to_base_with_data_is_refused_unless_discarded(database_url:
     (tests/storage/test_storage.py)."""
     migrate.upgrade(database_url, "0001")
     _fill_0001(database_url)
-    migrate.upgrade(database_url)
+    migrate.upgrade(database_url, "0002")
     for target in ("base", "-2"):
         with pytest.raises(migrate.DataLossError, match="every table, with 1 bridges, 1 events"):
             migrate.downgrade(database_url, target)

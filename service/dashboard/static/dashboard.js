@@ -79,6 +79,13 @@
     // the list's length)
     const nLost = doc.lost_count !== undefined ? doc.lost_count : doc.lost_sequences.length;
     if (nLost) text += "; " + nLost + " sequences lost";
+    // trains outside the baseline's speeds enter no batch (out_of_range_speeds "exclude")
+    if (doc.events_excluded) {
+      const range = doc.baseline_speed_range_m_s;
+      text += "; " + doc.events_excluded + " trains left out, their speed outside the " +
+        "baseline's" + (range ? " (" + fmt(range[0], 2) + "–" + fmt(range[1], 2) + " m/s)" : "");
+    }
+    if (doc.speed_warning) text += "; " + doc.speed_warning;
     const blind = doc.charts_that_cannot_alarm || [];
     if (blind.length) {
       text += "; " + blind.length + (blind.length > 1 ? " charts" : " chart") +
@@ -128,6 +135,10 @@
                text: "No open alarm, but " + out.length + (out.length > 1 ? " charts are" :
                  " chart is") + " out of control now (" + out.join("; ") + "): an alarm " +
                  "was resolved while its chart was still above the limit" };
+    }
+    if (doc.speed_warning) {
+      return { className: "verdict waiting",
+               text: "No open alarm, but the charts see too few trains: " + doc.speed_warning };
     }
     const blind = (doc.charts_that_cannot_alarm || []).length;
     return { className: "verdict",

@@ -30,6 +30,7 @@ async def test_location_of_a_posted_event_is_readable(api: Api) -> None:
         "content_sha256": r.json()["content_sha256"],
         "processing": "pending",
         "lost_reason": None,
+        "excluded_reason": None,
     }
     received = dt.datetime.fromisoformat(str(doc["received_at"]))
     assert abs((dt.datetime.now(dt.UTC) - received).total_seconds()) < 60

@@ -195,3 +195,28 @@ def test_the_baseline_progress_counts_events_taken_in_not_sequences() -> None:
     )
     (verdict,) = _run_js([{"verdict_of": {"doc": doc, "open": [], "piers": []}}])
     assert verdict["text"] == "Collecting the healthy baseline: 2 of 80 events"
+
+
+def test_trains_left_out_and_the_speed_warning_are_stated() -> None:
+    warning = "11 of the last 30 processed trains ran outside the baseline's speeds …"
+    some, many = bridge_state_texts(
+        [
+            _doc(events_excluded=3, baseline_speed_range_m_s=[26.48, 32.78]),
+            _doc(events_excluded=11, baseline_speed_range_m_s=None, speed_warning=warning),
+        ]
+    )
+    assert some == (
+        "30 events stored, 30 processed; 3 trains left out, their speed outside the "
+        "baseline's (26.48–32.78 m/s)"
+    )
+    assert many.endswith("; 11 trains left out, their speed outside the baseline's; " + warning)
+    doc = _doc(baseline_state="established", baseline_events=10, latest=[], speed_warning=warning)
+    quiet = _doc(baseline_state="established", baseline_events=10, latest=[], events_excluded=3)
+    warned, fine = _run_js(
+        [{"verdict_of": {"doc": d, "open": [], "piers": []}} for d in (doc, quiet)]
+    )
+    assert warned == {
+        "className": "verdict waiting",
+        "text": "No open alarm, but the charts see too few trains: " + warning,
+    }
+    assert fine["text"] == "No open alarm: every chart is in control"

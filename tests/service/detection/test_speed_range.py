@@ -115,7 +115,9 @@ def test_an_excluded_train_that_closes_the_calibration_window_still_sets_the_lim
     results = [eng.process(e) for e in _stream(make_event, 40)]
     closing = results[FAST[0] - 1]
     assert closing.excluded is not None and closing.baseline is not None
-    assert closing.points and all(p.limit is not None for p in closing.points)
+    assert not closing.points and not closing.alarm_changes  # it changed no batch
+    after = next(r for r in results[FAST[0] :] if r.excluded is None)
+    assert after.points and all(p.limit is not None for p in after.points)
     assert closing.baseline.provenance["calibration"]["in_range_streams"] is True  # type: ignore[index]
     lo, hi = closing.baseline.provenance["baseline_speed_range_m_s"]  # type: ignore[misc]
     assert (lo, hi) == pytest.approx(eng.speed_range_m_s, abs=1e-4)
