@@ -110,6 +110,7 @@ class Api:
             "bridge_processing",
             "events",
             "lost_sequences",
+            "excluded_events",
             "indicator_points",
             "alarms",
             "alarm_changes",

@@ -48,6 +48,16 @@ def database_url(small_disk: Path) -> str:
     return f"sqlite:///{small_disk / 'scourwatch.db'}"
 
 
+def _without_lease(state: list[Any]) -> list[Any]:
+    """``Api.stored_state()`` with the lease columns of bridge_processing (its second table:
+    bridge_id, processed_through_sequence, baseline_sequence, lease_owner, lease_until, …)
+    blanked."""
+    return [
+        [(*r[:3], None, None, *r[5:]) for r in rows] if i == 1 else rows
+        for i, rows in enumerate(state)
+    ]
+
+
 def _integrity(db_file: Path) -> str:
     con = sqlite3.connect(f"file:{db_file}?mode=ro", uri=True)
     try:
@@ -87,11 +97,13 @@ async def test_a_full_disk_is_a_503_loses_nothing_and_ingest_resumes_when_space_
     r = await api.client.post("/v1/bridges/b1/events:bulk", json=bulk, headers=headers)
     assert r.status_code == 503, r.text
     assert (await api.status("b1"))["events_stored"] == stored
-    # processing cannot write its results either: it fails, and nothing stored changes
+    # processing cannot write its results either: it fails, and nothing stored changes but,
+    # depending on how full the last page is, its lease (a worker's claim on the bridge, which
+    # it takes in a small transaction of its own and then cannot release on the full disk)
     before = api.stored_state()
     with pytest.raises(Exception, match="full"):
         api.process()
-    assert api.stored_state() == before
+    assert _without_lease(api.stored_state()) == _without_lease(before)
     assert _integrity(small_disk / "scourwatch.db") == "ok"
 
     assert _mount(small_disk, "64m", remount=True)
