@@ -189,7 +189,8 @@ def seed_rows(
     rows += [
         "",
         *(
-            f"With {policy}: {sum(n)} false alarms in all over {len(SEEDS)} × "
+            f"With {policy}: {sum(n)} false alarm{'' if sum(n) == 1 else 's'} in all over "
+            f"{len(SEEDS)} × "
             f"{round(mean * TARGET_ARL_TRAINS):,} monitored trains, against "
             f"{len(SEEDS) * mean:.1f} expected at the target."
             for policy, n in counts.items()
