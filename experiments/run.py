@@ -779,7 +779,9 @@ def _grid_runs(
         eng = Engine.restore(snap)
         res = None
         for ev in events:
-            res = eng.process(event_input(ev))
+            r = eng.process(event_input(ev))
+            if r.points:  # an event left out of the batches (speed) gives none
+                res = r
         assert res is not None
         got = {}
         for p in res.points:

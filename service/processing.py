@@ -929,7 +929,7 @@ def _inspect(bridge: Bridge, nearest_pier_m: float | None) -> dict[str, str]:
     """The ``inspect`` annotation: the nearest pier first, then its neighbours [m].
 
     On the §5.3 grids of four simulated lines (two held out) the location named the scoured
-    pier in 11 to 20 of 20 cases per line and a pier next to it in all 15 others
+    pier in 11 to 19 of 20 cases per line and a pier next to it in all 16 others
     (docs/results.md §6), so the neighbours are part of the advice. Empty without piers.
     """
     if nearest_pier_m is None:

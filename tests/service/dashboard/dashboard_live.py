@@ -43,7 +43,10 @@ SCENARIO = Scenario(
     bridge_name="Six-span test viaduct",
 )
 #: events replayed before the browser opens the page (no alarm yet); the rest come live
-FIRST_PART = 150
+#: the events replayed before the page is first looked at: all healthy (the scour begins at
+#: SCENARIO.onset_sequence), so no alarm yet; the rest then raise one live (engine 1.2 alarms
+#: at event 148 on these data)
+FIRST_PART = 140
 BRIDGE_SETTINGS = {"batch_sizes": [25, 10], "target_arl_trains": 200.0}
 ARTIFACTS = Path(__file__).resolve().parents[3] / "test-artifacts" / "dashboard"
 

@@ -122,15 +122,18 @@ def test_dashboard_shows_figures_live_alarm_and_ack(browser: Any, service: LiveS
     page.wait_for_selector("body[data-ready='1']", timeout=60_000)
     page.wait_for_selector("#baseline-heat[data-rendered='1']", timeout=60_000)
     page.wait_for_selector("#delta-heat[data-rendered='1']", timeout=60_000)
+    with service.client("read") as c:
+        excluded = int(c.get(f"/v1/bridges/{bid}").json()["events_excluded"])
     for b in (25, 10):
         for kind in ("si", "loc"):
             n = int(page.get_attribute(f"#{kind}-{b}", "data-points") or 0)
-            # batch b: one point per event from the baseline's last event on
-            assert n >= FIRST_PART - SCENARIO.baseline_events, (kind, b, n)
+            # batch b: one point per event from the baseline's last event on, but for the
+            # trains left out of the batches (speed outside the baseline's)
+            assert n >= FIRST_PART - SCENARIO.baseline_events - excluded, (kind, b, n)
         drawn = page.evaluate(
             f"() => window.scourwatch.charts['si-{b}'].data[1].filter(v => v > 0).length"
         )
-        assert drawn >= FIRST_PART - SCENARIO.baseline_events
+        assert drawn >= FIRST_PART - SCENARIO.baseline_events - excluded
     for canvas in ("#baseline-heat", "#delta-heat"):
         stats = _canvas_stats(page, canvas)
         assert stats["colours"] > 50 and stats["sd"] > 10, (canvas, stats)
@@ -159,9 +162,11 @@ def test_dashboard_shows_figures_live_alarm_and_ack(browser: Any, service: LiveS
     )
     verdict = page.inner_text("#verdict")
     assert "Scour suspected" in verdict
+    with service.client("read") as c:
+        excluded = int(c.get(f"/v1/bridges/{bid}").json()["events_excluded"])
     page.wait_for_function(
         f"() => +document.querySelector('#si-25').dataset.points >= "
-        f"{SCENARIO.n_events - SCENARIO.baseline_events}",
+        f"{SCENARIO.n_events - SCENARIO.baseline_events - excluded}",
         timeout=30_000,
     )
     page.wait_for_timeout(1500)  # the next refresh redraws the |ΔM| map of the newest batch

@@ -292,7 +292,8 @@ def grid_points() -> dict[str, Any]:
             engine = Engine.restore(snap)
             res = None
             for i, ev in enumerate(_events_between(healthy_d, 201 + 200 * k, 400 + 200 * k)):
-                res = engine.process(event_input({**ev, "sequence": 201 + i}))
+                r = engine.process(event_input({**ev, "sequence": 201 + i}))
+                res = r if r.points else res  # a train left out of the batches has none
             assert res is not None
             healthy_pts.append(_improved_200(res))
         out[label] = {
@@ -375,15 +376,17 @@ def held_out_grid_points() -> dict[int, dict[tuple[float, float], Any]]:
 
 def test_second_grid_locates_the_scour(second_grid_points: dict[tuple[float, float], Any]) -> None:
     """Cases nothing was tuned on before the location rule's variants were run on them
-    (docs/results.md §6d). Measured: 19 of 20 within 3 m (30 % at 20 m: +6 m), nearest pier
-    right in 20 of 20; held at 18 and 20."""
+    (docs/results.md §6d). Measured with engine 1.2: 17 of 20 within 3 m (30 % at 20 m: +6 m;
+    7.5 % at 80 m: +8 m; 15 % at 60 m: -21 m, read at the 40 m pier), nearest pier right in 19
+    of 20. Engine 1.1, which took in the two trains of events 201-400 slower than every
+    baseline train (26.59 and 26.26 m/s), gave 19 and 20. Held at 17 and 19."""
     errors = {case: pt.location_m - case[0] for case, pt in second_grid_points.items()}
-    assert sum(abs(e) <= 3.0 for e in errors.values()) >= 18, errors
+    assert sum(abs(e) <= 3.0 for e in errors.values()) >= 17, errors
     nearest = {
         case: min(ds.PIERS_M, key=lambda q, pt=pt: (abs(q - pt.location_m), q))
         for case, pt in second_grid_points.items()
     }
-    assert all(nearest[case] == case[0] for case in nearest), nearest
+    assert sum(nearest[case] == case[0] for case in nearest) >= 19, nearest
 
 
 def test_held_out_grids_locate_as_measured(
@@ -422,7 +425,8 @@ def _grid_point(snapshot: bytes, d: Path) -> Any:
     res = None
     for ev in iter_events(d):
         if ev["sequence"] > 200:
-            res = engine.process(event_input(ev))
+            r = engine.process(event_input(ev))
+            res = r if r.points else res  # a train left out of the batches has none
     assert res is not None
     return _improved_200(res)
 
