@@ -335,7 +335,7 @@ def test_grid_location_with_the_bridge_start_given(grid_points: dict[str, Any]) 
 @pytest.mark.xfail(
     strict=True,
     reason="known gap: with the bridge start given, 13 of 20 cases are located within 3 m on "
-    "the blind test's line (19, 10 and 12 of 20 on three other lines): at the 20 m pier the "
+    "the blind test's line (17, 10 and 12 of 20 on three other lines): at the 20 m pier the "
     "change peaks 5–6 m past it, at the 80 m pier up to 21 m past it, where the trailing bogie "
     "19 m behind the instrumented one crosses the pier (docs/results.md §6c–e)",
 )
