@@ -135,10 +135,8 @@ def downgrade_losses(url: str, revision: str) -> list[str]:
                     )
                 ]
                 if ids:
-                    more = f" and {len(ids) - 5} more" if len(ids) > 5 else ""
-                    shown = ", ".join(ids[:5]) + more
                     losses.append(
-                        f"the given bridge_start_m of {len(ids)} bridge(s) ({shown}): their "
+                        f"the given bridge_start_m of {_bridges(ids)}: their "
                         "baselines and results were computed with it, and once a baseline is "
                         "established a bridge cannot be registered with it again"
                     )
@@ -156,17 +154,21 @@ def downgrade_losses(url: str, revision: str) -> list[str]:
                     and _json(config).get("out_of_range_speeds", "exclude") == "exclude"
                 )
                 if ids:
-                    more = f" and {len(ids) - 5} more" if len(ids) > 5 else ""
-                    shown = ", ".join(ids[:5]) + more
                     losses.append(
-                        f"the out_of_range_speeds 'exclude' of {len(ids)} bridge(s) ({shown}) "
-                        "with results past their baseline: the older engine takes every train "
-                        "in and cannot continue those results"
+                        f"the out_of_range_speeds 'exclude' of {_bridges(ids)} with results "
+                        "past their baseline: the older engine takes every train in and cannot "
+                        "continue those results"
                     )
             conn.rollback()
     finally:
         engine.dispose()
     return losses
+
+
+def _bridges(ids: list[str]) -> str:
+    """``N bridge(s) (a, b, … and M more)``: the first five ids named."""
+    more = f" and {len(ids) - 5} more" if len(ids) > 5 else ""
+    return f"{len(ids)} bridge(s) ({', '.join(ids[:5])}{more})"
 
 
 def _json(value: object) -> dict[str, object]:

@@ -212,6 +212,7 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
     processed = proc.processed_through_sequence if proc else 0
     baseline = repository.get_baseline(session=session, bridge_id=bridge.id)
     provenance = _baseline_provenance(session, baseline)
+    speeds = _speed_range(provenance)
     top = repository.max_sequence(session=session, bridge_id=bridge.id)
     lost = repository.count_lost(session=session, bridge_id=bridge.id)
     waiting = None
@@ -247,7 +248,7 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
             )
         ],
         waiting_for_sequence=waiting,
-        baseline_speed_range_m_s=_speed_range(provenance),
+        baseline_speed_range_m_s=speeds,
         events_excluded=repository.count_excluded(session=session, bridge_id=bridge.id),
         excluded_recent=[
             ExcludedOut(sequence=r.sequence, speed_m_s=r.speed_m_s)
@@ -255,7 +256,7 @@ def bridge_document(session: Session, bridge: Bridge) -> BridgeOut:
                 session=session, bridge_id=bridge.id, limit=EXCLUDED_LISTED
             )
         ],
-        speed_warning=_speed_warning(session, bridge, processed, _speed_range(provenance)),
+        speed_warning=_speed_warning(session, bridge, processed, speeds),
         baseline_state="established" if baseline is not None else "collecting",
         bridge_ends=_ends(bridge, baseline, provenance),
         charts_that_cannot_alarm=_cannot_alarm(bridge, provenance),

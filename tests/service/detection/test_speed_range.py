@@ -8,26 +8,15 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+from test_engine_synthetic import GEOMETRY, SMALL
 
 from service.detection.errors import DetectionInputError
 from service.detection.pipeline import (
-    BridgeGeometry,
     Engine,
-    EngineConfig,
     EventInput,
     EventResult,
 )
 
-GEOMETRY = BridgeGeometry(spans_m=(20.0,) * 6, pier_positions_m=(20.0, 40.0, 60.0, 80.0, 100.0))
-SMALL = EngineConfig(
-    baseline_events=30,
-    batch_sizes=(5, 10),
-    f_step_hz=0.5,
-    position_step_m=2.0,
-    calibration_stream_events=300,
-    calibration_replicates=2,
-    seed=7,
-)
 #: positions after the baseline (1-based, in the stream with them) of trains faster (45 m/s)
 #: or slower (18 m/s) than any of the baseline's (29.2 ± 1.1 m/s)
 FAST, SLOW = (34, 41, 42), (47,)
