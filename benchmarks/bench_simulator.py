@@ -17,6 +17,7 @@ import resource
 import statistics
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +46,26 @@ def _cpu(fn, repeats: int = REPEATS) -> list[float]:  # type: ignore[no-untyped-
     return out
 
 
+def _interleaved(
+    fns: dict[str, Callable[[], object]], rounds: int = REPEATS
+) -> dict[str, list[float]]:
+    """CPU seconds of each function, run in turn once per round: this machine's speed drifts by
+    up to a factor of two within minutes, and a drift then moves every path alike, so the
+    ratios to the production path (taken per round) stay true."""
+    out: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            t = time.process_time()
+            fn()
+            out[name].append(time.process_time() - t)
+    return out
+
+
+def _ratio(times: dict[str, list[float]], name: str) -> float:
+    """Median over rounds of ``name``'s time over the production path's in the same round."""
+    return statistics.median(a / b for a, b in zip(times[name], times["prod"], strict=True))
+
+
 def run() -> str:
     bp = BridgeParams(spans_m=(20.0,) * 6)
     st = build_structure(
@@ -66,6 +87,7 @@ def run() -> str:
         "| --- | --- | --- | --- | --- |",
     ]
     results: dict[str, float] = {}
+    spreads: dict[str, tuple[float, float]] = {}
     for name, veh, speed in (
         ("carriage", carriage(CarriageParams()), 105 / 3.6),
         ("quarter car", quarter_car(QuarterCarParams()), 80 / 3.6),
@@ -76,23 +98,24 @@ def run() -> str:
         t0 = time.process_time()
         simulate_crossing(fast, veh, profile, **kw)  # fills the window cache (once per worker)
         cold = time.process_time() - t0
-        prod = statistics.median(
-            _cpu(lambda f=fast, v=veh, k=kw: simulate_crossing(f, v, profile, **k))
-        )
         cond = prepare(st, dt_s=1 / FS_HZ, condense_idle_track=True)
         a_cond = simulate_crossing(cond, veh, profile, **kw).sensor_accel_m_s2
-        condensed = statistics.median(
-            _cpu(lambda f=cond, v=veh, k=kw: simulate_crossing(f, v, profile, **k))
-        )
         full = prepare(st, dt_s=1 / FS_HZ, windowed=False)
         a_full = simulate_crossing(full, veh, profile, **kw).sensor_accel_m_s2
         a_prod = simulate_crossing(fast, veh, profile, **kw).sensor_accel_m_s2
         rms = float(np.sqrt(np.mean(a_full**2)))
         err_prod = float(np.sqrt(np.mean((a_prod - a_full) ** 2))) / rms
         err_cond = float(np.sqrt(np.mean((a_cond - a_full) ** 2))) / rms
-        whole = statistics.median(
-            _cpu(lambda f=full, v=veh, k=kw: simulate_crossing(f, v, profile, **k), 3)
+        times = _interleaved(
+            {
+                label: (lambda f=f, v=veh, k=kw: simulate_crossing(f, v, profile, **k))
+                for label, f in (("prod", fast), ("cond", cond), ("full", full))
+            }
         )
+        prod = statistics.median(times["prod"])
+        condensed = statistics.median(times["cond"])
+        whole = statistics.median(times["full"])
+        spreads[name] = (min(times["prod"]), max(times["prod"]))
         n_ref = 120
         ref_kw = {"x_lead_start_m": -APPROACH_M, "speed_m_s": speed, "n_samples": n_ref}
         ref = statistics.median(
@@ -110,11 +133,11 @@ def run() -> str:
             f"| {name} | {speed_kmh} | **production** (window + envelope, fixed factorisations; "
             f"RMS deviation from baseline 1: {err_prod:.1e}) | **{prod:.3f}** | 1.0 |",
             f"| {name} | {speed_kmh} | option `condense_idle_track` (RMS deviation "
-            f"{err_cond:.1e}) | {condensed:.3f} | {condensed / prod:.2f} |",
+            f"{err_cond:.1e}) | {condensed:.3f} | {_ratio(times, 'cond'):.2f} |",
             f"| {name} | {speed_kmh} | first event of a worker (window factorisations) "
             f"| {cold:.3f} | {cold / prod:.1f} |",
             f"| {name} | {speed_kmh} | baseline 1: whole track, one fixed factorisation "
-            f"| {whole:.3f} | {whole / prod:.1f} |",
+            f"| {whole:.3f} | {_ratio(times, 'full'):.1f} |",
             f"| {name} | {speed_kmh} | baseline 2: splu refactorised every step "
             f"({n_ref} steps, scaled to {n - 1}) | {ref_event:.1f} | {ref_event / prod:.0f} |",
         ]
@@ -123,7 +146,8 @@ def run() -> str:
     lines += [
         "",
         f"Target <= {target} CPU s per carriage event: **{verdict}** "
-        f"({results['carriage']:.3f} s).",
+        f"({results['carriage']:.3f} s; its {REPEATS} rounds ranged "
+        f"{spreads['carriage'][0]:.3f}–{spreads['carriage'][1]:.3f} s).",
         "",
     ]
     sc = paper_blind_test()
