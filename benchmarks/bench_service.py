@@ -116,19 +116,55 @@ def _end_to_end(server: _Server, data: Path, n: int) -> float:
     bid = manifest["bridge"]["id"]
     start = time.perf_counter()
     replay(data, url=server.url, token=server.token, concurrency=2, batch_events=25)
+    _wait_processed(server, bid, n)
+    return time.perf_counter() - start
+
+
+def _wait_processed(server: _Server, bid: str, n: int) -> None:
     while True:
         s = httpx.get(f"{server.url}/v1/bridges/{bid}", headers=server.headers).json()
         if s["processed_through_sequence"] >= n:
-            return time.perf_counter() - start
+            return
         time.sleep(0.05)
 
 
-def _latency(
-    server: _Server, events: list[dict[str, Any]], manifest: dict[str, Any], rate_per_s: float
+def _steady_latency(
+    server: _Server,
+    events: list[dict[str, Any]],
+    manifest: dict[str, Any],
+    rate_per_s: float,
+    *,
+    before: int,
 ) -> list[float]:
-    """Per-request latency of single-event POSTs offered at ``rate_per_s`` (open loop)."""
-    bid = "latency-" + uuid.uuid4().hex[:6]
+    """Latency of single-event POSTs while the bridge is monitored: the first ``before``
+    events (the baseline and past it) are posted in bulk and processed first, so the one-off
+    calibration is over; then the rest offered at ``rate_per_s`` (open loop)."""
+    bid = "steady-" + uuid.uuid4().hex[:6]
     _register(server, manifest, bid)
+    with httpx.Client(timeout=120) as client:
+        for i in range(0, before, 25):
+            chunk = [{**ev, "event_id": f"{bid}-{ev['sequence']}"} for ev in events[i : i + 25]]
+            r = client.post(
+                f"{server.url}/v1/bridges/{bid}/events:bulk", json=chunk, headers=server.headers
+            )
+            r.raise_for_status()
+    _wait_processed(server, bid, before)
+    return _latency(server, events[before:], manifest, rate_per_s, bid=bid)
+
+
+def _latency(
+    server: _Server,
+    events: list[dict[str, Any]],
+    manifest: dict[str, Any],
+    rate_per_s: float,
+    *,
+    bid: str | None = None,
+) -> list[float]:
+    """Per-request latency of single-event POSTs offered at ``rate_per_s`` (open loop), to a
+    new bridge unless ``bid`` names a registered one."""
+    if bid is None:
+        bid = "latency-" + uuid.uuid4().hex[:6]
+        _register(server, manifest, bid)
     lat: list[float] = []
     lock = threading.Lock()
 
@@ -227,6 +263,9 @@ def run() -> str:
     tmp = Path(tempfile.mkdtemp(prefix="sw-bench-"))
     rate = 50.0
     n_lat = 300
+    steady_rate = 20.0
+    steady_before = 250
+    n_steady = 300
     for label in ("SQLite", "PostgreSQL"):
         pg_name = None
         if label == "SQLite":
@@ -241,6 +280,10 @@ def run() -> str:
         try:
             seconds = _end_to_end(server, data, n)
             lat = _latency(server, events[:n_lat], manifest, rate)
+            steady = _steady_latency(
+                server, events[: steady_before + n_steady], manifest, steady_rate,
+                before=steady_before,
+            )  # fmt: skip
             noop = _noop(server)
         finally:
             server.stop()
@@ -248,7 +291,8 @@ def run() -> str:
                 _pg_drop(pg_name)
         rows.append(f"| {label} | {n / seconds:.0f} | {seconds:.1f} | {n} |")
         lat_rows.append(
-            f"| {label} | {_ms(lat, 0.5):.1f} | {_ms(lat, 0.99):.1f} | {_ms(noop, 0.5):.2f} |"
+            f"| {label} | {_ms(lat, 0.5):.1f} | {_ms(lat, 0.99):.1f} | {_ms(steady, 0.5):.1f} "
+            f"| {_ms(steady, 0.99):.1f} | {_ms(noop, 0.5):.2f} |"
         )
     return "\n".join(
         [
@@ -269,11 +313,16 @@ def run() -> str:
             f"(runs: {', '.join(f'{r:.0f}' for r in engine_rates)}).",
             "",
             f"Ingest latency of single-event POSTs (≈{len(json.dumps(events[0])) // 1024} KiB "
-            f"each) offered at {rate:g} events/s open loop ({n_lat} events, while the "
-            "service processes them); baseline: `GET /healthz` (no-op) median.",
+            "each), open loop, while the service processes them. *Across the calibration*: "
+            f"events 1–{n_lat} of a new bridge offered at {rate:g} events/s, so the baseline "
+            f"completes (the one-off calibration, seconds of CPU) while requests arrive. "
+            f"*Monitoring*: events {steady_before + 1}–{steady_before + n_steady} of another "
+            f"bridge at {steady_rate:g} events/s, after its first {steady_before} were posted "
+            "in bulk and processed. Baseline: `GET /healthz` (no-op) median.",
             "",
-            "| database | p50 [ms] | p99 [ms] | no-op p50 [ms] |",
-            "| --- | ---: | ---: | ---: |",
+            "| database | across the calibration: p50 [ms] | p99 [ms] | monitoring: p50 [ms] "
+            "| p99 [ms] | no-op p50 [ms] |",
+            "| --- | ---: | ---: | ---: | ---: | ---: |",
             *lat_rows,
             "",
         ]
