@@ -17,9 +17,10 @@ Algorithm (all from the baseline records, no frequency given by hand):
 1. **Find the line.** Each record resampled to position (``x = v t``) over the length every
    record covers; the mean power spectrum over the events ``P(k)`` [k in cycles/m]. The noise
    floor is the median of ``P`` over the upper half of the usable band (up to 0.8 of the
-   slowest record's spatial Nyquist ``fs / 2v``); candidate lines are local maxima where the
-   running median of ``P`` (±0.1 cycles/m) is below twice the floor (outside the profile's band)
-   ranked by their contrast with the spectrum on either side.
+   lowest spatial Nyquist ``fs / 2v`` over the records, the fastest record's at equal rates);
+   candidate lines are local maxima where the running median of ``P`` (±0.1 cycles/m) is below
+   twice the floor (outside the profile's band) ranked by their contrast with the spectrum on
+   either side.
 2. **The line along the track** (:func:`demodulated_line`). For a candidate ``k0``, each
    event's record is demodulated, ``z(t) = x(t) exp(-2πi k0 v t)``, smoothed by a Gaussian
    of ``smoothing_m`` in position and sampled every ``step_m`` metres from ``4 smoothing_m``
