@@ -263,7 +263,7 @@ def run() -> str:
     tmp = Path(tempfile.mkdtemp(prefix="sw-bench-"))
     rate = 50.0
     n_lat = 300
-    steady_rate = 20.0
+    steady_rate_per_s = 20.0
     steady_before = 250
     n_steady = 300
     for label in ("SQLite", "PostgreSQL"):
@@ -281,7 +281,7 @@ def run() -> str:
             seconds = _end_to_end(server, data, n)
             lat = _latency(server, events[:n_lat], manifest, rate)
             steady = _steady_latency(
-                server, events[: steady_before + n_steady], manifest, steady_rate,
+                server, events[: steady_before + n_steady], manifest, steady_rate_per_s,
                 before=steady_before,
             )  # fmt: skip
             noop = _noop(server)
@@ -317,8 +317,8 @@ def run() -> str:
             f"events 1–{n_lat} of a new bridge offered at {rate:g} events/s, so the baseline "
             f"completes (the one-off calibration, seconds of CPU) while requests arrive. "
             f"*Monitoring*: events {steady_before + 1}–{steady_before + n_steady} of another "
-            f"bridge at {steady_rate:g} events/s, after its first {steady_before} were posted "
-            "in bulk and processed. Baseline: `GET /healthz` (no-op) median.",
+            f"bridge at {steady_rate_per_s:g} events/s, after its first {steady_before} were "
+            "posted in bulk and processed. Baseline: `GET /healthz` (no-op) median.",
             "",
             "| database | across the calibration: p50 [ms] | p99 [ms] | monitoring: p50 [ms] "
             "| p99 [ms] | no-op p50 [ms] |",

@@ -42,7 +42,6 @@ SCENARIO = Scenario(
     bridge_id="dash-test",
     bridge_name="Six-span test viaduct",
 )
-#: events replayed before the browser opens the page (no alarm yet); the rest come live
 #: the events replayed before the page is first looked at: all healthy (the scour begins at
 #: SCENARIO.onset_sequence), so no alarm yet; the rest then raise one live (engine 1.2 alarms
 #: at event 148 on these data)

@@ -107,6 +107,12 @@ def _canvas_stats(page: Any, selector: str) -> dict[str, float]:
     )
 
 
+def _events_excluded(service: LiveService, bid: str) -> int:
+    """How many trains the bridge has left out of its batches so far (status)."""
+    with service.client("read") as c:
+        return int(c.get(f"/v1/bridges/{bid}").json()["events_excluded"])
+
+
 def test_dashboard_shows_figures_live_alarm_and_ack(browser: Any, service: LiveService) -> None:
     bid = service.bridge_id
     # --- the bridges list
@@ -122,8 +128,7 @@ def test_dashboard_shows_figures_live_alarm_and_ack(browser: Any, service: LiveS
     page.wait_for_selector("body[data-ready='1']", timeout=60_000)
     page.wait_for_selector("#baseline-heat[data-rendered='1']", timeout=60_000)
     page.wait_for_selector("#delta-heat[data-rendered='1']", timeout=60_000)
-    with service.client("read") as c:
-        excluded = int(c.get(f"/v1/bridges/{bid}").json()["events_excluded"])
+    excluded = _events_excluded(service, bid)
     for b in (25, 10):
         for kind in ("si", "loc"):
             n = int(page.get_attribute(f"#{kind}-{b}", "data-points") or 0)
@@ -162,8 +167,7 @@ def test_dashboard_shows_figures_live_alarm_and_ack(browser: Any, service: LiveS
     )
     verdict = page.inner_text("#verdict")
     assert "Scour suspected" in verdict
-    with service.client("read") as c:
-        excluded = int(c.get(f"/v1/bridges/{bid}").json()["events_excluded"])
+    excluded = _events_excluded(service, bid)
     page.wait_for_function(
         f"() => +document.querySelector('#si-25').dataset.points >= "
         f"{SCENARIO.n_events - SCENARIO.baseline_events - excluded}",

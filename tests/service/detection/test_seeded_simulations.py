@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -289,13 +290,13 @@ def grid_points() -> dict[str, Any]:
         snap = _grid_snapshot(given_start=given)
         healthy_pts = []
         for k in range(3):
-            engine = Engine.restore(snap)
-            res = None
-            for i, ev in enumerate(_events_between(healthy_d, 201 + 200 * k, 400 + 200 * k)):
-                r = engine.process(event_input({**ev, "sequence": 201 + i}))
-                res = r if r.points else res  # a train left out of the batches has none
-            assert res is not None
-            healthy_pts.append(_improved_200(res))
+            batch = _events_between(healthy_d, 201 + 200 * k, 400 + 200 * k)
+            healthy_pts.append(
+                _newest_point_200(
+                    Engine.restore(snap),
+                    ({**ev, "sequence": 201 + i} for i, ev in enumerate(batch)),
+                )
+            )
         out[label] = {
             "healthy": healthy_pts,
             "cases": {(p, s): _grid_point(snap, ds.grid_dataset(p, s)[0]) for p, s in _GRID},
@@ -419,16 +420,22 @@ def _improved_200(res: Any) -> Any:
     )
 
 
-def _grid_point(snapshot: bytes, d: Path) -> Any:
-    """The improved batch-of-200 point after events 201… of the case dataset ``d``."""
-    engine = Engine.restore(snapshot)
+def _newest_point_200(engine: Engine, events: Iterable[dict[str, Any]]) -> Any:
+    """The improved batch-of-200 point of the last of ``events`` (wire dicts, processed in
+    order) taken into the batches: a train left out of them (speed) gives no point."""
     res = None
-    for ev in iter_events(d):
-        if ev["sequence"] > 200:
-            r = engine.process(event_input(ev))
-            res = r if r.points else res  # a train left out of the batches has none
+    for ev in events:
+        r = engine.process(event_input(ev))
+        res = r if r.points else res
     assert res is not None
     return _improved_200(res)
+
+
+def _grid_point(snapshot: bytes, d: Path) -> Any:
+    """The improved batch-of-200 point after events 201… of the case dataset ``d``."""
+    return _newest_point_200(
+        Engine.restore(snapshot), (ev for ev in iter_events(d) if ev["sequence"] > 200)
+    )
 
 
 @pytest.fixture(scope="session")
