@@ -13,11 +13,13 @@ import json
 import os
 import re
 import secrets
+import shutil
 import signal
 import socket
 import subprocess
 import sys
 import time
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -180,3 +182,47 @@ def test_the_image_default_command_creates_the_database_and_asks_for_a_token(
         env=env,
     )
     assert made.returncode == 0 and made.stdout.startswith("sw_"), made.stderr
+
+
+def _dockerfile_copies() -> list[str]:
+    """The build-context paths the Dockerfile copies before ``pip install``."""
+    dockerfile = (ROOT / "docker" / "Dockerfile").read_text()
+    sources: list[str] = []
+    for line in re.findall(r"^COPY (.+)$", dockerfile, re.M):
+        *srcs, _dest = line.split()
+        sources += srcs
+    return sources
+
+
+def test_the_image_installs_from_only_what_the_dockerfile_copies(tmp_path: Path) -> None:
+    """``pip install .`` in the image sees only the copied files: build the wheel from exactly
+    those (with the pinned build backend, as the image does), so a file that pyproject.toml
+    names (readme, licence) or a package left out of the COPY lines fails here, not in a
+    ``docker build``; the wheel carries the licence and the package data the service reads."""
+    context = tmp_path / "context"
+    context.mkdir()
+    ignored = shutil.ignore_patterns("__pycache__", "*.pyc")
+    for src in _dockerfile_copies():
+        path = ROOT / src
+        assert path.exists(), f"the Dockerfile copies {src!r}, which is not in the repository"
+        if path.is_dir():
+            shutil.copytree(path, context / src, ignore=ignored)
+        else:
+            shutil.copy2(path, context / src)
+    out = tmp_path / "wheel"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "-w", str(out), "."],
+        cwd=context,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    (wheel,) = out.glob("scourwatch-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names), names[-20:]
+    for wanted in ("storage/alembic.ini", "service/dashboard/static/vendor/uPlot.LICENSE"):
+        assert wanted in names, f"{wanted} is not in the image's install"
+    # the packages pyproject.toml finds are the ones the image copies
+    packages = {n.split("/")[0] for n in names if n.endswith("__init__.py")}
+    assert packages == {"scourwatch", "service", "simulator", "storage"}, packages
