@@ -47,6 +47,11 @@ class Settings(BaseSettings):
     max_samples: int = Field(
         default=4_000_000, gt=0, description="Most samples in one event's accel_m_s2."
     )
+    min_speed_m_s: _Positive = Field(
+        default=1.0,
+        description="Lowest plausible train speed (a train at walking pace; below it a record "
+        "of any accepted length covers too little track to hold a bridge). [m/s]",
+    )
     max_speed_m_s: _Positive = Field(
         default=150.0, description="Highest plausible train speed. [m/s]"
     )

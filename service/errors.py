@@ -10,6 +10,7 @@ become a bare 500 without a trace.
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Iterable, Sequence
 from typing import Any
@@ -145,6 +146,18 @@ def pydantic_errors(errors: Iterable[dict[str, Any]], *, prefix: str = "") -> li
     return out
 
 
+class ProblemResponse(JSONResponse):
+    """A problem document. Its strings may quote the request (a field name, a key), and JSON
+    lets a request carry a lone surrogate (``"\\udc00"``), which UTF-8 cannot encode: such a
+    character is written back as the same ``\\uXXXX`` escape instead of failing into a 500."""
+
+    media_type = PROBLEM_MEDIA_TYPE
+
+    def render(self, content: Any) -> bytes:
+        text = json.dumps(content, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
+        return text.encode("utf-8", errors="backslashreplace")
+
+
 def problem(
     *,
     status: int,
@@ -165,7 +178,7 @@ def problem(
     }
     if errors:
         body["errors"] = list(errors)
-    return JSONResponse(body, status_code=status, media_type=PROBLEM_MEDIA_TYPE, headers=headers)
+    return ProblemResponse(body, status_code=status, headers=headers)
 
 
 def error_response(exc: ServiceError, *, instance: str) -> JSONResponse:

@@ -13,9 +13,9 @@ import anyio.to_thread
 from fastapi import APIRouter, Depends, Header, Path, Query, Request
 from fastapi.responses import StreamingResponse
 
-from service.api.body import optional_json_body
+from service.api.body import AuthFirstRoute, optional_json_body
 from service.auth import Principal, require_admin, require_read
-from service.errors import ConflictError, NotFoundError
+from service.errors import ConflictError, InvalidContentError, NotFoundError
 from service.processing import alarm_document
 from service.schemas import (
     BRIDGE_ID_PATTERN,
@@ -28,7 +28,7 @@ from storage import repository
 from storage.db import Database
 from storage.models import AlarmChange
 
-router = APIRouter(prefix="/v1/alarms", tags=["alarms"])
+router = APIRouter(prefix="/v1/alarms", tags=["alarms"], route_class=AuthFirstRoute)
 logger = logging.getLogger("scourwatch.alarms")
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
@@ -83,16 +83,28 @@ def _change_out(row: AlarmChange) -> AlarmChangeOut:
     )
 
 
-def _require_bridge(db: Database, bridge_id: str | None) -> None:
-    """404 for a ``bridge_id`` filter naming no bridge (not an empty feed forever)."""
-    if bridge_id is None:
-        return
+def _check_feed_query(db: Database, bridge_id: str | None, cursor: int, field: str) -> None:
+    """404 for a ``bridge_id`` filter naming no bridge, 422 naming ``field`` for a cursor past
+    the newest change: neither may be answered with an empty feed for ever (a cursor this
+    database never handed out, of a restored or recreated one, would skip every change up to
+    it)."""
     with db.read() as session:
-        if repository.get_bridge(session=session, bridge_id=bridge_id) is None:
+        if (
+            bridge_id is not None
+            and repository.get_bridge(session=session, bridge_id=bridge_id) is None
+        ):
             raise NotFoundError(
                 f"unknown bridge '{bridge_id}'",
                 errors=[{"field": "bridge_id", "message": "no bridge has this id"}],
             )
+        newest = repository.last_cursor(session=session)
+    if cursor > newest:
+        raise InvalidContentError(
+            f"{field} {cursor} is past the newest change, cursor {newest}: this service never "
+            "handed it out (a cursor of a restored or recreated database?); resume from "
+            f"{newest}, or from 0 for every change again",
+            errors=[{"field": field, "message": f"past the newest cursor {newest}"}],
+        )
 
 
 def _read_feed(db: Database, after: int, bridge_id: str | None, limit: int) -> list[AlarmChangeOut]:
@@ -109,8 +121,6 @@ def _parse_cursor(value: str | None, *, field: str = "after") -> int:
     if value is None or value == "":
         return 0
     if not (value.isascii() and value.isdigit()) or len(value) > 18:
-        from service.errors import InvalidContentError
-
         raise InvalidContentError(
             f"{field} is a cursor: the next_cursor (or an event id) of an earlier answer",
             errors=[{"field": field, "message": "expected a non-negative integer cursor"}],
@@ -148,7 +158,7 @@ async def alarm_feed(
     db: Database = request.app.state.db
     notifier: FeedNotifier = request.app.state.notifier
     cursor = _parse_cursor(after)
-    await anyio.to_thread.run_sync(_require_bridge, db, bridge_id)
+    await anyio.to_thread.run_sync(_check_feed_query, db, bridge_id, cursor, "after")
     wait = min(wait_s, request.app.state.settings.long_poll_max_s)
     deadline = time.monotonic() + wait
     while True:
@@ -185,12 +195,9 @@ async def alarm_stream(
     resumes after ``Last-Event-ID``. A comment line is sent every 15 s as a heartbeat."""
     db: Database = request.app.state.db
     notifier: FeedNotifier = request.app.state.notifier
-    cursor = (
-        _parse_cursor(last_event_id, field="Last-Event-ID")
-        if last_event_id
-        else _parse_cursor(after)
-    )
-    await anyio.to_thread.run_sync(_require_bridge, db, bridge_id)
+    field = "Last-Event-ID" if last_event_id else "after"
+    cursor = _parse_cursor(last_event_id if last_event_id else after, field=field)
+    await anyio.to_thread.run_sync(_check_feed_query, db, bridge_id, cursor, field)
     end = None if close_after_s is None else time.monotonic() + close_after_s
 
     async def events() -> AsyncIterator[bytes]:

@@ -5,11 +5,17 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable, Coroutine
 from typing import Any
 
 import anyio.to_thread
 from fastapi import Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.routing import APIRoute
+from starlette.exceptions import HTTPException
+from starlette.responses import Response
 
+from service.auth import Authorizer
 from service.errors import BadRequestError, PayloadTooLargeError, UnsupportedMediaTypeError
 
 JSON_TYPES = ("application/json",)
@@ -148,6 +154,47 @@ def refuse_duplicate_keys(body: bytes) -> None:
     path = duplicate_key(body)
     if path is not None:
         raise duplicate_key_error(path)
+
+
+def _unparsed_body(exc: Exception) -> bool:
+    """Whether FastAPI refused the body while parsing it as JSON, before any dependency ran:
+    a syntax error (``json_invalid``), or nesting or an integer too large to parse (its 400)."""
+    if isinstance(exc, RequestValidationError):
+        return any(e.get("type") == "json_invalid" for e in exc.errors())
+    return isinstance(exc, HTTPException) and exc.status_code == 400
+
+
+class AuthFirstRoute(APIRoute):
+    """A route whose 401/403 come before anything about its body.
+
+    FastAPI parses a JSON body before it runs the route's dependencies, so a body that is not
+    JSON was answered 400 before the caller was authenticated; routes with a model body
+    (``PUT /v1/bridges/{id}``, ``…/score``, ack, resolve) then told an anonymous caller about
+    the body first. When parsing fails, this runs the route's :class:`Authorizer` first and
+    lets its 401/403 win; an authorised caller still gets the 400."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+        authorizers: list[Authorizer] = []
+        stack = list(self.dependant.dependencies)
+        while stack:  # the route's dependencies and theirs
+            dep = stack.pop()
+            if isinstance(dep.call, Authorizer):
+                authorizers.append(dep.call)
+            stack.extend(dep.dependencies)
+        if not authorizers:
+            return handler
+
+        async def authenticated_first(request: Request) -> Response:
+            try:
+                return await handler(request)
+            except (RequestValidationError, HTTPException) as exc:
+                if _unparsed_body(exc):
+                    for authorize in authorizers:
+                        await anyio.to_thread.run_sync(authorize, request)
+                raise
+
+        return authenticated_first
 
 
 async def json_body(request: Request) -> None:

@@ -15,6 +15,7 @@ from service.api import ingest
 from service.api.body import (
     JSON_TYPES,
     NDJSON_TYPES,
+    AuthFirstRoute,
     duplicate_key,
     duplicate_key_error,
     json_body,
@@ -60,7 +61,7 @@ from storage import repository
 from storage.db import Database
 from storage.models import Baseline, Bridge
 
-router = APIRouter(prefix="/v1/bridges", tags=["bridges"])
+router = APIRouter(prefix="/v1/bridges", tags=["bridges"], route_class=AuthFirstRoute)
 logger = logging.getLogger("scourwatch.ingest")
 
 BridgeId = Annotated[

@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 import anyio.to_thread
 from fastapi import APIRouter, Depends, Path, Request
 
+from service.api.body import AuthFirstRoute
 from service.api.bridges import BridgeId
 from service.auth import Principal, require_read
 from service.errors import NotFoundError
@@ -14,7 +15,7 @@ from service.schemas import EVENT_ID_PATTERN, EventOut
 from storage import repository
 from storage.db import Database
 
-router = APIRouter(prefix="/v1/bridges", tags=["bridges"])
+router = APIRouter(prefix="/v1/bridges", tags=["bridges"], route_class=AuthFirstRoute)
 
 EventId = Annotated[
     str,

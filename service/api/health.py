@@ -9,11 +9,12 @@ from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
+from service.api.body import AuthFirstRoute
 from service.auth import Principal, require_read
 from service.schemas import Health
 from storage import migrate
 
-router = APIRouter(tags=["health"])
+router = APIRouter(tags=["health"], route_class=AuthFirstRoute)
 
 #: routes that deliberately need no token (probes and the API description)
 PUBLIC_PATHS = frozenset(

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -289,6 +290,40 @@ def _rate_too_low(fs: float, needs: EngineNeeds) -> str | None:
     )
 
 
+def _count_text(count: float | None) -> str:
+    """A least sample count for a message; None or beyond any record (an absurd speed): so."""
+    if count is None or not math.isfinite(count) or count >= _COUNT_BEYOND:
+        return "more samples than any record holds"
+    return f"{math.ceil(count)} samples"
+
+
+#: sample counts from here on are stated as beyond any record (2**53: float steps exceed 1)
+_COUNT_BEYOND = 2**53
+
+
+def _least_count(ok: Callable[[int], bool], *, above: int, estimate: float) -> int | None:
+    """The least count k > ``above`` with ``ok(k)`` (``ok`` false at ``above``, monotone), from
+    an ``estimate`` that float rounding may put a few counts off: steps that double away from
+    it, then bisection, so a count of 10**20 costs some 70 calls, not an endless walk by ones
+    (counts above 2**53 no longer change a float by one). None beyond :data:`_COUNT_BEYOND`."""
+    if not math.isfinite(estimate) or estimate >= _COUNT_BEYOND:
+        return None
+    lo, hi = above, max(above + 1, math.ceil(estimate))
+    step = 1
+    while not ok(hi):
+        lo, hi = hi, hi + step
+        step *= 2
+        if hi >= _COUNT_BEYOND:
+            return None
+    while hi - lo > 1:  # ok(hi), not ok(lo)
+        mid = (lo + hi) // 2
+        if ok(mid):
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
 def _too_short(
     n: int, *, fs: float, v: float, sequence: int, bridge: Bridge, needs: EngineNeeds
 ) -> str | None:
@@ -310,11 +345,7 @@ def _too_short(
         def reaches(k: int) -> bool:
             return record_length_m(n_samples=k, sample_rate_hz=fs, speed_m_s=v) >= end_m
 
-        needed = max(n + 1, math.ceil(end_m / v * fs) + 1)
-        while not reaches(needed):
-            needed += 1
-        while needed - 1 > n and reaches(needed - 1):  # float rounding: the least count
-            needed -= 1
+        needed = _least_count(reaches, above=n, estimate=end_m / v * fs + 1)
         covered_m = record_length_m(n_samples=n, sample_rate_hz=fs, speed_m_s=v)
         why = (
             f"its baseline was established at sequence {needs.established[0]}"
@@ -323,15 +354,15 @@ def _too_short(
         )
         return (
             f"{n} samples at {fs:g} Hz and {v:g} m/s cover {covered_m:.2f} m; the bridge ends "
-            f"{end_m:.2f} m from the recording start ({why}): at least {needed} samples"
+            f"{end_m:.2f} m from the recording start ({why}): at least {_count_text(needed)}"
         )
     if needs.config is None:  # settings the engine refuses: the bridge's length at least
-        needed = math.ceil(bridge.length_m / v * fs)
-        if n >= needed:
+        least = bridge.length_m / v * fs
+        if n >= least:
             return None
         return (
             f"{n} samples ({n / fs:.3g} s) are shorter than the bridge ({bridge.length_m:g} m) "
-            f"at {v:g} m/s: need at least {needed}"
+            f"at {v:g} m/s: need at least {_count_text(least)}"
         )
     config = needs.config
     least_m = minimum_record_length_m(needs.geometry, config, speed_m_s=v)
@@ -345,9 +376,7 @@ def _too_short(
     # the coverage is the record's length (n - 1) / fs · v rounded down to record_step_m: start
     # just below the count that reaches the next grid point past least_m (rounding aside)
     step = config.record_step_m
-    needed = max(n + 1, math.ceil(math.ceil(least_m / step) * step / v * fs) - 1)
-    while not covers(needed):
-        needed += 1
+    needed = _least_count(covers, above=n, estimate=math.ceil(least_m / step) * step / v * fs - 1)
     covered_m = baseline_coverage_m(n_samples=n, sample_rate_hz=fs, speed_m_s=v, config=config)
     why = (
         f"the bridge given at {needs.geometry.bridge_start_m:g} m and "
@@ -358,7 +387,7 @@ def _too_short(
     )
     return (
         f"{n} samples at {fs:g} Hz and {v:g} m/s cover {covered_m:.2f} m; the engine needs "
-        f"{least_m:.2f} m ({why}): at least {needed} samples"
+        f"{least_m:.2f} m ({why}): at least {_count_text(needed)}"
     )
 
 
@@ -409,6 +438,14 @@ def prepare(
                 "field": "speed_m_s",
                 "message": f"{event.speed_m_s:g} m/s is implausible "
                 f"(limit {settings.max_speed_m_s:g} m/s)",
+            }
+        )
+    elif event.speed_m_s < settings.min_speed_m_s:
+        errors.append(
+            {
+                "field": "speed_m_s",
+                "message": f"{event.speed_m_s:g} m/s is implausible "
+                f"(lowest accepted {settings.min_speed_m_s:g} m/s)",
             }
         )
     n = len(event.accel_m_s2)
@@ -475,44 +512,54 @@ def _store_once(
         # sequence is either declared lost before this reads the lost ones (409) or stored
         # before the processor checks the gap for stored events (then processed)
         repository.get_processing(session=session, bridge_id=bridge_id, key_share=True)
-        prepared: list[Prepared | Invalid] = []
+        # each item with the event it decoded to (None: it did not), checked against the
+        # bridge as it is now; a check that depends on that state (the record's length once
+        # the baseline is established) may refuse what was accepted before, so a stored
+        # event, a taken or a lost sequence is answered as such first, refused or not: a
+        # retry of a stored event stays a 200 duplicate (docs/api.md)
+        checked: list[tuple[WireEvent | None, Prepared | Invalid]] = []
         needs = EngineNeeds.of(
             bridge, established=repository.baseline_end(session=session, bridge_id=bridge_id)
         )
         for item in items:
             if isinstance(item, Invalid):
-                prepared.append(item)
+                checked.append((None, item))
                 continue
             try:
-                prepared.append(prepare(item, bridge=bridge, settings=settings, needs=needs))
+                checked.append((item, prepare(item, bridge=bridge, settings=settings, needs=needs)))
             except ServiceError as exc:
-                prepared.append(Invalid(exc, item.event_id, item.sequence))
-        valid = [p for p in prepared if isinstance(p, Prepared)]
+                checked.append((item, Invalid(exc, item.event_id, item.sequence)))
+        decoded = [ev for ev, _ in checked if ev is not None]
         # by sequence first, then by event_id: an event committed by a concurrent request
         # between the two reads (PostgreSQL reads what is committed at each statement) is
         # then found by its event_id, which is checked first (an exact duplicate: 200), not
         # seen only as a taken sequence (it was a 409 naming the same event)
         by_seq = repository.find_sequences(
-            session=session, bridge_id=bridge_id, sequences=[p.event.sequence for p in valid]
+            session=session, bridge_id=bridge_id, sequences=[ev.sequence for ev in decoded]
         )
         by_id = repository.find_events_by_event_ids(
-            session=session, bridge_id=bridge_id, event_ids=[p.event.event_id for p in valid]
+            session=session, bridge_id=bridge_id, event_ids=[ev.event_id for ev in decoded]
         )
         lost = repository.lost_among(
-            session=session, bridge_id=bridge_id, sequences=[p.event.sequence for p in valid]
+            session=session, bridge_id=bridge_id, sequences=[ev.sequence for ev in decoded]
         )
         # the highest sequence stored, including what this request stored before
         highest = repository.max_sequence(session=session, bridge_id=bridge_id)
         outcomes: list[Outcome] = []
-        for p in prepared:
-            if isinstance(p, Invalid):
+        for ev, p in checked:
+            if ev is None:
+                assert isinstance(p, Invalid)
                 outcomes.append(refused(p))
                 continue
-            ev = p.event
-            n = len(p.accel_f32) // 4
+            n = len(ev.accel_m_s2)
             if ev.event_id in by_id:
                 seq, sha = by_id[ev.event_id]
-                if sha == p.content_sha256 and seq == ev.sequence:
+                content_sha256 = (
+                    p.content_sha256
+                    if isinstance(p, Prepared)
+                    else canonical_sha256(ev, np.asarray(ev.accel_m_s2, dtype=np.float64))
+                )
+                if sha == content_sha256 and seq == ev.sequence:
                     outcomes.append(Outcome(200, ev.event_id, ev.sequence, n, sha))
                 else:
                     outcomes.append(
@@ -550,6 +597,9 @@ def _store_once(
                         reason="sequence_lost",
                     )
                 )
+                continue
+            if isinstance(p, Invalid):
+                outcomes.append(refused(p))
                 continue
             if ev.sequence > highest + settings.max_sequence_gap:
                 outcomes.append(_too_far(ev, highest=highest, limit=settings.max_sequence_gap))

@@ -57,10 +57,12 @@ def _round(matrix: np.ndarray) -> list[list[float]]:
     return out
 
 
-def _bridge(session: Any, bridge_id: str) -> Bridge:
+def _bridge(session: Any, bridge_id: str, *, field: str | None = None) -> Bridge:
+    """The bridge, else 404 (naming ``field`` when the id came as a query parameter)."""
     bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
     if bridge is None:
-        raise NotFoundError(f"unknown bridge '{bridge_id}'")
+        errors = [] if field is None else [{"field": field, "message": "no bridge has this id"}]
+        raise NotFoundError(f"unknown bridge '{bridge_id}'", errors=errors)
     return bridge
 
 
@@ -223,7 +225,7 @@ def alarm_list(db: Database, bridge_id: str | None) -> dict[str, Any]:
     naming no bridge is a 404 (not an empty list)."""
     with db.read() as session:
         if bridge_id is not None:
-            _bridge(session, bridge_id)
+            _bridge(session, bridge_id, field="bridge_id")
         cursor = repository.last_cursor(session=session)
         alarms = repository.list_alarms(session=session, bridge_id=bridge_id)
         return {"alarms": [alarm_document(a) for a in alarms], "cursor": cursor}

@@ -21,6 +21,7 @@ from fastapi.templating import Jinja2Templates
 from starlette.routing import Route
 
 from service import auth
+from service.api.body import AuthFirstRoute
 from service.api.bridges import BridgeId
 from service.api.queries import computed_batch_size
 from service.auth import Authorizer, Principal
@@ -71,7 +72,7 @@ page_read = PageAuthorizer("read")
 
 templates = Jinja2Templates(directory=str(HERE / "templates"))
 
-router = APIRouter(tags=["dashboard"])
+router = APIRouter(tags=["dashboard"], route_class=AuthFirstRoute)
 
 
 def _db(request: Request) -> Database:

@@ -76,6 +76,10 @@ CASES: list[tuple[str, Callable[[dict[str, Any]], bytes], int, str | None]] = [
     ("speed zero", _with(speed_m_s=0.0), 422, "speed_m_s"),
     ("speed negative", _with(speed_m_s=-30.0), 422, "speed_m_s"),
     ("speed absurd", _with(speed_m_s=3000.0), 422, "speed_m_s"),
+    ("speed below walking pace", _with(speed_m_s=0.5), 422, "speed_m_s"),
+    # a record would need more samples than a float counts (was an endless search)
+    ("speed 1e-300 m/s", _with(speed_m_s=1e-300), 422, "speed_m_s"),
+    ("speed subnormal", _with(speed_m_s=1e-310), 422, "speed_m_s"),
     ("unknown field", _with(temperature_c=21.0), 422, "temperature_c"),
     ("wrong format field", _with(format="scour-events/2"), 422, "format"),
     ("recorded_at not ISO-8601 Z", _with(recorded_at="2026-01-01 06:00"), 422, "recorded_at"),

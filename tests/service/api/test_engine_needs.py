@@ -172,6 +172,58 @@ async def test_after_the_baseline_records_must_reach_its_bridge_end(
     assert status["last_error"] is None
 
 
+async def test_a_stored_event_a_later_check_would_refuse_is_still_a_duplicate(api: Api) -> None:
+    """Event 11 is stored with the baseline (long enough to estimate the ends) but stops short
+    of the bridge end established after: the engine loses it. A retry of it (a resumed replay)
+    is still the 200 duplicate the docs promise, not a 422 from today's length check, and a
+    short event for its sequence is a 409 (taken), checked before the length."""
+    r = await api.client.put("/v1/bridges/e", json=BRIDGE, headers=api.auth())
+    assert r.status_code == 201, r.text
+    events = [make_event(i, bridge_id="e") for i in range(1, 11)]
+    events.append(_cut(make_event(11, bridge_id="e"), 1900))
+    r = await api.client.post("/v1/bridges/e/events:bulk", json=events, headers=api.auth("ingest"))
+    assert r.status_code == 200 and r.json()["stored"] == 11, r.text
+    api.process("e")
+    status = await api.status("e")
+    assert status["baseline_state"] == "established", status
+    assert [lost["sequence"] for lost in status["lost_sequences"]] == [11], status
+    # today 1900 samples are refused for a new sequence (the check that event 11 now fails)
+    await _refused(api, "e", _cut(make_event(12, bridge_id="e"), 1900), "accel_m_s2")
+    before = api.stored_state()
+    r = await api.client.post("/v1/bridges/e/events", json=events[-1], headers=api.auth("ingest"))
+    assert r.status_code == 200 and r.json()["status"] == "duplicate", r.text
+    r = await api.client.post("/v1/bridges/e/events:bulk", json=events, headers=api.auth("ingest"))
+    assert r.status_code == 200, r.text
+    assert [x["status"] for x in r.json()["results"]] == [200] * 11, r.text
+    other = {**_cut(make_event(11, bridge_id="e", seed=3), 1900), "event_id": "e-other"}
+    r = await api.client.post("/v1/bridges/e/events", json=other, headers=api.auth("ingest"))
+    assert r.status_code == 409 and r.json()["errors"][0]["field"] == "sequence", r.text
+    assert api.stored_state() == before
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("speed_m_s", [1e-20, 1e-300, 5e-324])
+async def test_a_record_no_count_of_samples_could_make_long_enough_is_refused_at_once(
+    api_factory: Any, speed_m_s: float
+) -> None:
+    """With the speed floor lowered to nothing, the least sample count of a near-zero speed is
+    beyond any float: ingest says so at once (it had searched by ones for ever, or raised into
+    a 500), for the baseline's coverage and for a given bridge end alike."""
+    api: Api = await api_factory(min_speed_m_s=5e-324)
+    for bridge_id, start_m in (("b1", None), ("g", 60.0)):
+        r = await api.client.put(
+            f"/v1/bridges/{bridge_id}",
+            json={**BRIDGE, "bridge_start_m": start_m},
+            headers=api.auth(),
+        )
+        assert r.status_code == 201, r.text
+    baseline = int(BRIDGE["baseline_events"])  # type: ignore[call-overload]
+    for bridge_id, sequence in (("b1", 1), ("g", 1), ("g", baseline + 1)):
+        event = {**make_event(sequence, bridge_id=bridge_id), "speed_m_s": speed_m_s}
+        message = await _refused(api, bridge_id, event, "accel_m_s2")
+        assert "more samples than any record holds" in message, message
+
+
 async def test_a_start_the_stored_records_do_not_reach_past_is_refused(api: Api) -> None:
     """Records of 165 m (enough for an estimated start) are stored while the baseline
     collects; re-registering with a start of 60 m (bridge end 180 m) would halt the baseline,

@@ -48,6 +48,30 @@ async def test_a_bad_last_event_id_names_the_header(api: Api, value: str) -> Non
     _expect(api, r, 422, "after", before)
 
 
+async def test_a_cursor_past_the_newest_change_is_refused(api: Api) -> None:
+    """A cursor this database never handed out (e.g. of a database since restored) had been
+    echoed back as next_cursor with an empty feed: the client would wait for ever. It is a
+    422 that states the newest cursor; the newest cursor itself is fine."""
+    before = api.stored_state()
+    r = await api.client.get("/v1/alarms?after=999999999999999999", headers=api.auth("read"))
+    doc = _expect(api, r, 422, "after", before)
+    assert "newest cursor 0" in doc["errors"][0]["message"], doc
+    r = await api.client.get(
+        "/v1/alarms/stream?close_after_s=0.2",
+        headers={**api.auth("read"), "Last-Event-ID": "7"},
+    )
+    _expect(api, r, 422, "Last-Event-ID", before)
+    r = await api.client.get("/v1/alarms?after=0", headers=api.auth("read"))
+    assert r.status_code == 200 and r.json() == {"changes": [], "next_cursor": 0}, r.text
+
+
+@pytest.mark.parametrize("path", ["/v1/alarms", "/v1/alarms/stream", "/v1/dashboard/alarms"])
+async def test_an_unknown_bridge_filter_names_bridge_id(api: Api, path: str) -> None:
+    before = api.stored_state()
+    r = await api.client.get(f"{path}?bridge_id=nob", headers=api.auth("read"))
+    _expect(api, r, 404, "bridge_id", before)
+
+
 async def test_a_long_by_is_counted_in_characters(api: Api) -> None:
     for action in ("ack", "resolve"):
         for body, field, most in (({"by": "x" * 201}, "by", 200), ({"comment": "x" * 2001},
@@ -148,6 +172,29 @@ async def test_duplicate_keys_are_refused_on_every_json_route(api: Api) -> None:
         except AssertionError as exc:
             failures.append(f"{method} {path} {field}: {exc}")
     assert failures == []
+
+
+async def test_a_lone_surrogate_in_a_named_field_is_echoed_escaped(api: Api) -> None:
+    """JSON may carry a lone surrogate (``\\udc00``), which UTF-8 cannot encode; a problem that
+    names such a key had failed into a 500. It is a 4xx naming the key, written back escaped."""
+    options = (
+        json.dumps(BRIDGE)
+        .encode()
+        .replace(b'"engine_options": {', b'"engine_options": {"\\udc00x": 1, ')
+    )
+    cases = [
+        ("PUT", "/v1/bridges/b2", options, 422, "engine_options.\udc00x"),
+        ("PUT", "/v1/bridges/b2", b'{"\\ud800": 1, "\\ud800": 2}', 400, "\ud800"),
+        ("POST", "/v1/bridges/b1/score", b'{"\\ud800": 1, "\\ud800": 2}', 400, "\ud800"),
+        ("POST", "/v1/alarms/1/resolve", b'{"\\udc00": 1, "\\udc00": 2}', 400, "\udc00"),
+    ]
+    for method, path, body, status, field in cases:
+        before = api.stored_state()
+        r = await api.client.request(
+            method, path, content=body, headers={**api.auth(), "Content-Type": "application/json"}
+        )
+        _expect(api, r, status, field, before)
+        assert b"\\u" in r.content, r.content  # the surrogate escaped, the rest UTF-8
 
 
 async def test_a_duplicate_key_refuses_only_its_ndjson_line(api: Api) -> None:

@@ -101,6 +101,41 @@ async def test_role_matrix(api: Api) -> None:
     assert checked >= 36
 
 
+#: bodies FastAPI cannot parse, refused before any dependency runs: a syntax error, and nesting
+#: too deep for the JSON parser (its RecursionError becomes FastAPI's own 400)
+UNPARSABLE = (b"{bad", b"[" * 100_000)
+
+
+async def test_an_unparsable_body_is_authenticated_first(api: Api) -> None:
+    """401 and 403 come before the 400 of a body that is not JSON, on every route that takes
+    one (the routes with a model body had answered an anonymous caller 400)."""
+    paths = api.app.openapi()["paths"]
+
+    def takes_json(method: str, path: str) -> bool:
+        content = paths.get(path, {}).get(method.lower(), {}).get("requestBody", {})
+        return "application/json" in content.get("content", {})
+
+    checked = 0
+    for method, path, route in _routes(api):
+        if path in PUBLIC_PATHS or not takes_json(method, path):
+            continue
+        [authz] = _authorizers(route)
+        url = _concrete(path)
+        for content in UNPARSABLE:
+            json_type = {"Content-Type": "application/json"}
+            r = await api.client.request(method, url, headers=json_type, content=content)
+            assert r.status_code == 401, (method, path, content[:4], r.text)
+            for role in ROLES:
+                r = await api.client.request(
+                    method, url, headers={**json_type, **api.auth(role)}, content=content
+                )
+                expected = 400 if role in authz.roles else 403
+                assert r.status_code == expected, (method, path, role, content[:4], r.text)
+                assert r.headers["content-type"].startswith("application/problem+json")
+                checked += 1
+    assert checked >= 30
+
+
 async def test_expected_roles(api: Api) -> None:
     expected = {
         ("PUT", "/v1/bridges/{bridge_id}"): {"admin"},
