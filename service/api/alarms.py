@@ -14,6 +14,7 @@ from fastapi import APIRouter, Depends, Header, Path, Query, Request
 from fastapi.responses import StreamingResponse
 
 from service.api.body import AuthFirstRoute, optional_json_body
+from service.api.queries import Digits
 from service.auth import Principal, require_admin, require_read
 from service.errors import ConflictError, InvalidContentError, NotFoundError
 from service.processing import alarm_document
@@ -151,7 +152,7 @@ async def alarm_feed(
     wait_s: Annotated[
         float, Query(ge=0, le=3600, allow_inf_nan=False, description="Long-poll up to. [s]")
     ] = 0.0,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    limit: Annotated[int, Digits, Query(ge=1, le=1000)] = 100,
 ) -> AlarmFeed:
     """Changes (raised, cleared, acknowledged, resolved) in strict cursor order; waits up to
     ``wait_s`` for the first one."""
@@ -282,7 +283,7 @@ async def _act_and_count(
     return out
 
 
-AlarmId = Annotated[int, Path(ge=1, le=2**62, description="Alarm id.")]
+AlarmId = Annotated[int, Digits, Path(ge=1, le=2**62, description="Alarm id.")]
 
 
 @router.post(

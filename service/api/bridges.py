@@ -22,7 +22,7 @@ from service.api.body import (
     read_limited,
     require_media_type,
 )
-from service.api.queries import Chart, computed_batch_size
+from service.api.queries import Chart, Digits, computed_batch_size
 from service.auth import Principal, require_admin, require_ingest, require_read
 from service.config import Settings
 from service.detection.pipeline import BridgeGeometry, EngineConfig, minimum_sample_rate_hz
@@ -841,10 +841,10 @@ async def get_indicator(
     request: Request,
     _p: Annotated[Principal, Depends(require_read)],
     batch_size: Annotated[int, Depends(computed_batch_size)],
-    after_sequence: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
+    after_sequence: Annotated[int, Digits, Query(ge=0, le=2**31 - 1)] = 0,
     indicator: Annotated[str | None, Query(pattern=r"^(improved|paper)$")] = None,
     chart: Annotated[Chart | None, Query()] = None,
-    limit: Annotated[int, Query(ge=1, le=100_000)] = 10_000,
+    limit: Annotated[int, Digits, Query(ge=1, le=100_000)] = 10_000,
 ) -> IndicatorSeries:
     """(sequence, S.I., location, limit) points after ``after_sequence``, for plots/clients;
     a page holds whole sequences only (``next_after_sequence``: its last), at most ``limit``

@@ -6,12 +6,25 @@ from typing import Annotated, Literal
 
 import anyio.to_thread
 from fastapi import Path, Query, Request
+from pydantic import BeforeValidator
 
 from service.errors import InvalidContentError, NotFoundError
 from service.processing import engine_inputs
 from service.schemas import BRIDGE_ID_PATTERN
 from storage import repository
 from storage.db import Database
+
+
+def _decimal_digits(value: object) -> object:
+    """A path or query integer as written: decimal digits only. Pydantic's lax mode also takes
+    ``1.0``, `` 1`` or ``1_000``, so ``POST /v1/alarms/1.0/resolve`` had acted on alarm 1."""
+    if isinstance(value, str) and not (value.isascii() and value.isdigit()):
+        raise ValueError("expected a whole number in decimal digits")
+    return value
+
+
+#: an integer in a path or query string: digits only (then its range, as declared)
+Digits = BeforeValidator(_decimal_digits)
 
 #: the control charts of every batch size (``service.detection.pipeline.CHARTS``)
 Chart = Literal["moving", "ewma"]
@@ -42,6 +55,7 @@ async def computed_batch_size(
     request: Request,
     batch_size: Annotated[
         int | None,
+        Digits,
         Query(
             ge=1,
             le=100_000,

@@ -41,6 +41,23 @@ async def test_indicator_refuses_what_the_bridge_does_not_compute(
     await _expect_422(api, f"/v1/bridges/b1/indicator?{query}", field)
 
 
+@pytest.mark.parametrize("written", ["5.0", " 5", "5_0", "+5", "٥"])
+async def test_integers_in_queries_and_paths_are_digits_only(api: Api, written: str) -> None:
+    """Pydantic alone takes "5.0" for 5: a batch size, a page limit or an alarm id written so
+    is a 422 naming it, not read as the integer it resembles (resolve on "1.0" had acted on
+    alarm 1)."""
+    await _expect_422(api, f"/v1/bridges/b1/indicator?batch_size={written}", "batch_size")
+    await _expect_422(api, f"/v1/bridges/b1/indicator?after_sequence={written}", "after_sequence")
+    await _expect_422(api, f"/v1/bridges/b1/indicator?limit={written}", "limit")
+    await _expect_422(api, f"/v1/alarms?limit={written}", "limit")
+    before = api.stored_state()
+    r = await api.client.post(f"/v1/alarms/{written}/resolve", headers=api.auth())
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "alarm_id", r.text
+    assert api.stored_state() == before
+    r = await api.client.get("/v1/bridges/b1/indicator?batch_size=5", headers=api.auth("read"))
+    assert r.status_code == 200, r.text
+
+
 async def test_delta_moduli_and_indicator_agree_on_batch_size(api: Api) -> None:
     # delta-moduli answers 409 before the baseline; the batch size is checked first
     await _expect_422(api, "/v1/bridges/b1/delta-moduli?batch_size=7", "batch_size")
