@@ -31,6 +31,17 @@ IntArray = NDArray[np.int64]
 
 #: most beam elements of one bridge model (a 5 km viaduct at the 1 m element)
 MAX_BRIDGE_ELEMENTS = 5000
+#: shortest span [m]: ``--span-length-m 1e-3`` printed modes of 121 Hz, 1e-100 raised on infs
+#: and NaNs, 1e-300 divided by zero (the element matrices scale with 1 / L³)
+MIN_SPAN_M = 1.0
+#: the physically sensible ranges of the pier parameters: a 1 t steel trestle to a 10 000 t
+#: masonry pier, its axial stiffness and the vertical foundation spring under it. Within them the
+#: lowest modes of the dense and the sparse eigensolver agree (within 3e-6 Hz at the corners,
+#: 30 spans); outside, a pier of 1e-12 kg gave 0 Hz modes, 1e-300 kg a LinAlgError and a
+#: stiffness of 1e300 N/m 0 Hz modes
+PIER_MASS_RANGE_KG = (1e3, 1e7)
+PIER_STIFFNESS_RANGE_N_M = (1e7, 1e13)
+FOUNDATION_STIFFNESS_RANGE_N_M = (1e6, 1e12)
 
 
 @dataclass(frozen=True)
@@ -39,13 +50,15 @@ class BridgeParams:
 
     Attributes
     ----------
-    spans_m : span lengths in the direction of travel. [m]
+    spans_m : span lengths in the direction of travel, each at least ``MIN_SPAN_M`` and one
+        element long. [m]
     flexural_rigidity_n_m2 : E I of the deck, 35e9 Pa x 0.33 m^4. [N m^2]
     mass_kg_m : deck mass per unit length. [kg/m]
     element_length_m : target beam element length (each span gets ``round(L / this)``). [m]
-    pier_mass_kg : mass of each internal pier. [kg]
-    pier_stiffness_n_m : axial stiffness of each pier. [N/m]
-    foundation_stiffness_n_m : vertical foundation spring under each pier. [N/m]
+    pier_mass_kg : mass of each internal pier, within ``PIER_MASS_RANGE_KG``. [kg]
+    pier_stiffness_n_m : axial stiffness of each pier, within ``PIER_STIFFNESS_RANGE_N_M``. [N/m]
+    foundation_stiffness_n_m : vertical foundation spring under each pier, within
+        ``FOUNDATION_STIFFNESS_RANGE_N_M`` (a scour lowers it further). [N/m]
     damping_ratio : Rayleigh damping ratio at the two reference modes. [-]
     rayleigh_modes : 1-based mode numbers at which the damping ratio is matched.
     """
@@ -79,6 +92,28 @@ class BridgeParams:
                 raise ScenarioError(name, "must be a finite number")
         if any(not s > 0 for s in self.spans_m):
             raise ScenarioError("spans_m", "every span length must be > 0 m")
+        shortest = min(self.spans_m)
+        if shortest < MIN_SPAN_M:
+            raise ScenarioError(
+                "spans_m",
+                f"every span must be at least {MIN_SPAN_M:g} m long, not {shortest:g} m",
+            )
+        if shortest < self.element_length_m:
+            raise ScenarioError(
+                "spans_m",
+                f"every span must be at least one beam element ({self.element_length_m:g} m, "
+                f"element_length_m) long, not {shortest:g} m",
+            )
+        for name, unit, (low, high) in (
+            ("pier_mass_kg", "kg", PIER_MASS_RANGE_KG),
+            ("pier_stiffness_n_m", "N/m", PIER_STIFFNESS_RANGE_N_M),
+            ("foundation_stiffness_n_m", "N/m", FOUNDATION_STIFFNESS_RANGE_N_M),
+        ):
+            value = getattr(self, name)
+            if not low <= value <= high:
+                raise ScenarioError(
+                    name, f"must be in [{low:g}, {high:g}] {unit}, not {value:g} {unit}"
+                )
         if not 0 <= self.damping_ratio < 1:
             raise ScenarioError("damping_ratio", "must be in [0, 1)")
         elements = sum(s / self.element_length_m for s in self.spans_m)

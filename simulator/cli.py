@@ -177,7 +177,7 @@ def build_scenario(
     if spans is not None or span_length_m is not None:
         n = spans if spans is not None else len(base.spans_m)
         length = span_length_m if span_length_m is not None else base.spans_m[0]
-        changes["spans_m"] = (float(length),) * int(n)
+        changes["spans_m"] = equal_spans(n, length)
     sc = dataclasses.replace(base, **changes)
     if sc.onset_sequence is None and (pier_m is not None or severity is not None):
         raise ScenarioError(
@@ -186,6 +186,20 @@ def build_scenario(
             "every crossing would be over the healthy bridge; give --onset K",
         )
     return sc
+
+
+def equal_spans(n: int, length_m: float) -> tuple[float, ...]:
+    """``n`` spans of ``length_m``; a count no bridge model can have is refused before the tuple
+    is built (``--spans 10**30`` overflowed, 10**8 built an 800 MB tuple to refuse)."""
+    from simulator.bridge import MAX_BRIDGE_ELEMENTS
+
+    if int(n) > MAX_BRIDGE_ELEMENTS:
+        raise ScenarioError(
+            "spans_m",
+            f"{n} spans: at most {MAX_BRIDGE_ELEMENTS} (a bridge model has at most "
+            f"{MAX_BRIDGE_ELEMENTS} beam elements, at least one per span)",
+        )
+    return (float(length_m),) * int(n)
 
 
 @app.command()
@@ -216,7 +230,7 @@ def modes(
         )
     try:
         params = BridgeParams(
-            spans_m=(span_length_m,) * spans,
+            spans_m=equal_spans(spans, span_length_m),
             pier_mass_kg=pier_mass_kg,
             pier_stiffness_n_m=pier_stiffness_n_m,
             foundation_stiffness_n_m=foundation_stiffness_n_m,
@@ -277,6 +291,12 @@ def _progress_bar(quiet: bool) -> Any:
     )
 
 
+_OUT_OF_MEMORY = (
+    "out of memory while simulating: give fewer --workers or a lower --sample-rate-hz "
+    "(every integration step of a crossing is held in memory)"
+)
+
+
 class OutputDirError(Exception):
     """An output directory of ``simulate`` is unusable (missing parent, not empty, read-only)."""
 
@@ -285,23 +305,37 @@ def _within(path: Path, parent: Path) -> bool:
     return path == parent or parent in path.parents
 
 
-def prepare_output_dirs(out_dir: Path, answer_dir: Path, *, overwrite: bool) -> None:
+def prepare_output_dirs(out_dir: Path, answer_dir: Path, *, overwrite: bool) -> list[Path]:
     """Check and create the dataset and answer directories before anything is simulated.
 
     Each must be a directory or not exist yet; an existing one must be empty unless
-    ``overwrite`` (its dataset or answer key is then replaced); both must be writable.
+    ``overwrite`` (its dataset or answer key is then replaced); both must be writable. The
+    dataset directory may not hold an answer key, nor the answer directory a dataset, even
+    with ``overwrite`` (the directories swapped by mistake would each end up with both).
+
+    Returns
+    -------
+    The directories created (to remove if the run fails).
 
     Raises
     ------
     OutputDirError
-        Saying what to change.
+        Saying what to change; nothing was created or changed.
     """
+    from simulator.dataset import misplaced_files
+
     out, ans = out_dir.resolve(), answer_dir.resolve()
     if _within(ans, out):
         raise OutputDirError("--answer-dir must not be the dataset directory or inside it")
     for label, path in (("OUT_DIR", out_dir), ("--answer-dir", answer_dir)):
         if path.exists() and not path.is_dir():
             raise OutputDirError(f"{label} {path} exists and is not a directory")
+    mixed = misplaced_files(out_dir, answer_dir)
+    if mixed is not None:
+        which, why = mixed
+        label, path = ("OUT_DIR", out_dir) if which == "out_dir" else ("--answer-dir", answer_dir)
+        raise OutputDirError(f"{label} {path} {why} (refused even with --overwrite)")
+    for label, path in (("OUT_DIR", out_dir), ("--answer-dir", answer_dir)):
         if path.is_dir() and not overwrite:
             entries = sorted(p.name for p in path.iterdir())
             if entries:
@@ -314,19 +348,28 @@ def prepare_output_dirs(out_dir: Path, answer_dir: Path, *, overwrite: bool) -> 
     try:
         for label, path in (("OUT_DIR", out_dir), ("--answer-dir", answer_dir)):
             if not path.is_dir():
+                missing = [p for p in (path, *path.parents) if not p.exists()]
+                created.extend(reversed(missing))  # its parents too, the outermost first
                 try:
                     path.mkdir(parents=True)
                 except OSError as exc:
                     raise OutputDirError(
                         f"cannot create {label} {path}: {exc.strerror or exc}"
                     ) from None
-                created.append(path)
             if not os.access(path, os.W_OK | os.X_OK):
                 raise OutputDirError(f"{label} {path} is not writable")
     except OutputDirError:
-        for path in created:  # leave nothing behind
-            path.rmdir()
+        _remove_empty(created)  # leave nothing behind
         raise
+    return created
+
+
+def _remove_empty(directories: list[Path]) -> None:
+    """Remove the directories a refused or failed run created (the deepest first; a directory
+    something was written into stays)."""
+    for path in reversed(directories):
+        with contextlib.suppress(OSError):
+            path.rmdir()
 
 
 @app.command()
@@ -362,10 +405,11 @@ def simulate(
     from simulator.dataset import check_setup, onset_beyond_note, write_dataset
 
     options = _scenario_options(locals())
+    created: list[Path] = []
     try:
         sc = build_scenario(**options)
         check_setup(sc, workers=workers)
-        prepare_output_dirs(out_dir, answer_dir, overwrite=overwrite)
+        created = prepare_output_dirs(out_dir, answer_dir, overwrite=overwrite)
         progress = _progress_bar(quiet)
         if progress is None:
             write_dataset(sc, out_dir, answer_dir, workers=workers)
@@ -379,17 +423,22 @@ def simulate(
                     workers=workers,
                     progress=lambda done, total: progress.update(task, completed=done),
                 )
-    except (ScenarioError, OutputDirError) as exc:
-        raise _fail(exc) from exc
-    except OSError as exc:
-        raise _fail(f"cannot write the dataset: {exc}") from exc
-    except KeyboardInterrupt:
-        typer.echo(
-            f"interrupted: no dataset written; {out_dir} and {answer_dir} hold what they held "
-            "before",
-            err=True,
-        )
-        raise typer.Exit(code=130) from None
+    except BaseException as exc:
+        _remove_empty(created)  # a failed run leaves no new, empty directory either
+        if isinstance(exc, ScenarioError | OutputDirError):
+            raise _fail(exc) from exc
+        if isinstance(exc, OSError):
+            raise _fail(f"cannot write the dataset: {exc}") from exc
+        if isinstance(exc, MemoryError):
+            raise _fail(_OUT_OF_MEMORY) from None
+        if isinstance(exc, KeyboardInterrupt):
+            typer.echo(
+                f"interrupted: no dataset written; {out_dir} and {answer_dir} hold what they "
+                "held before",
+                err=True,
+            )
+            raise typer.Exit(code=130) from None
+        raise
     if not quiet:
         if sc.onset_sequence is not None and sc.severity > 0 and not sc.scour_in_dataset:
             typer.echo(f"note: {onset_beyond_note(sc)} (the answer key says so)", err=True)
@@ -512,6 +561,8 @@ def play(
                 )
     except ScenarioError as exc:
         raise _fail(exc) from exc
+    except MemoryError:
+        raise _fail(f"{_OUT_OF_MEMORY} ({_posted(report, n_events)})") from None
     except DeliveryError as exc:
         if report.sent:
             raise _fail(f"{exc} ({_posted(report, n_events)})") from exc

@@ -50,6 +50,13 @@ TRACK_MARGIN_M = 15.0
 MAX_SPEED_M_S = 50.0
 #: events a pool worker may simulate ahead of the consumer (memory stays bounded)
 LOOKAHEAD_PER_WORKER = 2
+#: most worker processes per core: each holds its own prepared structures, so more than one per
+#: core only costs memory (``--workers 1000`` would fork a thousand simulators)
+MAX_WORKERS_PER_CORE = 4
+#: the files of a dataset directory (``events.jsonl`` is the uncompressed variant the readers
+#: also accept) and of an answer directory
+DATASET_FILES = ("manifest.json", "events.jsonl.gz", "events.jsonl")
+ANSWER_FILES = ("answer.json",)
 
 
 @dataclass(frozen=True)
@@ -92,14 +99,17 @@ def line_setup(sc: Scenario) -> LineSetup:
     if sc.exit_m is not None:
         exit_ = float(sc.exit_m)
     behind, ahead = _vehicle_extent(sc)
-    start = -approach - MAX_SPEED_M_S * sc.trigger_jitter_s - behind - TRACK_MARGIN_M
+    jitter_m = MAX_SPEED_M_S * sc.trigger_jitter_s
+    start_unjittered = -approach - behind - TRACK_MARGIN_M
+    start = start_unjittered - jitter_m
     end = sc.bridge_length_m + exit_ + ahead + TRACK_MARGIN_M
     if start < profile.x0_m:
-        jitter_m = MAX_SPEED_M_S * sc.trigger_jitter_s
         raise ScenarioError(
-            "trigger_jitter_s" if start + jitter_m >= profile.x0_m else "approach_m",
+            # not start + jitter_m: a jitter of 1e307 s is an infinite jitter_m, and inf - inf
+            # blamed the approach
+            "trigger_jitter_s" if start_unjittered >= profile.x0_m else "approach_m",
             f"the approach ({approach:g} m, plus {jitter_m:g} m of trigger jitter, the vehicle "
-            f"and a {TRACK_MARGIN_M:g} m margin) starts {-start:.0f} m before the bridge, "
+            f"and a {TRACK_MARGIN_M:g} m margin) starts {_metres(-start)} m before the bridge, "
             f"beyond the rail profile ({-profile.x0_m:g} m before it)",
         )
     if end > profile.x_end_m:
@@ -107,8 +117,8 @@ def line_setup(sc: Scenario) -> LineSetup:
         raise ScenarioError(
             "spans_m" if too_long_bridge else "exit_m",
             f"the bridge ({sc.bridge_length_m:g} m) and the exit ({exit_:g} m), plus the vehicle "
-            f"and a {TRACK_MARGIN_M:g} m margin, end {end:.0f} m after the bridge start, beyond "
-            f"the rail profile ({profile.x_end_m:g} m after it)",
+            f"and a {TRACK_MARGIN_M:g} m margin, end {_metres(end)} m after the bridge start, "
+            f"beyond the rail profile ({profile.x_end_m:g} m after it)",
         )
     return LineSetup(
         approach_m=approach,
@@ -117,6 +127,11 @@ def line_setup(sc: Scenario) -> LineSetup:
         track_start_m=start,
         track_end_m=end,
     )
+
+
+def _metres(x: float) -> str:
+    """A length for a message: whole metres, or 3 digits when absurd (1e300 m had 301)."""
+    return f"{x:.0f}" if abs(x) < 1e9 else f"{x:.3g}"
 
 
 def _vehicle(sc: Scenario, draw: VehicleDraw) -> VehicleModel:
@@ -240,9 +255,17 @@ def _work(sequence: int) -> tuple[dict[str, Any], dict[str, Any]]:
 
 
 def _worker_count(workers: int | None) -> int:
-    n_workers = (os.cpu_count() or 1) if workers is None else int(workers)
+    cores = os.cpu_count() or 1
+    n_workers = cores if workers is None else int(workers)
     if n_workers < 1:
         raise ScenarioError("workers", "must be >= 1")
+    if n_workers > MAX_WORKERS_PER_CORE * cores:
+        raise ScenarioError(
+            "workers",
+            f"{n_workers} worker processes on {cores} cores: at most "
+            f"{MAX_WORKERS_PER_CORE * cores} ({MAX_WORKERS_PER_CORE} per core; each holds its own "
+            "prepared structures, so more than one per core only costs memory)",
+        )
     return n_workers
 
 
@@ -363,6 +386,34 @@ def _is_within(path: Path, parent: Path) -> bool:
     return True
 
 
+def misplaced_files(out_dir: Path | str, answer_dir: Path | str) -> tuple[str, str] | None:
+    """Whether the two directories look swapped or mixed: ``(which, why)`` or None.
+
+    A dataset directory that holds an answer key, or an answer directory that holds a dataset
+    (``manifest.json``, ``events.jsonl[.gz]``), would after writing hold the other's files too:
+    the answer key beside the data the analyst receives, or an old key beside new events.
+    ``which`` is ``"out_dir"`` or ``"answer_dir"``; ``why`` follows the directory's name.
+    """
+    out, ans = Path(out_dir), Path(answer_dir)
+    if out.is_dir():
+        found = [name for name in ANSWER_FILES if (out / name).exists()]
+        if found:
+            return "out_dir", (
+                f"holds an answer key ({', '.join(found)}): is it the answer directory? The "
+                "dataset and its answer key are written apart; move that file away or choose "
+                "another directory"
+            )
+    if ans.is_dir():
+        found = [name for name in DATASET_FILES if (ans / name).exists()]
+        if found:
+            return "answer_dir", (
+                f"holds a dataset ({', '.join(found)}): is it the dataset directory? The answer "
+                "key is written apart from the dataset; move those files away or choose another "
+                "directory"
+            )
+    return None
+
+
 def write_dataset(
     sc: Scenario,
     out_dir: Path | str,
@@ -374,11 +425,19 @@ def write_dataset(
     """Write ``out_dir/manifest.json``, ``out_dir/events.jsonl.gz`` and ``answer_dir/answer.json``.
 
     Byte-identical for the same scenario. ``progress(done, total)`` is called after each event.
+    An ``events.jsonl`` of an earlier dataset is removed once the new files are in place (the
+    readers refuse a directory holding both variants). Refused (:class:`ScenarioError`, nothing
+    written) when ``out_dir`` holds an answer key or ``answer_dir`` a dataset
+    (:func:`misplaced_files`).
     """
     out = Path(out_dir).resolve()
     ans = Path(answer_dir).resolve()
     if _is_within(ans, out):
         raise ScenarioError("answer_dir", "must not be the dataset directory or inside it")
+    mixed = misplaced_files(out, ans)
+    if mixed is not None:
+        which, why = mixed
+        raise ScenarioError(which, f"{out if which == 'out_dir' else ans} {why}")
     line = line_setup(sc)
     events = simulate_events(sc, workers=workers)  # checked before anything is written
     out.mkdir(parents=True, exist_ok=True)
@@ -413,3 +472,6 @@ def write_dataset(
     tmp.replace(out / "events.jsonl.gz")
     for path in texts:
         path.with_name(path.name + ".partial").replace(path)
+    # last: until here the earlier dataset's plain events file stands beside the new one, which
+    # the readers refuse (never new events read with an old manifest)
+    (out / "events.jsonl").unlink(missing_ok=True)

@@ -80,11 +80,23 @@ class PlayReport:
     last_event_id: str | None = None  # the last event delivered (they go in sequence order)
 
 
+#: the slowest ``--rate``: one event a day. 1e-300 posted one event and then raised
+#: OverflowError (a sleep of 1e300 s), 1e-9 would wait 32 years between events
+MIN_RATE_EVENTS_PER_S = 1.0 / 86400.0
+
+
 def check_rate(rate_events_per_s: float | None) -> None:
-    """Refuse a ``--rate`` that is not a positive, finite number of events per second."""
+    """Refuse a ``--rate`` that is not a positive, finite number of events per second, or is
+    slower than one event a day."""
     if rate_events_per_s is not None and not 0 < rate_events_per_s < math.inf:
         raise ScenarioError(
             "rate_events_per_s", f"must be > 0 events per second, not {rate_events_per_s!r}"
+        )
+    if rate_events_per_s is not None and rate_events_per_s < MIN_RATE_EVENTS_PER_S:
+        raise ScenarioError(
+            "rate_events_per_s",
+            f"must be at least one event a day ({MIN_RATE_EVENTS_PER_S:.3g} events per "
+            f"second), not {rate_events_per_s:g}",
         )
 
 

@@ -10,6 +10,7 @@ the healthy part of a dataset does not depend on the scour settings.
 from __future__ import annotations
 
 import dataclasses
+import datetime as dt
 import math
 import re
 from dataclasses import dataclass
@@ -23,6 +24,15 @@ from simulator.track import TrackParams
 
 MODELS = ("carriage", "quarter-car")
 _ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # the whole id (fullmatch)
+#: most integration steps per second (``sample_rate_hz * substeps``), 50x the default. Every
+#: step of a crossing is held in memory (measured: a 340 m record at 20 kHz, 234 000 steps,
+#: raised the peak memory by 29 MB, 24 s wall), so the longest record the rail profile allows
+#: (3.3 km at 48 km/h, 250 s) is 5 million steps, about 0.6 GB per worker; 1e9 Hz asked for
+#: 74.5 GiB and raised MemoryError
+MAX_STEP_RATE_HZ = 20_000.0
+#: largest noise level E_p (Eq. 7): noise ten times the signal's RMS. 1e308 overflowed the
+#: samples to infinity, which cannot be written
+MAX_NOISE_LEVEL = 10.0
 
 
 @dataclass(frozen=True)
@@ -107,6 +117,13 @@ class Scenario:
         object.__setattr__(self, "spans_m", tuple(float(s) for s in self.spans_m))
         if not self.spans_m or any(not s > 0 for s in self.spans_m):
             raise ScenarioError("spans_m", "needs at least one span, every span > 0 m")
+        try:  # the bridge model's own limits (spans of at least 1 m, the pier parameters)
+            self.bridge_params()
+        except ScenarioError as exc:
+            if exc.field != "mass_kg_m":
+                raise
+            message = str(exc)[len(exc.field) + 2 :]
+            raise ScenarioError("deck_mass_kg_m", message) from None
         if not 1 <= self.baseline_events:
             raise ScenarioError("baseline_events", "must be >= 1")
         if self.baseline_events > self.n_events:
@@ -133,6 +150,12 @@ class Scenario:
             raise ScenarioError("sample_rate_hz", "must be > 0 Hz")
         if not self.noise_level >= 0:
             raise ScenarioError("noise_level", "must be >= 0")
+        if self.noise_level > MAX_NOISE_LEVEL:
+            raise ScenarioError(
+                "noise_level",
+                f"must be at most {MAX_NOISE_LEVEL:g} (noise {MAX_NOISE_LEVEL:g} times the "
+                f"signal's RMS), not {self.noise_level:g}",
+            )
         for name in ("approach_m", "exit_m"):
             val = getattr(self, name)
             if val is not None and not val >= 10.0:
@@ -150,6 +173,19 @@ class Scenario:
             )
         if self.substeps < 1:
             raise ScenarioError("substeps", "must be >= 1")
+        if self.sample_rate_hz > MAX_STEP_RATE_HZ:
+            raise ScenarioError(
+                "sample_rate_hz",
+                f"{self.sample_rate_hz:g} Hz is above the limit {MAX_STEP_RATE_HZ:g} Hz (every "
+                "integration step of a crossing is held in memory)",
+            )
+        if self.sample_rate_hz * self.substeps > MAX_STEP_RATE_HZ:
+            raise ScenarioError(
+                "substeps",
+                f"{self.substeps} substeps at {self.sample_rate_hz:g} Hz are "
+                f"{self.sample_rate_hz * self.substeps:g} integration steps per second, above "
+                f"the limit {MAX_STEP_RATE_HZ:g} (every step of a crossing is held in memory)",
+            )
         self._check_integration_step()
         if not -1.0 / 3.0 <= self.hht_alpha <= 0.0:
             raise ScenarioError("hht_alpha", "must be in [-1/3, 0]")
@@ -157,10 +193,25 @@ class Scenario:
             raise ScenarioError("event_interval_s", "must be > 0 s")
         try:
             np.datetime64(self.start_time.rstrip("Z"))
-        except ValueError as exc:
+            # as the dataset writer reads it
+            start = dt.datetime.fromisoformat(self.start_time.replace("Z", "+00:00"))
+        except (AttributeError, TypeError, ValueError) as exc:
             raise ScenarioError(
                 "start_time", "must be ISO-8601 UTC like 2026-01-01T06:00:00Z"
             ) from exc
+        self._check_recording_times(start)
+
+    def _check_recording_times(self, start: dt.datetime) -> None:
+        """Refuse more events than fit before the year 10000 (``recorded_at`` of event ``k`` is
+        ``start_time + (k - 1) event_interval_s``; 10**9 events overflowed the date mid-run)."""
+        room_s = (dt.datetime.max - start.replace(tzinfo=None)).total_seconds()
+        most = int(room_s // self.event_interval_s) + 1
+        if self.n_events > most:
+            raise ScenarioError(
+                "n_events" if most > 1 else "event_interval_s",
+                f"{self.n_events} events, one every {self.event_interval_s:g} s from "
+                f"{self.start_time}, would be recorded after the year 9999: at most {most}",
+            )
 
     def _check_integration_step(self) -> None:
         """Refuse an integration step too long for the model to mean anything.

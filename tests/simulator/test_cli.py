@@ -333,7 +333,8 @@ def test_ctrl_c_while_simulating_says_nothing_was_written(
     result = _simulate(tmp_path / "d", tmp_path / "k")
     assert result.exit_code == 130
     assert "interrupted: no dataset written" in result.stderr, result.output
-    assert list((tmp_path / "d").iterdir()) == []
+    # the directories the run created are removed again: they "hold what they held before"
+    assert not (tmp_path / "d").exists() and not (tmp_path / "k").exists()
 
 
 def test_a_bridge_id_with_a_trailing_newline_is_refused(tmp_path: Path) -> None:

@@ -483,6 +483,24 @@ def test_a_rate_that_is_no_rate_is_refused_before_anything_is_posted(rate: str) 
     assert registry.puts == [] and registry.events == []
 
 
+def test_a_rate_slower_than_one_event_a_day_is_refused_before_anything_is_posted() -> None:
+    """--rate 1e-300 posted one event, then raised OverflowError (a sleep of 1e300 s); 1e-9
+    would have waited 32 years between events."""
+    from simulator.errors import ScenarioError
+    from simulator.player import check_rate
+
+    for rate in (1e-9, 1.0 / 86400.0 * 0.99):
+        with pytest.raises(ScenarioError, match="at least one event a day"):
+            check_rate(rate)
+    check_rate(1.0 / 86400.0)
+    registry = Registry()
+    for url in _serve_registry(registry):
+        result = _play_cli(url, "--admin-token", "admin", "--rate", "1e-300")
+    assert result.exit_code == 2, result.output
+    assert "error: rate_events_per_s (--rate): must be at least one event a day" in result.stderr
+    assert registry.puts == [] and registry.events == []
+
+
 def test_registration_is_retried_like_the_events() -> None:
     """With --admin-token, a service that was down or answered 503 at the start stopped play at
     once ('registering bridge ...: ConnectError'), while the events are retried for a minute."""
