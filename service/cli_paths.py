@@ -28,3 +28,28 @@ def output_file_problem(path: Path) -> str | None:
     if path.exists() and not os.access(path, os.W_OK):
         return f"{path} exists and is not writable"
     return None
+
+
+def creatable_file_problem(path: Path) -> str | None:
+    """What prevents creating (or opening for writing) the file ``path``, its missing
+    directories included, or ``None`` when nothing seems to.
+
+    For the commands that do create directories (``db upgrade`` and an upgrading ``serve`` make
+    the SQLite file's): a directory on the way that is a file, or the nearest existing one not
+    writable, is named before anything is created.
+    """
+    try:
+        if path.is_dir():
+            return f"{path} is a directory; give a file name"
+        ancestor = path.parent
+        while not ancestor.exists() and not ancestor.is_symlink() and ancestor != ancestor.parent:
+            ancestor = ancestor.parent
+        if not ancestor.is_dir():
+            return f"{ancestor} is not a directory"
+        if not os.access(ancestor, os.W_OK | os.X_OK):
+            return f"the directory {ancestor} is not writable"
+        if path.exists() and not os.access(path, os.W_OK):
+            return f"{path} exists and is not writable"
+    except OSError as exc:  # e.g. a directory on the way that may not be searched
+        return f"cannot use {path}: {exc.strerror or exc}"
+    return None

@@ -16,6 +16,7 @@ import gzip
 import json
 import math
 import os
+import re
 import socket
 import threading
 import time
@@ -33,7 +34,9 @@ from sqlalchemy import make_url
 from sqlalchemy.exc import DBAPIError, SQLAlchemyError
 
 from service.auth import ROLES, new_token
+from service.cli_paths import creatable_file_problem
 from service.config import Settings, SettingsError, settings_from_environment
+from service.schemas import BRIDGE_ID_PATTERN
 from storage import migrate, repository
 from storage.db import UnsupportedDatabaseError, check_database_url, open_database
 
@@ -186,6 +189,64 @@ def check_service_url(url: str) -> None:
         )
 
 
+#: the longest bridge id the service accepts [characters]
+MAX_BRIDGE_ID_CHARS = 64
+
+
+def check_bridge_id(bridge_id: str) -> None:
+    """Refuse a ``--bridge-id`` the service would never accept (it would end in a late 404).
+
+    Raises
+    ------
+    ReplayError
+        Naming the id and the form of one.
+    """
+    if len(bridge_id) > MAX_BRIDGE_ID_CHARS or not re.fullmatch(BRIDGE_ID_PATTERN, bridge_id):
+        raise ReplayError(
+            f"--bridge-id {bridge_id!r} is not a bridge id: 1-{MAX_BRIDGE_ID_CHARS} letters, "
+            "digits, '.', '_' or '-', starting with a letter or digit"
+        )
+
+
+class _FirstContact:
+    """Says once, through ``notice``, that the service's first answer failed and is being
+    retried (a refused connection would otherwise show only an empty progress bar for the
+    whole retry window); silent once the service has answered."""
+
+    def __init__(self, base: str, retry_for_s: float, notice: Callable[[str], None] | None):
+        self._base = base
+        self._retry_for_s = retry_for_s
+        self._notice = notice
+        self._lock = threading.Lock()
+        self._over = notice is None
+
+    def answered(self) -> None:
+        """The service answered (below 500): later failures are retried silently."""
+        self._over = True
+
+    def retrying(self, reason: str) -> None:
+        """A request failed for ``reason`` and is about to be retried."""
+        with self._lock:
+            if self._over or self._notice is None:
+                return
+            self._over = True
+        what = (
+            f"{self._base} answered {reason}"
+            if reason.startswith("HTTP ")
+            else f"cannot reach {self._base} ({reason})"
+        )
+        self._notice(f"{what}; retrying for up to {self._retry_for_s:g} s (--retry-for)")
+
+
+def _transport_reason(exc: httpx.TransportError) -> str:
+    """A network error in words: ``connection refused`` for ``[Errno 111] Connection refused``."""
+    lines = str(exc).strip().splitlines()
+    text = re.sub(r"^\[Errno -?\d+\]\s*", "", lines[0]) if lines else ""
+    if not text:
+        return type(exc).__name__
+    return text[:1].lower() + text[1:]
+
+
 def _request(
     client: httpx.Client,
     method: str,
@@ -194,6 +255,7 @@ def _request(
     retry_for_s: float,
     stats: ReplayStats,
     lock: threading.Lock,
+    contact: _FirstContact | None = None,
     **kwargs: Any,
 ) -> httpx.Response:
     delay = 0.2
@@ -202,16 +264,22 @@ def _request(
         try:
             response = client.request(method, url, **kwargs)
             if response.status_code < 500:
+                if contact is not None:
+                    contact.answered()
                 return response
             reason = f"HTTP {response.status_code}"
+            words = reason
         except PERMANENT_ERRORS as exc:
             raise ReplayError(
                 f"{method} {url}: {type(exc).__name__}: {exc} (not retried)"
             ) from None
         except httpx.TransportError as exc:
             reason = type(exc).__name__
+            words = _transport_reason(exc)
         if time.monotonic() > deadline:
             raise ReplayError(f"{method} {url}: still failing after {retry_for_s:g} s ({reason})")
+        if contact is not None:
+            contact.retrying(words)
         with lock:
             stats.retries += 1
         time.sleep(delay)
@@ -231,21 +299,27 @@ def replay(
     replace_registration: bool = False,
     progress: Callable[[int, int], None] | None = None,
     warn: Callable[[str], None] | None = None,
+    notice: Callable[[str], None] | None = None,
 ) -> ReplayStats:
     """Replay a dataset; see the module docstring. ``progress(done, total)`` is called often;
-    ``warn(message)`` is told how a registered bridge that is kept differs from the manifest.
+    ``warn(message)`` is told how a registered bridge that is kept differs from the manifest;
+    ``notice(message)`` is told once when the first request to the service fails and is
+    retried (``cannot reach URL (connection refused); retrying for up to 300 s``).
 
     ``register=False`` leaves the registration alone; otherwise an unregistered bridge is
     registered from the manifest and a registered one kept, unless ``replace_registration``
     (then the manifest's registration replaces it: the service refuses that with 409 once
     processing has started)."""
     check_service_url(url)
+    if bridge_id is not None:
+        check_bridge_id(bridge_id)
     manifest = read_manifest(dataset_dir)
     bid = bridge_id or str(manifest["bridge"]["id"])
     base = url.rstrip("/")
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     stats = ReplayStats(bridge_id=bid)
     lock = threading.Lock()
+    contact = _FirstContact(base, retry_for_s, notice)
     timeout = httpx.Timeout(120.0, connect=10.0)
     # the whole dataset is read and checked before the service is touched
     total = 0
@@ -271,6 +345,7 @@ def replay(
                 retry_for_s=retry_for_s,
                 stats=stats,
                 lock=lock,
+                contact=contact,
             )
         stats.total = total
         if progress is not None:
@@ -287,6 +362,7 @@ def replay(
                 retry_for_s=retry_for_s,
                 stats=stats,
                 lock=lock,
+                contact=contact,
             )
             if r.status_code != 200:
                 raise ReplayError(
@@ -335,9 +411,12 @@ def _register(
     retry_for_s: float,
     stats: ReplayStats,
     lock: threading.Lock,
+    contact: _FirstContact | None = None,
 ) -> None:
     """Register bridge ``bid`` unless it is registered (or ``replace``); see :func:`replay`."""
-    r = _request(client, "GET", url, retry_for_s=retry_for_s, stats=stats, lock=lock)
+    r = _request(
+        client, "GET", url, retry_for_s=retry_for_s, stats=stats, lock=lock, contact=contact
+    )
     if r.status_code == 403 and not replace:
         return  # e.g. an ingest token, which may neither read nor register: it must exist
     if r.status_code not in (200, 403, 404):
@@ -468,8 +547,19 @@ def _migrate(url: str, revision: str, *, direction: str, discard_data: bool = Fa
 
 
 def _ensure_parent(url: str) -> None:
-    if url.startswith("sqlite:///"):
-        Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+    """Create the directory of an SQLite database file, or stop naming what prevents it (a
+    directory on the way that is a file, one that is not writable) before anything is made."""
+    path = _sqlite_file(url)
+    if path is None:
+        return
+    problem = creatable_file_problem(path)
+    if problem is None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            problem = f"cannot create the directory {path.parent}: {exc.strerror or exc}"
+    if problem is not None:
+        _fail(f"cannot create or open the SQLite database {path}: {problem}")
 
 
 def _sqlite_file(url: str) -> Path | None:
@@ -673,6 +763,8 @@ def replay_command(
         _fail(f"{dataset_dir} is not a dataset directory (manifest.json + events.jsonl[.gz])")
     try:
         check_service_url(url)
+        if bridge_id is not None:
+            check_bridge_id(bridge_id)
     except ReplayError as exc:
         _fail(str(exc))
     started = time.perf_counter()
@@ -689,6 +781,7 @@ def replay_command(
                 replace_registration=replace_registration,
                 progress=bar.update,
                 warn=lambda message: typer.echo(f"warning: {message}", err=True),
+                notice=None if quiet else lambda message: typer.echo(message, err=True),
             )
         except ReplayError as exc:
             _fail(str(exc))
@@ -843,6 +936,8 @@ def token_revoke(
     url = _db_url(db)
     _require_existing(url)
     _require_current(url)
+    if not 1 <= token_id <= MAX_TOKEN_ID:  # no such id is ever stored (nor storable)
+        _fail(f"no active token with id {token_id}")
     database = open_database(url)
     try:
         with _database_errors(url, doing="token revoke"), database.write() as session:
@@ -851,6 +946,10 @@ def token_revoke(
     finally:
         database.dispose()
     typer.echo(f"revoked token {token_id}")
+
+
+#: the largest token id the databases can hold (a 64-bit signed integer)
+MAX_TOKEN_ID = 2**63 - 1
 
 
 db_app = typer.Typer(help="Database schema migrations and checks.", no_args_is_help=True)
@@ -870,8 +969,30 @@ def db_upgrade(
         known = ", ".join(migrate.known_revisions())
         _fail(f"unknown revision {revision!r}; the known revisions are {known} (or head, base)")
     _ensure_parent(url)
+    _refuse_an_upgrade_backwards(url, revision)
     _migrate(url, revision, direction="upgrade")
     typer.echo(f"database {_redact(url)} at revision {_current_revision(url)}")
+
+
+def _refuse_an_upgrade_backwards(url: str, revision: str) -> None:
+    """Stop when the database is already past ``revision`` (``db upgrade`` never goes back,
+    and Alembic would do nothing and exit 0). Relative revisions are left to Alembic."""
+    known = migrate.known_revisions()  # oldest first: the migrations are one line
+    if revision == "base":
+        target = -1
+    else:
+        matches = [i for i, r in enumerate(known) if r.startswith(revision)]
+        if revision in ("head", "heads") or len(matches) != 1:
+            return
+        target = matches[0]
+    current = _current_revision(url)  # reachable?
+    if current not in known or known.index(current) <= target:
+        return  # at or before the target, or too new (said by _migrate)
+    _fail(
+        f"the database {_redact(url)} is at revision {current}, already past {revision}: "
+        f"nothing was changed (db upgrade never goes back; `scourwatch db downgrade {revision}` "
+        "does, and may need --discard-data)"
+    )
 
 
 @db_app.command("downgrade")

@@ -28,20 +28,34 @@ class UnsupportedDatabaseError(ValueError):
     """A database URL that is malformed or names a database or driver scourwatch does not use."""
 
 
+#: SQLite databases that live only as long as their connection: nothing would be kept
+_SQLITE_IN_MEMORY = (None, "", ":memory:")
+
+
 def check_database_url(url: str) -> None:
     """Refuse a URL that is not one of :data:`SUPPORTED_DATABASES` (without connecting).
+
+    Refused, besides other schemes and drivers: a URL SQLAlchemy cannot parse (e.g. a port that
+    is not a number, an unclosed ``[`` of an IPv6 host), a port outside 1-65535, and in-memory
+    SQLite (``sqlite://``, ``sqlite:///``, ``sqlite:///:memory:``, ``mode=memory``), which
+    would keep nothing once the command ends. The messages never repeat the URL, which may
+    hold a password.
 
     Raises
     ------
     UnsupportedDatabaseError
-        Naming the URL's scheme and the supported ones.
+        Saying what is wrong and naming the supported forms.
     """
     supported = " or ".join(SUPPORTED_DATABASES.values())
     try:
         parsed = make_url(url)
-    except ArgumentError:
-        # not echoed: a malformed URL may still hold a password
-        raise UnsupportedDatabaseError(f"the database URL is malformed; use {supported}") from None
+    except ArgumentError:  # neither message echoes the URL: it may still hold a password
+        raise UnsupportedDatabaseError(f"malformed database URL; use {supported}") from None
+    except ValueError:  # e.g. int() of a port that is not a number, an unclosed [ of a host
+        raise UnsupportedDatabaseError(
+            "malformed database URL: its host or port cannot be read (a port is a number, an "
+            f"IPv6 host goes in [brackets]); use {supported}"
+        ) from None
     try:
         key = (parsed.get_backend_name(), parsed.get_driver_name())
     except NoSuchModuleError:  # the driver name looks up the dialect
@@ -49,6 +63,17 @@ def check_database_url(url: str) -> None:
     if key not in SUPPORTED_DATABASES:
         raise UnsupportedDatabaseError(
             f"database URL scheme {parsed.drivername!r} is not supported; use {supported}"
+        )
+    if parsed.port is not None and not 1 <= parsed.port <= 65535:
+        raise UnsupportedDatabaseError(
+            f"malformed database URL: port {parsed.port} is not in 1-65535; use {supported}"
+        )
+    if key[0] == "sqlite" and (
+        parsed.database in _SQLITE_IN_MEMORY or parsed.query.get("mode") == "memory"
+    ):
+        raise UnsupportedDatabaseError(
+            "an in-memory SQLite database keeps nothing once the command ends: give the "
+            "database file's path, sqlite:///PATH (e.g. sqlite:///data/scourwatch.db)"
         )
 
 
