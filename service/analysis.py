@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from service.dataset import iter_events, read_manifest
+from service.dataset import DatasetError, iter_events, read_manifest
 from service.detection.errors import DetectionInputError
 from service.detection.pipeline import (
     AlarmChange,
@@ -26,7 +26,14 @@ from service.detection.pipeline import (
     EventResult,
     OpenAlarm,
 )
-from service.scoring import AnswerError, check_answer_fits, coverage, score, validate_answer
+from service.scoring import (
+    AnswerError,
+    check_answer_fits,
+    check_answer_speed,
+    coverage,
+    score,
+    validate_answer,
+)
 
 
 def geometry_from_manifest(manifest: dict[str, Any]) -> BridgeGeometry:
@@ -47,12 +54,17 @@ def geometry_from_manifest(manifest: dict[str, Any]) -> BridgeGeometry:
 
 def event_input(event: dict[str, Any]) -> EventInput:
     """A wire event dict as an :class:`EventInput`, its samples at the precision the service
-    stores them (float32, widened to float64), so that the offline result is the service's."""
+    stores them (float32, widened to float64), so that the offline result is the service's.
+
+    A sample beyond the float32 range becomes infinite, which the engine refuses (the dataset
+    reader refuses it first, naming the sample); no overflow warning is raised here."""
+    with np.errstate(over="ignore"):
+        accel = np.asarray(event["accel_m_s2"], dtype=np.float32)
     return EventInput(
         sequence=int(event["sequence"]),
         sample_rate_hz=float(event["sample_rate_hz"]),
         speed_m_s=float(event["speed_m_s"]),
-        accel_m_s2=np.asarray(event["accel_m_s2"], dtype=np.float32).astype(np.float64),
+        accel_m_s2=accel.astype(np.float64),
     )
 
 
@@ -232,29 +244,83 @@ def analyze_dataset(
     Raises
     ------
     service.dataset.DatasetError
-        A bad dataset (file, line, field named).
+        A bad dataset (file, line, field named), or one with fewer events than its
+        ``baseline_events`` (nothing monitored: field ``baseline_events``).
     service.detection.errors.DetectionInputError
         An event the engine cannot use.
+    service.scoring.AnswerError
+        An answer key that is not this dataset's (e.g. an event's ``speed_m_s`` differs).
     """
     manifest = read_manifest(dataset_dir)
     cfg = config or config_from_manifest(manifest)
     answer = None if answer_dir is None else read_answer(answer_dir, manifest=manifest)
+    answer_path = None if answer_dir is None else Path(answer_dir) / "answer.json"
     events: Iterator[dict[str, Any]] = iter_events(dataset_dir)
+    if answer is not None:
+        events = _matching_answer(events, answer, answer_path=answer_path)
     result, _ = analyze_events(
         events, geometry=geometry_from_manifest(manifest), config=cfg, progress=progress
     )
+    n_events = int(result["events"])
+    if n_events < cfg.baseline_events:
+        raise DatasetError(
+            f"the baseline needs {cfg.baseline_events} events, but the dataset holds only "
+            f"{n_events}: the baseline is incomplete, so nothing was monitored (no bridge ends "
+            "estimated, no S.I., no alarm); add events to the dataset, or give a smaller "
+            "baseline_events in the manifest",
+            file=str(Path(dataset_dir) / "manifest.json"),
+            field="baseline_events",
+        )
     if answer is not None:
-        assert answer_dir is not None
         try:
-            covered = coverage(answer, events_analysed=int(result["events"]))
+            covered = coverage(answer, events_analysed=n_events)
         except AnswerError as exc:
-            path = Path(answer_dir) / "answer.json"
-            raise AnswerError(f"{path}, {exc}", field=exc.field) from None
+            raise AnswerError(f"{answer_path}, {exc}", field=exc.field) from None
         result["score"] = {
             **score(result["alarms"], answer, bridge_start_m_estimate=result["bridge_start_m"]),
             **covered,
         }
     return result
+
+
+def _matching_answer(
+    events: Iterable[dict[str, Any]], answer: dict[str, Any], *, answer_path: Path | None
+) -> Iterator[dict[str, Any]]:
+    """The events, each checked against the answer key's entry of its sequence
+    (:func:`service.scoring.check_answer_speed`): another dataset's key of the same bridge and
+    length is refused at the first event it does not describe."""
+    for ev in events:
+        try:
+            check_answer_speed(
+                answer, sequence=int(ev["sequence"]), speed_m_s=float(ev["speed_m_s"])
+            )
+        except AnswerError as exc:
+            raise AnswerError(f"{answer_path}, {exc}", field=exc.field) from None
+        yield ev
+
+
+def _no_batch_text(result: dict[str, Any]) -> str:
+    """What a figure without any S.I. point says: how far the analysis got."""
+    provenance = result.get("provenance") or {}
+    n = int(result["events"])
+    lines = ["No moving batch is complete yet: no S.I. to plot.", f"Events analysed: {n}."]
+    baseline = provenance.get("baseline_events")
+    sizes = provenance.get("batch_sizes")
+    if baseline is not None and sizes:
+        b = min(int(x) for x in sizes)
+        lines.append(
+            f"Baseline: the first {baseline} events; the first S.I. point of batches of {b} "
+            f"comes at event {int(baseline) + b} at the earliest (later if trains are left out)."
+        )
+    if result.get("bridge_start_m") is not None:
+        lines.append(
+            f"Bridge: {result['bridge_start_m']:.2f} m to {result['bridge_end_m']:.2f} m from the "
+            f"recording start ({result.get('bridge_ends_method', 'estimated')})."
+        )
+    excluded = int(result.get("events_excluded") or 0)
+    if excluded:
+        lines.append(f"Trains left out of the batches (speed outside the baseline's): {excluded}.")
+    return "\n".join(lines)
 
 
 def plot_analysis(
@@ -268,6 +334,12 @@ def plot_analysis(
 
     series = result["series"]
     sizes = sorted({s["batch_size"] for s in series.values()}, reverse=True)
+    if not sizes:  # e.g. fewer events than the baseline and the smallest batch: say so
+        fig = plt.figure(figsize=(12, 2.6))
+        fig.text(0.02, 0.92, _no_batch_text(result), va="top", ha="left", fontsize=10, wrap=True)
+        fig.savefig(out_png, dpi=110)
+        plt.close(fig)
+        return
     fig, axes = plt.subplots(len(sizes), 3, figsize=(15, 2.6 * len(sizes)), squeeze=False)
     for row, b in enumerate(sizes):
         for col, ind in enumerate(("paper", "improved")):

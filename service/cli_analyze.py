@@ -9,7 +9,7 @@ from typing import Annotated, Any
 import typer
 
 from service.cli_paths import output_file_problem
-from service.dataset import DatasetError, read_manifest
+from service.dataset import DatasetError, DatasetReadError, read_manifest
 from service.detection.errors import DetectionInputError
 from service.progress import progress_bar
 from service.scoring import AnswerError
@@ -36,6 +36,8 @@ def _summary(result: dict[str, Any]) -> str:
         else "bridge: not estimated (baseline incomplete)",
         f"indicator driving the alarms: {result['indicator']}",
     ]
+    if not result["series"]:
+        lines.append("S.I.: none yet (no moving batch is complete after the baseline)")
     if not result["alarms"]:
         lines.append("alarms: none")
     for a in result["alarms"]:
@@ -121,6 +123,9 @@ def analyze(
             result = analyze_dataset(
                 dataset_dir, answer_dir=answer_dir, config=config, progress=bar.advance
             )
+    except DatasetReadError as exc:  # "cannot read FILE: reason"
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from exc
     except DatasetError as exc:
         typer.echo(f"error: bad dataset: {exc}", err=True)
         raise typer.Exit(2) from exc

@@ -47,7 +47,7 @@ def report(
 ) -> None:
     """Write a report with the dashboard's figures (Figs. 13, 14, 15 and 9 of the paper)."""
     from service.cli_paths import output_file_problem
-    from service.dataset import DatasetError
+    from service.dataset import DatasetError, DatasetReadError
     from service.detection.errors import DetectionInputError
     from service.report import (
         ReportError,
@@ -117,10 +117,9 @@ def report(
             total = int(first) if first.isdigit() else None
             with progress_bar("analysing events", quiet=quiet, total=total, transient=True) as bar:
                 data = report_data_from_dataset(dataset, batch_sizes=sizes, progress=bar.advance)
-        if not quiet:
-            typer.echo("drawing the figures…", err=True)
-        fmt = write_report(data, out)
     except ReportError as exc:
+        fail(str(exc))
+    except DatasetReadError as exc:  # "cannot read FILE: reason"
         fail(str(exc))
     except DatasetError as exc:
         fail(f"bad dataset: {exc}")
@@ -128,6 +127,15 @@ def report(
         if exc.field == "batch_sizes":  # a setting, not an event
             fail(f"--batch-sizes: {exc}")
         fail(f"unusable event (field '{exc.field}'): {exc}")
+    except OSError as exc:  # reading, not writing: nothing is written yet
+        where = exc.filename if exc.filename is not None else (url or dataset)
+        fail(f"cannot read {where}: {exc.strerror or exc}")
+    if not quiet:
+        typer.echo("drawing the figures…", err=True)
+    try:
+        fmt = write_report(data, out)
+    except ReportError as exc:
+        fail(str(exc))
     except OSError as exc:
         fail(f"cannot write {out}: {exc.strerror or exc}")
     first_alarm = data.first_alarm()

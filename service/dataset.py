@@ -11,16 +11,37 @@ import gzip
 import json
 import math
 import re
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
+import numpy as np
+
+from service.config import Settings
 from service.schemas import geometry_problems, recorded_at_datetime
 
 FORMAT = "scour-events/1"
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _EVENT_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._:-]*$")
 _EVENT_KEYS = {"event_id", "sequence", "recorded_at", "sample_rate_hz", "speed_m_s", "accel_m_s2"}
+
+# The service's own event limits (service.config.Settings defaults, checked by
+# service.api.ingest.prepare): the reader refuses what they refuse, in the same words, so that
+# ``replay`` does not post an event the service answers with 422 (the bridge would then wait
+# for its sequence) and ``analyze`` does not feed the engine one it cannot handle. What
+# depends on the bridge's engine settings (least sampling rate, record length) is the
+# engine's to check.
+_DEFAULTS = Settings.model_fields
+#: lowest and highest plausible train speed [m/s]
+MIN_SPEED_M_S = float(_DEFAULTS["min_speed_m_s"].default)
+MAX_SPEED_M_S = float(_DEFAULTS["max_speed_m_s"].default)
+#: highest accepted sampling rate [Hz]
+MAX_SAMPLE_RATE_HZ = float(_DEFAULTS["max_sample_rate_hz"].default)
+#: most samples in one event's accel_m_s2
+MAX_SAMPLES = int(_DEFAULTS["max_samples"].default)
+#: largest sample magnitude: the service stores float32, and analyze reads at that precision
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 class DatasetError(ValueError):
@@ -44,8 +65,33 @@ class DatasetError(ValueError):
         self.reason = message
 
 
+class DatasetReadError(DatasetError):
+    """A dataset file that exists but cannot be read (no permission, an I/O error): its text
+    is ``cannot read FILE: reason``; ``reason`` is the system's."""
+
+    def __init__(self, reason: str, *, file: str, line: int | None = None) -> None:
+        super().__init__(reason, file=file, line=line)
+        at = f" (at line {line})" if line is not None else ""
+        ValueError.__init__(self, f"cannot read {file}{at}: {reason}")
+
+
+def _os_reason(exc: OSError) -> str:
+    """The system's reason of an OSError, without its errno and file name."""
+    return exc.strerror or str(exc) or type(exc).__name__
+
+
 def _is_number(value: object) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    """A finite JSON number (not a boolean). An integer beyond the float range (JSON allows
+    ``1`` followed by 400 zeros) is not finite: it has no float value."""
+    if isinstance(value, float):
+        return math.isfinite(value)
+    if isinstance(value, int) and not isinstance(value, bool):
+        try:
+            float(value)
+        except OverflowError:
+            return False
+        return True
+    return False
 
 
 def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
@@ -59,12 +105,24 @@ def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
     d = Path(dataset_dir)
     path = d / "manifest.json"
     name = str(path)
-    if not d.is_dir():
+    if not d.exists():
         raise DatasetError("dataset directory does not exist", file=str(d))
-    if not path.is_file():
+    if not d.is_dir():
+        raise DatasetError(
+            "is not a directory (a dataset is a directory holding manifest.json and "
+            "events.jsonl.gz or events.jsonl)",
+            file=str(d),
+        )
+    if not path.exists():
         raise DatasetError("manifest.json is missing", file=name)
+    if not path.is_file():
+        raise DatasetError("is not a file (manifest.json must be a JSON file)", file=name)
     try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
+        text = path.read_bytes()
+    except OSError as exc:  # no permission, an I/O error
+        raise DatasetReadError(_os_reason(exc), file=name) from None
+    try:
+        manifest = json.loads(text.decode("utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DatasetError(f"not valid JSON ({exc})", file=name) from exc
     if not isinstance(manifest, dict):
@@ -90,15 +148,21 @@ def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
     spans = bridge.get("spans_m")
     if not isinstance(spans, list) or not spans or not all(_is_number(s) and s > 0 for s in spans):
         raise DatasetError(
-            "must be a non-empty list of positive numbers [m]", file=name, field="bridge.spans_m"
+            "must be a non-empty list of finite positive numbers [m]",
+            file=name,
+            field="bridge.spans_m",
         )
     piers = bridge.get("pier_positions_m")
     if not isinstance(piers, list) or not all(_is_number(p) and p > 0 for p in piers):
         raise DatasetError(
-            "must be a list of positive numbers [m]", file=name, field="bridge.pier_positions_m"
+            "must be a list of finite positive numbers [m]",
+            file=name,
+            field="bridge.pier_positions_m",
         )
     if "length_m" in bridge and not (_is_number(bridge["length_m"]) and bridge["length_m"] > 0):
-        raise DatasetError("must be a positive number [m]", file=name, field="bridge.length_m")
+        raise DatasetError(
+            "must be a finite positive number [m]", file=name, field="bridge.length_m"
+        )
     problems = geometry_problems(
         spans_m=[float(x) for x in spans],
         pier_positions_m=[float(x) for x in piers],
@@ -143,10 +207,17 @@ def _open_events(d: Path) -> tuple[IO[str], str]:
             "both events.jsonl.gz and events.jsonl exist; keep the one that is the dataset",
             file=str(plain),
         )
-    if gz.is_file():
-        return gzip.open(gz, "rt", encoding="utf-8"), str(gz)
-    if plain.is_file():
-        return plain.open("r", encoding="utf-8"), str(plain)
+    for path, opener in ((gz, gzip.open), (plain, open)):
+        if path.is_file():
+            try:
+                return opener(path, "rt", encoding="utf-8"), str(path)
+            except OSError as exc:  # no permission, an I/O error
+                raise DatasetReadError(_os_reason(exc), file=str(path)) from None
+    for path in (gz, plain):
+        if path.exists():
+            raise DatasetError(
+                "is not a file (the events must be a JSON Lines file)", file=str(path)
+            )
     raise DatasetError(
         "neither events.jsonl.gz nor events.jsonl exists", file=str(d / "events.jsonl.gz")
     )
@@ -195,17 +266,63 @@ def check_event(
         recorded_at_datetime(event["recorded_at"])
     except ValueError as exc:
         raise DatasetError(str(exc), file=file, line=line, field="recorded_at") from None
-    for key in ("sample_rate_hz", "speed_m_s"):
+    for key, unit in (("sample_rate_hz", "Hz"), ("speed_m_s", "m/s")):
         if not (_is_number(event[key]) and event[key] > 0):
-            raise DatasetError("must be a positive number", file=file, line=line, field=key)
+            raise DatasetError(
+                f"must be a finite positive number [{unit}]", file=file, line=line, field=key
+            )
+    # the service's limits, in its words (service.api.ingest.prepare)
+    fs = float(event["sample_rate_hz"])
+    if fs > MAX_SAMPLE_RATE_HZ:
+        raise DatasetError(
+            f"{fs:g} Hz is above the limit {MAX_SAMPLE_RATE_HZ:g} Hz",
+            file=file,
+            line=line,
+            field="sample_rate_hz",
+        )
+    v = float(event["speed_m_s"])
+    if v > MAX_SPEED_M_S:
+        raise DatasetError(
+            f"{v:g} m/s is implausible (limit {MAX_SPEED_M_S:g} m/s)",
+            file=file,
+            line=line,
+            field="speed_m_s",
+        )
+    if v < MIN_SPEED_M_S:
+        raise DatasetError(
+            f"{v:g} m/s is implausible (lowest accepted {MIN_SPEED_M_S:g} m/s)",
+            file=file,
+            line=line,
+            field="speed_m_s",
+        )
     acc = event["accel_m_s2"]
     if not isinstance(acc, list) or not acc:
         raise DatasetError(
             "must be a non-empty list of numbers [m/s²]", file=file, line=line, field="accel_m_s2"
         )
-    if not all(_is_number(a) for a in acc):
+    if len(acc) > MAX_SAMPLES:
         raise DatasetError(
-            "must contain only finite numbers [m/s²]", file=file, line=line, field="accel_m_s2"
+            f"{len(acc)} samples; at most {MAX_SAMPLES} are accepted",
+            file=file,
+            line=line,
+            field="accel_m_s2",
+        )
+    if not all(_is_number(a) for a in acc):
+        i = next(i for i, a in enumerate(acc) if not _is_number(a))
+        raise DatasetError(
+            "must contain only finite numbers [m/s²]",
+            file=file,
+            line=line,
+            field=f"accel_m_s2[{i}]",
+        )
+    if max(map(abs, acc)) > FLOAT32_MAX:
+        i = next(i for i, a in enumerate(acc) if abs(a) > FLOAT32_MAX)
+        raise DatasetError(
+            f"sample out of the float32 range ({acc[i]:g} m/s²; the service stores samples as "
+            f"float32, at most {FLOAT32_MAX:.6g} in magnitude)",
+            file=file,
+            line=line,
+            field=f"accel_m_s2[{i}]",
         )
     return event
 
@@ -230,8 +347,11 @@ def iter_events(dataset_dir: str | Path) -> Iterator[dict[str, Any]]:
         while True:
             try:
                 text = fh.readline()
-            except (OSError, EOFError, UnicodeDecodeError) as exc:
+            except (gzip.BadGzipFile, zlib.error, EOFError, UnicodeDecodeError) as exc:
+                # the content: not gzip, corrupt or cut short, not UTF-8
                 raise DatasetError(f"cannot read ({exc})", file=name, line=lineno + 1) from exc
+            except OSError as exc:  # the file: no permission, an I/O error
+                raise DatasetReadError(_os_reason(exc), file=name, line=lineno + 1) from None
             if not text:
                 break
             lineno += 1

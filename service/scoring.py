@@ -16,7 +16,8 @@
 The callers add :func:`coverage`: ``answer_events``, ``events_analysed`` and ``complete``
 (false while fewer events than the key describes are analysed, e.g. the service still
 processing, or a dataset cut short: the score is provisional). A key that contradicts itself
-(:func:`check_answer`) or the bridge (:func:`check_answer_fits`) is refused.
+(:func:`check_answer`), the bridge (:func:`check_answer_fits`) or the events' speeds
+(:func:`check_answer_speed`: another dataset's key of the same bridge) is refused.
 
 ``alarms`` are the raised alarms, as mappings (the ``--json`` shape: ``raised_at_sequence``,
 ``location_m``, …) or objects with those attributes (``AlarmChange``); ``answer`` an answer key
@@ -143,6 +144,29 @@ def check_answer_fits(
             "pier_position_m",
             f"{float(pier):g} m is not a pier of the bridge analysed (piers at {listed} m "
             "from its start)",
+        )
+
+
+#: how far, relative, the key's speed of an event may be from the event's own ``speed_m_s``
+#: (the simulator writes the same rounded value into both)
+SPEED_TOLERANCE_REL = 1e-9
+
+
+def check_answer_speed(answer: Mapping[str, Any], *, sequence: int, speed_m_s: float) -> None:
+    """:class:`AnswerError` unless the key's entry for event ``sequence`` has this event's
+    ``speed_m_s`` [m/s] (within :data:`SPEED_TOLERANCE_REL`): a key of the same bridge and
+    length but of another dataset (other trains) is refused, not scored. An event beyond the
+    key's is left to :func:`coverage`."""
+    events = answer["events"]
+    if not 1 <= sequence <= len(events):
+        return
+    key_speed = float(events[sequence - 1]["speed_m_s"])
+    speed = float(speed_m_s)
+    if abs(key_speed - speed) > SPEED_TOLERANCE_REL * max(abs(key_speed), abs(speed)):
+        raise _refuse(
+            f"events[{sequence - 1}].speed_m_s",
+            f"{key_speed!r} m/s for event {sequence}, but the dataset's event {sequence} ran "
+            f"at {speed!r} m/s: this answer key describes other trains (another dataset's key)",
         )
 
 
