@@ -910,7 +910,14 @@ async def get_baseline(
 
 
 def _score(db: Database, bridge_id: str, answer: AnswerKey) -> dict[str, Any]:
-    from service.scoring import AnswerError, check_answer, check_answer_fits, coverage, score
+    from service.scoring import (
+        AnswerError,
+        check_answer,
+        check_answer_fits,
+        check_answer_speed,
+        coverage,
+        score,
+    )
 
     key = answer.model_dump()
     with db.read() as session:
@@ -925,6 +932,12 @@ def _score(db: Database, bridge_id: str, answer: AnswerKey) -> dict[str, Any]:
             )
             # the key must describe every stored event, also those not yet processed
             coverage(key, events_analysed=stored_through)
+            # ... and the trains of this bridge's events: a key of the same bridge and length
+            # but of another dataset is refused, not scored (as scourwatch analyze does)
+            for row in repository.pending_event_metadata(
+                session=session, bridge_id=bridge_id, after_sequence=0
+            ):
+                check_answer_speed(key, sequence=row.sequence, speed_m_s=row.speed_m_s)
         except AnswerError as exc:
             raise InvalidContentError(
                 f"answer key refused: {exc}", errors=[{"field": exc.field, "message": str(exc)}]

@@ -31,7 +31,7 @@ ANSWER: dict[str, Any] = {
     "bridge_length_m": 120.0, "approach_m": 60.0, "exit_m": 60.0, "noise_level": 0.02,
     "sample_rate_hz": 400.0, "scenario": {"n_events": 30},
     # the truth about each of the 30 events, scoured from the onset on (as the simulator writes it)
-    "events": [{"sequence": i, "speed_m_s": 29.1, "body_mass_kg": 32100.0,
+    "events": [{"sequence": i, "speed_m_s": 30.0, "body_mass_kg": 32100.0,
                 "body_inertia_kg_m2": None, "trigger_offset_s": 0.0, "scoured": i >= 25}
                for i in range(1, 31)],
 }  # fmt: skip

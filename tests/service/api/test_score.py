@@ -177,3 +177,11 @@ async def test_the_score_is_provisional_until_processing_reaches_the_keys_last_e
     assert [e["field"] for e in r.json()["errors"]] == ["events"], r.json()
     assert "describes events 1 to 24, but 30 events" in r.json()["errors"][0]["message"]
     assert api.stored_state() == before
+    # a key of 30 events of other trains (another dataset's) is not its key either
+    other = _healthy()
+    other["events"][6]["speed_m_s"] = 29.1
+    r = await score(other)
+    assert r.status_code == 422 and r.headers["content-type"].startswith(PROBLEM), r.text
+    assert [e["field"] for e in r.json()["errors"]] == ["events[6].speed_m_s"], r.json()
+    assert "event 7" in r.json()["errors"][0]["message"], r.json()
+    assert api.stored_state() == before
