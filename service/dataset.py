@@ -223,6 +223,45 @@ def _open_events(d: Path) -> tuple[IO[str], str]:
     )
 
 
+def limit_problems(
+    *,
+    sample_rate_hz: float,
+    speed_m_s: float,
+    n_samples: int,
+    max_sample_rate_hz: float,
+    min_speed_m_s: float,
+    max_speed_m_s: float,
+    max_samples: int,
+) -> list[tuple[str, str]]:
+    """``(field, message)`` for each of the service's event limits an event breaks: its
+    sampling rate [Hz], speed [m/s] and number of samples. The service's ingest
+    (``service.api.ingest.prepare``, with its configured limits) and the dataset check (with
+    the service's defaults, the ``MAX_``/``MIN_`` constants here) both refuse by it, in the
+    same words."""
+    problems: list[tuple[str, str]] = []
+    if sample_rate_hz > max_sample_rate_hz:
+        problems.append(
+            (
+                "sample_rate_hz",
+                f"{sample_rate_hz:g} Hz is above the limit {max_sample_rate_hz:g} Hz",
+            )
+        )
+    if speed_m_s > max_speed_m_s:
+        problems.append(
+            ("speed_m_s", f"{speed_m_s:g} m/s is implausible (limit {max_speed_m_s:g} m/s)")
+        )
+    elif speed_m_s < min_speed_m_s:
+        problems.append(
+            (
+                "speed_m_s",
+                f"{speed_m_s:g} m/s is implausible (lowest accepted {min_speed_m_s:g} m/s)",
+            )
+        )
+    if n_samples > max_samples:
+        problems.append(("accel_m_s2", f"{n_samples} samples; at most {max_samples} are accepted"))
+    return problems
+
+
 def check_event(
     event: object, *, file: str, line: int | None, expected_sequence: int | None
 ) -> dict[str, Any]:
@@ -271,42 +310,21 @@ def check_event(
             raise DatasetError(
                 f"must be a finite positive number [{unit}]", file=file, line=line, field=key
             )
-    # the service's limits, in its words (service.api.ingest.prepare)
-    fs = float(event["sample_rate_hz"])
-    if fs > MAX_SAMPLE_RATE_HZ:
-        raise DatasetError(
-            f"{fs:g} Hz is above the limit {MAX_SAMPLE_RATE_HZ:g} Hz",
-            file=file,
-            line=line,
-            field="sample_rate_hz",
-        )
-    v = float(event["speed_m_s"])
-    if v > MAX_SPEED_M_S:
-        raise DatasetError(
-            f"{v:g} m/s is implausible (limit {MAX_SPEED_M_S:g} m/s)",
-            file=file,
-            line=line,
-            field="speed_m_s",
-        )
-    if v < MIN_SPEED_M_S:
-        raise DatasetError(
-            f"{v:g} m/s is implausible (lowest accepted {MIN_SPEED_M_S:g} m/s)",
-            file=file,
-            line=line,
-            field="speed_m_s",
-        )
     acc = event["accel_m_s2"]
     if not isinstance(acc, list) or not acc:
         raise DatasetError(
             "must be a non-empty list of numbers [m/s²]", file=file, line=line, field="accel_m_s2"
         )
-    if len(acc) > MAX_SAMPLES:
-        raise DatasetError(
-            f"{len(acc)} samples; at most {MAX_SAMPLES} are accepted",
-            file=file,
-            line=line,
-            field="accel_m_s2",
-        )
+    for field, message in limit_problems(
+        sample_rate_hz=float(event["sample_rate_hz"]),
+        speed_m_s=float(event["speed_m_s"]),
+        n_samples=len(acc),
+        max_sample_rate_hz=MAX_SAMPLE_RATE_HZ,
+        min_speed_m_s=MIN_SPEED_M_S,
+        max_speed_m_s=MAX_SPEED_M_S,
+        max_samples=MAX_SAMPLES,
+    ):
+        raise DatasetError(message, file=file, line=line, field=field)
     if not all(_is_number(a) for a in acc):
         i = next(i for i, a in enumerate(acc) if not _is_number(a))
         raise DatasetError(

@@ -20,6 +20,7 @@ from pydantic import ValidationError
 from sqlalchemy.exc import IntegrityError
 
 from service.config import Settings
+from service.dataset import FLOAT32_MAX, limit_problems
 from service.detection.bridge_ends import MIN_OUTSIDE_M
 from service.detection.pipeline import (
     BridgeGeometry,
@@ -45,8 +46,6 @@ from service.schemas import WireEvent
 from storage import repository
 from storage.db import Database
 from storage.models import Bridge
-
-FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 @dataclass(frozen=True)
@@ -425,38 +424,20 @@ def prepare(
     low = _rate_too_low(fs, needs)
     if low is not None:
         errors.append({"field": "sample_rate_hz", "message": low})
-    elif fs > settings.max_sample_rate_hz:
-        errors.append(
-            {
-                "field": "sample_rate_hz",
-                "message": f"{fs:g} Hz is above the limit {settings.max_sample_rate_hz:g} Hz",
-            }
-        )
-    if event.speed_m_s > settings.max_speed_m_s:
-        errors.append(
-            {
-                "field": "speed_m_s",
-                "message": f"{event.speed_m_s:g} m/s is implausible "
-                f"(limit {settings.max_speed_m_s:g} m/s)",
-            }
-        )
-    elif event.speed_m_s < settings.min_speed_m_s:
-        errors.append(
-            {
-                "field": "speed_m_s",
-                "message": f"{event.speed_m_s:g} m/s is implausible "
-                f"(lowest accepted {settings.min_speed_m_s:g} m/s)",
-            }
-        )
     n = len(event.accel_m_s2)
-    if n > settings.max_samples:
-        errors.append(
-            {
-                "field": "accel_m_s2",
-                "message": f"{n} samples; at most {settings.max_samples} are accepted",
-            }
+    errors += [
+        {"field": field, "message": message}
+        for field, message in limit_problems(
+            sample_rate_hz=fs,
+            speed_m_s=event.speed_m_s,
+            n_samples=n,
+            max_sample_rate_hz=settings.max_sample_rate_hz,
+            min_speed_m_s=settings.min_speed_m_s,
+            max_speed_m_s=settings.max_speed_m_s,
+            max_samples=settings.max_samples,
         )
-    elif not errors:
+    ]
+    if not errors:
         short = _too_short(
             n,
             fs=event.sample_rate_hz,
