@@ -409,8 +409,31 @@ def _alarms_of(data: ReportData, b: int) -> list[dict[str, Any]]:
     return [a for a in data.alarms if a["batch_size"] == b and a["indicator"] == data.indicator]
 
 
+def _no_batch_figure(title: str, data: ReportData) -> Figure | None:
+    """A figure that says why there is nothing to draw yet, or None when some batch exists."""
+    if any(len(s.sequence) for s in data.series.values()):
+        return None
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(10, 2.4))
+    if data.events_processed < data.baseline_events:
+        why = (
+            f"No batch yet: the healthy baseline holds {data.events_processed} of its "
+            f"{data.baseline_events} events."
+        )
+    else:
+        why = f"No batch yet after {data.events_processed} events."
+    ax.text(0.5, 0.5, why, ha="center", va="center", fontsize=11, transform=ax.transAxes)
+    ax.set_axis_off()
+    fig.suptitle(title, fontsize=12)
+    fig.tight_layout()
+    return fig
+
+
 def figure_si(data: ReportData) -> Figure:
     """Fig. 14: S.I. against event number per batch size, limit dashed, alarms as triangles."""
+    empty = _no_batch_figure("Scour indicator against event number (cf. Fig. 14)", data)
+    if empty is not None:
+        return empty
     plt = _pyplot()
     sizes = list(data.series)
     fig, axes = plt.subplots(len(sizes) or 1, 1, figsize=(10, 2.4 * max(1, len(sizes))))
@@ -451,6 +474,9 @@ def figure_si(data: ReportData) -> Figure:
 
 def figure_location(data: ReportData) -> Figure:
     """Fig. 15: location of the maximum against event number, piers drawn, red after alarms."""
+    empty = _no_batch_figure("Location of the maximum of S on the bridge (cf. Fig. 15)", data)
+    if empty is not None:
+        return empty
     plt = _pyplot()
     sizes = list(data.series)
     fig, axes = plt.subplots(len(sizes) or 1, 1, figsize=(10, 2.4 * max(1, len(sizes))))

@@ -292,3 +292,35 @@ def test_the_verdict_never_says_in_control_while_a_chart_is_above_its_limit() ->
         .verdict()
         .startswith("Scour suspected near pier 2 (40 m) since event 11")
     )
+
+
+def test_a_report_before_the_baseline_is_complete_says_so(
+    dataset_dir: Path, tmp_path: Path
+) -> None:
+    """A dataset that holds fewer events than its baseline: the report is written (as the
+    service's report of a new bridge is), its verdict gives none, and the S.I. and location
+    figures say how far the baseline is instead of drawing empty axes (matplotlib had warned
+    "No artists with labels found to put in legend")."""
+    import warnings
+
+    from service.report import figure_location, figure_si
+
+    short = tmp_path / "short"
+    short.mkdir()
+    manifest = json.loads((dataset_dir / "manifest.json").read_text())
+    manifest["baseline_events"] = N_EVENTS + 10
+    (short / "manifest.json").write_text(json.dumps(manifest))
+    (short / "events.jsonl").write_text((dataset_dir / "events.jsonl").read_text())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        data = report_data_from_dataset(short)
+        assert data.verdict() == "The healthy baseline is not complete yet: no verdict."
+        for fig in (figure_si(data), figure_location(data)):
+            texts = [t.get_text() for ax in fig.axes for t in ax.texts]
+            assert texts == [
+                f"No batch yet: the healthy baseline holds {N_EVENTS} of its "
+                f"{N_EVENTS + 10} events."
+            ]
+        out = tmp_path / "short.html"
+        assert write_report(data, out) == "html"
+    assert "not complete yet" in out.read_text()
