@@ -94,14 +94,15 @@ def estimate_bridge_ends(
     """
     m = np.asarray(mean_moduli, dtype=np.float64)
     x = np.asarray(positions_m, dtype=np.float64)
-    step = float(x[1] - x[0])
-    total = float(x[-1] - x[0])
+    # a grid of one point (or none): a record that covers less than a grid step [m]
+    total = float(x[-1] - x[0]) if x.size >= 2 else 0.0
     if total < length_m + 2 * min_outside_m:
         raise DetectionInputError(
             f"records cover {total:.1f} m, too short for a {length_m:.1f} m bridge with "
             f"{min_outside_m} m on either side",
             field="accel_m_s2",
         )
+    step = float(x[1] - x[0])
     n_box = round(length_m / step)
     starts = np.arange(round(min_outside_m / step), x.size - n_box - round(min_outside_m / step))
     margins_m = coi_half_width_s(frequencies_hz, f_b=f_b, f_c=f_c) * mean_speed_m_s
