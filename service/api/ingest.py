@@ -23,9 +23,11 @@ from service.config import Settings
 from service.dataset import FLOAT32_MAX, limit_problems
 from service.detection.bridge_ends import MIN_OUTSIDE_M
 from service.detection.pipeline import (
+    MAX_RECORD_POINTS,
     BridgeGeometry,
     EngineConfig,
     baseline_coverage_m,
+    maximum_record_length_m,
     minimum_record_length_m,
     minimum_sample_rate_hz,
     validate_config,
@@ -390,6 +392,24 @@ def _too_short(
     )
 
 
+def _too_long(n: int, *, fs: float, v: float, needs: EngineNeeds) -> str | None:
+    """Why a record of ``n`` samples at ``fs`` [Hz] and ``v`` [m/s] covers more track than the
+    bridge's engine takes (``Engine._validate``, the same test), or None."""
+    if needs.config is None:
+        return None
+    covered_m = baseline_coverage_m(
+        n_samples=n, sample_rate_hz=fs, speed_m_s=v, config=needs.config
+    )
+    most_m = maximum_record_length_m(needs.config)
+    if covered_m <= most_m:
+        return None
+    return (
+        f"{n} samples at {fs:g} Hz and {v:g} m/s cover {covered_m:.7g} m of track; the engine "
+        f"takes records of at most {most_m:.7g} m ({MAX_RECORD_POINTS} points of its "
+        f"record_step_m {needs.config.record_step_m:g} m): record less of the approach and exit"
+    )
+
+
 def stored_event_refusal(
     *,
     sequence: int,
@@ -410,6 +430,9 @@ def stored_event_refusal(
     )
     if short is not None:
         return "accel_m_s2", short
+    long = _too_long(n_samples, fs=sample_rate_hz, v=speed_m_s, needs=needs)
+    if long is not None:
+        return "accel_m_s2", long
     return None
 
 
@@ -448,6 +471,10 @@ def prepare(
         )
         if short is not None:
             errors.append({"field": "accel_m_s2", "message": short})
+    if not errors:
+        long = _too_long(n, fs=event.sample_rate_hz, v=event.speed_m_s, needs=needs)
+        if long is not None:
+            errors.append({"field": "accel_m_s2", "message": long})
     accel = np.asarray(event.accel_m_s2, dtype=np.float64)
     if not errors:
         big = np.flatnonzero(np.abs(accel) > FLOAT32_MAX)

@@ -260,6 +260,11 @@ MAX_HELD_VALUES = 2**27
 #: most bootstrap draws of the calibration, calibration_replicates × the stream length
 #: max(calibration_stream_events, 4 B_max) (the defaults' 12 × 800 = 9,600 × 26)
 MAX_CALIBRATION_DRAWS = 250_000
+#: most points of the baseline's fine grid (``record_step_m``) one record may cover: its moduli
+#: there are 146 × 2¹⁸ float64 = 306 MB with the default band (65.5 km of track at the default
+#: 0.25 m; a 12 s record at 30 m/s covers 360 m, 182 × less). A longer record is refused: one
+#: event of the service's 4 M samples at 150 m/s had asked for some 30 GB.
+MAX_RECORD_POINTS = 2**18
 #: highest target_arl_trains (the defaults' 10⁴ × 10⁵: a train a minute for 1,900 years)
 MAX_TARGET_ARL_TRAINS = 1e9
 #: highest working_rate_factor (the defaults' 2.5 × 400: at 100 the usual records are not
@@ -511,6 +516,12 @@ def baseline_coverage_m(
     )
     step = config.record_step_m
     return step * float(_fine_points(length, step) - 1)
+
+
+def maximum_record_length_m(config: EngineConfig) -> float:
+    """The greatest :func:`baseline_coverage_m` of a record the engine takes [m]: a record
+    whose fine grid would hold more than :data:`MAX_RECORD_POINTS` points is refused."""
+    return config.record_step_m * float(MAX_RECORD_POINTS - 1)
 
 
 def minimum_record_length_m(
@@ -803,6 +814,17 @@ class Engine:
             )
         if not np.all(np.isfinite(x)):
             raise DetectionInputError("accel_m_s2 contains non-finite samples", field="accel_m_s2")
+        covered = baseline_coverage_m(
+            n_samples=x.size, sample_rate_hz=fs, speed_m_s=v, config=self.config
+        )
+        most = maximum_record_length_m(self.config)
+        if covered > most:
+            raise DetectionInputError(
+                f"record covers {covered:.7g} m of track at {v:g} m/s, more than the "
+                f"{most:.7g} m the engine takes ({MAX_RECORD_POINTS} points of record_step_m "
+                f"{self.config.record_step_m:g} m)",
+                field="accel_m_s2",
+            )
         if self._bridge_end_m is not None:
             covered = record_length_m(n_samples=x.size, sample_rate_hz=fs, speed_m_s=v)
             if covered < self._bridge_end_m:
@@ -827,14 +849,22 @@ class Engine:
         length = record_length_m(n_samples=x.size, sample_rate_hz=fs, speed_m_s=v)
         step = self.config.record_step_m
         n = _fine_points(length, step)
+        if self._raw:
+            # only the part every baseline record covers is used (_finish_baseline): keep the
+            # sums no longer than that, and take this record's moduli no further (the moduli
+            # at a point do not depend on the other points, so the sums are unchanged)
+            n = min(n, int(np.sum(self._fine_count >= len(self._raw))))
+            if n < self._fine_sum.shape[1]:
+                self._fine_sum = self._fine_sum[:, :n].copy()
+                self._fine_count = self._fine_count[:n].copy()
         grid = step * np.arange(n, dtype=np.float64)
         m = self._moduli(x, fs, v, grid)
-        if n > self._fine_sum.shape[1]:
-            grow = n - self._fine_sum.shape[1]
-            self._fine_sum = np.hstack([self._fine_sum, np.zeros((self._fine_sum.shape[0], grow))])
-            self._fine_count = np.concatenate([self._fine_count, np.zeros(grow)])
-        self._fine_sum[:, :n] += m
-        self._fine_count[:n] += 1
+        if self._raw:
+            self._fine_sum += m
+        else:
+            self._fine_sum = np.array(m, dtype=np.float64)
+            self._fine_count = np.zeros(n)
+        self._fine_count += 1
         self._raw.append((fs, v, x.copy()))
 
     def _finish_baseline(self) -> None:

@@ -243,3 +243,51 @@ async def test_a_start_the_stored_records_do_not_reach_past_is_refused(api: Api)
         "/v1/bridges/b1", json={**BRIDGE, "bridge_start_m": 40.0}, headers=api.auth()
     )
     assert r.status_code == 200, r.text
+
+
+def _long_event(sequence: int, n_samples: int, *, bridge_id: str) -> dict[str, Any]:
+    """``make_event`` continued with noise to ``n_samples`` (400 Hz, 30 m/s)."""
+    import numpy as np
+
+    event = make_event(sequence, bridge_id=bridge_id)
+    rng = np.random.default_rng(sequence)
+    tail = 0.05 * rng.standard_normal(n_samples - len(event["accel_m_s2"]))
+    return {**event, "accel_m_s2": event["accel_m_s2"] + [float(a) for a in tail]}
+
+
+async def test_records_longer_than_the_engine_takes_are_refused(api: Api) -> None:
+    """The engine keeps a baseline record's moduli on its fine grid (record_step_m) and takes
+    at most MAX_RECORD_POINTS points of it; ingest refuses a longer record with the engine's
+    own test (one event of 4 M samples at 150 m/s had asked the engine for some 30 GB). With
+    record_step_m 0.01 m the limit is 2621.43 m: 35,000 samples at 400 Hz and 30 m/s cover
+    2624.92 m and are refused, on a new bridge and after a re-registration alike; 34,950
+    (2621.18 m) are stored."""
+    options = {**BRIDGE["engine_options"], "record_step_m": 0.01}  # type: ignore[dict-item]
+    r = await api.client.put(
+        "/v1/bridges/fine", json={**BRIDGE, "engine_options": options}, headers=api.auth()
+    )
+    assert r.status_code == 201, r.text
+    message = await _refused(api, "fine", _long_event(1, 35_000, bridge_id="fine"), "accel_m_s2")
+    assert message == (
+        "35000 samples at 400 Hz and 30 m/s cover 2624.92 m of track; the engine takes records "
+        "of at most 2621.43 m (262144 points of its record_step_m 0.01 m): record less of the "
+        "approach and exit"
+    )
+    ok = _long_event(1, 34_950, bridge_id="fine")
+    r = await api.client.post("/v1/bridges/fine/events", json=ok, headers=api.auth("ingest"))
+    assert r.status_code == 201, r.text
+    # the default record_step_m 0.25 m takes 65.5 km: the same records are stored
+    r = await api.client.post(
+        "/v1/bridges/b1/events",
+        json=_long_event(1, 35_000, bridge_id="b1"),
+        headers=api.auth("ingest"),
+    )
+    assert r.status_code == 201, r.text
+    # a re-registration whose engine would refuse the stored record is itself refused
+    before = api.stored_state()
+    r = await api.client.put(
+        "/v1/bridges/b1", json={**BRIDGE, "engine_options": options}, headers=api.auth()
+    )
+    assert r.status_code == 409, r.text
+    assert "b1-000001" in r.text and "2621.43 m" in r.text, r.text
+    assert api.stored_state() == before

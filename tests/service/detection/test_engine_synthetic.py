@@ -281,3 +281,62 @@ def test_an_open_alarm_is_located_at_the_median_of_its_out_of_control_batches(
             GEOMETRY.pier_positions_m, key=lambda q: abs(q - a.location_m)
         )
     assert Engine.restore(eng.snapshot()).open_alarms() == opened
+
+
+def test_a_record_longer_than_the_engine_takes_is_refused() -> None:
+    """At most MAX_RECORD_POINTS points of the fine grid per record: with record_step_m
+    0.01 m that is 2621.43 m, so 35,000 samples at 400 Hz and 30 m/s (2624.92 m) are refused
+    naming the record, and 34,950 (2621.18 m) are taken."""
+    from service.detection.pipeline import MAX_RECORD_POINTS, maximum_record_length_m
+
+    config = dataclasses.replace(SMALL, record_step_m=0.01)
+    assert MAX_RECORD_POINTS == 2**18
+    assert maximum_record_length_m(config) == pytest.approx(2621.43)
+    eng = Engine(GEOMETRY, config)
+    with pytest.raises(DetectionInputError, match=r"more than the 2621\.43 m") as err:
+        eng.process(EventInput(1, 400.0, 30.0, np.zeros(35_000)))
+    assert err.value.field == "accel_m_s2" and eng.next_sequence == 1
+    eng.process(EventInput(1, 400.0, 30.0, np.zeros(34_950)))
+    assert eng.next_sequence == 2
+
+
+@pytest.mark.parametrize("speed_m_s", [1e-3, 1e-300])
+def test_a_baseline_record_shorter_than_a_grid_step_is_a_baseline_error(
+    make_event: Callable[..., EventInput], speed_m_s: float
+) -> None:
+    """A near-zero speed makes a record that covers less than one step of the fine grid: the
+    baseline then cannot be formed, and says why (the box fit had raised IndexError on a grid
+    of one point)."""
+    from service.detection.errors import BaselineError
+
+    events = _events(make_event, SMALL.baseline_events)
+    events[4] = dataclasses.replace(events[4], speed_m_s=speed_m_s)
+    eng = Engine(GEOMETRY, SMALL)
+    with pytest.raises(BaselineError, match=r"records cover 0\.0 m, too short") as err:
+        for e in events:
+            eng.process(e)
+    assert err.value.field == "accel_m_s2"
+
+
+def test_the_baseline_sums_hold_only_what_every_record_covers(
+    make_event: Callable[..., EventInput],
+) -> None:
+    """The fine-grid sums of the baseline stop where the shortest record so far stops (only
+    that part enters the bridge-end estimate), and equal the moduli of each record summed
+    there directly."""
+    rng = np.random.default_rng(3)
+    events = [make_event(k, rng, exit_m=exit_m) for k, exit_m in enumerate((90.0, 40.0, 70.0), 1)]
+    eng = Engine(GEOMETRY, SMALL)
+    for e in events:
+        eng.process(e)
+    step = SMALL.record_step_m
+    lengths = [(e.accel_m_s2.size - 1) / e.sample_rate_hz * e.speed_m_s for e in events]
+    n = int(np.floor(min(lengths) / step)) + 1
+    assert eng._fine_sum.shape[1] == n and np.all(eng._fine_count == 3)
+    bank = MorletFilterBank(frequency_grid_hz(f_min_hz=0.5, f_max_hz=15.0, f_step_hz=0.5))
+    grid = step * np.arange(n)
+    direct = sum(
+        bank.moduli_at(e.accel_m_s2, sample_rate_hz=e.sample_rate_hz, times_s=grid / e.speed_m_s)
+        for e in events
+    )
+    np.testing.assert_allclose(eng._fine_sum, direct, rtol=1e-12, atol=0)
