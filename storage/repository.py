@@ -39,8 +39,10 @@ def utcnow() -> dt.datetime:
 
 
 def as_utc(value: dt.datetime) -> dt.datetime:
-    """SQLite returns naive datetimes: read them as UTC."""
-    return value if value.tzinfo is not None else value.replace(tzinfo=dt.UTC)
+    """A stored datetime in UTC: SQLite returns naive datetimes (stored as UTC), PostgreSQL
+    aware ones in the session's timezone (the server's or database's ``timezone`` setting,
+    not always UTC), which are converted."""
+    return value.astimezone(dt.UTC) if value.tzinfo is not None else value.replace(tzinfo=dt.UTC)
 
 
 # --- tokens -------------------------------------------------------------------------------

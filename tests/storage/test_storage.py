@@ -156,3 +156,36 @@ def test_lost_sequences_as_runs_and_the_latest(database_url: str) -> None:
             ]  # fmt: skip
     finally:
         db.dispose()
+
+
+@pytest.mark.postgres
+def test_times_read_back_in_utc_whatever_the_database_timezone(postgres_url: str) -> None:
+    """PostgreSQL returns a timestamptz in the session's timezone: with a database set to
+    America/New_York an event received at 14:22 UTC had been shown as 09:22…Z (as_utc kept
+    the -05:00 datetime, and its wall clock was printed with a Z)."""
+    import datetime as dt
+
+    import psycopg
+
+    from service.processing import _iso
+
+    name = postgres_url.rsplit("/", 1)[1]
+    dsn = "postgresql://" + postgres_url.split("://", 1)[1]
+    with psycopg.connect(dsn, autocommit=True) as conn:
+        conn.execute(f"ALTER DATABASE \"{name}\" SET timezone TO 'America/New_York'")
+    migrate.upgrade(postgres_url)
+    db = open_database(postgres_url)
+    with db.write() as s:
+        _bridge(s)
+        _event(s, event_id="e1", sequence=1)
+        s.execute(
+            text("UPDATE events SET received_at = :t"),
+            {"t": dt.datetime(2026, 12, 21, 14, 22, 3, 218170, tzinfo=dt.UTC)},
+        )
+    with db.read() as s:
+        assert s.execute(text("SHOW timezone")).scalar() == "America/New_York"
+        ev = repository.find_event_by_event_id(session=s, bridge_id="b1", event_id="e1")
+        assert ev is not None and ev.received_at.utcoffset() == dt.timedelta(hours=-5)
+        assert repository.as_utc(ev.received_at).utcoffset() == dt.timedelta(0)
+        assert _iso(ev.received_at) == "2026-12-21T14:22:03.218170Z"
+    db.dispose()
