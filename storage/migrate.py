@@ -142,22 +142,36 @@ def downgrade_losses(url: str, revision: str) -> list[str]:
                     )
             if "0003" in reverted and "0001" not in reverted:
                 # removes engine_config.out_of_range_speeds, which the older engine cannot run
-                ids = sorted(
-                    str(bridge_id)
+                rows = [
+                    (
+                        str(bridge_id),
+                        _json(config).get("out_of_range_speeds"),
+                        processed >= baseline,
+                    )
                     for bridge_id, config, processed, baseline in conn.exec_driver_sql(
                         "SELECT b.id, b.engine_config, p.processed_through_sequence - ("
                         "SELECT count(*) FROM lost_sequences l WHERE l.bridge_id = b.id AND "
                         "l.sequence <= p.processed_through_sequence), b.baseline_events "
                         "FROM bridges b JOIN bridge_processing p ON p.bridge_id = b.id"
                     )
-                    if processed >= baseline
-                    and _json(config).get("out_of_range_speeds", "exclude") == "exclude"
+                ]
+                ids = sorted(
+                    b for b, setting, past in rows if past and setting in (None, "exclude")
                 )
                 if ids:
                     losses.append(
                         f"the out_of_range_speeds 'exclude' of {_bridges(ids)} with results "
                         "past their baseline: the older engine takes every train in and cannot "
                         "continue those results"
+                    )
+                # a bridge still collecting its baseline keeps no setting at 0002, and an
+                # upgrade gives it the default "exclude": an explicit "include" would be lost
+                ids = sorted(b for b, setting, past in rows if not past and setting == "include")
+                if ids:
+                    losses.append(
+                        f"the out_of_range_speeds 'include' registered for {_bridges(ids)} still "
+                        "collecting their baseline: revision 0002 cannot hold it, and an upgrade "
+                        "back gives them the default 'exclude'"
                     )
             conn.rollback()
     finally:

@@ -134,3 +134,29 @@ def test_a_bridge_counts_as_analysed_once_its_baseline_events_are_all_processed(
     assert "out_of_range_speeds" not in configs["gaps"]
     # the downgrade check counts the same way: "short" and "gaps" (the new default) lose nothing
     assert migrate.downgrade_losses(database_url, "0002") == []
+
+
+def test_a_downgrade_is_refused_while_a_collecting_bridge_chose_include(database_url: str) -> None:
+    """0002 holds no out_of_range_speeds, and the upgrade back gives a bridge still collecting
+    its baseline the default "exclude": an explicit "include" on such a bridge would be lost
+    silently by a downgrade and upgrade (it had been), so the downgrade names it; the same
+    choice on an analysed bridge comes back with the upgrade and loses nothing."""
+    migrate.upgrade(database_url)
+    _add_analysed_bridge(database_url, "new", processed=3, out_of_range_speeds="include")
+    _add_analysed_bridge(database_url, "new-default", processed=3)
+    _add_analysed_bridge(database_url, "done", out_of_range_speeds="include")
+    assert migrate.downgrade_losses(database_url, "0002") == [
+        "the out_of_range_speeds 'include' registered for 1 bridge(s) (new) still collecting "
+        "their baseline: revision 0002 cannot hold it, and an upgrade back gives them the "
+        "default 'exclude'"
+    ]
+    with pytest.raises(migrate.DataLossError, match=r"'include' registered for 1 bridge"):
+        migrate.downgrade(database_url, "0002")
+    assert migrate.current_revision(database_url) == "0003"
+    assert _configs(database_url)["new"]["out_of_range_speeds"] == "include"
+    # told to discard: the round trip gives "new" the default and keeps "done" on "include"
+    migrate.downgrade(database_url, "0002", discard_data=True)
+    migrate.upgrade(database_url)
+    configs = _configs(database_url)
+    assert "out_of_range_speeds" not in configs["new"]
+    assert configs["done"]["out_of_range_speeds"] == "include"
