@@ -969,23 +969,33 @@ def db_upgrade(
         known = ", ".join(migrate.known_revisions())
         _fail(f"unknown revision {revision!r}; the known revisions are {known} (or head, base)")
     _ensure_parent(url)
+    revision = _absolute_revision(url, revision)
     _refuse_an_upgrade_backwards(url, revision)
     _migrate(url, revision, direction="upgrade")
     typer.echo(f"database {_redact(url)} at revision {_current_revision(url)}")
 
 
-def _refuse_an_upgrade_backwards(url: str, revision: str) -> None:
-    """Stop when the database is already past ``revision`` (``db upgrade`` never goes back,
-    and Alembic would do nothing and exit 0). Relative revisions are left to Alembic."""
-    known = migrate.known_revisions()  # oldest first: the migrations are one line
-    if revision == "base":
-        target = -1
-    else:
-        matches = [i for i, r in enumerate(known) if r.startswith(revision)]
-        if revision in ("head", "heads") or len(matches) != 1:
-            return
-        target = matches[0]
+def _absolute_revision(url: str, revision: str) -> str:
+    """``revision`` as an id or ``base`` (:func:`storage.migrate.absolute_revision`, steps such
+    as ``head-1`` or ``+1`` taken from the database's revision), or stop saying why: Alembic
+    had raised an AssertionError for a step beyond the newest (``head+1``) and done nothing,
+    with exit 0, for ``head-1``."""
     current = _current_revision(url)  # reachable?
+    too_new = migrate.too_new_message(current)
+    if too_new is not None:
+        _fail(too_new)
+    try:
+        return migrate.absolute_revision(revision, current)
+    except ValueError as exc:
+        _fail(str(exc))
+
+
+def _refuse_an_upgrade_backwards(url: str, revision: str) -> None:
+    """Stop when the database is already past ``revision``, an id or ``base``
+    (``db upgrade`` never goes back, and Alembic would do nothing and exit 0)."""
+    known = migrate.known_revisions()  # oldest first: the migrations are one line
+    target = -1 if revision == "base" else known.index(revision)
+    current = _current_revision(url)
     if current not in known or known.index(current) <= target:
         return  # at or before the target, or too new (said by _migrate)
     _fail(
@@ -1013,6 +1023,15 @@ def db_downgrade(
     the given bridge starts for 0001) is refused unless --discard-data."""
     url = _db_url(db)
     _require_existing(url)
+    revision = _absolute_revision(url, revision)
+    known = migrate.known_revisions()
+    current = _current_revision(url)
+    if revision != "base" and (current is None or known.index(revision) > known.index(current)):
+        _fail(
+            f"the database {_redact(url)} is at revision {current or 'base'}, before "
+            f"{revision}: nothing was changed (db downgrade never goes forward; "
+            f"`scourwatch db upgrade --revision {revision}` does)"
+        )
     _migrate(url, revision, direction="downgrade", discard_data=discard_data)
     typer.echo(f"database {_redact(url)} at revision {_current_revision(url)}")
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from importlib.resources import files
 
 from alembic import command
@@ -65,6 +66,50 @@ def is_known_revision(revision: str) -> bool:
         return bool(script.get_revisions(revision))
     except (RevisionError, CommandError):  # unknown, or a prefix of several
         return False
+
+
+def absolute_revision(revision: str, current: str | None) -> str:
+    """The revision id, or ``base``, that ``revision`` names with the database at ``current``
+    (None: no schema yet): ``head``, ``base``, an id or a unique prefix of one, or a step from
+    one of them or from ``current`` (``head-1``, ``0002+1``, ``+1``, ``-1``). The migrations are
+    one line, so a step is a move along it.
+
+    Raises
+    ------
+    ValueError
+        With a message, for an unknown revision or a step beyond ``base`` or the newest.
+    """
+    known = known_revisions()  # oldest first
+
+    def index(name: str) -> int:  # base is -1
+        if name in ("head", "heads"):
+            return len(known) - 1
+        if name == "base":
+            return -1
+        matches = [i for i, r in enumerate(known) if r.startswith(name)] if name else []
+        if len(matches) != 1:
+            raise ValueError(
+                f"unknown revision {revision!r}; the known revisions are {', '.join(known)} "
+                "(or head, base)"
+            )
+        return matches[0]
+
+    step = re.fullmatch(r"(.*?)([+-])(\d+)", revision)
+    if step is None:
+        return "base" if index(revision) == -1 else known[index(revision)]
+    anchor, sign, count = step.groups()
+    if anchor:
+        start = index(anchor)
+    else:
+        start = -1 if current is None else index(current)
+    target = start + int(count) * (1 if sign == "+" else -1)
+    if not -1 <= target < len(known):
+        where = f"the database is at {current or 'base'}; " if not anchor else ""
+        raise ValueError(
+            f"revision {revision!r} steps beyond {'base' if target < 0 else 'the newest'}: "
+            f"{where}the revisions are base, {', '.join(known)}"
+        )
+    return "base" if target == -1 else known[target]
 
 
 def current_revision(url: str) -> str | None:

@@ -323,3 +323,37 @@ def test_db_upgrade_step_by_step_still_works(sqlite_url: str) -> None:
         result = _invoke("db", "upgrade", "--revision", revision, "--db", sqlite_url)
         assert result.exit_code == 0, result.output
         assert migrate.current_revision(sqlite_url) == revision
+
+
+@pytest.mark.parametrize("revision", ["head+1", "heads+1", "0002+5", "base+4", "+1"])
+def test_db_upgrade_beyond_the_newest_revision_says_so(sqlite_url: str, revision: str) -> None:
+    """A step past the newest revision ended in a traceback (Alembic's AssertionError)."""
+    migrate.upgrade(sqlite_url)
+    err = _refused("db", "upgrade", "--revision", revision, "--db", sqlite_url)
+    assert err.startswith(f"error: revision {revision!r} steps beyond the newest: "), err
+    assert err.rstrip().endswith("the revisions are base, 0001, 0002, 0003"), err
+    assert migrate.current_revision(sqlite_url) == "0003"
+
+
+def test_relative_revisions_are_steps_along_the_line(sqlite_url: str) -> None:
+    """`head-1` on a database at the head did nothing with exit 0; now it is the refusal of an
+    upgrade backwards. `+1` and `-1` step from the database's revision, `0001+1` from 0001;
+    a downgrade that would go forward is refused as well."""
+    migrate.upgrade(sqlite_url)
+    err = _refused("db", "upgrade", "--revision", "head-1", "--db", sqlite_url)
+    assert "is at revision 0003, already past 0002: nothing was changed" in err, err
+    ok = _invoke("db", "downgrade", "--db", sqlite_url, "--", "-1")  # '--': not an option
+    assert ok.exit_code == 0 and migrate.current_revision(sqlite_url) == "0002", ok.output
+    err = _refused("db", "downgrade", "head", "--db", sqlite_url)
+    assert "is at revision 0002, before 0003: nothing was changed" in err, err
+    assert "db downgrade never goes forward" in err
+    for start, revision, expected in (
+        ("0002", "+1", "0003"),
+        ("0001", "0001+1", "0002"),
+        ("0001", "head-1", "0002"),
+        ("base", "+2", "0002"),
+    ):
+        migrate.downgrade(sqlite_url, start)
+        result = _invoke("db", "upgrade", "--revision", revision, "--db", sqlite_url)
+        assert result.exit_code == 0, result.output
+        assert migrate.current_revision(sqlite_url) == expected, (start, revision)
