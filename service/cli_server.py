@@ -39,6 +39,7 @@ from service.config import Settings, SettingsError, settings_from_environment
 from service.schemas import BRIDGE_ID_PATTERN
 from storage import migrate, repository
 from storage.db import UnsupportedDatabaseError, check_database_url, open_database
+from storage.models import TOKEN_NAME_CHARS
 
 
 class ReplayError(RuntimeError):
@@ -711,8 +712,14 @@ def _check_address(host: str, port: int) -> None:
 
 
 def _redact(url: str) -> str:
+    """``url`` with its password masked: the one before the host and any given as a query
+    parameter (``?password=…``, ``sslpassword=…``, which libpq also reads)."""
     try:
-        return make_url(url).render_as_string(hide_password=True)
+        parsed = make_url(url)
+        secret = {k: "***" for k in parsed.query if "password" in k.lower()}
+        if secret:
+            parsed = parsed.update_query_dict(secret)
+        return parsed.render_as_string(hide_password=True).replace("%2A%2A%2A", "***")
     except Exception:
         return "(database)"
 
@@ -845,11 +852,23 @@ token_app = typer.Typer(help="Bearer tokens (stored hashed).", no_args_is_help=T
 MIN_SUPPLIED_TOKEN_CHARS = 32
 
 
+def _is_text(value: str) -> bool:
+    """Whether ``value`` encodes as UTF-8 (an argument or variable of bytes that are not UTF-8
+    arrives as lone surrogates)."""
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def _supplied_token(variable: str) -> str:
     """The token in environment variable ``variable``, refused unless it looks random enough."""
     token = os.environ.get(variable, "")
     if not token:
         _fail(f"--from-env {variable}: the environment variable {variable} is not set or empty")
+    if not _is_text(token):
+        _fail(f"--from-env {variable}: the token is not valid UTF-8 text")
     if len(token) < MIN_SUPPLIED_TOKEN_CHARS or any(c.isspace() for c in token):
         _fail(
             f"--from-env {variable}: a token must be at least {MIN_SUPPLIED_TOKEN_CHARS} "
@@ -879,6 +898,10 @@ def token_create(
     """Create a token and print it once (only its SHA-256 is stored)."""
     if role not in ROLES:
         _fail(f"--role must be one of {', '.join(ROLES)}, not {role!r}")
+    if not _is_text(name):
+        _fail("--name is not valid UTF-8 text")
+    if len(name) > TOKEN_NAME_CHARS:
+        _fail(f"--name has {len(name)} characters; at most {TOKEN_NAME_CHARS} are stored")
     token = new_token() if from_env is None else _supplied_token(from_env)
     url = _db_url(db)
     _require_existing(url)

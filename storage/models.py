@@ -265,6 +265,10 @@ class Checkpoint(Base):
     created_at: Mapped[dt.datetime]
 
 
+#: the longest token name stored [characters] (the column's length, as in migration 0001)
+TOKEN_NAME_CHARS = 200
+
+
 class ApiToken(Base):
     """A bearer token, stored as its SHA-256 only."""
 
@@ -273,6 +277,6 @@ class ApiToken(Base):
     id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     role: Mapped[str] = mapped_column(String(16))
-    name: Mapped[str] = mapped_column(String(200))
+    name: Mapped[str] = mapped_column(String(TOKEN_NAME_CHARS))
     created_at: Mapped[dt.datetime]
     revoked_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)

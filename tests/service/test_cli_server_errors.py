@@ -383,3 +383,37 @@ def test_a_bad_environment_variable_is_named_not_a_traceback(
     assert stderr.startswith(f"error: environment variable {variable}='{value}': "), stderr
     assert "unset it for the default" in stderr
     assert not (tmp_path / "x.db").exists()  # stopped before touching the database
+
+
+def test_a_password_given_as_a_query_parameter_is_masked() -> None:
+    """libpq also reads ``?password=`` and ``?sslpassword=``: they were printed in clear."""
+    err = _refused_in_process(
+        "db", "current", "--db",
+        "postgresql+psycopg://nobody@127.0.0.1:1/x?password=s3cret&sslpassword=t0p&connect_timeout=3",
+    )  # fmt: skip
+    assert "s3cret" not in err and "t0p" not in err, err
+    assert "password=***" in err and "sslpassword=***" in err and "connect_timeout=3" in err
+
+
+def test_token_create_refuses_a_name_or_token_the_database_cannot_hold(
+    database_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A name of 300 characters was stored by SQLite and refused by PostgreSQL (varchar 200);
+    a name or a supplied token of bytes that are not UTF-8 ended in UnicodeEncodeError. Each
+    is now refused on both, before anything is stored; 200 characters are stored."""
+    migrate.upgrade(database_url)
+    monkeypatch.setenv("SW_TOKEN", "a" * 36 + "\udcff")  # the byte 0xff in the environment
+    for extra, message in (
+        (["--name", "x" * 300], "error: --name has 300 characters; at most 200 are stored"),
+        (["--name", "bad\udcfe"], "error: --name is not valid UTF-8 text"),
+        (["--from-env", "SW_TOKEN"], "error: --from-env SW_TOKEN: the token is not valid UTF-8"),
+    ):
+        err = _refused_in_process("token", "create", "--role", "read", *extra, "--db", database_url)
+        assert err.startswith(message), err
+    listed = CliRunner().invoke(cli_app, ["token", "list", "--db", database_url])
+    assert listed.exit_code == 0 and listed.stdout.strip() == "", listed.output
+    ok = CliRunner().invoke(
+        cli_app, ["token", "create", "--role", "read", "--name", "y" * 200, "--db", database_url]
+    )
+    assert ok.exit_code == 0, ok.output
+    assert "y" * 200 in CliRunner().invoke(cli_app, ["token", "list", "--db", database_url]).stdout
