@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 from alembic import context
+from sqlalchemy import text
 
 from storage.db import is_sqlite, make_engine
 from storage.models import Base
+
+#: the PostgreSQL advisory lock key migrations hold (any constant shared by every release)
+MIGRATION_LOCK_KEY = 0x5C0A_0001
 
 config = context.config
 target_metadata = Base.metadata
@@ -30,6 +34,13 @@ def run_migrations_online() -> None:
                 transaction_per_migration=False,
             )
             with context.begin_transaction():
+                if not is_sqlite(url):
+                    # one migration run at a time: a second `db upgrade` (or `serve --upgrade`
+                    # of another replica) waits here, then finds the schema migrated; two at
+                    # once had failed on creating the same tables. SQLite serialises writers.
+                    connection.execute(
+                        text("SELECT pg_advisory_xact_lock(:key)"), {"key": MIGRATION_LOCK_KEY}
+                    )
                 context.run_migrations()
     finally:
         engine.dispose()

@@ -189,3 +189,23 @@ def test_times_read_back_in_utc_whatever_the_database_timezone(postgres_url: str
         assert repository.as_utc(ev.received_at).utcoffset() == dt.timedelta(0)
         assert _iso(ev.received_at) == "2026-12-21T14:22:03.218170Z"
     db.dispose()
+
+
+@pytest.mark.postgres
+def test_concurrent_upgrades_of_one_postgresql_database_all_succeed(postgres_url: str) -> None:
+    """Replicas that each start with `serve --upgrade` migrate one database at once: one of
+    three had failed on a duplicate type ("pg_type_typname_nsp_index"); the migrations now hold
+    an advisory lock, so the others wait and find the schema migrated."""
+    import subprocess
+    import sys
+
+    code = f"from storage import migrate; migrate.upgrade({postgres_url!r})"
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for _ in range(4)
+    ]
+    results = [(p.wait(timeout=120), p.stderr.read() if p.stderr else "") for p in procs]
+    assert [rc for rc, _ in results] == [0] * 4, [err[-400:] for _, err in results]
+    assert migrate.current_revision(postgres_url) == migrate.head_revision()
