@@ -16,7 +16,12 @@ from starlette.exceptions import HTTPException
 from starlette.responses import Response
 
 from service.auth import Authorizer
-from service.errors import BadRequestError, PayloadTooLargeError, UnsupportedMediaTypeError
+from service.errors import (
+    BadRequestError,
+    InvalidContentError,
+    PayloadTooLargeError,
+    UnsupportedMediaTypeError,
+)
 
 JSON_TYPES = ("application/json",)
 NDJSON_TYPES = ("application/x-ndjson", "application/ndjson", "application/jsonl")
@@ -215,6 +220,13 @@ async def optional_json_body(request: Request) -> None:
     if body:
         require_media_type(request, JSON_TYPES)
         await anyio.to_thread.run_sync(refuse_duplicate_keys, body)
+        if body.strip(b" \t\n\r") == b"null":
+            # FastAPI takes a JSON null for an optional body as no body at all: a body that
+            # is there must be the object the route documents
+            raise InvalidContentError(
+                "the body is JSON null: send an object, or no body at all",
+                errors=[{"field": "body", "message": "must be an object, not null"}],
+            )
 
 
 async def read_limited(request: Request, *, limit_bytes: int) -> bytes:

@@ -635,3 +635,17 @@ async def test_json_beyond_the_parser_s_limits_names_the_body(seeded: Api) -> No
         except AssertionError as exc:
             failures.append(f"{method} {path}: {exc}")
     assert failures == []
+
+
+async def test_a_null_body_to_an_alarm_action_is_refused(seeded: Api) -> None:
+    """A JSON null was taken as "no body" and the alarm acknowledged; it is a 422 naming the
+    body, like any other body that is not an object, and the alarm is unchanged."""
+    for action in ("ack", "resolve"):
+        for text in ("null", " null\n", "[1]"):
+            before = seeded.stored_state()
+            r = await seeded.client.post(
+                f"/v1/alarms/1/{action}",
+                content=text,
+                headers={**seeded.auth(), "Content-Type": "application/json"},
+            )
+            await _expect_problem(seeded, r, 422, "body", before)
