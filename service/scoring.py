@@ -170,6 +170,18 @@ def check_answer_speed(answer: Mapping[str, Any], *, sequence: int, speed_m_s: f
         )
 
 
+def check_answer_covers_stored(answer: Mapping[str, Any], *, stored_through: int) -> None:
+    """:class:`AnswerError` when events are stored beyond those the key describes (a
+    service's events, processed or not: it is not their key)."""
+    n_key = len(answer["events"])
+    if stored_through > n_key:
+        raise _refuse(
+            "events",
+            f"the key describes events 1 to {n_key}, but events are stored up to sequence "
+            f"{stored_through}: this is not their answer key",
+        )
+
+
 def coverage(answer: Mapping[str, Any], *, events_analysed: int) -> dict[str, Any]:
     """``answer_events`` (how many events the key describes), ``events_analysed`` and
     ``complete`` (every one of them analysed: the score is final); :class:`AnswerError` when

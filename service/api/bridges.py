@@ -913,6 +913,7 @@ def _score(db: Database, bridge_id: str, answer: AnswerKey) -> dict[str, Any]:
     from service.scoring import (
         AnswerError,
         check_answer,
+        check_answer_covers_stored,
         check_answer_fits,
         check_answer_speed,
         coverage,
@@ -931,7 +932,7 @@ def _score(db: Database, bridge_id: str, answer: AnswerKey) -> dict[str, Any]:
                 key, length_m=bridge.length_m, pier_positions_m=bridge.pier_positions_m
             )
             # the key must describe every stored event, also those not yet processed
-            coverage(key, events_analysed=stored_through)
+            check_answer_covers_stored(key, stored_through=stored_through)
             # ... and the trains of this bridge's events: a key of the same bridge and length
             # but of another dataset is refused, not scored (as scourwatch analyze does)
             for row in repository.pending_event_metadata(

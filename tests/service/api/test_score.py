@@ -175,7 +175,10 @@ async def test_the_score_is_provisional_until_processing_reaches_the_keys_last_e
     r = await score(short)
     assert r.status_code == 422 and r.headers["content-type"].startswith(PROBLEM), r.text
     assert [e["field"] for e in r.json()["errors"]] == ["events"], r.json()
-    assert "describes events 1 to 24, but 30 events" in r.json()["errors"][0]["message"]
+    assert r.json()["errors"][0]["message"] == (
+        "field 'events': the key describes events 1 to 24, but events are stored up to sequence 30: this is not "
+        "their answer key"
+    )
     assert api.stored_state() == before
     # a key of 30 events of other trains (another dataset's) is not its key either
     other = _healthy()
@@ -184,4 +187,30 @@ async def test_the_score_is_provisional_until_processing_reaches_the_keys_last_e
     assert r.status_code == 422 and r.headers["content-type"].startswith(PROBLEM), r.text
     assert [e["field"] for e in r.json()["errors"]] == ["events[6].speed_m_s"], r.json()
     assert "event 7" in r.json()["errors"][0]["message"], r.json()
+    assert api.stored_state() == before
+
+
+async def test_a_key_short_of_the_stored_events_names_the_highest_stored_sequence(
+    api: Api,
+) -> None:
+    """Sequences 1-10 and 12 stored, 11 missing (10 processed): a key of 10 events was refused
+    as "12 events were analysed"; it is refused naming sequence 12, the highest stored."""
+    from api_support import make_event
+
+    events = [make_event(i) for i in (*range(1, 11), 12)]
+    r = await api.client.post("/v1/bridges/b1/events:bulk", json=events, headers=api.auth("ingest"))
+    assert r.status_code == 200 and r.json()["stored"] == 11, r.text
+    api.process()
+    short = _healthy()
+    short["events"] = short["events"][:10]
+    before = api.stored_state()
+    r = await api.client.post("/v1/bridges/b1/score", json=short, headers=api.auth("read"))
+    assert r.status_code == 422, r.text
+    assert r.json()["errors"] == [
+        {
+            "field": "events",
+            "message": "field 'events': the key describes events 1 to 10, but events are "
+            "stored up to sequence 12: this is not their answer key",
+        }
+    ]
     assert api.stored_state() == before
