@@ -176,8 +176,8 @@ async def test_the_score_is_provisional_until_processing_reaches_the_keys_last_e
     assert r.status_code == 422 and r.headers["content-type"].startswith(PROBLEM), r.text
     assert [e["field"] for e in r.json()["errors"]] == ["events"], r.json()
     assert r.json()["errors"][0]["message"] == (
-        "field 'events': the key describes events 1 to 24, but events are stored up to sequence 30: this is not "
-        "their answer key"
+        "field 'events': the key describes events 1 to 24, but events are stored up to "
+        "sequence 30: this is not their answer key"
     )
     assert api.stored_state() == before
     # a key of 30 events of other trains (another dataset's) is not its key either
