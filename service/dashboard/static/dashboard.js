@@ -162,6 +162,9 @@
     const bridge = a.labels.bridge;
     const where = pierName(piersOf[bridge] || [], a.nearest_pier_m) +
       " · max at " + fmt(a.location_m, 1) + " m";
+    // who acknowledged, or who resolved (also an alarm resolved without an acknowledgement)
+    const who = a.status === "resolved" ? a.resolved_by
+      : a.status === "acknowledged" ? a.acknowledged_by : null;
     tr.append(
       el("td", { class: "num", text: String(a.id) }),
       el("td", {}, [el("a", { href: "/bridges/" + encodeURIComponent(bridge), text: bridge })]),
@@ -171,9 +174,7 @@
       el("td", { text: where, title: a.annotations && a.annotations.inspect
         ? "Inspect " + a.annotations.inspect : "" }),
       el("td", { class: "num", text: fmt(a.si) + " / " + fmt(a.limit) }),
-      el("td", { class: "status status-" + a.status, text: a.status +
-                 (a.acknowledged_by && a.status !== "firing" ? " by " +
-                  (a.status === "resolved" ? (a.resolved_by || "") : a.acknowledged_by) : "") }),
+      el("td", { class: "status status-" + a.status, text: a.status + (who ? " by " + who : "") }),
       el("td", { text: a.engine_state +
                  (a.cleared_at_sequence ? " at " + a.cleared_at_sequence : "") }));
     if (IS_ADMIN) {

@@ -187,7 +187,21 @@ def test_dashboard_shows_figures_live_alarm_and_ack(browser: Any, service: LiveS
         doc = c.get(f"/v1/alarms/{alarm_id}").json()
     assert doc["status"] == "acknowledged"
     assert doc["acknowledged_by"] == "test-admin"
+    acked = page.locator(f"#alarms tr[data-alarm-id='{alarm_id}'] td.status")
+    assert acked.inner_text() == "acknowledged by test-admin"
     _shot(page, "04-bridge-acknowledged")
+    # --- resolve one never acknowledged: the row names who resolved it (it had said only
+    # "resolved", the name shown only after an acknowledgement)
+    other = page.locator("#alarms tr[data-status='firing']")
+    assert other.count() >= 1, page.inner_text("#alarms")
+    other_id = int(other.first.get_attribute("data-alarm-id") or 0)
+    other.first.locator("button[data-action='resolve']").click()
+    resolved = f"#alarms tr[data-alarm-id='{other_id}'][data-status='resolved']"
+    page.wait_for_selector(resolved, timeout=30_000)
+    with service.client("read") as c:
+        doc = c.get(f"/v1/alarms/{other_id}").json()
+    assert (doc["acknowledged_by"], doc["resolved_by"]) == (None, "test-admin"), doc
+    assert page.inner_text(f"{resolved} td.status") == "resolved by test-admin"
     assert page.js_errors == []  # type: ignore[attr-defined]
     page.context.close()
 
