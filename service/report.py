@@ -443,9 +443,12 @@ def figure_si(data: ReportData) -> Figure:
         si = np.asarray(s.si, dtype=np.float64)
         # log axis: a numerically zero S.I. (the batch that is the baseline) is not drawn
         si = np.where(si > (si.max() if si.size else 0.0) * 1e-9, si, np.nan)
-        ax.plot(s.sequence, si, color="#1d2330", lw=0.9, label="S.I.")
+        # a single batch (the baseline just complete) is a point, which a line without a
+        # marker does not draw
+        dot = {"marker": "o", "ms": 4} if len(s.sequence) == 1 else {}
+        ax.plot(s.sequence, si, color="#1d2330", lw=0.9, label="S.I.", **dot)
         lim = [np.nan if v is None else v for v in s.limit]
-        ax.plot(s.sequence, lim, color="#c62828", ls="--", lw=1.3, label="control limit")
+        ax.plot(s.sequence, lim, color="#c62828", ls="--", lw=1.3, label="control limit", **dot)
         if s.ewma_sequence:
             ax.plot(s.ewma_sequence, s.ewma_si, ".-", color="#ef6c00", lw=1, ms=3, label="EWMA")
             elim = [np.nan if v is None else v for v in s.ewma_limit]

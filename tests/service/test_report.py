@@ -324,3 +324,21 @@ def test_a_report_before_the_baseline_is_complete_says_so(
         out = tmp_path / "short.html"
         assert write_report(data, out) == "html"
     assert "not complete yet" in out.read_text()
+
+
+def test_a_single_batch_is_drawn_as_a_point_within_the_axis() -> None:
+    """The baseline just complete gives one batch per size: its S.I. and limit were lines of
+    one point, invisible, on a log axis of 1-10 that left out an S.I. of 0.83."""
+    from service.report import figure_si
+
+    data = _verdict_data([0.83], [10.8], [])
+    fig = figure_si(data)
+    [ax] = fig.axes
+    si_line, limit_line = ax.get_lines()[:2]
+    assert si_line.get_marker() == "o" and limit_line.get_marker() == "o"
+    low, high = ax.get_ylim()
+    assert low < 0.83 < 10.8 < high
+    # a series of several batches stays a plain line
+    assert figure_si(_verdict_data([0.83, 1.2], [10.8] * 2, [])).axes[0].get_lines()[
+        0
+    ].get_marker() in ("None", None, "")
