@@ -374,6 +374,7 @@ def report_data_from_dataset(
             "positions_m": positions,
             "frequencies_hz": bank.frequencies_hz,
             "delta_moduli": figures.delta_moduli(healthy, current),
+            "events_in_batch": len(taken),
         }
     bridge = manifest["bridge"]
     return ReportData(
@@ -617,9 +618,15 @@ def figure_delta(data: ReportData) -> Figure | None:
             fontweight="bold",
         )
     ax.set_xlabel("position on the bridge [m]")
+    held = d.get("events_in_batch", d["batch_size"])
+    batch = (
+        f"batch of {d['batch_size']}"
+        if held >= d["batch_size"]
+        else f"{held} events: the batch of {d['batch_size']} is not full yet"
+    )
     ax_s.set_title(
         f"|M_healthy − M_batch| of events {d['first_sequence']}–{d['last_sequence']} "
-        f"(batch of {d['batch_size']}, cf. Fig. 9)",
+        f"({batch}, cf. Fig. 9)",
         fontsize=11,
     )
     fig.subplots_adjust(left=0.08, right=0.92, top=0.93, bottom=0.1)

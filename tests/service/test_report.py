@@ -342,3 +342,21 @@ def test_a_single_batch_is_drawn_as_a_point_within_the_axis() -> None:
     assert figure_si(_verdict_data([0.83, 1.2], [10.8] * 2, [])).axes[0].get_lines()[
         0
     ].get_marker() in ("None", None, "")
+
+
+def test_the_delta_figure_says_when_its_batch_is_not_full(dataset_dir: Path) -> None:
+    """Batches of 100 over 40 events: the |ΔM| map is of the 40 events there are, and its
+    title had called them a "batch of 100"."""
+    from service.report import figure_delta
+
+    data = report_data_from_dataset(dataset_dir, batch_sizes=(8, 100))
+    assert data.delta is not None and data.delta["events_in_batch"] == N_EVENTS
+    fig = figure_delta(data)
+    assert fig is not None
+    titles = [ax.get_title() for ax in fig.axes]
+    assert "(40 events: the batch of 100 is not full yet, cf. Fig. 9)" in " ".join(titles)
+    full = report_data_from_dataset(dataset_dir, batch_sizes=(8,))
+    fig = figure_delta(full)
+    assert fig is not None and "(batch of 8, cf. Fig. 9)" in " ".join(
+        ax.get_title() for ax in fig.axes
+    )
