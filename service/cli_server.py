@@ -889,8 +889,8 @@ def token_create(
             metavar="VARIABLE",
             help="Store the token held in this environment variable instead of a new random "
             "one (at least 32 characters; for deployments that hand out secrets, e.g. docker "
-            "compose). Nothing is printed but its id; storing it again with the same role is "
-            "a no-op.",
+            "compose). It prints the id it is stored as, never the token; storing it again "
+            "with the same role is a no-op.",
         ),
     ] = None,
     db: DbOption = None,
