@@ -36,7 +36,8 @@ logger = logging.getLogger("scourwatch.service")
 processing_logger = logging.getLogger("scourwatch.processing")
 access_logger = logging.getLogger("scourwatch.access")
 
-#: ingest routes, for the count of requests refused before their events were read
+#: the event routes: their own body limits, and the count of requests refused before their
+#: events were read
 _INGEST_PATH = re.compile(r"^/v1/bridges/[^/]+/events(:bulk)?$")
 #: an X-Request-ID a client may choose (else one is made up)
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
@@ -176,7 +177,6 @@ class Scheduler:
 
 
 #: the two routes that read (and limit) their own bodies, with the larger event limits
-_EVENT_ROUTE = re.compile(r"^/v1/bridges/[^/]+/events(:bulk)?$")
 
 
 class BodyLimitMiddleware:
@@ -201,7 +201,7 @@ class BodyLimitMiddleware:
             await self.app(scope, receive, send)
             return
         path = str(scope.get("path", ""))
-        route = _EVENT_ROUTE.match(path) if scope.get("method") == "POST" else None
+        route = _INGEST_PATH.fullmatch(path) if scope.get("method") == "POST" else None
         events = route is not None
         if route is None:
             limit = self.limit_bytes
@@ -452,7 +452,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _observe(request: Any, call_next: Callable[[Any], Awaitable[Any]]) -> Any:
         start = time.perf_counter()
         given = request.headers.get("x-request-id", "")
-        request_id = given if _REQUEST_ID.match(given) else uuid.uuid4().hex
+        request_id = given if _REQUEST_ID.fullmatch(given) else uuid.uuid4().hex
         request.state.request_id = request_id
         response = await call_next(request)
         duration_s = time.perf_counter() - start
@@ -466,7 +466,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if (
             request.method == "POST"
             and status >= 400
-            and _INGEST_PATH.match(path)
+            and _INGEST_PATH.fullmatch(path)
             and not getattr(request.state, "ingest_counted", False)
         ):
             m.request_rejected(route="bulk" if path.endswith(":bulk") else "event", status=status)

@@ -139,7 +139,7 @@ def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
     if not isinstance(bridge, dict):
         raise DatasetError("must be an object", file=name, field="bridge")
     bid = bridge.get("id")
-    if not isinstance(bid, str) or not _ID_RE.match(bid) or len(bid) > 64:
+    if not isinstance(bid, str) or not _ID_RE.fullmatch(bid) or len(bid) > 64:
         raise DatasetError(
             "must match [A-Za-z0-9][A-Za-z0-9._-]* (≤ 64 chars)", file=name, field="bridge.id"
         )
@@ -277,7 +277,7 @@ def check_event(
     if extra:
         raise DatasetError("unknown field", file=file, line=line, field=sorted(extra)[0])
     eid = event["event_id"]
-    if not isinstance(eid, str) or not _EVENT_ID_RE.match(eid) or len(eid) > 128:
+    if not isinstance(eid, str) or not _EVENT_ID_RE.fullmatch(eid) or len(eid) > 128:
         raise DatasetError(
             "must match [A-Za-z0-9][A-Za-z0-9._:-]* (≤ 128 chars)",
             file=file,

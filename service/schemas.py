@@ -139,7 +139,7 @@ def recorded_at_datetime(value: str) -> dt.datetime:
     ValueError
         Saying what is wrong (the shape, or the day, hour, minute or second out of range).
     """
-    m = _RECORDED_AT.match(value)
+    m = _RECORDED_AT.fullmatch(value)  # not .match: "$" also matches before a final newline
     if m is None:
         raise ValueError("must be an RFC 3339 UTC date-time ending in Z, e.g. 2026-01-01T06:00:00Z")
     year, month, day, hour, minute, second = (int(g) for g in m.groups()[:6])

@@ -80,3 +80,24 @@ def test_both_event_files_are_refused(tmp_path: Path) -> None:
     (d / "events.jsonl.gz").write_bytes(gzip.compress((d / "events.jsonl").read_bytes()))
     with pytest.raises(DatasetError, match=r"both events\.jsonl\.gz and events\.jsonl exist"):
         list(iter_events(d))
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("recorded_at", "2026-01-01T06:00:00Z\n"), ("event_id", "b1-000001\n")],
+)
+def test_a_final_newline_is_refused_as_the_service_refuses_it(field: str, value: str) -> None:
+    """``re.match`` with ``$`` also matches before a final newline: the reader took
+    ``"…Z\\n"`` and ``"b1-000001\\n"``, which the service's WireEvent refuses (a 422 in the
+    middle of a replay); now both refuse them."""
+    from pydantic import ValidationError
+
+    from service.schemas import WireEvent
+
+    event = {**_event(1, "2026-01-01T06:00:00Z"), field: value}
+    with pytest.raises(DatasetError) as info:
+        check_event(event, file="events.jsonl", line=1, expected_sequence=1)
+    assert info.value.field == field
+    with pytest.raises(ValidationError):
+        WireEvent.model_validate(event)
+    WireEvent.model_validate(_event(1, "2026-01-01T06:00:00Z"))  # without it: valid

@@ -111,3 +111,15 @@ def test_simulated_geometry_is_consistent(tmp_path: Path) -> None:
     )
     (tmp_path / "manifest.json").write_text(json.dumps(m))
     assert read_manifest(tmp_path)["bridge"]["spans_m"] == spans
+
+
+def test_a_bridge_id_with_a_final_newline_is_refused(tmp_path: Path) -> None:
+    """``"b1\\n"`` passed the reader (``re.match`` with ``$``), and `replay` then stopped on
+    httpx's InvalidURL instead of a dataset error (the JSON Schema's ECMA-262 ``$`` refuses it;
+    Python's jsonschema, which searches with ``re``, would not)."""
+    m = json.loads(json.dumps(MANIFEST))
+    m["bridge"]["id"] = "b1\n"
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DatasetError) as info:
+        read_manifest(tmp_path)
+    assert info.value.field == "bridge.id"
