@@ -287,6 +287,11 @@ def _request(
         delay = min(delay * 2, 5.0)
 
 
+#: the most bytes of one bulk request replay sends: the service's default body limit of a bulk
+#: POST (a service configured lower answers 413, and the request is split)
+BULK_BYTES = int(Settings.model_fields["max_bulk_bytes"].default)
+
+
 def replay(
     dataset_dir: Path,
     *,
@@ -322,16 +327,21 @@ def replay(
     lock = threading.Lock()
     contact = _FirstContact(base, retry_for_s, notice)
     timeout = httpx.Timeout(120.0, connect=10.0)
-    # the whole dataset is read and checked before the service is touched
+    # the whole dataset is read and checked before the service is touched; each event is
+    # serialised once, and a request holds at most batch_events of them and at most the
+    # service's default bulk body limit (a 413 splits a request further: post() below)
     total = 0
-    chunks: list[list[dict[str, Any]]] = []
-    chunk: list[dict[str, Any]] = []
+    chunks: list[list[bytes]] = []
+    chunk: list[bytes] = []
+    size = 2  # the brackets of the JSON array [bytes]
     for event in iter_events(dataset_dir):
-        chunk.append(event)
+        item = json.dumps(event, separators=(",", ":")).encode()
         total += 1
-        if len(chunk) >= batch_events:
+        if chunk and (len(chunk) >= batch_events or size + 1 + len(item) > BULK_BYTES):
             chunks.append(chunk)
-            chunk = []
+            chunk, size = [], 2
+        chunk.append(item)
+        size += len(item) + (1 if len(chunk) > 1 else 0)
     if chunk:
         chunks.append(chunk)
     with httpx.Client(headers=headers, timeout=timeout) as client:
@@ -352,8 +362,8 @@ def replay(
         if progress is not None:
             progress(0, total)
 
-        def post(events: list[dict[str, Any]]) -> None:
-            body = json.dumps(events, separators=(",", ":")).encode()
+        def post(events: list[bytes]) -> None:
+            body = b"[" + b",".join(events) + b"]"
             r = _request(
                 client,
                 "POST",
@@ -365,6 +375,13 @@ def replay(
                 lock=lock,
                 contact=contact,
             )
+            if r.status_code == 413 and len(events) > 1:
+                # over a limit the service was configured with (body bytes or events per
+                # request): the same events in two requests, in order, nothing stored yet
+                half = len(events) // 2
+                post(events[:half])
+                post(events[half:])
+                return
             if r.status_code != 200:
                 raise ReplayError(
                     f"POST /v1/bridges/{bid}/events:bulk: HTTP {r.status_code}: {_detail(r)}"
@@ -745,7 +762,12 @@ def replay_command(
         ),
     ] = False,
     concurrency: Annotated[int, typer.Option(min=1, help="Requests in flight.")] = 2,
-    batch: Annotated[int, typer.Option(min=1, help="Events per bulk request.")] = 50,
+    batch: Annotated[
+        int,
+        typer.Option(
+            min=1, help="Most events per bulk request (also at most 128 MiB; a 413 splits it)."
+        ),
+    ] = 50,
     retry_for: Annotated[
         float, typer.Option(min=0.0, help="Keep retrying network errors/5xx this long. [s]")
     ] = 300.0,

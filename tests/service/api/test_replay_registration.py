@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -86,7 +87,18 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
         lines = [fh.readline() for _ in range(N_EVENTS)]
     with gzip.open(data / "events.jsonl.gz", "wt") as out:
         out.writelines(lines)
-    db = f"sqlite:///{root / 'scourwatch.db'}"
+    with _served(root / "scourwatch.db", {}) as (url, admin, ingest):
+        manifest = json.loads((data / "manifest.json").read_text())
+        assert "bridge_start_m" not in manifest["bridge"]
+        assert manifest["baseline_events"] == BASELINE_EVENTS
+        yield Live(url=url, admin=admin, ingest=ingest, data=data, manifest=manifest)
+
+
+@contextmanager
+def _served(path: Path, settings: dict[str, str]) -> Iterator[tuple[str, str, str]]:
+    """``scourwatch serve`` on a new SQLite database at ``path`` with these SCOURWATCH_
+    settings (and no others): its URL, an admin and an ingest token."""
+    db = f"sqlite:///{path}"
     assert _run("db", "upgrade", "--db", db).returncode == 0
     admin = _run("token", "create", "--role", "admin", "--db", db).stdout.strip()
     ingest = _run("token", "create", "--role", "ingest", "--db", db).stdout.strip()
@@ -98,7 +110,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
         [EXE, "serve", "--db", db, "--port", str(port)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
-        env=env,
+        env={**env, **settings},
         start_new_session=True,
     )
     url = f"http://127.0.0.1:{port}"
@@ -109,10 +121,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
                     break
             except httpx.TransportError:
                 time.sleep(0.1)
-        manifest = json.loads((data / "manifest.json").read_text())
-        assert "bridge_start_m" not in manifest["bridge"]
-        assert manifest["baseline_events"] == BASELINE_EVENTS
-        yield Live(url=url, admin=admin, ingest=ingest, data=data, manifest=manifest)
+        yield url, admin, ingest
     finally:
         os.killpg(proc.pid, signal.SIGINT)
         proc.wait(timeout=30)
@@ -214,3 +223,45 @@ def test_a_refused_dataset_touches_nothing(live: Live, tmp_path: Path) -> None:
     line = _one_line(r.stderr)
     assert "events.jsonl.gz, line 3, field 'event_id'" in line
     assert live.get("untouched").status_code == 404
+
+
+def _event_bytes(data: Path) -> list[int]:
+    with gzip.open(data / "events.jsonl.gz", "rt") as fh:
+        return [len(json.dumps(json.loads(line), separators=(",", ":"))) for line in fh]
+
+
+def test_replay_keeps_each_request_under_the_bulk_byte_limit(
+    live: Live, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Requests were cut by event count only, so 50 events of 3 MB made a 156 MB request, a
+    413 while the next request was stored: the bridge then waited for sequences that were
+    declared lost. A request now holds at most BULK_BYTES (here: the largest event's)."""
+    from service import cli_server
+
+    sizes = _event_bytes(live.data)
+    assert 2 * min(sizes) + 1 > max(sizes)  # no two events fit in one event's bytes
+    monkeypatch.setattr(cli_server, "BULK_BYTES", 2 + max(sizes))
+    stats = cli_server.replay(live.data, url=live.url, token=live.admin, bridge_id="bytes")
+    assert (stats.stored, stats.rejected, stats.requests) == (N_EVENTS, [], N_EVENTS)
+    assert live.get("bytes").json()["events_stored"] == N_EVENTS
+
+
+def test_a_request_over_the_services_own_limits_is_split(tmp_path: Path, live: Live) -> None:
+    """A service configured with smaller bulk limits (2 events, 2.5 events' bytes) answers a
+    request of 50 events 413: the replay posts the same events in smaller requests, in order,
+    and every one is stored (it had stopped with exit 2, later requests already stored)."""
+    sizes = _event_bytes(live.data)
+    settings = {
+        "SCOURWATCH_MAX_BULK_EVENTS": "2",
+        "SCOURWATCH_MAX_BULK_BYTES": str(int(2.5 * max(sizes))),
+    }
+    with _served(tmp_path / "tight.db", settings) as (url, admin, _):
+        r = _run("replay", str(live.data), "--url", url, "--token", admin, "--json")
+        assert r.returncode == 0, r.stderr
+        doc = json.loads(r.stdout)
+        assert (doc["stored"], doc["rejected"]) == (N_EVENTS, 0), doc
+        status = httpx.get(
+            f"{url}/v1/bridges/{live.manifest['bridge']['id']}",
+            headers={"Authorization": f"Bearer {admin}"},
+        ).json()
+        assert status["events_stored"] == N_EVENTS and status["lost_sequences"] == []
