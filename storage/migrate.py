@@ -45,25 +45,26 @@ def known_revisions() -> list[str]:
     return [str(r.revision) for r in reversed(list(script.walk_revisions()))]
 
 
+def _step(revision: str) -> tuple[str, int]:
+    """``revision`` as an anchor (``head``, ``base``, an id or prefix; empty: the database's
+    revision) and a step along the line: ``head-1`` is ``("head", -1)``, ``+2`` ``("", 2)``."""
+    step = re.fullmatch(r"(.*?)([+-])(\d+)", revision)
+    if step is None:
+        return revision, 0
+    anchor, sign, count = step.groups()
+    return anchor, int(count) * (1 if sign == "+" else -1)
+
+
 def is_known_revision(revision: str) -> bool:
     """Whether ``revision`` names a revision of these migrations (``head``, ``base``, an id or
     a unique prefix of one, or a relative step such as ``+1`` or ``head-1``), checked without
-    any database."""
-    if revision in ("head", "heads", "base"):
+    any database (whether a step stays within the line is :func:`absolute_revision`'s)."""
+    anchor, _ = _step(revision)
+    if anchor in ("", "head", "heads", "base"):
         return True
     script = ScriptDirectory.from_config(alembic_config("sqlite://"))
-    relative = revision.lstrip("+-")
-    if relative.isdigit() and revision[:1] in "+-":
-        return True
-    for sep in ("+", "-"):
-        anchor, found, step = revision.rpartition(sep)
-        if found and anchor and step.isdigit():
-            revision = anchor
-            break
-    if revision in ("head", "heads", "base"):
-        return True
     try:
-        return bool(script.get_revisions(revision))
+        return bool(script.get_revisions(anchor))
     except (RevisionError, CommandError):  # unknown, or a prefix of several
         return False
 
@@ -94,15 +95,12 @@ def absolute_revision(revision: str, current: str | None) -> str:
             )
         return matches[0]
 
-    step = re.fullmatch(r"(.*?)([+-])(\d+)", revision)
-    if step is None:
-        return "base" if index(revision) == -1 else known[index(revision)]
-    anchor, sign, count = step.groups()
+    anchor, delta = _step(revision)
     if anchor:
         start = index(anchor)
     else:
         start = -1 if current is None else index(current)
-    target = start + int(count) * (1 if sign == "+" else -1)
+    target = start + delta
     if not -1 <= target < len(known):
         where = f"the database is at {current or 'base'}; " if not anchor else ""
         raise ValueError(
