@@ -57,7 +57,8 @@ def event_input(event: dict[str, Any]) -> EventInput:
     stores them (float32, widened to float64), so that the offline result is the service's.
 
     A sample beyond the float32 range becomes infinite, which the engine refuses (the dataset
-    reader refuses it first, naming the sample); no overflow warning is raised here."""
+    reader refuses any beyond ``MAX_ABS_ACCEL_M_S2`` first, naming the sample); no overflow
+    warning is raised here."""
     with np.errstate(over="ignore"):
         accel = np.asarray(event["accel_m_s2"], dtype=np.float32)
     return EventInput(

@@ -16,9 +16,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
-import numpy as np
-
 from service.config import Settings
+from service.detection.pipeline import MAX_ABS_ACCEL_M_S2
 from service.schemas import geometry_problems, recorded_at_datetime
 
 FORMAT = "scour-events/1"
@@ -40,8 +39,6 @@ MAX_SPEED_M_S = float(_DEFAULTS["max_speed_m_s"].default)
 MAX_SAMPLE_RATE_HZ = float(_DEFAULTS["max_sample_rate_hz"].default)
 #: most samples in one event's accel_m_s2
 MAX_SAMPLES = int(_DEFAULTS["max_samples"].default)
-#: largest sample magnitude: the service stores float32, and analyze reads at that precision
-FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 class DatasetError(ValueError):
@@ -223,6 +220,15 @@ def _open_events(d: Path) -> tuple[IO[str], str]:
     )
 
 
+def accel_limit_message(sample_m_s2: float) -> str:
+    """The refusal of a sample beyond :data:`MAX_ABS_ACCEL_M_S2` [m/s²] (ingest and the
+    dataset check, in the same words)."""
+    return (
+        f"sample of {sample_m_s2:g} m/s² beyond ±{MAX_ABS_ACCEL_M_S2:g} m/s² (about 10,000 g): "
+        "a sensor fault, which the engine refuses"
+    )
+
+
 def limit_problems(
     *,
     sample_rate_hz: float,
@@ -333,14 +339,10 @@ def check_event(
             line=line,
             field=f"accel_m_s2[{i}]",
         )
-    if max(map(abs, acc)) > FLOAT32_MAX:
-        i = next(i for i, a in enumerate(acc) if abs(a) > FLOAT32_MAX)
+    if max(map(abs, acc)) > MAX_ABS_ACCEL_M_S2:
+        i = next(i for i, a in enumerate(acc) if abs(a) > MAX_ABS_ACCEL_M_S2)
         raise DatasetError(
-            f"sample out of the float32 range ({acc[i]:g} m/s²; the service stores samples as "
-            f"float32, at most {FLOAT32_MAX:.6g} in magnitude)",
-            file=file,
-            line=line,
-            field=f"accel_m_s2[{i}]",
+            accel_limit_message(acc[i]), file=file, line=line, field=f"accel_m_s2[{i}]"
         )
     return event
 

@@ -20,9 +20,10 @@ from pydantic import ValidationError
 from sqlalchemy.exc import IntegrityError
 
 from service.config import Settings
-from service.dataset import FLOAT32_MAX, limit_problems
+from service.dataset import accel_limit_message, limit_problems
 from service.detection.bridge_ends import MIN_OUTSIDE_M
 from service.detection.pipeline import (
+    MAX_ABS_ACCEL_M_S2,
     MAX_RECORD_POINTS,
     BridgeGeometry,
     EngineConfig,
@@ -477,13 +478,11 @@ def prepare(
             errors.append({"field": "accel_m_s2", "message": long})
     accel = np.asarray(event.accel_m_s2, dtype=np.float64)
     if not errors:
-        big = np.flatnonzero(np.abs(accel) > FLOAT32_MAX)
+        big = np.flatnonzero(np.abs(accel) > MAX_ABS_ACCEL_M_S2)
         if big.size:
+            i = int(big[0])
             errors.append(
-                {
-                    "field": f"accel_m_s2[{int(big[0])}]",
-                    "message": "sample out of the float32 range",
-                }
+                {"field": f"accel_m_s2[{i}]", "message": accel_limit_message(float(accel[i]))}
             )
     if errors:
         fields = ", ".join(e["field"] for e in errors)

@@ -265,6 +265,11 @@ MAX_CALIBRATION_DRAWS = 250_000
 #: 0.25 m; a 12 s record at 30 m/s covers 360 m, 182 × less). A longer record is refused: one
 #: event of the service's 4 M samples at 150 m/s had asked for some 30 GB.
 MAX_RECORD_POINTS = 2**18
+#: largest sample magnitude of a record [m/s²] (about 10,000 g, beyond the range of any bogie
+#: or axle-box accelerometer: such a sample is a sensor fault). Larger ones had been taken in
+#: up to the float32 range, where the CWT overflows: every later S.I. was NaN, which never
+#: exceeds a limit, so the charts went silent.
+MAX_ABS_ACCEL_M_S2 = 1e5
 #: highest target_arl_trains (the defaults' 10⁴ × 10⁵: a train a minute for 1,900 years)
 MAX_TARGET_ARL_TRAINS = 1e9
 #: highest working_rate_factor (the defaults' 2.5 × 400: at 100 the usual records are not
@@ -814,6 +819,13 @@ class Engine:
             )
         if not np.all(np.isfinite(x)):
             raise DetectionInputError("accel_m_s2 contains non-finite samples", field="accel_m_s2")
+        peak = int(np.argmax(np.abs(x)))
+        if abs(float(x[peak])) > MAX_ABS_ACCEL_M_S2:
+            raise DetectionInputError(
+                f"accel_m_s2[{peak}] is {float(x[peak]):g} m/s²: beyond ±{MAX_ABS_ACCEL_M_S2:g} "
+                "m/s² (about 10,000 g) a sample is a sensor fault",
+                field="accel_m_s2",
+            )
         covered = baseline_coverage_m(
             n_samples=x.size, sample_rate_hz=fs, speed_m_s=v, config=self.config
         )

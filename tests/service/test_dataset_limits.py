@@ -148,12 +148,17 @@ def test_the_limits_are_the_service_defaults() -> None:
         (
             {"accel_m_s2": [0.0, 0.1, 1e39, -1e39]},
             "accel_m_s2[2]",
-            "sample out of the float32 range",
+            "sample of 1e+39 m/s² beyond ±100000 m/s² (about 10,000 g)",
         ),
         (
             {"accel_m_s2": [0.0, -3.5e38]},
             "accel_m_s2[1]",
-            "sample out of the float32 range",
+            "sample of -3.5e+38 m/s² beyond ±100000 m/s²",
+        ),
+        (
+            {"accel_m_s2": [0.0, 100_000.5]},
+            "accel_m_s2[1]",
+            "sample of 100000 m/s² beyond ±100000 m/s²",
         ),
     ],
 )
@@ -175,7 +180,7 @@ def test_an_event_beyond_the_service_limits_is_refused(
         {"speed_m_s": 1.0},
         {"speed_m_s": 150.0},
         {"sample_rate_hz": 100_000.0},
-        {"accel_m_s2": [3.4e38, -3.4e38, 0.0]},
+        {"accel_m_s2": [1e5, -1e5, 0.0]},
     ],
 )
 def test_the_limits_themselves_are_accepted(change: dict[str, Any]) -> None:

@@ -66,6 +66,12 @@ CASES: list[tuple[str, Callable[[dict[str, Any]], bytes], int, str | None]] = [
         422,
         "accel_m_s2[0]",
     ),
+    (
+        "a sensor fault within the float32 range",
+        _raw(lambda s: s.replace('"accel_m_s2": [', '"accel_m_s2": [1e30, ', 1)),
+        422,
+        "accel_m_s2[0]",
+    ),
     ("empty record", _with(accel_m_s2=[]), 422, "accel_m_s2"),
     ("too short for the bridge", _with(accel_m_s2=[0.0] * 500), 422, "accel_m_s2"),
     ("samples not a list", _with(accel_m_s2="1,2,3"), 422, "accel_m_s2"),

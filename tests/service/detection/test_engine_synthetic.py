@@ -340,3 +340,42 @@ def test_the_baseline_sums_hold_only_what_every_record_covers(
         for e in events
     )
     np.testing.assert_allclose(eng._fine_sum, direct, rtol=1e-12, atol=0)
+
+
+def test_a_sample_beyond_the_acceleration_limit_is_refused(
+    make_event: Callable[..., EventInput],
+) -> None:
+    """A sample of 1e37 m/s², within float32, had been taken in: the CWT overflowed and every
+    later S.I. was NaN, which never exceeds a limit (the charts went silent). Beyond
+    MAX_ABS_ACCEL_M_S2 a record is refused, naming the sample, with nothing changed; at the
+    limit it is taken, and the moving S.I. bears no trace of it once it has left every batch."""
+    from service.detection.pipeline import MAX_ABS_ACCEL_M_S2
+
+    assert MAX_ABS_ACCEL_M_S2 == 1e5
+    events = _events(make_event, 60)
+    base = Engine(GEOMETRY, SMALL)
+    for e in events[:30]:
+        base.process(e)
+    snap = base.snapshot()
+    lo, hi = base.speed_range_m_s or (0.0, 0.0)
+    later = [e for e in events[30:] if lo <= e.speed_m_s <= hi][:20]
+    loud = later[2].accel_m_s2.copy()
+    loud[7] = 1e37
+    eng = Engine.restore(snap)
+    for e in later[:2]:
+        eng.process(dataclasses.replace(e, sequence=eng.next_sequence))
+    with pytest.raises(DetectionInputError, match=r"accel_m_s2\[7\] is 1e\+37 m/s²") as err:
+        eng.process(dataclasses.replace(later[2], sequence=eng.next_sequence, accel_m_s2=loud))
+    assert err.value.field == "accel_m_s2" and eng.next_sequence == 33
+
+    def final_si(x_loud: np.ndarray) -> list[float]:
+        e2 = Engine.restore(snap)
+        for i, e in enumerate(later):
+            x = x_loud if i == 2 else e.accel_m_s2
+            r = e2.process(dataclasses.replace(e, sequence=31 + i, accel_m_s2=x))
+        return [p.si for p in r.points if p.chart == "moving"]  # EWMA remembers on purpose
+
+    x = later[2].accel_m_s2
+    quiet = final_si(x)
+    assert quiet and np.all(np.isfinite(quiet))
+    assert final_si(x * (MAX_ABS_ACCEL_M_S2 / np.max(np.abs(x)))) == quiet
