@@ -270,6 +270,9 @@ MAX_RECORD_POINTS = 2**18
 #: up to the float32 range, where the CWT overflows: every later S.I. was NaN, which never
 #: exceeds a limit, so the charts went silent.
 MAX_ABS_ACCEL_M_S2 = 1e5
+#: smallest ewma_lambda: the Markov-chain ARL of the EWMA limit (control_chart.ewma_limit)
+#: becomes singular near 1e-3 (0.2 by default; 0.05-0.3 is the usual range)
+MIN_EWMA_LAMBDA = 0.01
 #: highest target_arl_trains (the defaults' 10⁴ × 10⁵: a train a minute for 1,900 years)
 MAX_TARGET_ARL_TRAINS = 1e9
 #: highest working_rate_factor (the defaults' 2.5 × 400: at 100 the usual records are not
@@ -345,11 +348,13 @@ def validate_config(config: EngineConfig) -> None:
             f"f_max_hz must be at most {MAX_F_MAX_HZ:g} Hz, got {config.f_max_hz:g}",
             field="f_max_hz",
         )
-    n_frequencies = n_frequencies_of(config)
+    # a subnormal step makes the count infinite (floor raised OverflowError): say so as well
+    span = (config.f_max_hz - config.f_min_hz) / config.f_step_hz
+    n_frequencies = n_frequencies_of(config) if span <= MAX_FREQUENCIES else MAX_FREQUENCIES + 1
     if n_frequencies > MAX_FREQUENCIES:
         raise DetectionInputError(
             f"f_step_hz {config.f_step_hz:g} Hz from {config.f_min_hz:g} to "
-            f"{config.f_max_hz:g} Hz gives {n_frequencies} CWT frequencies; at most "
+            f"{config.f_max_hz:g} Hz gives {n_frequencies_text(span)} CWT frequencies; at most "
             f"{MAX_FREQUENCIES} (a coarser step or a narrower band)",
             field="f_step_hz",
         )
@@ -375,9 +380,10 @@ def validate_config(config: EngineConfig) -> None:
     _integer(config.calibration_events, "calibration_events", low=0)
     _integer(config.seed, "seed", low=0)
     _integer(config.speed_degree, "speed_degree", low=0, high=MAX_SPEED_DEGREE)
-    if not (_is_real(config.ewma_lambda) and 0 < config.ewma_lambda <= 1):
+    if not (_is_real(config.ewma_lambda) and MIN_EWMA_LAMBDA <= config.ewma_lambda <= 1):
         raise DetectionInputError(
-            f"ewma_lambda must be a number in (0, 1], got {config.ewma_lambda!r}",
+            f"ewma_lambda must be a number in [{MIN_EWMA_LAMBDA:g}, 1], got "
+            f"{config.ewma_lambda!r} (below it the chart's limit cannot be calibrated)",
             field="ewma_lambda",
         )
     _integer(config.calibration_stream_events, "calibration_stream_events", low=1)
@@ -429,6 +435,12 @@ def validate_config(config: EngineConfig) -> None:
                 f"lower speed_degree, or the paper indicator)",
                 field="baseline_events",
             )
+
+
+def n_frequencies_text(span: float) -> str:
+    """The frequency count of ``(f_max - f_min) / f_step`` = ``span`` as words: the number, or
+    "more than 1e308" where a float cannot count it."""
+    return str(math.floor(span + 1e-9) + 1) if math.isfinite(span) else "more than 1e308"
 
 
 def n_frequencies_of(config: EngineConfig) -> int:

@@ -424,6 +424,9 @@ BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
         {"baseline_events": 3, "indicator": "paper", "f_step_hz": 1e-9},  # 1.45e10 frequencies
         "f_step_hz",
     ),
+    ({"f_step_hz": 1e-320}, "f_step_hz"),  # subnormal: a 500 (OverflowError) before
+    # an EWMA the engine cannot calibrate: a 201, then processing halted at the baseline
+    ({"engine_options": {"ewma_lambda": 1e-3}}, "engine_options.ewma_lambda"),
     ({"f_max_hz": 1e6}, "f_max_hz"),  # needs 4.2 MHz sampling
     ({"f_min_hz": 1e-300}, "f_min_hz"),
     ({"target_arl_trains": 1e308}, "target_arl_trains"),

@@ -51,6 +51,9 @@ BAD: list[tuple[str, Any]] = [
     ("working_rate_factor", float("nan")),
     ("ewma_lambda", True),
     ("ewma_lambda", 0.0),
+    ("ewma_lambda", 1e-3),  # accepted before: the EWMA limit's calibration was singular
+    ("ewma_lambda", 1e-9),
+    ("f_step_hz", 1e-320),  # subnormal: the frequency count overflowed (OverflowError)
     ("ewma_lambda", 1.5),
     ("ewma_lambda", "0.2"),
     ("baseline_events", 2),
