@@ -47,6 +47,7 @@ import dataclasses
 import datetime as dt
 import hashlib
 import json
+import logging
 import threading
 import uuid
 from bisect import bisect_right
@@ -58,7 +59,7 @@ import numpy as np
 from numpy.typing import NDArray
 from sqlalchemy.orm import Session
 
-from service.detection.errors import BaselineError, DetectionInputError
+from service.detection.errors import BaselineError, DetectionInputError, DetectionStateError
 from service.detection.pipeline import (
     AlarmChange,
     BridgeGeometry,
@@ -75,6 +76,8 @@ from service.process_identity import lease_owner, owner_is_gone
 from storage import repository
 from storage.db import Database
 from storage.models import Alarm, Baseline, Bridge, Event
+
+_log = logging.getLogger("scourwatch.processing")
 
 
 def samples_from_bytes(data: bytes) -> NDArray[np.float64]:
@@ -411,7 +414,18 @@ class Processor:
                 engine_version=Engine.ENGINE_VERSION,
             )
         with _engine_step(processed_through + 1, building=True):
-            restored = Engine.restore(cp.data) if cp is not None else None
+            try:
+                restored = Engine.restore(cp.data) if cp is not None else None
+            except DetectionStateError as exc:
+                # a checkpoint is a cache of the stored events: a damaged one is rebuilt
+                _log.warning(
+                    "bridge %s: checkpoint at sequence %s unusable (%s); rebuilding the engine "
+                    "from the stored events",
+                    bridge.id,
+                    cp.sequence if cp is not None else None,
+                    exc,
+                )
+                restored = cp = None
             if restored is not None and not _same_inputs(restored, geometry, config):
                 restored = cp = None
             engine = restored if restored is not None else Engine(geometry, config)

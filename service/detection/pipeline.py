@@ -1197,10 +1197,20 @@ class Engine:
             meta = json.loads(bytes(z["meta"]).decode("utf-8"))
         except Exception as exc:
             raise DetectionStateError(f"not an engine snapshot: {exc}") from exc
-        if meta.get("engine_version") != cls.ENGINE_VERSION:
+        if not isinstance(meta, dict) or meta.get("engine_version") != cls.ENGINE_VERSION:
+            version = meta.get("engine_version") if isinstance(meta, dict) else None
+            raise DetectionStateError(f"snapshot from {version!r}, this is {cls.ENGINE_VERSION!r}")
+        try:
+            return cls._restore(z, meta)
+        except DetectionStateError:
+            raise
+        except Exception as exc:  # a damaged archive: a bad CRC, a missing key, a wrong type
             raise DetectionStateError(
-                f"snapshot from {meta.get('engine_version')!r}, this is {cls.ENGINE_VERSION!r}"
-            )
+                f"damaged engine snapshot: {type(exc).__name__}: {exc}"
+            ) from exc
+
+    @classmethod
+    def _restore(cls, z: Any, meta: dict[str, Any]) -> Engine:
         g = meta["geometry"]
         geometry = BridgeGeometry(
             spans_m=tuple(g["spans_m"]),

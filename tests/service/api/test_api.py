@@ -251,3 +251,47 @@ async def test_metrics_and_openapi(api: Api) -> None:
     assert "/v1/bridges/{bridge_id}/events:bulk" in schema["paths"]
     body = schema["paths"]["/v1/bridges/{bridge_id}/events"]["post"]["requestBody"]
     assert "accel_m_s2" in json.dumps(body)
+
+
+async def test_a_damaged_checkpoint_is_rebuilt_from_the_stored_events(
+    api_factory: Callable[..., Any],
+) -> None:
+    """A checkpoint is a cache of the stored events: one whose bytes are damaged (a flipped
+    byte fails the archive's CRC) had raised out of Engine.restore and halted the bridge; the
+    next processor now rebuilds the engine from the events and gets the results of a run that
+    never stopped."""
+    first: Api = await api_factory(checkpoint_every_events=7)
+    await first.client.put("/v1/bridges/b1", json=BRIDGE, headers=first.auth())
+    events = [make_event(i, scour=0.3 if i > 18 else 0.0) for i in range(1, 26)]
+    await _post_all(first, events[:16])
+    await anyio.to_thread.run_sync(first.process)
+    query = text(
+        "SELECT sequence, batch_size, indicator, chart, si, location_m FROM "
+        "indicator_points ORDER BY sequence, batch_size, indicator, chart"
+    )
+    with first.db.write() as session:
+        rows = session.execute(text("SELECT sequence, data FROM checkpoints")).all()
+        assert rows, "the first pass made checkpoints"
+        for sequence, data in rows:
+            damaged = bytearray(data)
+            damaged[len(damaged) // 2] ^= 0xFF
+            session.execute(
+                text("UPDATE checkpoints SET data = :d WHERE sequence = :q"),
+                {"d": bytes(damaged), "q": sequence},
+            )
+    second: Api = await api_factory(with_tokens=False, checkpoint_every_events=7)
+    await second.client.post("/v1/bridges/b1/events:bulk", json=events[16:], headers=first.auth())
+    await anyio.to_thread.run_sync(second.process)
+    status = (await second.client.get("/v1/bridges/b1", headers=first.auth())).json()
+    assert status["processed_through_sequence"] == 25 and status["last_error"] is None, status
+    with second.db.read() as session:
+        got = [tuple(r) for r in session.execute(query).all()]
+    reference: Api = await api_factory(with_tokens=False)
+    with reference.db.write() as session:
+        for table in ("indicator_points", "alarm_changes", "alarms", "checkpoints", "baselines"):
+            session.execute(text(f"DELETE FROM {table}"))
+        session.execute(text("UPDATE bridge_processing SET processed_through_sequence = 0"))
+    reference.app.state.processor._cache.clear()
+    await anyio.to_thread.run_sync(reference.process)
+    with reference.db.read() as session:
+        assert got and got == [tuple(r) for r in session.execute(query).all()]

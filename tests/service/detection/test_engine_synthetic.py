@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -379,3 +380,43 @@ def test_a_sample_beyond_the_acceleration_limit_is_refused(
     quiet = final_si(x)
     assert quiet and np.all(np.isfinite(quiet))
     assert final_si(x * (MAX_ABS_ACCEL_M_S2 / np.max(np.abs(x)))) == quiet
+
+
+def test_a_damaged_snapshot_is_a_state_error(make_event: Callable[..., EventInput]) -> None:
+    """Only a snapshot that was no archive at all was a DetectionStateError: a flipped byte
+    (BadZipFile), a missing key (KeyError) or an unknown setting (TypeError) escaped as
+    themselves."""
+    import io
+    import json
+    import zipfile
+
+    eng = Engine(GEOMETRY, SMALL)
+    for e in _events(make_event, 5):
+        eng.process(e)
+    good = eng.snapshot()
+    Engine.restore(good)  # intact: restores
+
+    def rewritten(change: Callable[[dict[str, Any]], None]) -> bytes:
+        out = io.BytesIO()
+        with zipfile.ZipFile(io.BytesIO(good)) as src, zipfile.ZipFile(out, "w") as dst:
+            for item in src.infolist():
+                data = src.read(item)
+                if item.filename == "meta.npy":
+                    arr = np.load(io.BytesIO(data), allow_pickle=False)
+                    meta = json.loads(bytes(arr).decode("utf-8"))
+                    change(meta)
+                    buf = io.BytesIO()
+                    np.save(buf, np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8))
+                    data = buf.getvalue()
+                dst.writestr(item, data)
+        return out.getvalue()
+
+    flipped = bytearray(good)
+    flipped[len(flipped) // 2] ^= 0xFF
+    for damaged in (
+        bytes(flipped),
+        rewritten(lambda m: m.pop("geometry")),
+        rewritten(lambda m: m["config"].update(no_such_setting=1)),
+    ):
+        with pytest.raises(DetectionStateError):
+            Engine.restore(damaged)
