@@ -12,6 +12,8 @@ from typing import Annotated, Literal
 from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.detection.limits import MAX_SAMPLE_RATE_HZ
+
 ENV_PREFIX = "SCOURWATCH_"
 #: a positive, finite number of the setting's unit (``inf`` or ``nan`` is no limit or duration)
 _Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -57,7 +59,8 @@ class Settings(BaseSettings):
     )
     max_sample_rate_hz: _Positive = Field(
         default=100_000.0,
-        description="Highest accepted sampling rate. [Hz]",
+        le=MAX_SAMPLE_RATE_HZ,
+        description="Highest accepted sampling rate (at most the engine's 1 MHz). [Hz]",
     )
     gap_timeout_s: _Positive = Field(
         default=300.0,

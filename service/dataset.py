@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from service.config import Settings
-from service.detection.pipeline import MAX_ABS_ACCEL_M_S2
+from service.detection.limits import MAX_ABS_ACCEL_M_S2
 from service.schemas import geometry_problems, recorded_at_datetime
 
 FORMAT = "scour-events/1"

@@ -55,6 +55,7 @@ from service.detection.indicator import (
     profile_from_scores,
     speed_features,
 )
+from service.detection.limits import MAX_ABS_ACCEL_M_S2, MAX_SAMPLE_RATE_HZ
 from service.detection.positioning import position_grid_m, record_length_m
 from service.detection.track_line import TrackLineEnds, estimate_bridge_ends_track_line
 from service.detection.wavelet import (
@@ -265,11 +266,6 @@ MAX_CALIBRATION_DRAWS = 250_000
 #: 0.25 m; a 12 s record at 30 m/s covers 360 m, 182 × less). A longer record is refused: one
 #: event of the service's 4 M samples at 150 m/s had asked for some 30 GB.
 MAX_RECORD_POINTS = 2**18
-#: largest sample magnitude of a record [m/s²] (about 10,000 g, beyond the range of any bogie
-#: or axle-box accelerometer: such a sample is a sensor fault). Larger ones had been taken in
-#: up to the float32 range, where the CWT overflows: every later S.I. was NaN, which never
-#: exceeds a limit, so the charts went silent.
-MAX_ABS_ACCEL_M_S2 = 1e5
 #: smallest ewma_lambda: the Markov-chain ARL of the EWMA limit (control_chart.ewma_limit)
 #: becomes singular near 1e-3 (0.2 by default; 0.05-0.3 is the usual range)
 MIN_EWMA_LAMBDA = 0.01
@@ -820,6 +816,11 @@ class Engine:
         if not (isinstance(fs, int | float) and math.isfinite(fs) and fs > 0):
             raise DetectionInputError(
                 "sample_rate_hz must be a positive number", field="sample_rate_hz"
+            )
+        if fs > MAX_SAMPLE_RATE_HZ:
+            raise DetectionInputError(
+                f"sample_rate_hz {fs:g} Hz is above the engine's {MAX_SAMPLE_RATE_HZ:g} Hz",
+                field="sample_rate_hz",
             )
         v = event.speed_m_s
         if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):

@@ -420,3 +420,23 @@ def test_a_damaged_snapshot_is_a_state_error(make_event: Callable[..., EventInpu
     ):
         with pytest.raises(DetectionStateError):
             Engine.restore(damaged)
+
+
+@pytest.mark.parametrize("sample_rate_hz", [1.0000001e6, 1e15, 1e300])
+def test_a_sample_rate_beyond_the_engines_is_refused(sample_rate_hz: float) -> None:
+    """1e15 Hz over 16 samples covers no track, so nothing else refused it, and the
+    decimation asked for 7 PiB (MemoryError); 1e300 Hz raised ValueError."""
+    eng = Engine(GEOMETRY, SMALL)
+    with pytest.raises(DetectionInputError, match="above the engine's 1e\\+06 Hz") as err:
+        eng.process(EventInput(1, sample_rate_hz, 29.0, np.zeros(16)))
+    assert err.value.field == "sample_rate_hz" and eng.next_sequence == 1
+
+
+def test_the_service_cannot_be_set_to_accept_rates_the_engine_refuses() -> None:
+    from pydantic import ValidationError
+
+    from service.config import Settings
+
+    assert Settings(max_sample_rate_hz=1e6).max_sample_rate_hz == 1e6
+    with pytest.raises(ValidationError, match="max_sample_rate_hz"):
+        Settings(max_sample_rate_hz=2e6)
