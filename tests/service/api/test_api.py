@@ -207,6 +207,30 @@ async def test_alarm_lifecycle_feed_and_stream(api: Api) -> None:
     assert (await api.client.post("/v1/alarms/999999/ack", headers=api.auth())).status_code == 404
 
 
+_POINTS = text(
+    "SELECT sequence, batch_size, indicator, chart, si, location_m FROM "
+    "indicator_points ORDER BY sequence, batch_size, indicator, chart"
+)
+
+
+def _points(api: Api) -> list[tuple[Any, ...]]:
+    with api.db.read() as session:
+        return [tuple(r) for r in session.execute(_POINTS).all()]
+
+
+async def _points_processed_afresh(api_factory: Callable[..., Any]) -> list[tuple[Any, ...]]:
+    """Every result deleted and the stored events processed again from event 1, in a new
+    processor: the S.I. points of a run that never stopped."""
+    reference: Api = await api_factory(with_tokens=False)
+    with reference.db.write() as session:
+        for table in ("indicator_points", "alarm_changes", "alarms", "checkpoints", "baselines"):
+            session.execute(text(f"DELETE FROM {table}"))
+        session.execute(text("UPDATE bridge_processing SET processed_through_sequence = 0"))
+    reference.app.state.processor._cache.clear()
+    await anyio.to_thread.run_sync(reference.process)
+    return _points(reference)
+
+
 async def test_restart_rebuilds_engine_state_from_the_database(
     api_factory: Callable[..., Any],
 ) -> None:
@@ -219,28 +243,8 @@ async def test_restart_rebuilds_engine_state_from_the_database(
     second: Api = await api_factory(with_tokens=False, checkpoint_every_events=7)
     await second.client.post("/v1/bridges/b1/events:bulk", json=events[16:], headers=first.auth())
     await anyio.to_thread.run_sync(second.process)
-    with second.db.read() as session:
-        got = session.execute(
-            text(
-                "SELECT sequence, batch_size, indicator, chart, si, location_m FROM "
-                "indicator_points ORDER BY sequence, batch_size, indicator, chart"
-            )
-        ).all()
-    reference: Api = await api_factory(with_tokens=False)
-    with reference.db.write() as session:
-        for table in ("indicator_points", "alarm_changes", "alarms", "checkpoints", "baselines"):
-            session.execute(text(f"DELETE FROM {table}"))
-        session.execute(text("UPDATE bridge_processing SET processed_through_sequence = 0"))
-    reference.app.state.processor._cache.clear()
-    await anyio.to_thread.run_sync(reference.process)
-    with reference.db.read() as session:
-        again = session.execute(
-            text(
-                "SELECT sequence, batch_size, indicator, chart, si, location_m FROM "
-                "indicator_points ORDER BY sequence, batch_size, indicator, chart"
-            )
-        ).all()
-    assert len(got) > 0 and [tuple(r) for r in got] == [tuple(r) for r in again]
+    got = _points(second)
+    assert len(got) > 0 and got == await _points_processed_afresh(api_factory)
 
 
 async def test_metrics_and_openapi(api: Api) -> None:
@@ -265,10 +269,6 @@ async def test_a_damaged_checkpoint_is_rebuilt_from_the_stored_events(
     events = [make_event(i, scour=0.3 if i > 18 else 0.0) for i in range(1, 26)]
     await _post_all(first, events[:16])
     await anyio.to_thread.run_sync(first.process)
-    query = text(
-        "SELECT sequence, batch_size, indicator, chart, si, location_m FROM "
-        "indicator_points ORDER BY sequence, batch_size, indicator, chart"
-    )
     with first.db.write() as session:
         rows = session.execute(text("SELECT sequence, data FROM checkpoints")).all()
         assert rows, "the first pass made checkpoints"
@@ -284,14 +284,5 @@ async def test_a_damaged_checkpoint_is_rebuilt_from_the_stored_events(
     await anyio.to_thread.run_sync(second.process)
     status = (await second.client.get("/v1/bridges/b1", headers=first.auth())).json()
     assert status["processed_through_sequence"] == 25 and status["last_error"] is None, status
-    with second.db.read() as session:
-        got = [tuple(r) for r in session.execute(query).all()]
-    reference: Api = await api_factory(with_tokens=False)
-    with reference.db.write() as session:
-        for table in ("indicator_points", "alarm_changes", "alarms", "checkpoints", "baselines"):
-            session.execute(text(f"DELETE FROM {table}"))
-        session.execute(text("UPDATE bridge_processing SET processed_through_sequence = 0"))
-    reference.app.state.processor._cache.clear()
-    await anyio.to_thread.run_sync(reference.process)
-    with reference.db.read() as session:
-        assert got and got == [tuple(r) for r in session.execute(query).all()]
+    got = _points(second)
+    assert got and got == await _points_processed_afresh(api_factory)
