@@ -26,6 +26,7 @@ from service.errors import (
     UnsupportedMediaTypeError,
     error_response,
     install_handlers,
+    unexpected_error,
 )
 from service.metrics import Metrics
 from service.processing import ChunkReport, Processor
@@ -41,6 +42,18 @@ access_logger = logging.getLogger("scourwatch.access")
 _INGEST_PATH = re.compile(r"^/v1/bridges/[^/]+/events(:bulk)?$")
 #: an X-Request-ID a client may choose (else one is made up)
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
+#: the methods the request metrics name; any other is counted as ``other``
+_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+#: on every answer that does not set its own: no page of the service may be framed by another
+#: site (clickjacking the dashboard's buttons), no type sniffing, no Referer with the
+#: dashboard's URLs, and nothing kept in shared or browser caches (alarms, tokens' names)
+SECURITY_HEADERS = {
+    "X-Content-Type-Options": "nosniff",
+    "X-Frame-Options": "DENY",
+    "Content-Security-Policy": "frame-ancestors 'none'",
+    "Referrer-Policy": "no-referrer",
+    "Cache-Control": "no-store",
+}
 
 
 #: longest wait before a bridge whose processing passes keep failing is tried again [s]
@@ -297,6 +310,37 @@ class ContentEncodingMiddleware:
         await self.app(scope, receive, send)
 
 
+class HeadMiddleware:
+    """HEAD wherever GET is (RFC 9110 §9.3.2): the route runs as GET and its answer is sent
+    without the body (the headers, ``Content-Length`` included, are those of the GET). A
+    stream's HEAD ends with its headers."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("method") != "HEAD":
+            await self.app(scope, receive, send)
+            return
+        done = False
+
+        async def headers_only(message: Message) -> None:
+            nonlocal done
+            if message["type"] == "http.response.body":
+                if done:
+                    return
+                done = True
+                message = {"type": "http.response.body", "body": b"", "more_body": False}
+            await send(message)
+
+        async def receive_until_done() -> Message:
+            if done:  # a stream waiting for the client sees it gone once its headers were sent
+                return {"type": "http.disconnect"}
+            return await receive()
+
+        await self.app({**scope, "method": "GET"}, receive_until_done, headers_only)
+
+
 def _runs(lost: tuple[tuple[int, str], ...]) -> list[tuple[int, int, str]]:
     """``(sequence, reason)`` pairs (ascending) -> ``(first, last, reason)`` runs of
     consecutive sequences with the same reason."""
@@ -431,6 +475,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=__version__,
         summary="Drive-by scour monitoring of railway bridges: events in, S.I. and alarms out.",
         lifespan=lifespan,
+        # a 307 to the path without its slash was built from the Host header (any name a
+        # client sent): every path is answered as it is written
+        redirect_slashes=False,
     )
     app.state.settings = settings
     app.state.metrics = Metrics()
@@ -440,6 +487,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(alarms.router)
     app.include_router(health.router)
     mount_dashboard(app, settings)
+    app.add_middleware(HeadMiddleware)
     app.add_middleware(
         BodyLimitMiddleware,
         limit_bytes=settings.max_other_bytes,
@@ -454,14 +502,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         given = request.headers.get("x-request-id", "")
         request_id = given if _REQUEST_ID.fullmatch(given) else uuid.uuid4().hex
         request.state.request_id = request_id
-        response = await call_next(request)
+        try:
+            response = await call_next(request)
+        except Exception as exc:  # answered here, so that it is counted and carries the id
+            response = await unexpected_error(request, exc)
         duration_s = time.perf_counter() - start
         route = request.scope.get("route")
         template = getattr(route, "path", "unmatched")
         status = int(response.status_code)
         m: Metrics = request.app.state.metrics
-        m.requests.labels(request.method, template, str(status)).inc()
-        m.request_seconds.labels(request.method, template).observe(duration_s)
+        # a made-up method would be a new series each (anyone could grow /metrics at will)
+        method = request.method if request.method in _METHODS else "other"
+        m.requests.labels(method, template, str(status)).inc()
+        m.request_seconds.labels(method, template).observe(duration_s)
         path = str(request.url.path)
         if (
             request.method == "POST"
@@ -471,6 +524,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         ):
             m.request_rejected(route="bulk" if path.endswith(":bulk") else "event", status=status)
         response.headers["X-Request-ID"] = request_id
+        for name, value in SECURITY_HEADERS.items():
+            response.headers.setdefault(name, value)
         access_logger.info(
             "%s %s %d",
             request.method,

@@ -1,15 +1,21 @@
 """Bearer-token authentication with the roles ``ingest``, ``read`` and ``admin``.
 
 Tokens are stored as SHA-256 hashes (:mod:`storage.repository`). ``admin`` may do everything;
-``read`` may read; ``ingest`` may only post events. When no token exists at all the service is
-in *open loopback* mode: requests from 127.0.0.1/::1 act as admin, others get 401 (and
-``scourwatch serve`` refuses to bind a non-loopback address).
+``read`` may read; ``ingest`` may only post events. When no token was ever created (a revoked
+one counts: revoking every token locks the service, it never opens it) the service is in *open
+loopback* mode: requests from 127.0.0.1/::1 act as admin, others get 401 (and ``scourwatch
+serve`` refuses to bind a non-loopback address). A browser on the same machine is a loopback
+client too, so open mode also checks what a web page cannot forge: the ``Host`` must name the
+loopback (a DNS-rebinding page's requests carry its own host name), and a request other than
+GET/HEAD that a browser marks as coming from another origin (``Origin``, ``Sec-Fetch-Site``)
+is refused (a cross-site form posting to the service: CSRF).
 """
 
 from __future__ import annotations
 
 import secrets
 from dataclasses import dataclass
+from urllib.parse import urlsplit
 
 from fastapi import Request
 
@@ -35,6 +41,52 @@ def _authorization(request: Request) -> str:
     if request.method in ("GET", "HEAD") or request.headers.get(DASHBOARD_HEADER) == "1":
         return f"Bearer {cookie}"
     return ""
+
+
+def _host_name(host: str) -> str:
+    """The name in a ``Host`` header or an origin's authority, without the port."""
+    host = host.strip().lower()
+    if host.startswith("["):
+        return host[1 : host.find("]")] if "]" in host else host
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+def _open_mode_refusal(request: Request) -> tuple[str, str] | None:
+    """``(header, why)`` when a loopback request must not act as admin in open mode."""
+    host = request.headers.get("host", "")
+    if _host_name(host) not in LOOPBACK_HOSTS:
+        return "Host", (
+            f"Host {host[:80]!r} is not a loopback name: without tokens the service answers only "
+            "requests addressed to 127.0.0.1, [::1] or localhost"
+        )
+    if request.method in ("GET", "HEAD", "OPTIONS"):
+        return None
+    return cross_site_refusal(request)
+
+
+def cross_site_refusal(request: Request) -> tuple[str, str] | None:
+    """``(header, why)`` when a browser marks the request as sent by a page of another origin.
+
+    ``Sec-Fetch-Site`` (which the browser sets and a page cannot) decides when present: only
+    ``same-origin`` and ``none`` (typed or bookmarked) pass, which also holds behind a proxy
+    that rewrites ``Host``; without it, an ``Origin`` must match the request's own scheme and
+    ``Host``. A client that sends neither (curl, the CLI) is no web page and passes.
+    """
+    fetch_site = request.headers.get("sec-fetch-site", "")
+    if fetch_site:
+        if fetch_site in ("same-origin", "none"):
+            return None
+        return "Sec-Fetch-Site", f"a {fetch_site[:40]} request from a web page may not do this"
+    origin = request.headers.get("origin", "")
+    if origin:
+        host = request.headers.get("host", "").strip().lower()
+        parts = urlsplit(origin)
+        if (parts.scheme, parts.netloc.lower()) != (request.url.scheme, host):
+            return (
+                "Origin",
+                f"a request from a page of another origin ({origin[:80]!r}) may not do this",
+            )
+    return None
 
 
 def new_token() -> str:
@@ -68,10 +120,18 @@ class Authorizer:
         scheme, _, token = header.partition(" ")
         if not header:
             with db.read() as session:
-                if repository.count_tokens(session=session) == 0:
-                    host = request.client.host if request.client else ""
-                    if host in LOOPBACK_HOSTS:
-                        return Principal(name="loopback", role="admin")
+                open_mode = repository.count_tokens(session=session, include_revoked=True) == 0
+            client = request.client.host if request.client else ""
+            if open_mode and client in LOOPBACK_HOSTS:
+                refusal = _open_mode_refusal(request)
+                if refusal is not None:
+                    field, why = refusal
+                    raise ForbiddenError(
+                        f"open loopback mode (no token exists): {why}; or use a token "
+                        "(`scourwatch token create`)",
+                        errors=[{"field": field, "message": why}],
+                    )
+                return Principal(name="loopback", role="admin")
             raise UnauthorizedError("missing bearer token (Authorization: Bearer TOKEN)")
         if scheme.lower() != "bearer" or not token.strip():
             raise UnauthorizedError("the Authorization header must be 'Bearer TOKEN'")

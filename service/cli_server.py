@@ -667,9 +667,16 @@ def serve(
     database = open_database(url)
     try:
         with _database_errors(url, doing="counting the tokens"), database.read() as session:
-            n_tokens = repository.count_tokens(session=session)
+            n_tokens = repository.count_tokens(session=session, include_revoked=True)
+            n_live = repository.count_tokens(session=session)
     finally:
         database.dispose()
+    if n_tokens and not n_live:
+        typer.echo(
+            "scourwatch: warning: every token is revoked, so no request can authenticate "
+            "(the service stays closed); create one with `scourwatch token create --role admin`",
+            err=True,
+        )
     if n_tokens == 0 and host not in _LOOPBACK:
         _fail(
             f"no token is configured, so the service only listens on loopback (not {host}); "

@@ -228,6 +228,20 @@ def _log_failure(request: Request, what: str, error: str) -> None:
 _FASTAPI_BODY_PARSE_ERROR = "There was an error parsing the body"
 
 
+async def unexpected_error(request: Request, exc: Exception) -> JSONResponse:
+    """The bare 500 of an unexpected failure: its type is logged, no trace, no message that
+    might carry data or secrets. The request middleware (``service.app``) calls it too, so the
+    answer carries its X-Request-ID and is counted."""
+    _log_failure(request, f"unexpected {type(exc).__name__}", type(exc).__name__)
+    return problem(
+        status=500,
+        title="Internal Server Error",
+        detail="unexpected server error; it has been logged",
+        instance=request.url.path,
+        slug="internal",
+    )
+
+
 def install_handlers(app: FastAPI) -> None:
     """Map every error to problem details, in one place."""
 
@@ -282,22 +296,12 @@ def install_handlers(app: FastAPI) -> None:
             headers=dict(exc.headers or {}),
         )
 
-    @app.exception_handler(Exception)
-    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
-        # the type only: no trace, no message that might carry data or secrets
-        _log_failure(request, f"unexpected {type(exc).__name__}", type(exc).__name__)
-        return problem(
-            status=500,
-            title="Internal Server Error",
-            detail="unexpected server error; it has been logged",
-            instance=request.url.path,
-            slug="internal",
-        )
+    app.add_exception_handler(Exception, unexpected_error)
 
     @app.exception_handler(DBAPIError)
     async def _database_error(request: Request, exc: DBAPIError) -> JSONResponse:
         if not database_unavailable(exc):
-            return await _unexpected(request, exc)
+            return await unexpected_error(request, exc)
         name = type(exc.orig).__name__
         _log_failure(request, f"database unavailable ({name})", name)
         return problem(

@@ -75,14 +75,13 @@ def token_row(*, session: Session, token: str) -> ApiToken | None:
     return session.scalar(select(ApiToken).where(ApiToken.token_hash == hash_token(token)))
 
 
-def count_tokens(*, session: Session) -> int:
-    """How many live tokens exist."""
-    return int(
-        session.scalar(
-            select(func.count()).select_from(ApiToken).where(ApiToken.revoked_at.is_(None))
-        )
-        or 0
-    )
+def count_tokens(*, session: Session, include_revoked: bool = False) -> int:
+    """How many live tokens exist (with ``include_revoked``: how many were ever created, the
+    revoked ones too, which is what decides open loopback mode)."""
+    query = select(func.count()).select_from(ApiToken)
+    if not include_revoked:
+        query = query.where(ApiToken.revoked_at.is_(None))
+    return int(session.scalar(query) or 0)
 
 
 def list_tokens(*, session: Session) -> Sequence[ApiToken]:

@@ -16,7 +16,7 @@ from fastapi.responses import StreamingResponse
 from service.api.body import AuthFirstRoute, optional_json_body
 from service.api.queries import Digits
 from service.auth import Principal, require_admin, require_read
-from service.errors import ConflictError, InvalidContentError, NotFoundError
+from service.errors import ConflictError, InvalidContentError, NotFoundError, ServiceError
 from service.processing import alarm_document
 from service.schemas import (
     BRIDGE_ID_PATTERN,
@@ -71,6 +71,9 @@ class FeedNotifier:
 
 #: how often waiters re-read the database (changes committed by other workers/hosts) [s]
 POLL_INTERVAL_S = 0.25
+#: a stream sends a comment line this often when nothing happens, after checking that the
+#: caller's token still holds [s]
+HEARTBEAT_S = 15.0
 
 
 def _change_out(row: AlarmChange) -> AlarmChangeOut:
@@ -162,12 +165,16 @@ async def alarm_feed(
     await anyio.to_thread.run_sync(_check_feed_query, db, bridge_id, cursor, "after")
     wait = min(wait_s, request.app.state.settings.long_poll_max_s)
     deadline = time.monotonic() + wait
+    waited = False
     while True:
         changes = await anyio.to_thread.run_sync(_read_feed, db, cursor, bridge_id, limit)
         remaining = deadline - time.monotonic()
         if changes or remaining <= 0:
             break
         await notifier.wait(min(POLL_INTERVAL_S, remaining))
+        waited = True
+    if waited:  # a token revoked while the poll waited gets nothing committed after that
+        await anyio.to_thread.run_sync(require_read, request)
     return AlarmFeed(changes=changes, next_cursor=changes[-1].cursor if changes else cursor)
 
 
@@ -193,7 +200,9 @@ async def alarm_stream(
     last_event_id: Annotated[str | None, Header()] = None,
 ) -> StreamingResponse:
     """``id: CURSOR`` / ``event: raised|cleared|acknowledged|resolved`` / ``data: change``;
-    resumes after ``Last-Event-ID``. A comment line is sent every 15 s as a heartbeat."""
+    resumes after ``Last-Event-ID``. A comment line is sent every 15 s as a heartbeat. The token
+    is checked again before changes are sent and at each heartbeat: once it is revoked the
+    stream ends."""
     db: Database = request.app.state.db
     notifier: FeedNotifier = request.app.state.notifier
     field = "Last-Event-ID" if last_event_id else "after"
@@ -201,20 +210,34 @@ async def alarm_stream(
     await anyio.to_thread.run_sync(_check_feed_query, db, bridge_id, cursor, field)
     end = None if close_after_s is None else time.monotonic() + close_after_s
 
+    async def still_allowed() -> bool:
+        """Whether the caller's token still holds (revoked: the stream ends)."""
+        try:
+            await anyio.to_thread.run_sync(require_read, request)
+        except ServiceError:
+            return False
+        return True
+
     async def events() -> AsyncIterator[bytes]:
         nonlocal cursor
         last_beat = time.monotonic()
         yield b": scourwatch alarm stream\n\n"
         while end is None or time.monotonic() < end:
             changes = await anyio.to_thread.run_sync(_read_feed, db, cursor, bridge_id, 100)
+            if changes and not await still_allowed():
+                yield b": the token is no longer valid; the stream ends\n\n"
+                return
             for c in changes:
                 cursor = c.cursor
                 data = json.dumps(c.model_dump(), separators=(",", ":"))
                 yield f"id: {c.cursor}\nevent: {c.change}\ndata: {data}\n\n".encode()
             if changes:
                 continue
-            if time.monotonic() - last_beat > 15:
+            if time.monotonic() - last_beat > HEARTBEAT_S:
                 last_beat = time.monotonic()
+                if not await still_allowed():
+                    yield b": the token is no longer valid; the stream ends\n\n"
+                    return
                 yield b": keep-alive\n\n"
             if await request.is_disconnected():
                 break

@@ -161,15 +161,18 @@ async def static_file(name: str, _p: Annotated[Principal, Depends(page_read)]) -
 
 
 def _safe_next(value: str | None) -> str:
-    """Only local absolute paths (no scheme, no host, no ``//``)."""
+    """Only local absolute paths (no scheme, no host, no ``//``, and no whitespace or control
+    character, which a browser drops from a link: ``/\t/host`` is ``//host``)."""
     if not value or not value.startswith("/") or value.startswith("//") or "\\" in value:
+        return "/"
+    if any(c.isspace() or not c.isprintable() for c in value):
         return "/"
     return value
 
 
 def _open_mode(db: Database) -> bool:
     with db.read() as session:
-        return repository.count_tokens(session=session) == 0
+        return repository.count_tokens(session=session, include_revoked=True) == 0
 
 
 async def login_form(request: Request) -> Response:
@@ -194,6 +197,14 @@ async def login(request: Request) -> Response:
     form = await request.form()
     token = str(form.get("token") or "").strip()
     next_url = _safe_next(str(form.get("next") or "/"))
+    refusal = auth.cross_site_refusal(request)
+    if refusal is not None:  # login CSRF: another site logging the browser in as someone else
+        return templates.TemplateResponse(
+            request,
+            "login.html",
+            {"next": "/", "error": f"refused: {refusal[1]}", "open_mode": False, "title": "Log in"},
+            status_code=403,
+        )
     role = None
     if 0 < len(token) <= 200:
         role = await anyio.to_thread.run_sync(_check_token, _db(request), token)

@@ -417,3 +417,28 @@ def test_token_create_refuses_a_name_or_token_the_database_cannot_hold(
     )
     assert ok.exit_code == 0, ok.output
     assert "y" * 200 in CliRunner().invoke(cli_app, ["token", "list", "--db", database_url]).stdout
+
+
+def test_serve_warns_when_every_token_is_revoked(tmp_path: Path) -> None:
+    """The service stays closed once every token is revoked (it had opened to every local
+    client as admin), and serve says why nothing can authenticate; with tokens ever created it
+    may bind beyond loopback."""
+    url = f"sqlite:///{tmp_path / 'scourwatch.db'}"
+    migrate.upgrade(url)
+    created = CliRunner().invoke(cli_app, ["token", "create", "--role", "admin", "--db", url])
+    assert created.exit_code == 0, created.output
+    revoked = CliRunner().invoke(cli_app, ["token", "revoke", "1", "--db", url])
+    assert revoked.exit_code == 0, revoked.output
+    with socket.socket() as taken:  # so that serve stops at its address check, after the warning
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        proc = subprocess.run(
+            [EXE, "serve", "--db", url, "--host", "0.0.0.0", "--port", str(port)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
+    assert "every token is revoked" in proc.stderr, proc.stderr
+    assert "only listens on loopback" not in proc.stderr

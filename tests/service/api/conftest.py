@@ -46,13 +46,18 @@ def _tokens(db_url: str) -> dict[str, str]:
 async def api_factory(
     settings: Settings,
 ) -> AsyncIterator[Callable[..., Any]]:
-    """Build an :class:`Api` (``with_tokens=False``: the open loopback mode)."""
+    """Build an :class:`Api` (``with_tokens=False``: the open loopback mode, which answers
+    only a loopback ``Host``: ``base_url="http://127.0.0.1:8000"``)."""
     from contextlib import AsyncExitStack
 
     async with AsyncExitStack() as stack:
 
         async def make(
-            *, with_tokens: bool = True, client_host: str = "127.0.0.1", **overrides: Any
+            *,
+            with_tokens: bool = True,
+            client_host: str = "127.0.0.1",
+            base_url: str = "http://testserver",
+            **overrides: Any,
         ) -> Api:
             s = settings.model_copy(update=overrides)
             tokens = _tokens(s.resolved_database_url()) if with_tokens else {}
@@ -60,7 +65,7 @@ async def api_factory(
             await stack.enter_async_context(app.router.lifespan_context(app))
             transport = httpx.ASGITransport(app=app, client=(client_host, 50000))
             client = await stack.enter_async_context(
-                httpx.AsyncClient(transport=transport, base_url="http://testserver")
+                httpx.AsyncClient(transport=transport, base_url=base_url)
             )
             return Api(app=app, client=client, tokens=tokens)
 

@@ -8,11 +8,12 @@ from collections.abc import Callable
 from typing import Any
 
 import pytest
-from api_support import Api
+from api_support import BRIDGE, Api
 from fastapi.routing import APIRoute
 
 from service.api.health import PUBLIC_PATHS
 from service.auth import Authorizer
+from storage import repository
 
 pytestmark = pytest.mark.anyio
 
@@ -160,12 +161,70 @@ async def test_public_probes_need_no_token(api: Api) -> None:
     assert (await api.client.get("/openapi.json")).status_code == 200
 
 
+LOCAL = "http://127.0.0.1:8000"
+
+
 async def test_open_loopback_mode_without_tokens(api_factory: Callable[..., Any]) -> None:
-    local: Api = await api_factory(with_tokens=False)
+    local: Api = await api_factory(with_tokens=False, base_url=LOCAL)
     assert (await local.client.get("/v1/bridges")).status_code == 200
+    assert (await local.client.put("/v1/bridges/b1", json=BRIDGE)).status_code == 201
+    for host in ("localhost:8000", "[::1]:8000", "127.0.0.1"):
+        assert (await local.client.get("/v1/bridges", headers={"Host": host})).status_code == 200
     remote: Api = await api_factory(with_tokens=False, client_host="10.1.2.3")
     r = await remote.client.get("/v1/bridges")
     assert r.status_code == 401
+
+
+async def test_revoking_every_token_closes_the_service(api_factory: Callable[..., Any]) -> None:
+    """Revoking the last live token had put the service into open loopback mode: every local
+    client, without a token, was admin again."""
+    a: Api = await api_factory(base_url=LOCAL)
+    with a.db.write() as session:
+        for row in repository.list_tokens(session=session):
+            repository.revoke_token(session=session, token_id=row.id)
+    r = await a.client.put("/v1/bridges/b1", json=BRIDGE)
+    assert r.status_code == 401, r.text
+    assert (await a.client.get("/v1/bridges")).status_code == 401
+    assert (await a.client.get("/v1/bridges", headers=a.auth())).status_code == 401
+    page = await a.client.get("/login")
+    assert "no token exists yet" not in page.text.lower() and page.status_code == 200
+
+
+async def test_open_mode_answers_no_other_host(api_factory: Callable[..., Any]) -> None:
+    """DNS rebinding: a page of evil.example, its name pointed at 127.0.0.1, reads and writes
+    through the visitor's browser with its own Host."""
+    a: Api = await api_factory(with_tokens=False, base_url=LOCAL)
+    for method, path in (("GET", "/v1/bridges"), ("PUT", "/v1/bridges/b1"), ("GET", "/")):
+        r = await a.client.request(method, path, json=BRIDGE, headers={"Host": "evil.example:8000"})
+        assert r.status_code == 403, (method, path, r.text)
+        if path.startswith("/v1"):
+            assert r.headers["content-type"] == "application/problem+json"
+            assert r.json()["errors"][0]["field"] == "Host"
+    assert (await a.client.get("/v1/bridges")).json()["bridges"] == []
+
+
+async def test_open_mode_refuses_cross_site_writes(api_factory: Callable[..., Any]) -> None:
+    """A form on another site posting to the open-mode service (CSRF) had resolved alarms:
+    'resolved_by: loopback'. The browser's own headers give it away."""
+    a: Api = await api_factory(with_tokens=False, base_url=LOCAL)
+    cross = (
+        ({"Origin": "http://127.0.0.2:18203"}, "Origin"),
+        ({"Origin": "null"}, "Origin"),
+        ({"Origin": "http://127.0.0.1:9999"}, "Origin"),
+        ({"Sec-Fetch-Site": "cross-site", "Origin": "http://127.0.0.1:8000"}, "Sec-Fetch-Site"),
+        ({"Sec-Fetch-Site": "same-site"}, "Sec-Fetch-Site"),
+    )
+    for headers, field in cross:
+        r = await a.client.put("/v1/bridges/b1", json=BRIDGE, headers=headers)
+        assert r.status_code == 403 and r.json()["errors"][0]["field"] == field, (headers, r.text)
+    assert (await a.client.get("/v1/bridges")).json()["bridges"] == []
+    # the dashboard's own page (same origin), and a client that is no browser, may
+    same = {"Origin": LOCAL, "Sec-Fetch-Site": "same-origin"}
+    assert (await a.client.put("/v1/bridges/b1", json=BRIDGE, headers=same)).status_code == 201
+    assert (await a.client.put("/v1/bridges/b2", json=BRIDGE)).status_code == 201
+    # reading is no write: a cross-site GET cannot see the answer (no CORS)
+    r = await a.client.get("/v1/bridges", headers={"Sec-Fetch-Site": "cross-site"})
+    assert r.status_code == 200
 
 
 async def test_tokens_are_stored_hashed(api: Api) -> None:
