@@ -18,6 +18,7 @@ import math
 import os
 import re
 import socket
+import ssl
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -163,6 +164,19 @@ PERMANENT_ERRORS: tuple[type[Exception], ...] = (
 )
 
 
+def tls_failure(exc: BaseException) -> ssl.SSLError | None:
+    """The TLS error under a transport error (an https:// URL of a plain-HTTP service, a
+    certificate that does not verify): no retry mends it."""
+    seen: BaseException | None = exc
+    for _ in range(10):
+        if seen is None:
+            return None
+        if isinstance(seen, ssl.SSLError):
+            return seen
+        seen = seen.__cause__ or seen.__context__
+    return None
+
+
 def check_service_url(url: str) -> None:
     """Refuse a service URL that can never work: not ``http(s)://host[:port]``.
 
@@ -275,6 +289,13 @@ def _request(
                 f"{method} {url}: {type(exc).__name__}: {exc} (not retried)"
             ) from None
         except httpx.TransportError as exc:
+            tls = tls_failure(exc)
+            if tls is not None:
+                raise ReplayError(
+                    f"{method} {url}: TLS failed ({tls.reason or tls}; an https:// URL of a "
+                    "service that speaks plain HTTP, or a certificate that does not verify; "
+                    "not retried)"
+                ) from None
             reason = type(exc).__name__
             words = _transport_reason(exc)
         if time.monotonic() > deadline:
@@ -441,7 +462,13 @@ def _register(
         raise ReplayError(f"GET /v1/bridges/{bid}: HTTP {r.status_code}: {_detail(r)}")
     if r.status_code == 200 and not replace:
         stats.registration = "kept"
-        differences = registration_differences(_json_of(r, f"GET /v1/bridges/{bid}"), body)
+        registered = _json_of(r, f"GET /v1/bridges/{bid}")
+        if not isinstance(registered, dict):
+            raise ReplayError(
+                f"GET /v1/bridges/{bid}: HTTP 200 answered with JSON that is not an object (is "
+                "--url the scourwatch service?)"
+            )
+        differences = registration_differences(registered, body)
         if differences and warn is not None:
             warn(
                 f"bridge {bid} is already registered and is kept as it is, which differs from "

@@ -217,17 +217,26 @@ def modes(
     scour_pier_m: Annotated[
         float | None, typer.Option("--pier-m", help="Scoured pier position. \\[m]")
     ] = None,
-    severity: Annotated[float, typer.Option("--severity", help="Stiffness loss. \\[-]")] = 0.0,
+    severity_given: Annotated[
+        float | None, typer.Option("--severity", help="Stiffness loss. \\[-]")
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
 ) -> None:
     """Natural frequencies of the bare bridge (the §2 model, no track), in Hz."""
     from simulator.bridge import BridgeParams, natural_frequencies_hz
 
-    if scour_pier_m is None and severity != 0:
+    if scour_pier_m is None and severity_given not in (None, 0):
         raise _fail(
-            f"severity (--severity): {severity:g} needs --pier-m, the pier whose foundation loses "
-            "stiffness (without it the frequencies are the healthy bridge's)"
+            f"severity (--severity): {severity_given:g} needs --pier-m, the pier whose foundation "
+            "loses stiffness (without it the frequencies are the healthy bridge's)"
         )
+    if scour_pier_m is not None and severity_given is None:
+        raise _fail(
+            f"scour_pier_m (--pier-m): {scour_pier_m:g} m needs --severity, the share of the "
+            "foundation stiffness lost (e.g. 0.3; without it the frequencies would be the "
+            "healthy bridge's)"
+        )
+    severity = 0.0 if severity_given is None else severity_given
     try:
         params = BridgeParams(
             spans_m=equal_spans(spans, span_length_m),
@@ -411,18 +420,22 @@ def simulate(
         check_setup(sc, workers=workers)
         created = prepare_output_dirs(out_dir, answer_dir, overwrite=overwrite)
         progress = _progress_bar(quiet)
-        if progress is None:
-            write_dataset(sc, out_dir, answer_dir, workers=workers)
-        else:
-            with progress:
-                task = progress.add_task("simulating", total=sc.n_events)
-                write_dataset(
-                    sc,
-                    out_dir,
-                    answer_dir,
-                    workers=workers,
-                    progress=lambda done, total: progress.update(task, completed=done),
-                )
+        # SIGTERM (a service manager, `timeout`, `docker stop`) cleans up as Ctrl-C does: it
+        # had left a .partial file and the new directories, and the same command was then
+        # refused (OUT_DIR not empty)
+        with _sigterm_as_terminated():
+            if progress is None:
+                write_dataset(sc, out_dir, answer_dir, workers=workers)
+            else:
+                with progress:
+                    task = progress.add_task("simulating", total=sc.n_events)
+                    write_dataset(
+                        sc,
+                        out_dir,
+                        answer_dir,
+                        workers=workers,
+                        progress=lambda done, total: progress.update(task, completed=done),
+                    )
     except BaseException as exc:
         _remove_empty(created)  # a failed run leaves no new, empty directory either
         if isinstance(exc, ScenarioError | OutputDirError):
@@ -431,13 +444,16 @@ def simulate(
             raise _fail(f"cannot write the dataset: {exc}") from exc
         if isinstance(exc, MemoryError):
             raise _fail(_OUT_OF_MEMORY) from None
-        if isinstance(exc, KeyboardInterrupt):
+        if isinstance(exc, KeyboardInterrupt | _TerminatedError):
+            what, code = (
+                ("terminated", 143) if isinstance(exc, _TerminatedError) else ("interrupted", 130)
+            )
             typer.echo(
-                f"interrupted: no dataset written; {out_dir} and {answer_dir} hold what they "
+                f"{what}: no dataset written; {out_dir} and {answer_dir} hold what they "
                 "held before",
                 err=True,
             )
-            raise typer.Exit(code=130) from None
+            raise typer.Exit(code=code) from None
         raise
     if not quiet:
         if sc.onset_sequence is not None and sc.severity > 0 and not sc.scour_in_dataset:

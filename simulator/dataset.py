@@ -48,6 +48,9 @@ FORMAT = "scour-events/1"
 ANSWER_FORMAT = "scour-events-answer/1"
 TRACK_MARGIN_M = 15.0
 MAX_SPEED_M_S = 50.0
+#: the least recorded approach before the bridge, a late trigger included: room for the vehicle
+#: to settle on the track (as ``Scenario`` asks of ``approach_m``) [m]
+MIN_SETTLE_M = 10.0
 #: events a pool worker may simulate ahead of the consumer (memory stays bounded)
 LOOKAHEAD_PER_WORKER = 2
 #: most worker processes per core: each holds its own prepared structures, so more than one per
@@ -111,6 +114,16 @@ def line_setup(sc: Scenario) -> LineSetup:
             f"the approach ({approach:g} m, plus {jitter_m:g} m of trigger jitter, the vehicle "
             f"and a {TRACK_MARGIN_M:g} m margin) starts {_metres(-start)} m before the bridge, "
             f"beyond the rail profile ({-profile.x0_m:g} m before it)",
+        )
+    settle_m = approach - jitter_m  # a recording triggered late by the jitter, at full speed
+    if not settle_m >= MIN_SETTLE_M:
+        raise ScenarioError(
+            "trigger_jitter_s",
+            f"a trigger jitter of ±{sc.trigger_jitter_s:g} s starts a recording up to "
+            f"{_metres(jitter_m)} m late (at up to {MAX_SPEED_M_S:g} m/s), which leaves less "
+            f"than the {MIN_SETTLE_M:g} m the vehicle needs to settle of the {approach:g} m "
+            f"approach: give at most {max(approach - MIN_SETTLE_M, 0.0) / MAX_SPEED_M_S:.4g} s, "
+            "or a longer approach",
         )
     if end > profile.x_end_m:
         too_long_bridge = sc.bridge_length_m + ahead + TRACK_MARGIN_M + 10.0 > profile.x_end_m

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 
 class SimulatorError(Exception):
     """Base class of every error the simulator raises on purpose."""
@@ -13,6 +15,12 @@ class ScenarioError(SimulatorError, ValueError):
     def __init__(self, field: str, message: str) -> None:
         super().__init__(f"{field}: {message}")
         self.field = field
+        self.message = message
+
+    def __reduce__(self) -> tuple[type[ScenarioError], tuple[str, str]]:
+        # raised in a worker process it must come back whole: by default an exception is
+        # rebuilt from ``args`` (one string here), which failed and hung the pool for ever
+        return (type(self), (self.field, self.message))
 
 
 class GeometryError(SimulatorError, ValueError):
@@ -25,3 +33,10 @@ class DeliveryError(SimulatorError):
     def __init__(self, message: str, *, status_code: int | None = None) -> None:
         super().__init__(message)
         self.status_code = status_code
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (_delivery_error, (str(self), self.status_code))
+
+
+def _delivery_error(message: str, status_code: int | None) -> DeliveryError:
+    return DeliveryError(message, status_code=status_code)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import email.utils
 import json
 import math
+import ssl
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -39,6 +40,19 @@ PERMANENT_ERRORS: tuple[type[Exception], ...] = (
     httpx.LocalProtocolError,
     httpx.InvalidURL,
 )
+
+
+def tls_failure(exc: BaseException) -> ssl.SSLError | None:
+    """The TLS error under a transport error (an https:// URL of a plain-HTTP service, a
+    certificate that does not verify): no retry mends it."""
+    seen: BaseException | None = exc
+    for _ in range(10):
+        if seen is None:
+            return None
+        if isinstance(seen, ssl.SSLError):
+            return seen
+        seen = seen.__cause__ or seen.__context__
+    return None
 
 
 def check_service_url(url: str) -> None:
@@ -106,7 +120,7 @@ def retry_after_s(resp: httpx.Response, *, now_s: float | None = None) -> float 
     value = resp.headers.get("Retry-After", "").strip()
     if not value:
         return None
-    if value.isdigit():
+    if value.isascii() and value.isdigit():  # '²'.isdigit() is True too
         return float(value)
     try:
         when = email.utils.parsedate_to_datetime(value)
@@ -149,6 +163,12 @@ def _request_with_retry(
         except PERMANENT_ERRORS as exc:
             raise DeliveryError(f"{what}: {type(exc).__name__}: {exc} (not retried)") from None
         except httpx.TransportError as exc:
+            tls = tls_failure(exc)
+            if tls is not None:
+                raise DeliveryError(
+                    f"{what}: TLS failed ({tls.reason or tls}; an https:// URL of a service "
+                    "that speaks plain HTTP, or a certificate that does not verify; not retried)"
+                ) from None
             last = f"{type(exc).__name__}: {exc}"
         else:
             if report is not None:
@@ -211,7 +231,8 @@ def post_events(
     sleep: Callable[[float], None] = time.sleep,
     report: PlayReport | None = None,
 ) -> PlayReport:
-    """Post events one by one, at most ``rate_events_per_s`` per second. [1/s]
+    """Post events one by one, at most ``rate_events_per_s`` new ones per second (a duplicate,
+    which the service already had, goes at once and takes no slot). [1/s]
 
     ``report`` (a new one by default) is filled as events go out, so that a caller interrupted
     or stopped by :class:`DeliveryError` can say how far it got."""
@@ -225,7 +246,7 @@ def post_events(
             wait = next_at - time.monotonic()
             if wait > 0:
                 sleep(wait)
-            next_at = max(next_at, time.monotonic()) + interval
+            posted_at = time.monotonic()
         status = _post_with_retry(
             client,
             path,
@@ -240,7 +261,11 @@ def post_events(
         report.last_event_id = event.get("event_id")
         if status == 201:
             report.created += 1
+            if interval is not None:
+                next_at = max(next_at, posted_at) + interval
         else:
+            # an event the service already had (a resumed run) takes no slot of the rate: at
+            # a live-like rate, resuming after 900 events had re-sent them for 25 hours
             report.duplicates += 1
         if on_event is not None:
             on_event(event, status)
@@ -308,7 +333,13 @@ def register_bridge(
             client, "GET", path, what=f"looking up bridge {sc.bridge_id} {at}", **retry
         )
         if found.status_code == 200 and not replace:
-            differences = registration_differences(found.json(), body)
+            registered = found.json()
+            if not isinstance(registered, dict):
+                raise DeliveryError(
+                    f"looking up bridge {sc.bridge_id} {at}: the answer is JSON but not an "
+                    f"object ({found.text[:80]!r}): not a scourwatch service?"
+                )
+            differences = registration_differences(registered, body)
             if differences and warn is not None:
                 warn(
                     f"bridge {sc.bridge_id} is already registered and is kept as it is, which "

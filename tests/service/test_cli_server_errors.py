@@ -442,3 +442,29 @@ def test_serve_warns_when_every_token_is_revoked(tmp_path: Path) -> None:
         )
     assert "every token is revoked" in proc.stderr, proc.stderr
     assert "only listens on loopback" not in proc.stderr
+
+
+def test_https_to_a_plain_http_service_is_not_retried() -> None:
+    """replay --url https://… of a plain-HTTP service had been retried for --retry-for."""
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), BaseHTTPRequestHandler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    stats = ReplayStats()
+    started = time.monotonic()
+    try:
+        with httpx.Client() as client, pytest.raises(ReplayError, match="TLS failed") as err:
+            _request(
+                client,
+                "GET",
+                f"https://127.0.0.1:{server.server_address[1]}/healthz",
+                retry_for_s=30.0,
+                stats=stats,
+                lock=threading.Lock(),
+            )
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert "not retried" in str(err.value)
+    assert stats.retries == 0 and time.monotonic() - started < 5.0

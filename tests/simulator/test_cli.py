@@ -411,3 +411,111 @@ def test_modes_refuses_a_bridge_too_big_to_solve(extra: list[str]) -> None:
     assert result.exit_code == 2, result.output
     assert "spans_m (--spans/--span-length-m)" in result.output
     assert "at most 5000" in result.output
+
+
+def test_a_jitter_that_starts_a_recording_on_the_bridge_is_refused(tmp_path: Path) -> None:
+    """--jitter-s 10 with a 60 m approach had been simulated: recordings started up to 112 m
+    onto the 120 m bridge (the answer key said its start was -111.8 m), or failed mid-run with
+    'n_samples: must be >= 1', naming no option."""
+    result = _simulate(
+        Path("/nonexistent-never-created/d"),
+        Path("/nonexistent-never-created/k"),
+        "--jitter-s",
+        "10",
+        "--approach-m",
+        "60",
+    )
+    _no_traceback(result)
+    text = " ".join(result.output.split())
+    assert "trigger_jitter_s (--jitter-s): a trigger jitter of ±10 s starts a recording" in text
+    assert "give at most 1 s" in text, text
+    assert (
+        _simulate(
+            Path("/nonexistent-never-created/d"),
+            Path("/nonexistent-never-created/k"),
+            "--jitter-s",
+            "1.01",
+            "--approach-m",
+            "60",
+        ).exit_code
+        == 2
+    )
+    # up to the limit it is simulated, every recording starting at least 10 m before the bridge
+    at_limit = _simulate(
+        tmp_path / "d", tmp_path / "k", "--jitter-s", "1", "--approach-m", "60", "--seed", "12"
+    )
+    assert at_limit.exit_code == 0, at_limit.output
+    key = json.loads((tmp_path / "k" / "answer.json").read_text())
+    starts = [key["approach_m"] - e["speed_m_s"] * e["trigger_offset_s"] for e in key["events"]]
+    assert min(starts) >= 10.0 and any(e["trigger_offset_s"] for e in key["events"]), starts
+
+
+def test_the_simulators_errors_survive_a_worker_process() -> None:
+    """A ScenarioError raised in a pool worker could not be unpickled in the parent (its
+    __init__ takes two arguments): the pool's result thread died and simulate hung for ever."""
+    import pickle
+
+    from simulator.errors import DeliveryError, ScenarioError
+
+    back = pickle.loads(pickle.dumps(ScenarioError("n_samples", "must be >= 1")))
+    assert isinstance(back, ScenarioError)
+    assert (back.field, str(back)) == ("n_samples", "n_samples: must be >= 1")
+    sent = pickle.loads(pickle.dumps(DeliveryError("refused", status_code=409)))
+    assert (str(sent), sent.status_code) == ("refused", 409)
+
+
+def test_an_error_in_a_worker_process_stops_simulate(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With two workers (the default on two cores) the same error hung the command."""
+    from simulator import dataset
+    from simulator.errors import ScenarioError
+
+    def refused(self: object, sequence: int) -> object:
+        raise ScenarioError("n_samples", "must be >= 1")
+
+    monkeypatch.setattr(dataset.EventSimulator, "simulate", refused)
+    result = _simulate(tmp_path / "d", tmp_path / "k", "--workers", "2")
+    _no_traceback(result)
+    assert "n_samples: must be >= 1" in result.output
+    assert not (tmp_path / "d").exists() and not (tmp_path / "k").exists()
+
+
+def test_sigterm_while_simulating_cleans_up_like_ctrl_c(tmp_path: Path) -> None:
+    """SIGTERM had left events.jsonl.gz.partial and the new directories, so the same command
+    was then refused (OUT_DIR not empty)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out, answer = tmp_path / "d", tmp_path / "k"
+    cmd = [sys.executable, "-m", "scourwatch", "simulate", str(out), "--answer-dir", str(answer)]
+    cmd += ["--events", "400", "--workers", "2", "--quiet"]
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "events.jsonl.gz.partial").exists():
+            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, err
+    assert "terminated: no dataset written" in err
+    assert not out.exists() and not answer.exists()
+
+
+def test_modes_refuses_a_pier_without_a_severity() -> None:
+    """modes --pier-m 60 printed the healthy 3.675 Hz, "severity": 0.0."""
+    result = runner.invoke(app, ["modes", "--pier-m", "60", "--json"])
+    _no_traceback(result)
+    assert "scour_pier_m (--pier-m): 60 m needs --severity" in " ".join(result.output.split())
+    healthy = runner.invoke(app, ["modes", "--pier-m", "60", "--severity", "0", "--json"])
+    assert healthy.exit_code == 0 and json.loads(healthy.output)["severity"] == 0.0

@@ -244,6 +244,8 @@ class Registry:
             self.events.append(json.loads(handler.rfile.read(length))["event_id"])
         elif handler.command == "GET":
             status, payload = (404, {}) if self.registered is None else (200, self.registered)
+            if payload == "null-body":
+                payload = None
         else:  # PUT
             length = int(handler.headers["Content-Length"])
             body = json.loads(handler.rfile.read(length))
@@ -562,3 +564,82 @@ def test_play_says_when_the_presets_onset_is_cut_off() -> None:
         result.stderr
     )
     assert registry.events == ["flaky-000001", "flaky-000002"]
+
+
+def test_retry_after_in_digits_that_are_not_ascii_falls_back_to_the_back_off() -> None:
+    """'²'.isdigit() is True: float('²') had ended play with a traceback."""
+    import httpx
+
+    from simulator.player import retry_after_s
+
+    for value in ("²".encode("latin-1"), "٣".encode(), "１２".encode()):
+        assert retry_after_s(httpx.Response(429, headers={"Retry-After": value})) is None
+    assert retry_after_s(httpx.Response(429, headers={"Retry-After": "12"})) == 12.0
+
+
+@pytest.mark.parametrize("document", [[], "a string", 3, None])
+def test_a_registration_lookup_that_is_not_an_object_is_refused(document: Any) -> None:
+    """A 200 with a JSON list had ended play in an AttributeError traceback."""
+    registry = Registry(registered={"placeholder": True})
+    registry.registered = document  # type: ignore[assignment]
+    if document is None:  # Registry answers 404 for None: use a JSON null body instead
+        registry.registered = "null-body"  # type: ignore[assignment]
+    for url in _serve_registry(registry):
+        result = _play_cli(url, "--admin-token", "admin")
+    assert result.exit_code == 2, result.output
+    assert "not an object" in result.stderr and "Traceback" not in result.output
+    assert registry.events == []
+
+
+def _plain_http_server() -> Iterator[int]:
+    class Handler(BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            self.send_response(200)
+            self.end_headers()
+
+        def log_message(self, format: str, *args: Any) -> None:
+            return
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield server.server_address[1]
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join(timeout=5)
+
+
+def test_https_to_a_plain_http_service_is_not_retried() -> None:
+    """It had been tried 12 times over about 70 s: no retry mends a TLS handshake."""
+    import httpx
+
+    sleeps: list[float] = []
+    event = {"event_id": "flaky-000001", "sequence": 1}
+    for port in _plain_http_server():
+        with (
+            httpx.Client(base_url=f"https://127.0.0.1:{port}") as client,
+            pytest.raises(DeliveryError) as err,
+        ):
+            post_events([event], client=client, bridge_id="flaky", sleep=sleeps.append)
+    assert "TLS failed" in str(err.value) and "not retried" in str(err.value), err.value
+    assert sleeps == []
+
+
+def test_duplicates_take_no_slot_of_the_rate() -> None:
+    """A resumed run paced the events the service already had: at one event a minute, resuming
+    after 900 had re-sent them for 15 hours before anything new."""
+    import httpx
+
+    answers = [200, 200, 200, 201, 201]
+    transport = httpx.MockTransport(lambda request: httpx.Response(answers.pop(0), json={}))
+    sleeps: list[float] = []
+    events = [{"event_id": f"flaky-{i:06d}", "sequence": i} for i in range(1, 6)]
+    with httpx.Client(base_url="http://svc", transport=transport) as client:
+        report = post_events(
+            events, client=client, bridge_id="flaky", rate_events_per_s=1 / 60, sleep=sleeps.append
+        )
+    assert (report.duplicates, report.created) == (3, 2)
+    # only the second new event waits, for (about) a minute after the first new one
+    assert len(sleeps) == 1 and 59.0 < sleeps[0] <= 60.0, sleeps
