@@ -6,6 +6,8 @@ import asyncio
 import contextlib
 import logging
 import re
+import signal
+import threading
 import time
 import uuid
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -341,6 +343,39 @@ class HeadMiddleware:
         await self.app({**scope, "method": "GET"}, receive_until_done, headers_only)
 
 
+def wake_waiters_on_exit_signals(notifier: FeedNotifier) -> Callable[[], None]:
+    """On SIGTERM or SIGINT, close ``notifier`` (waiting long-polls answer at once, streams
+    end) before the handler that was installed (uvicorn's, which then stops the server); returns
+    the function that puts the previous handlers back.
+
+    The server waits for open requests before its lifespan shutdown runs: a long-poll or an
+    alarm stream held it for the whole graceful timeout (10 s) and was then cut off without an
+    answer. Only in the main thread, and only over a handler that is a function (never over
+    SIG_DFL or SIG_IGN).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    loop = asyncio.get_running_loop()
+    previous: dict[int, Any] = {}
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        installed = signal.getsignal(sig)
+        if not callable(installed):
+            continue
+
+        def handler(signum: int, frame: Any, installed: Any = installed) -> None:
+            loop.call_soon_threadsafe(notifier.close)
+            installed(signum, frame)
+
+        signal.signal(sig, handler)
+        previous[sig] = installed
+
+    def restore() -> None:
+        for sig, installed in previous.items():
+            signal.signal(sig, installed)
+
+    return restore
+
+
 def _runs(lost: tuple[tuple[int, str], ...]) -> list[tuple[int, int, str]]:
     """``(sequence, reason)`` pairs (ascending) -> ``(first, last, reason)`` runs of
     consecutive sequences with the same reason."""
@@ -463,9 +498,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.scheduler = scheduler
         metrics.watch_database(db)
         scheduler.start()
+        restore_signals = wake_waiters_on_exit_signals(notifier)
         try:
             yield
         finally:
+            restore_signals()
+            notifier.close()
             await scheduler.stop()
             metrics.unwatch_database()
             db.dispose()

@@ -54,14 +54,23 @@ class FeedNotifier:
 
     def __init__(self) -> None:
         self._event = asyncio.Event()
+        #: set when the server shuts down: waiting long-polls answer what they have, streams end
+        self.closing = False
 
     def notify(self) -> None:
         """Wake every waiter (call on the event loop)."""
         self._event.set()
         self._event = asyncio.Event()
 
+    def close(self) -> None:
+        """The server is shutting down: wake every waiter for good (call on the event loop)."""
+        self.closing = True
+        self.notify()
+
     async def wait(self, timeout_s: float) -> None:
-        """Wait for a notification or ``timeout_s``."""
+        """Wait for a notification or ``timeout_s`` (at once while closing)."""
+        if self.closing:
+            return
         event = self._event
         try:
             await asyncio.wait_for(event.wait(), timeout=max(0.0, timeout_s))
@@ -169,7 +178,7 @@ async def alarm_feed(
     while True:
         changes = await anyio.to_thread.run_sync(_read_feed, db, cursor, bridge_id, limit)
         remaining = deadline - time.monotonic()
-        if changes or remaining <= 0:
+        if changes or remaining <= 0 or notifier.closing:
             break
         await notifier.wait(min(POLL_INTERVAL_S, remaining))
         waited = True
@@ -241,6 +250,9 @@ async def alarm_stream(
                 yield b": keep-alive\n\n"
             if await request.is_disconnected():
                 break
+            if notifier.closing:  # the server shuts down: the client resumes from its cursor
+                yield b": the server is shutting down; resume with Last-Event-ID\n\n"
+                return
             wait = POLL_INTERVAL_S if end is None else min(POLL_INTERVAL_S, end - time.monotonic())
             await notifier.wait(wait)
 

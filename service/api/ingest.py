@@ -512,13 +512,17 @@ def _store_once(
     db: Database, *, bridge_id: str, items: list[WireEvent | Invalid], settings: Settings
 ) -> list[Outcome]:
     with db.write() as session:
+        # not beside a processing commit (PostgreSQL; SQLite serialises writers anyway): a
+        # sequence is either declared lost before this reads the lost ones (409) or stored
+        # before the processor checks the gap for stored events (then processed). Nor beside
+        # a registration, which holds this row FOR UPDATE: the bridge is read only once the
+        # lock is held, so the events are checked against the registration that is committed
+        # then (read before it, under READ COMMITTED, a registration committed meanwhile had
+        # been missed: events it refuses were answered 201 and then skipped as lost)
+        repository.get_processing(session=session, bridge_id=bridge_id, key_share=True)
         bridge = repository.get_bridge(session=session, bridge_id=bridge_id)
         if bridge is None:
             raise NotFoundError(f"unknown bridge '{bridge_id}' (PUT /v1/bridges/{bridge_id})")
-        # not beside a processing commit (PostgreSQL; SQLite serialises writers anyway): a
-        # sequence is either declared lost before this reads the lost ones (409) or stored
-        # before the processor checks the gap for stored events (then processed)
-        repository.get_processing(session=session, bridge_id=bridge_id, key_share=True)
         # each item with the event it decoded to (None: it did not), checked against the
         # bridge as it is now; a check that depends on that state (the record's length once
         # the baseline is established) may refuse what was accepted before, so a stored

@@ -111,3 +111,67 @@ async def test_a_new_bridge_start_may_not_strand_processed_baseline_events(api: 
     status = await api.status("c1")
     assert status["processed_through_sequence"] == 4 and status["last_error"] is None
     assert status["lost_sequences"] == []
+
+
+async def test_an_event_racing_a_registration_is_checked_against_the_committed_one(
+    api: Api,
+) -> None:
+    """PostgreSQL: ingest read the bridge before it waited for the registration's row lock,
+    so it checked events against the registration being replaced. Events the new one refuses
+    were answered 201 and then skipped as lost (51 of 95 races in the probe). Here the
+    registration's transaction (the processing row FOR UPDATE, the new bridge start) is held
+    open until the ingest waits for it, then committed: the event must be refused."""
+    import asyncio
+    import threading
+
+    from sqlalchemy import text
+
+    from storage import repository
+
+    r = await api.client.put("/v1/bridges/c1", json=SMALL, headers=api.auth())
+    assert r.status_code == 201, r.text
+    locked, go = threading.Event(), threading.Event()
+
+    def register_slowly() -> None:
+        with api.db.write() as session:
+            repository.get_processing(session=session, bridge_id="c1", for_update=True)
+            bridge = repository.get_bridge(session=session, bridge_id="c1")
+            assert bridge is not None
+            bridge.bridge_start_m = 150.0  # the 240 m records end before the bridge does
+            session.flush()
+            locked.set()
+            assert go.wait(30)
+
+    registration = threading.Thread(target=register_slowly)
+    registration.start()
+    try:
+        assert await asyncio.to_thread(locked.wait, 30)
+        post = asyncio.create_task(
+            api.client.post(
+                "/v1/bridges/c1/events",
+                json=make_event(1, bridge_id="c1"),
+                headers=api.auth("ingest"),
+            )
+        )
+        if api.db.url.startswith("postgresql"):
+            # until the ingest waits for the registration's lock
+            for _ in range(300):
+                with api.db.read() as session:
+                    waiting = session.scalar(
+                        text("SELECT count(*) FROM pg_locks WHERE NOT granted")
+                    )
+                if waiting:
+                    break
+                await asyncio.sleep(0.02)
+            assert waiting, "the ingest never waited for the registration"
+        else:  # SQLite: BEGIN IMMEDIATE waits for the registration's transaction
+            await asyncio.sleep(0.5)
+        assert not post.done()
+    finally:
+        go.set()
+        await asyncio.to_thread(registration.join, 30)
+    r = await post
+    assert r.status_code == 422, r.text
+    assert "the bridge given at 150 m" in r.json()["errors"][0]["message"], r.text
+    status = await api.status("c1")
+    assert status["events_stored"] == 0 and status["bridge_start_m"] == 150.0

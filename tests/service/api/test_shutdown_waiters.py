@@ -1,0 +1,106 @@
+"""SIGTERM while a client waits on the alarm feed: the long-poll is answered at once and the
+stream ends cleanly. Both had held a real ``scourwatch serve`` for its whole graceful timeout
+(10 s), and the client was then cut off without an answer (the durability probe of
+2026-12-21)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+EXE = str(Path(sys.executable).parent / "scourwatch")
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([EXE, *args], capture_output=True, text=True, timeout=120, check=False)
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, str]]:
+    db = f"sqlite:///{tmp_path / 'scourwatch.db'}"
+    assert _run("db", "upgrade", "--db", db).returncode == 0
+    read = _run("token", "create", "--role", "read", "--db", db).stdout.strip()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SCOURWATCH_")}
+    proc = subprocess.Popen(
+        [EXE, "serve", "--db", db, "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+        start_new_session=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(300):
+            try:
+                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                time.sleep(0.1)
+        yield proc, url, read
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+
+
+def _in_thread(call: Any) -> tuple[threading.Thread, dict[str, Any]]:
+    out: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            out["response"] = call()
+        except Exception as exc:  # what the client saw
+            out["error"] = exc
+        out["at"] = time.monotonic()
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    return thread, out
+
+
+@pytest.mark.parametrize("route", ["long-poll", "stream"])
+def test_sigterm_answers_a_waiting_client_at_once(
+    server: tuple[subprocess.Popen[bytes], str, str], route: str
+) -> None:
+    proc, url, read = server
+    headers = {"Authorization": f"Bearer {read}"}
+    if route == "long-poll":
+        thread, out = _in_thread(
+            lambda: httpx.get(f"{url}/v1/alarms?wait_s=60", headers=headers, timeout=60)
+        )
+    else:
+        thread, out = _in_thread(
+            lambda: httpx.get(f"{url}/v1/alarms/stream", headers=headers, timeout=60)
+        )
+    time.sleep(1.0)
+    assert thread.is_alive()  # it waits
+    sent = time.monotonic()
+    os.kill(proc.pid, signal.SIGTERM)
+    thread.join(timeout=30)
+    proc.wait(timeout=30)
+    exited = time.monotonic()
+    assert "error" not in out, out
+    r = out["response"]
+    assert r.status_code == 200
+    if route == "long-poll":
+        assert r.json() == {"changes": [], "next_cursor": 0}
+    else:
+        assert r.text.endswith(": the server is shutting down; resume with Last-Event-ID\n\n")
+    # answered and gone well before the 10 s graceful timeout
+    assert out["at"] - sent < 5.0 and exited - sent < 8.0, (out["at"] - sent, exited - sent)
+    # uvicorn raises the signal again once it has shut down, so the status is SIGTERM's
+    assert proc.returncode in (0, -signal.SIGTERM)
