@@ -16,6 +16,7 @@ from typing import Any
 
 import anyio.to_thread
 from fastapi import FastAPI
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import __version__
@@ -53,7 +54,9 @@ SECURITY_HEADERS = {
     "X-Content-Type-Options": "nosniff",
     "X-Frame-Options": "DENY",
     "Content-Security-Policy": "frame-ancestors 'none'",
-    "Referrer-Policy": "no-referrer",
+    # not no-referrer: under it a browser sends "Origin: null" on the page's own form posts
+    # (the login form), which the cross-site check must refuse
+    "Referrer-Policy": "same-origin",
     "Cache-Control": "no-store",
 }
 
@@ -326,8 +329,14 @@ class HeadMiddleware:
             return
         done = False
 
+        inner = {**scope, "method": "GET"}
+
         async def headers_only(message: Message) -> None:
             nonlocal done
+            if message["type"] == "http.response.start" and "route" in inner:
+                # the route the router matched, for the request metrics and the access log
+                # (read as soon as the answer starts)
+                scope["route"] = inner["route"]
             if message["type"] == "http.response.body":
                 if done:
                     return
@@ -340,38 +349,59 @@ class HeadMiddleware:
                 return {"type": "http.disconnect"}
             return await receive()
 
-        await self.app({**scope, "method": "GET"}, receive_until_done, headers_only)
+        await self.app(inner, receive_until_done, headers_only)
+
+
+def _client_went_away(exc: BaseException) -> bool:
+    """Whether ``exc`` only says that the client disconnected before it was answered."""
+    return isinstance(exc, ClientDisconnect) or (
+        isinstance(exc, RuntimeError) and str(exc) == "No response returned."
+    )
+
+
+#: the notifiers of the apps running in this process (their loops), woken by SIGTERM/SIGINT
+_WAITERS: dict[FeedNotifier, asyncio.AbstractEventLoop] = {}
+#: the handlers that were installed before :func:`_on_exit_signal`, handed every signal on
+_PREVIOUS_HANDLERS: dict[int, Any] = {}
+
+
+def _on_exit_signal(signum: int, frame: Any) -> None:
+    for notifier, loop in list(_WAITERS.items()):
+        with contextlib.suppress(RuntimeError):  # its loop is closed: nothing to wake
+            loop.call_soon_threadsafe(notifier.close)
+    installed = _PREVIOUS_HANDLERS.get(signum)
+    if installed is not None:
+        installed(signum, frame)
 
 
 def wake_waiters_on_exit_signals(notifier: FeedNotifier) -> Callable[[], None]:
     """On SIGTERM or SIGINT, close ``notifier`` (waiting long-polls answer at once, streams
     end) before the handler that was installed (uvicorn's, which then stops the server); returns
-    the function that puts the previous handlers back.
+    the function that takes it back, the previous handlers with the last app that stops.
 
     The server waits for open requests before its lifespan shutdown runs: a long-poll or an
     alarm stream held it for the whole graceful timeout (10 s) and was then cut off without an
     answer. Only in the main thread, and only over a handler that is a function (never over
-    SIG_DFL or SIG_IGN).
+    SIG_DFL or SIG_IGN); one process-wide handler serves every app, whatever order they stop in.
     """
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
-    loop = asyncio.get_running_loop()
-    previous: dict[int, Any] = {}
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        installed = signal.getsignal(sig)
-        if not callable(installed):
-            continue
-
-        def handler(signum: int, frame: Any, installed: Any = installed) -> None:
-            loop.call_soon_threadsafe(notifier.close)
-            installed(signum, frame)
-
-        signal.signal(sig, handler)
-        previous[sig] = installed
+    if not _WAITERS:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            installed = signal.getsignal(sig)
+            if callable(installed) and installed is not _on_exit_signal:
+                _PREVIOUS_HANDLERS[sig] = installed
+                signal.signal(sig, _on_exit_signal)
+    _WAITERS[notifier] = asyncio.get_running_loop()
 
     def restore() -> None:
-        for sig, installed in previous.items():
-            signal.signal(sig, installed)
+        _WAITERS.pop(notifier, None)
+        if _WAITERS:
+            return
+        for sig, installed in list(_PREVIOUS_HANDLERS.items()):
+            if signal.getsignal(sig) is _on_exit_signal:  # not if another took it since
+                signal.signal(sig, installed)
+        _PREVIOUS_HANDLERS.clear()
 
     return restore
 
@@ -542,7 +572,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         request.state.request_id = request_id
         try:
             response = await call_next(request)
-        except Exception as exc:  # answered here, so that it is counted and carries the id
+        except Exception as exc:
+            if _client_went_away(exc):  # nobody to answer, nothing to count as a failure
+                raise
+            # answered here, so that it is counted and carries the id
             response = await unexpected_error(request, exc)
         duration_s = time.perf_counter() - start
         route = request.scope.get("route")

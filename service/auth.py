@@ -48,13 +48,15 @@ def _host_name(host: str) -> str:
     host = host.strip().lower()
     if host.startswith("["):
         return host[1 : host.find("]")] if "]" in host else host
-    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+    name = host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+    return name.removesuffix(".")  # "localhost." is the same name
 
 
 def _open_mode_refusal(request: Request) -> tuple[str, str] | None:
     """``(header, why)`` when a loopback request must not act as admin in open mode."""
     host = request.headers.get("host", "")
-    if _host_name(host) not in LOOPBACK_HOSTS:
+    # no Host at all (HTTP/1.0) is no browser's request: a browser always names the host
+    if host and _host_name(host) not in LOOPBACK_HOSTS:
         return "Host", (
             f"Host {host[:80]!r} is not a loopback name: without tokens the service answers only "
             "requests addressed to 127.0.0.1, [::1] or localhost"
@@ -81,7 +83,9 @@ def cross_site_refusal(request: Request) -> tuple[str, str] | None:
     if origin:
         host = request.headers.get("host", "").strip().lower()
         parts = urlsplit(origin)
-        if (parts.scheme, parts.netloc.lower()) != (request.url.scheme, host):
+        # behind a TLS proxy the page is https:// while this request is http://
+        schemes = {request.url.scheme, request.headers.get("x-forwarded-proto", "").lower()}
+        if parts.scheme not in schemes or parts.netloc.lower() != host:
             return (
                 "Origin",
                 f"a request from a page of another origin ({origin[:80]!r}) may not do this",

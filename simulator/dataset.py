@@ -19,6 +19,7 @@ import itertools
 import json
 import multiprocessing
 import os
+import signal
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -260,6 +261,11 @@ _WORKER: dict[str, EventSimulator] = {}
 
 
 def _init_worker(sc: Scenario, line: LineSetup) -> None:
+    # the parent alone handles Ctrl-C and SIGTERM (a signal to the process group reaches the
+    # workers too): it stops the pool, whose terminate() then ends each worker with SIGTERM's
+    # default action; a forked copy of the parent's handlers had printed a traceback per worker
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     _WORKER["sim"] = EventSimulator(sc, line)
 
 

@@ -231,8 +231,11 @@ def post_events(
     sleep: Callable[[float], None] = time.sleep,
     report: PlayReport | None = None,
 ) -> PlayReport:
-    """Post events one by one, at most ``rate_events_per_s`` new ones per second (a duplicate,
-    which the service already had, goes at once and takes no slot). [1/s]
+    """Post events one by one, at most ``rate_events_per_s`` new ones per second. [1/s]
+
+    A duplicate (an event the service already had) takes no slot: the event after it goes
+    without waiting, so a resumed run posts what the service has at once (a duplicate that
+    follows a new event waits for that event's slot, as the answer is not known before).
 
     ``report`` (a new one by default) is filled as events go out, so that a caller interrupted
     or stopped by :class:`DeliveryError` can say how far it got."""

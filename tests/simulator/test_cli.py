@@ -494,7 +494,7 @@ def test_sigterm_while_simulating_cleans_up_like_ctrl_c(tmp_path: Path) -> None:
     cmd = [sys.executable, "-m", "scourwatch", "simulate", str(out), "--answer-dir", str(answer)]
     cmd += ["--events", "400", "--workers", "2", "--quiet"]
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
     try:
         deadline = time.monotonic() + 120
         while not (out / "events.jsonl.gz.partial").exists():
@@ -502,13 +502,15 @@ def test_sigterm_while_simulating_cleans_up_like_ctrl_c(tmp_path: Path) -> None:
             assert time.monotonic() < deadline
             time.sleep(0.05)
         time.sleep(0.5)
-        proc.send_signal(signal.SIGTERM)
+        # to the process group, as `timeout` or a service manager send it: the workers get it
+        # too (each had printed a traceback of the parent's handler)
+        os.killpg(proc.pid, signal.SIGTERM)
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 143, err
-    assert "terminated: no dataset written" in err
+    assert "terminated: no dataset written" in err and "Traceback" not in err, err
     assert not out.exists() and not answer.exists()
 
 

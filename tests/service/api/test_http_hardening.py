@@ -140,7 +140,7 @@ async def test_every_answer_forbids_framing_and_caching(api: Api) -> None:
         assert r.headers["x-frame-options"] == "DENY", path
         assert r.headers["content-security-policy"] == "frame-ancestors 'none'", path
         assert r.headers["x-content-type-options"] == "nosniff", path
-        assert r.headers["referrer-policy"] == "no-referrer", path
+        assert r.headers["referrer-policy"] == "same-origin", path
         assert r.headers["cache-control"] == "no-store", path
     # a route's own Cache-Control stands (the dashboard's scripts may be cached a while)
     r = await api.client.get(
@@ -209,3 +209,64 @@ async def test_the_login_page_link_escapes_nothing_a_browser_drops(
     a: Api = await api_factory(with_tokens=False, base_url="http://127.0.0.1:8000")
     r = await a.client.get("/login", params={"next": "/\t/127.0.0.2:18203/"})
     assert r.status_code == 200 and 'href="/"' in r.text and "127.0.0.2" not in r.text
+
+
+async def test_a_login_behind_a_tls_proxy_is_same_origin(api: Api) -> None:
+    """The page is https:// at the proxy, the request reaches the service as http://."""
+    form = {"token": api.tokens["read"], "next": "/"}
+    r = await api.client.post(
+        "/login", data=form, headers={"Origin": "https://testserver", "X-Forwarded-Proto": "https"}
+    )
+    assert r.status_code == 303, r.text
+    r = await api.client.post("/login", data=form, headers={"Origin": "https://testserver"})
+    assert r.status_code == 403
+
+
+async def test_open_mode_takes_localhost_with_a_dot_and_no_host(
+    api_factory: Callable[..., Any],
+) -> None:
+    a: Api = await api_factory(with_tokens=False, base_url="http://127.0.0.1:8000")
+    r = await a.client.get("/v1/bridges", headers={"Host": "localhost.:8000"})
+    assert r.status_code == 200, r.text
+    r = await a.client.get("/v1/bridges", headers={"Host": ""})
+    assert r.status_code == 200, r.text
+    r = await a.client.get("/v1/bridges", headers={"Host": "localhost.evil.example"})
+    assert r.status_code == 403
+
+
+def test_signal_handlers_come_back_whatever_order_apps_stop_in() -> None:
+    """Two apps in one thread that stopped in the order they started left the first one's
+    handler installed; Ctrl-C then raised 'Event loop is closed' instead of KeyboardInterrupt."""
+    import signal
+
+    from service.api.alarms import FeedNotifier
+    from service.app import wake_waiters_on_exit_signals
+
+    original = signal.getsignal(signal.SIGINT)
+
+    async def start() -> tuple[FeedNotifier, Any]:
+        notifier = FeedNotifier()
+        return notifier, wake_waiters_on_exit_signals(notifier)
+
+    import asyncio
+
+    loop_a, loop_b = asyncio.new_event_loop(), asyncio.new_event_loop()
+    try:
+        _a, restore_a = loop_a.run_until_complete(start())
+        _b, restore_b = loop_b.run_until_complete(start())
+        restore_a()
+        restore_b()
+    finally:
+        loop_a.close()
+        loop_b.close()
+    assert signal.getsignal(signal.SIGINT) is original
+    # and a wrapper whose loop is closed still hands the signal on
+    loop_c = asyncio.new_event_loop()
+    _c, restore_c = loop_c.run_until_complete(start())
+    loop_c.close()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            signal.getsignal(signal.SIGINT)(signal.SIGINT, None)  # type: ignore[operator]
+    finally:
+        restore_c()
+    assert signal.getsignal(signal.SIGINT) is original

@@ -1,7 +1,8 @@
-"""SIGTERM while a client waits on the alarm feed: the long-poll is answered at once and the
-stream ends cleanly. Both had held a real ``scourwatch serve`` for its whole graceful timeout
-(10 s), and the client was then cut off without an answer (the durability probe of
-2026-12-21)."""
+"""A real ``scourwatch serve`` and clients that go away. SIGTERM while a client waits on the
+alarm feed: the long-poll is answered at once and the stream ends cleanly (both had held the
+server for its whole graceful timeout, 10 s, and the client was then cut off without an
+answer: the durability probe of 2026-12-21). A client that hangs up mid-body is no server
+failure (the review of the same day: it had been counted as a 500 and an ingest rejection)."""
 
 from __future__ import annotations
 
@@ -31,6 +32,8 @@ def server(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, str]]
     db = f"sqlite:///{tmp_path / 'scourwatch.db'}"
     assert _run("db", "upgrade", "--db", db).returncode == 0
     read = _run("token", "create", "--role", "read", "--db", db).stdout.strip()
+    ingest = _run("token", "create", "--role", "ingest", "--db", db).stdout.strip()
+    (tmp_path / "ingest").write_text(ingest)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -104,3 +107,32 @@ def test_sigterm_answers_a_waiting_client_at_once(
     assert out["at"] - sent < 5.0 and exited - sent < 8.0, (out["at"] - sent, exited - sent)
     # uvicorn raises the signal again once it has shut down, so the status is SIGTERM's
     assert proc.returncode in (0, -signal.SIGTERM)
+
+
+def test_a_client_that_hangs_up_mid_body_is_no_server_failure(
+    server: tuple[subprocess.Popen[bytes], str, str], tmp_path: Path
+) -> None:
+    _, url, read = server
+    ingest = (tmp_path / "ingest").read_text()
+    port = int(url.rsplit(":", 1)[1])
+    for request in (
+        b"PUT /v1/bridges/x1 HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+        b'Content-Length: 1000\r\n\r\n{"name": ',
+        b"POST /v1/bridges/x1/events HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: Bearer "
+        + ingest.encode()
+        + b"\r\n"
+        b'Content-Type: application/json\r\nContent-Length: 1000\r\n\r\n{"event_id": ',
+    ):
+        with socket.create_connection(("127.0.0.1", port)) as sock:
+            sock.sendall(request)
+            time.sleep(0.3)
+        time.sleep(0.3)
+    metrics = httpx.get(f"{url}/metrics", headers={"Authorization": f"Bearer {read}"}).text
+    assert 'status="500"' not in metrics, [ln for ln in metrics.splitlines() if "500" in ln]
+    assert 'reason="other"' not in metrics, [ln for ln in metrics.splitlines() if "other" in ln]
+    # a HEAD is counted under the route it matched
+    assert httpx.head(f"{url}/healthz").status_code == 200
+    metrics = httpx.get(f"{url}/metrics", headers={"Authorization": f"Bearer {read}"}).text
+    assert 'scourwatch_http_requests_total{method="HEAD",route="/healthz",status="200"} 1.0' in (
+        metrics
+    )
