@@ -222,6 +222,7 @@ def read_answer(
                 answer,
                 length_m=geometry.total_length_m,
                 pier_positions_m=geometry.pier_positions_m,
+                baseline_events=int(manifest["baseline_events"]),
             )
     except AnswerError as exc:
         raise AnswerError(f"{path}, {exc}", field=exc.field) from None
@@ -311,7 +312,8 @@ def _no_batch_text(result: dict[str, Any]) -> str:
         b = min(int(x) for x in sizes)
         lines.append(
             f"Baseline: the first {baseline} events; the first S.I. point of batches of {b} "
-            f"comes at event {int(baseline) + b} at the earliest (later if trains are left out)."
+            f"comes at event {max(int(baseline), b)} at the earliest on the moving chart and "
+            f"{int(baseline) + b} on the EWMA chart (later if trains are left out)."
         )
     if result.get("bridge_start_m") is not None:
         lines.append(

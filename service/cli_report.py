@@ -114,7 +114,7 @@ def report(
 
             manifest = read_manifest(dataset)
             first = str(manifest.get("description", "")).split(" ", 1)[0]
-            total = int(first) if first.isdigit() else None
+            total = int(first) if first.isascii() and first.isdigit() else None  # not '²'
             with progress_bar("analysing events", quiet=quiet, total=total, transient=True) as bar:
                 data = report_data_from_dataset(dataset, batch_sizes=sizes, progress=bar.advance)
     except ReportError as exc:

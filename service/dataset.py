@@ -91,6 +91,10 @@ def _is_number(value: object) -> bool:
     return False
 
 
+#: the longest bridge name the service registers (``name`` in ``PUT /v1/bridges/{id}``)
+MAX_NAME_CHARS = 200
+
+
 def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
     """The manifest as a dict, checked against the ``scour-events/1`` rules.
 
@@ -140,8 +144,14 @@ def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
         raise DatasetError(
             "must match [A-Za-z0-9][A-Za-z0-9._-]* (≤ 64 chars)", file=name, field="bridge.id"
         )
-    if not isinstance(bridge.get("name"), str) or not bridge["name"]:
-        raise DatasetError("must be a non-empty string", file=name, field="bridge.name")
+    bname = bridge.get("name")
+    if not isinstance(bname, str) or not bname or len(bname) > MAX_NAME_CHARS or "\x00" in bname:
+        raise DatasetError(
+            f"must be a string of 1-{MAX_NAME_CHARS} characters without NUL (the name the "
+            "service registers)",
+            file=name,
+            field="bridge.name",
+        )
     spans = bridge.get("spans_m")
     if not isinstance(spans, list) or not spans or not all(_is_number(s) and s > 0 for s in spans):
         raise DatasetError(
@@ -188,6 +198,8 @@ def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
         raise DatasetError(
             f"unknown field(s) {sorted(extra_b)}", file=name, field=f"bridge.{sorted(extra_b)[0]}"
         )
+    if "description" in manifest and not isinstance(manifest["description"], str):
+        raise DatasetError("must be a string (free text)", file=name, field="description")
     nb = manifest.get("baseline_events")
     if not isinstance(nb, int) or isinstance(nb, bool) or nb < 1:
         raise DatasetError("must be a positive integer", file=name, field="baseline_events")

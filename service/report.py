@@ -111,6 +111,11 @@ class ReportData:
         if a is None:
             if self.baseline is None:
                 return "The healthy baseline is not complete yet: no verdict."
+            if not any(s.sequence or s.ewma_sequence for s in self.series.values()):
+                return (
+                    f"No batch is complete yet after {self.events_processed} events (the "
+                    "baseline is): no chart has a point, so no verdict."
+                )
             out = self.charts_out_of_control()
             if out:
                 charts = "; ".join(out)
@@ -227,7 +232,8 @@ def report_data_from_api(
                 s.ewma_sequence.append(int(p["sequence"]))
                 s.ewma_si.append(float(p["si"]))
                 s.ewma_limit.append(p["limit"])
-            series[b] = s
+            if s.sequence or s.ewma_sequence:  # as from a dataset: no empty panel of a size
+                series[b] = s
         alarm_doc = _get(client, "/v1/dashboard/alarms", bridge_id=bridge_id)
         alarms = [
             {

@@ -125,10 +125,23 @@ GEOMETRY_TOLERANCE_M = 1e-6
 
 
 def check_answer_fits(
-    answer: Mapping[str, Any], *, length_m: float, pier_positions_m: Iterable[float]
+    answer: Mapping[str, Any],
+    *,
+    length_m: float,
+    pier_positions_m: Iterable[float],
+    baseline_events: int | None = None,
 ) -> None:
     """:class:`AnswerError` unless the key describes a bridge of this length, scoured (if at
-    all) at one of its piers: a key for another bridge is refused, not scored."""
+    all) at one of its piers and after its ``baseline_events`` healthy events: a key for another
+    bridge, or one whose scour would lie inside the healthy baseline, is refused, not scored."""
+    onset = answer.get("onset_sequence")
+    if baseline_events is not None and onset is not None and int(onset) <= int(baseline_events):
+        raise _refuse(
+            "onset_sequence",
+            f"{int(onset)}, but the first {int(baseline_events)} events are the healthy "
+            "baseline: a scour from inside it cannot be scored (the simulator refuses such a "
+            "key too)",
+        )
     key_length = float(answer["bridge_length_m"])
     if abs(key_length - float(length_m)) > GEOMETRY_TOLERANCE_M:
         raise _refuse(

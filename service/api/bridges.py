@@ -929,7 +929,10 @@ def _score(db: Database, bridge_id: str, answer: AnswerKey) -> dict[str, Any]:
         try:
             check_answer(key)
             check_answer_fits(
-                key, length_m=bridge.length_m, pier_positions_m=bridge.pier_positions_m
+                key,
+                length_m=bridge.length_m,
+                pier_positions_m=bridge.pier_positions_m,
+                baseline_events=bridge.baseline_events,
             )
             # the key must describe every stored event, also those not yet processed
             check_answer_covers_stored(key, stored_through=stored_through)

@@ -295,3 +295,47 @@ def test_analyze_plot_without_any_batch_writes_the_figure(
     assert result.exit_code == 0, result.output
     assert png.stat().st_size > 1000
     assert "S.I.: none yet" in result.stdout
+
+
+def test_an_answer_key_with_its_onset_inside_the_baseline_is_refused(
+    simulated: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """The key of a scour from inside the healthy baseline had been scored (detected, a delay
+    of 77 events); the simulator itself refuses to write such a key."""
+    from service.analysis import read_answer
+    from service.dataset import read_manifest
+    from service.scoring import AnswerError
+
+    data, answer = simulated
+    manifest = read_manifest(data)
+    key = json.loads((answer / "answer.json").read_text())
+    baseline = manifest["baseline_events"] = len(key["events"]) // 2
+    key["onset_sequence"] = baseline
+    key["pier_position_m"] = key["pier_position_m"] or float(
+        manifest["bridge"]["pier_positions_m"][0]
+    )
+    key["severity"] = key["severity"] or 0.3
+    for ev in key["events"]:
+        ev["scoured"] = ev["sequence"] >= baseline
+    out = tmp_path / "inside"
+    out.mkdir()
+    (out / "answer.json").write_text(json.dumps(key))
+    with pytest.raises(AnswerError) as err:
+        read_answer(out, manifest=manifest)
+    assert err.value.field == "onset_sequence" and "healthy baseline" in str(err.value)
+    key["onset_sequence"] = baseline + 1
+    for ev in key["events"]:
+        ev["scoured"] = ev["sequence"] >= baseline + 1
+    (out / "answer.json").write_text(json.dumps(key))
+    assert read_answer(out, manifest=manifest)["onset_sequence"] == baseline + 1
+
+
+def test_the_no_batch_plot_names_where_each_chart_starts() -> None:
+    """It said the first S.I. of batches of 20 after a baseline of 15 comes at event 35 'at the
+    earliest'; the moving chart's first point is at max(baseline, batch) = 20."""
+    from service.analysis import _no_batch_text
+
+    text = _no_batch_text(
+        {"events": 15, "provenance": {"baseline_events": 15, "batch_sizes": [50, 20]}}
+    )
+    assert "comes at event 20 at the earliest on the moving chart and 35 on the EWMA" in text

@@ -123,3 +123,37 @@ def test_a_bridge_id_with_a_final_newline_is_refused(tmp_path: Path) -> None:
     with pytest.raises(DatasetError) as info:
         read_manifest(tmp_path)
     assert info.value.field == "bridge.id"
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"bridge": {**MANIFEST["bridge"], "name": "x" * 201}}, "bridge.name"),
+        ({"bridge": {**MANIFEST["bridge"], "name": ""}}, "bridge.name"),
+        ({"description": 42}, "description"),
+        ({"description": None}, "description"),
+    ],
+)
+def test_what_the_schema_refuses_the_reader_refuses(
+    tmp_path: Path, change: dict[str, Any], field: str
+) -> None:
+    """A 300-character name and a numeric description were read, analysed and reported; replay
+    then failed at the registration (422 naming name)."""
+    m = {**json.loads(json.dumps(MANIFEST)), **change}
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(m, SCHEMA)
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DatasetError) as err:
+        read_manifest(tmp_path)
+    assert err.value.field == field, err.value
+
+
+def test_a_name_of_200_characters_and_a_text_description_are_read(tmp_path: Path) -> None:
+    m = {
+        **json.loads(json.dumps(MANIFEST)),
+        "bridge": {**MANIFEST["bridge"], "name": "x" * 200},
+        "description": "² crossings",
+    }
+    jsonschema.validate(m, SCHEMA)
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    assert read_manifest(tmp_path)["bridge"]["name"] == "x" * 200

@@ -360,3 +360,32 @@ def test_the_delta_figure_says_when_its_batch_is_not_full(dataset_dir: Path) -> 
     assert fig is not None and "(batch of 8, cf. Fig. 9)" in " ".join(
         ax.get_title() for ax in fig.axes
     )
+
+
+def test_the_verdict_gives_none_before_any_batch_is_full() -> None:
+    """Baseline complete, no batch yet: it had said "every chart in control" while the S.I.
+    figure said "No batch yet"."""
+    data = _verdict_data([], [], [])
+    assert data.verdict() == (
+        "No batch is complete yet after 9 events (the baseline is): no chart has a point, so "
+        "no verdict."
+    )
+
+
+def test_a_description_that_starts_with_other_digits_is_free_text(
+    dataset_dir: Path, tmp_path: Path
+) -> None:
+    """'² crossings': '²'.isdigit() is True, int('²') a ValueError traceback (exit 1)."""
+    odd = tmp_path / "odd"
+    odd.mkdir()
+    manifest = json.loads((dataset_dir / "manifest.json").read_text())
+    manifest["description"] = "² crossings"
+    (odd / "manifest.json").write_text(json.dumps(manifest))
+    (odd / "events.jsonl").write_text((dataset_dir / "events.jsonl").read_text())
+    from service.cli import app
+
+    result = CliRunner().invoke(
+        app, ["report", str(odd), str(tmp_path / "odd.html"), "--batch-sizes", "8", "--quiet"]
+    )
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "odd.html").stat().st_size > 0

@@ -104,6 +104,14 @@ BAD: list[tuple[str, str, str]] = [
     # another bridge's key (b1 is 120 m, piers at 20 … 100 m)
     ("another bridge's length", json.dumps(_with(bridge_length_m=160.0)), "bridge_length_m"),
     ("a pier not on this bridge", json.dumps(_with(pier_position_m=45.0)), "pier_position_m"),
+    # the bridge's baseline is its first 10 events: a scour from inside it was scored
+    ("an onset inside the healthy baseline", json.dumps(_with(
+        onset_sequence=10,
+        events=[{**e, "scoured": e["sequence"] >= 10} for e in ANSWER["events"]],
+    )), "onset_sequence"),
+    ("an onset at event 1", json.dumps(_with(
+        onset_sequence=1, events=[{**e, "scoured": True} for e in ANSWER["events"]],
+    )), "onset_sequence"),
 ]  # fmt: skip
 
 
