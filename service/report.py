@@ -21,6 +21,7 @@ import base64
 import datetime as dt
 import html
 import io
+import os
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -790,11 +791,21 @@ def write_report(data: ReportData, out: str | Path) -> str:
     ReportError
         Another suffix.
     """
-    suffix = Path(out).suffix.lower()
+    target = Path(out)
+    suffix = target.suffix.lower()
     if suffix == ".pdf":
-        render_pdf(data, out)
-        return "pdf"
-    if suffix in (".html", ".htm"):
-        render_html(data, out)
-        return "html"
-    raise ReportError(f"OUT must end in .pdf or .html, not {suffix or 'nothing'!r}")
+        render, kind = render_pdf, "pdf"
+    elif suffix in (".html", ".htm"):
+        render, kind = render_html, "html"
+    else:
+        raise ReportError(f"OUT must end in .pdf or .html, not {suffix or 'nothing'!r}")
+    # rendered next to it, then moved in place: a failure while drawing leaves no half-written
+    # report (the PDF's summary page is saved before the figures are drawn), and an earlier
+    # report of that name stays whole
+    partial = target.with_name(f".{target.name}.{os.getpid()}.partial{target.suffix}")
+    try:
+        render(data, partial)
+        os.replace(partial, target)
+    finally:
+        partial.unlink(missing_ok=True)
+    return kind

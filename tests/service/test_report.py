@@ -389,3 +389,27 @@ def test_a_description_that_starts_with_other_digits_is_free_text(
     )
     assert result.exit_code == 0, result.output
     assert (tmp_path / "odd.html").stat().st_size > 0
+
+
+@pytest.mark.parametrize("suffix", [".pdf", ".html"])
+def test_a_failure_while_drawing_leaves_the_earlier_report_whole(
+    report_data: ReportData, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, suffix: str
+) -> None:
+    """The PDF's summary page was saved before the figures were drawn: a failure in between
+    left a half-written file in place of the earlier report."""
+    from service import report
+
+    out = tmp_path / f"weekly{suffix}"
+    out.write_text("the earlier report")
+
+    def broken(data: Any) -> Any:
+        raise RuntimeError("drawing failed")
+
+    monkeypatch.setattr(report, "figure_si", broken)
+    with pytest.raises(RuntimeError, match="drawing failed"):
+        write_report(report_data, out)
+    assert out.read_text() == "the earlier report"
+    assert [p.name for p in tmp_path.iterdir()] == [out.name]
+    monkeypatch.undo()
+    assert write_report(report_data, out) == suffix[1:]
+    assert out.read_bytes()[:5].lower() in (b"%pdf-", b"<!doc")
