@@ -495,7 +495,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if url.startswith("sqlite:///"):
             from pathlib import Path
 
-            Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+            path = Path(url.removeprefix("sqlite:///"))
+            if settings.auto_upgrade:
+                path.parent.mkdir(parents=True, exist_ok=True)
+            elif not path.is_file():  # connecting would leave an empty file (or directory)
+                raise migrate.SchemaOutOfDateError(
+                    f"no SQLite database at {path}: run `scourwatch db upgrade --db {url}` or "
+                    "start with SCOURWATCH_AUTO_UPGRADE=true"
+                )
         await anyio.to_thread.run_sync(
             lambda: migrate.ensure_current(url, auto_upgrade=settings.auto_upgrade)
         )

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import anyio.to_thread
@@ -270,3 +271,28 @@ def test_signal_handlers_come_back_whatever_order_apps_stop_in() -> None:
     finally:
         restore_c()
     assert signal.getsignal(signal.SIGINT) is original
+
+
+async def test_an_app_without_auto_upgrade_creates_no_sqlite_file_or_directory(
+    tmp_path: Path,
+) -> None:
+    """create_app made the database's directory (and the connection an empty file) before it
+    refused the missing schema; `serve` checks this itself, the library did not."""
+    from service.app import create_app
+    from service.config import Settings
+    from storage import migrate
+
+    missing = tmp_path / "typo" / "scourwatch.db"
+    app = create_app(Settings(database_url=f"sqlite:///{missing}", background_processing=False))
+    with pytest.raises(migrate.SchemaOutOfDateError, match="no SQLite database at"):
+        async with app.router.lifespan_context(app):
+            pass
+    assert not missing.parent.exists()
+    made = create_app(
+        Settings(
+            database_url=f"sqlite:///{missing}", background_processing=False, auto_upgrade=True
+        )
+    )
+    async with made.router.lifespan_context(made):
+        pass
+    assert missing.is_file()
