@@ -287,35 +287,34 @@ def test_figure_routes(service: LiveService) -> None:
             assert ci.get(f"/v1/bridges/{bid}/baseline/moduli").status_code == 403
 
 
-def test_login_works_at_a_host_name_that_is_not_loopback(service: LiveService) -> None:
+def test_login_works_at_a_host_name_that_is_not_loopback(
+    browser: Any, service: LiveService
+) -> None:
     """At http://NAME (a LAN host, a compose service) Chromium sends no Sec-Fetch-Site, and
     under 'Referrer-Policy: no-referrer' its same-origin login post said 'Origin: null': the
     login-CSRF check refused every login there (403). A cross-site form is still refused."""
-    _require_chromium()
-    from playwright.sync_api import sync_playwright
-
     port = service.url.rsplit(":", 1)[1]
     site = f"http://scour.test:{port}"
     args = [*LAUNCH_ARGS, "--host-resolver-rules=MAP scour.test 127.0.0.1, MAP evil.test 127.0.0.1"]
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=str(CHROMIUM), args=args)
-        try:
-            page = b.new_context().new_page()
-            page.goto(f"{site}/login")
-            page.fill("#token", service.tokens["read"])
-            page.click("button[type=submit]")
-            page.wait_for_url(f"{site}/")
-            page.wait_for_selector("body[data-ready='1']", timeout=60_000)
-            # another site's form posting a token to the login: refused, no cookie
-            other = b.new_context().new_page()
-            other.goto(f"http://evil.test:{port}/login")  # any page of another origin
-            other.set_content(
-                f'<form method="post" action="{site}/login"><input name="token" '
-                f'value="{service.tokens["read"]}"></form>'
-            )
-            with other.expect_navigation():
-                other.eval_on_selector("form", "f => f.submit()")
-            assert "refused" in other.content()
-            assert not [c for c in other.context.cookies() if c["name"] == "scourwatch_token"]
-        finally:
-            b.close()
+    # another Chromium of the same Playwright (one per thread): the name is resolved at launch
+    b = browser.browser_type.launch(executable_path=str(CHROMIUM), args=args)
+    try:
+        page = b.new_context().new_page()
+        page.goto(f"{site}/login")
+        page.fill("#token", service.tokens["read"])
+        page.click("button[type=submit]")
+        page.wait_for_url(f"{site}/")
+        page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+        # another site's form posting a token to the login: refused, no cookie
+        other = b.new_context().new_page()
+        other.goto(f"http://evil.test:{port}/login")  # any page of another origin
+        other.set_content(
+            f'<form method="post" action="{site}/login"><input name="token" '
+            f'value="{service.tokens["read"]}"></form>'
+        )
+        with other.expect_navigation():
+            other.eval_on_selector("form", "f => f.submit()")
+        assert "refused" in other.content()
+        assert not [c for c in other.context.cookies() if c["name"] == "scourwatch_token"]
+    finally:
+        b.close()
