@@ -275,7 +275,8 @@ def test_plot_without_any_batch_says_so(tmp_path: Path) -> None:
         plot_analysis(_no_batch_result(), svg)
     text = svg.read_text()
     assert "No moving batch is complete yet" in text
-    assert "batches of 20" in text and "event 30" in text
+    assert "batches of 20" in text and "event 20 at the earliest on the moving chart" in text
+    assert "30 on the EWMA chart" in text
     assert "49.10 m to 169.10 m" in text
     png = tmp_path / "si.png"
     plot_analysis(_no_batch_result(), png)
