@@ -8,8 +8,10 @@ acknowledging it from the page works. Screenshots go to ``test-artifacts/dashboa
 
 from __future__ import annotations
 
+import json
 import os
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -318,3 +320,47 @@ def test_login_works_at_a_host_name_that_is_not_loopback(
         assert not [c for c in other.context.cookies() if c["name"] == "scourwatch_token"]
     finally:
         b.close()
+
+
+def test_a_report_from_the_service_leaves_out_batch_sizes_without_points(
+    service: LiveService,
+) -> None:
+    """Batches of 150 after 140 events have no point on either chart yet: the report from the
+    service drew an empty, mislabelled panel for them (x axis -0.04 to 0.04); the report from a
+    dataset leaves such a size out."""
+    from service.cli_server import replay
+    from service.report import report_data_from_api
+
+    manifest = json.loads((service.dataset.full / "manifest.json").read_text())
+    bridge = manifest["bridge"]
+    with service.client("admin") as c:
+        r = c.put(
+            "/v1/bridges/dash-sizes",
+            json={
+                "name": bridge["name"],
+                "length_m": bridge["length_m"],
+                "spans_m": bridge["spans_m"],
+                "pier_positions_m": bridge["pier_positions_m"],
+                "baseline_events": manifest["baseline_events"],
+                "batch_sizes": [150, 10],
+                "target_arl_trains": 200.0,
+                "engine_options": {"calibration_stream_events": 600, "calibration_replicates": 1},
+            },
+        )
+        assert r.status_code == 201, r.text
+    stats = replay(
+        service.dataset.part1,
+        url=service.url,
+        token=service.tokens["ingest"],
+        bridge_id="dash-sizes",
+        register=False,
+        batch_events=25,
+    )
+    assert not stats.rejected
+    deadline = time.monotonic() + 180
+    with service.client("read") as c:
+        while c.get("/v1/bridges/dash-sizes").json()["processed_through_sequence"] < FIRST_PART:
+            assert time.monotonic() < deadline, "not processed in time"
+            time.sleep(0.2)
+    data = report_data_from_api(service.url, "dash-sizes", token=service.tokens["read"])
+    assert sorted(data.series) == [10] and data.series[10].sequence
