@@ -78,6 +78,19 @@ class FlakyStore:
         handler.wfile.write(payload)
 
 
+def _http_server(handler: type[BaseHTTPRequestHandler]) -> Iterator[str]:
+    """Serve ``handler`` on a free port of 127.0.0.1; yields the base URL."""
+    server = ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}"
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join(timeout=5)
+
+
 def _serve(store: FlakyStore) -> Iterator[str]:
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"
@@ -88,15 +101,7 @@ def _serve(store: FlakyStore) -> Iterator[str]:
         def log_message(self, format: str, *args: Any) -> None:
             return
 
-    server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield f"http://127.0.0.1:{server.server_address[1]}"
-    finally:
-        server.shutdown()
-        server.server_close()
-        thread.join(timeout=5)
+    yield from _http_server(Handler)
 
 
 @pytest.fixture
@@ -279,15 +284,7 @@ def _serve_registry(registry: Registry) -> Iterator[str]:
         def log_message(self, format: str, *args: Any) -> None:
             return
 
-    server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield f"http://127.0.0.1:{server.server_address[1]}"
-    finally:
-        server.shutdown()
-        server.server_close()
-        thread.join(timeout=5)
+    yield from _http_server(Handler)
 
 
 def _play_cli(url: str, *flags: str) -> Any:
@@ -591,35 +588,15 @@ def test_a_registration_lookup_that_is_not_an_object_is_refused(document: Any) -
     assert registry.events == []
 
 
-def _plain_http_server() -> Iterator[int]:
-    class Handler(BaseHTTPRequestHandler):
-        def do_GET(self) -> None:
-            self.send_response(200)
-            self.end_headers()
-
-        def log_message(self, format: str, *args: Any) -> None:
-            return
-
-    server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield server.server_address[1]
-    finally:
-        server.shutdown()
-        server.server_close()
-        thread.join(timeout=5)
-
-
 def test_https_to_a_plain_http_service_is_not_retried() -> None:
     """It had been tried 12 times over about 70 s: no retry mends a TLS handshake."""
     import httpx
 
     sleeps: list[float] = []
     event = {"event_id": "flaky-000001", "sequence": 1}
-    for port in _plain_http_server():
+    for url in _serve_registry(Registry()):  # any plain-HTTP server
         with (
-            httpx.Client(base_url=f"https://127.0.0.1:{port}") as client,
+            httpx.Client(base_url=url.replace("http://", "https://")) as client,
             pytest.raises(DeliveryError) as err,
         ):
             post_events([event], client=client, bridge_id="flaky", sleep=sleeps.append)

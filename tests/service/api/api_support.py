@@ -122,3 +122,19 @@ class Api:
                 rows = session.execute(text(f"SELECT * FROM {table} ORDER BY 1")).all()
                 out.append([tuple(r) for r in rows])
         return out
+
+
+def wait_ready(url: str, *, timeout_s: float = 30.0) -> None:
+    """Wait until a ``scourwatch serve`` at ``url`` answers ``/readyz`` with 200 (an
+    AssertionError when it has not within ``timeout_s``)."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        assert time.monotonic() < deadline, f"{url} was not ready within {timeout_s:g} s"
+        time.sleep(0.1)

@@ -17,6 +17,7 @@ from typing import Any
 
 import httpx
 import pytest
+from api_support import wait_ready
 
 EXE = str(Path(sys.executable).parent / "scourwatch")
 N_EVENTS = 24
@@ -68,12 +69,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        for _ in range(300):
-            try:
-                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                time.sleep(0.1)
+        wait_ready(url)
         manifest = json.loads((root / "data" / "manifest.json").read_text())
         b = manifest["bridge"]
         # registered with a cheap calibration; the replays use the ingest token (no PUT)

@@ -23,6 +23,7 @@ from typing import Any
 
 import httpx
 import pytest
+from api_support import wait_ready
 
 EXE = str(Path(sys.executable).parent / "scourwatch")
 N_EVENTS = 5
@@ -115,12 +116,7 @@ def _served(path: Path, settings: dict[str, str]) -> Iterator[tuple[str, str, st
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        for _ in range(300):
-            try:
-                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                time.sleep(0.1)
+        wait_ready(url)
         yield url, admin, ingest
     finally:
         os.killpg(proc.pid, signal.SIGINT)

@@ -10,13 +10,13 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
 import schemathesis
+from api_support import wait_ready
 from hypothesis import HealthCheck, given, settings
 
 EXE = str(Path(sys.executable).parent / "scourwatch")
@@ -45,12 +45,7 @@ def live(database_url: str, tmp_path: Path) -> Iterator[tuple[str, str]]:
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        for _ in range(300):
-            try:
-                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                time.sleep(0.1)
+        wait_ready(url)
         httpx.put(
             url + "/v1/bridges/b1",
             json={"name": "B", "spans_m": [20.0] * 3, "pier_positions_m": [20.0, 40.0],

@@ -19,6 +19,7 @@ from typing import Any
 
 import httpx
 import pytest
+from api_support import wait_ready
 
 EXE = str(Path(sys.executable).parent / "scourwatch")
 
@@ -47,12 +48,7 @@ def server(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, str]]
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        for _ in range(300):
-            try:
-                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                time.sleep(0.1)
+        wait_ready(url)
         yield proc, url, read
     finally:
         if proc.poll() is None:

@@ -119,17 +119,32 @@ class LiveService:
                 assert r.status_code == 200, r.text
                 assert r.json()["rejected"] == 0, r.text
 
-    def wait_processed(self, sequence: int, *, timeout_s: float = 120.0) -> dict[str, Any]:
-        """Wait until the bridge has processed through ``sequence``."""
+    def wait_processed(
+        self, sequence: int, *, timeout_s: float = 120.0, bridge_id: str | None = None
+    ) -> dict[str, Any]:
+        """Wait until the bridge (this one by default) has processed through ``sequence``."""
         deadline = time.monotonic() + timeout_s
         with self.client("read") as c:
             while True:
-                doc: dict[str, Any] = c.get(f"/v1/bridges/{self.bridge_id}").json()
+                doc: dict[str, Any] = c.get(f"/v1/bridges/{bridge_id or self.bridge_id}").json()
                 if doc["processed_through_sequence"] >= sequence:
                     return doc
                 if time.monotonic() > deadline:
                     raise AssertionError(f"not processed through {sequence} in time: {doc}")
                 time.sleep(0.2)
+
+
+def registration(manifest: dict[str, Any], **settings: Any) -> dict[str, Any]:
+    """The ``PUT /v1/bridges/{id}`` body of a dataset's bridge, with engine ``settings``."""
+    bridge = manifest["bridge"]
+    return {
+        "name": bridge["name"],
+        "length_m": bridge["length_m"],
+        "spans_m": bridge["spans_m"],
+        "pier_positions_m": bridge["pier_positions_m"],
+        "baseline_events": manifest["baseline_events"],
+        **settings,
+    }
 
 
 def _serve(app: Any) -> tuple[uvicorn.Server, threading.Thread, str]:
@@ -172,15 +187,7 @@ def live_service(dashboard_dataset: Dataset, db_dir: Path) -> Iterator[LiveServi
     try:
         with service.client("admin") as c:
             r = c.put(
-                f"/v1/bridges/{service.bridge_id}",
-                json={
-                    "name": bridge["name"],
-                    "length_m": bridge["length_m"],
-                    "spans_m": bridge["spans_m"],
-                    "pier_positions_m": bridge["pier_positions_m"],
-                    "baseline_events": manifest["baseline_events"],
-                    **BRIDGE_SETTINGS,
-                },
+                f"/v1/bridges/{service.bridge_id}", json=registration(manifest, **BRIDGE_SETTINGS)
             )
             assert r.status_code in (200, 201), r.text
         service.replay(dashboard_dataset.part1)

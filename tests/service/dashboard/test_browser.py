@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -25,6 +24,7 @@ from dashboard_live import (
     LiveService,
     live_service,
     make_dataset,
+    registration,
 )
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -332,21 +332,14 @@ def test_a_report_from_the_service_leaves_out_batch_sizes_without_points(
     from service.report import report_data_from_api
 
     manifest = json.loads((service.dataset.full / "manifest.json").read_text())
-    bridge = manifest["bridge"]
+    body = registration(
+        manifest,
+        batch_sizes=[150, 10],
+        target_arl_trains=200.0,
+        engine_options={"calibration_stream_events": 600, "calibration_replicates": 1},
+    )
     with service.client("admin") as c:
-        r = c.put(
-            "/v1/bridges/dash-sizes",
-            json={
-                "name": bridge["name"],
-                "length_m": bridge["length_m"],
-                "spans_m": bridge["spans_m"],
-                "pier_positions_m": bridge["pier_positions_m"],
-                "baseline_events": manifest["baseline_events"],
-                "batch_sizes": [150, 10],
-                "target_arl_trains": 200.0,
-                "engine_options": {"calibration_stream_events": 600, "calibration_replicates": 1},
-            },
-        )
+        r = c.put("/v1/bridges/dash-sizes", json=body)
         assert r.status_code == 201, r.text
     stats = replay(
         service.dataset.part1,
@@ -357,10 +350,6 @@ def test_a_report_from_the_service_leaves_out_batch_sizes_without_points(
         batch_events=25,
     )
     assert not stats.rejected
-    deadline = time.monotonic() + 180
-    with service.client("read") as c:
-        while c.get("/v1/bridges/dash-sizes").json()["processed_through_sequence"] < FIRST_PART:
-            assert time.monotonic() < deadline, "not processed in time"
-            time.sleep(0.2)
+    service.wait_processed(FIRST_PART, timeout_s=180, bridge_id="dash-sizes")
     data = report_data_from_api(service.url, "dash-sizes", token=service.tokens["read"])
     assert sorted(data.series) == [10] and data.series[10].sequence
