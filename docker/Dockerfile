@@ -15,6 +15,6 @@ ENV SCOURWATCH_DATA_DIR=/data
 EXPOSE 8000
 ENTRYPOINT ["scourwatch"]
 # creates or migrates the database under /data; it refuses to listen beyond loopback until a
-# token exists: `docker run -v scourwatch:/data IMAGE token create --role admin` first
-# (docs/operations.md, "Docker")
+# token exists: on a new volume first `docker run -v scourwatch:/data IMAGE db upgrade`, then
+# `docker run -v scourwatch:/data IMAGE token create --role admin` (docs/operations.md, "Docker")
 CMD ["serve", "--upgrade", "--host", "0.0.0.0", "--port", "8000"]

@@ -4,8 +4,8 @@
 # PostgreSQL, the monitoring service (migrations, the two tokens stored, then serve) and the
 # simulator playing the external party live against it: it registers the bridge with the admin
 # token and posts the paper's blind test with the ingest token. The dashboard is then at
-# http://127.0.0.1:8000/ (log in with either token; tests/test_docker_compose.py runs these
-# same commands outside Docker).
+# http://127.0.0.1:8000/ (log in with the admin token: an ingest token only posts events;
+# tests/test_docker_compose.py runs these same commands outside Docker).
 name: scourwatch
 services:
   postgres:

@@ -1099,7 +1099,8 @@ def db_downgrade(
     ] = False,
 ) -> None:
     """Revert migrations. A downgrade that would delete stored data (every table for base;
-    the given bridge starts for 0001) is refused unless --discard-data."""
+    the given bridge starts for 0001; for 0002, results computed with out_of_range_speeds
+    exclude, or a baseline being collected with include) is refused unless --discard-data."""
     url = _db_url(db)
     _require_existing(url)
     revision = _absolute_revision(url, revision)

@@ -18,7 +18,12 @@ from typing import IO, Any
 
 from service.config import Settings
 from service.detection.limits import MAX_ABS_ACCEL_M_S2
-from service.schemas import geometry_problems, recorded_at_datetime
+from service.schemas import (
+    MAX_BASELINE_EVENTS,
+    MAX_SPANS,
+    geometry_problems,
+    recorded_at_datetime,
+)
 
 FORMAT = "scour-events/1"
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -159,6 +164,13 @@ def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
             file=name,
             field="bridge.spans_m",
         )
+    if len(spans) > MAX_SPANS:
+        raise DatasetError(
+            f"{len(spans)} spans; scour-events/1 allows at most {MAX_SPANS} (the most the "
+            "service registers)",
+            file=name,
+            field="bridge.spans_m",
+        )
     piers = bridge.get("pier_positions_m")
     if not isinstance(piers, list) or not all(_is_number(p) and p > 0 for p in piers):
         raise DatasetError(
@@ -203,6 +215,12 @@ def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
     nb = manifest.get("baseline_events")
     if not isinstance(nb, int) or isinstance(nb, bool) or nb < 1:
         raise DatasetError("must be a positive integer", file=name, field="baseline_events")
+    if nb > MAX_BASELINE_EVENTS:
+        raise DatasetError(
+            f"{nb} baseline events; scour-events/1 allows at most {MAX_BASELINE_EVENTS}",
+            file=name,
+            field="baseline_events",
+        )
     return manifest
 
 

@@ -58,6 +58,9 @@ _RECORDED_AT = re.compile(
     r"^([0-9]{4})-([0-9]{2})-([0-9]{2})T([0-9]{2}):([0-9]{2}):([0-9]{2})(\.[0-9]+)?Z$"
 )
 MAX_SEQUENCE = 2_147_483_647
+#: the wire format's most spans of one bridge (docs/wire-format.md), and most baseline events
+MAX_SPANS = 200
+MAX_BASELINE_EVENTS = 100_000
 Role = Literal["ingest", "read", "admin"]
 
 
@@ -273,15 +276,17 @@ class BridgeIn(BaseModel):
         default=None, description="Total bridge length, the sum of spans_m (its default). [m]"
     )
     spans_m: list[PositiveLength] = Field(
-        min_length=1, max_length=200, description="Span lengths in the direction of travel. [m]"
+        min_length=1,
+        max_length=MAX_SPANS,
+        description="Span lengths in the direction of travel. [m]",
     )
     pier_positions_m: list[PositiveLength] = Field(
-        max_length=200,
+        max_length=MAX_SPANS - 1,
         description="Internal piers from the bridge start: the interior span boundaries "
         "(running sums of spans_m without the last). [m]",
     )
     baseline_events: int = Field(
-        ge=1, le=100_000, description="The first N events are known to be healthy."
+        ge=1, le=MAX_BASELINE_EVENTS, description="The first N events are known to be healthy."
     )
     bridge_start_m: float | None = Field(
         default=None,

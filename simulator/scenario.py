@@ -33,6 +33,9 @@ MAX_STEP_RATE_HZ = 20_000.0
 #: largest noise level E_p (Eq. 7): noise ten times the signal's RMS. 1e308 overflowed the
 #: samples to infinity, which cannot be written
 MAX_NOISE_LEVEL = 10.0
+#: the most spans and baseline events a scour-events/1 manifest may hold (docs/wire-format.md)
+MAX_SPANS = 200
+MAX_BASELINE_EVENTS = 100_000
 
 
 @dataclass(frozen=True)
@@ -117,6 +120,12 @@ class Scenario:
         object.__setattr__(self, "spans_m", tuple(float(s) for s in self.spans_m))
         if not self.spans_m or any(not s > 0 for s in self.spans_m):
             raise ScenarioError("spans_m", "needs at least one span, every span > 0 m")
+        if len(self.spans_m) > MAX_SPANS:
+            raise ScenarioError(
+                "spans_m",
+                f"{len(self.spans_m)} spans; a scour-events/1 dataset holds at most {MAX_SPANS} "
+                "(`modes` takes more)",
+            )
         try:  # the bridge model's own limits (spans of at least 1 m, the pier parameters)
             self.bridge_params()
         except ScenarioError as exc:
@@ -124,8 +133,11 @@ class Scenario:
                 raise
             message = str(exc)[len(exc.field) + 2 :]
             raise ScenarioError("deck_mass_kg_m", message) from None
-        if not 1 <= self.baseline_events:
-            raise ScenarioError("baseline_events", "must be >= 1")
+        if not 1 <= self.baseline_events <= MAX_BASELINE_EVENTS:
+            raise ScenarioError(
+                "baseline_events",
+                f"must be 1-{MAX_BASELINE_EVENTS} (the scour-events/1 limit)",
+            )
         if self.baseline_events > self.n_events:
             raise ScenarioError(
                 "baseline_events",

@@ -34,6 +34,16 @@ MANIFEST: dict[str, Any] = {
 }
 
 
+def _spans(n: int) -> dict[str, Any]:
+    """A bridge of ``n`` spans of 5 m with consistent piers and length."""
+    return {
+        **MANIFEST["bridge"],
+        "length_m": 5.0 * n,
+        "spans_m": [5.0] * n,
+        "pier_positions_m": [5.0 * k for k in range(1, n)],
+    }
+
+
 def _write(tmp_path: Path, bridge_start: Any, *, present: bool = True) -> Path:
     m = json.loads(json.dumps(MANIFEST))
     if present:
@@ -132,6 +142,8 @@ def test_a_bridge_id_with_a_final_newline_is_refused(tmp_path: Path) -> None:
         ({"bridge": {**MANIFEST["bridge"], "name": ""}}, "bridge.name"),
         ({"description": 42}, "description"),
         ({"description": None}, "description"),
+        ({"bridge": _spans(201)}, "bridge.spans_m"),
+        ({"baseline_events": 100_001}, "baseline_events"),
     ],
 )
 def test_what_the_schema_refuses_the_reader_refuses(
@@ -157,3 +169,17 @@ def test_a_name_of_200_characters_and_a_text_description_are_read(tmp_path: Path
     jsonschema.validate(m, SCHEMA)
     (tmp_path / "manifest.json").write_text(json.dumps(m))
     assert read_manifest(tmp_path)["bridge"]["name"] == "x" * 200
+
+
+def test_the_largest_manifest_the_format_allows_is_read_and_registrable(tmp_path: Path) -> None:
+    """201 spans had been written by the simulator and passed the schema and the reader; replay
+    then failed at the registration (422 naming spans_m). 200 spans and 100 000 baseline events
+    pass all three."""
+    from service.schemas import BridgeIn
+
+    m = {**json.loads(json.dumps(MANIFEST)), "bridge": _spans(200), "baseline_events": 100_000}
+    jsonschema.validate(m, SCHEMA)
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    read = read_manifest(tmp_path)
+    bridge = {k: v for k, v in read["bridge"].items() if k != "id"}
+    BridgeIn.model_validate({**bridge, "baseline_events": read["baseline_events"]})

@@ -521,3 +521,31 @@ def test_modes_refuses_a_pier_without_a_severity() -> None:
     assert "scour_pier_m (--pier-m): 60 m needs --severity" in " ".join(result.output.split())
     healthy = runner.invoke(app, ["modes", "--pier-m", "60", "--severity", "0", "--json"])
     assert healthy.exit_code == 0 and json.loads(healthy.output)["severity"] == 0.0
+
+
+@pytest.mark.parametrize(
+    ("extra", "named"),
+    [
+        (
+            ["--spans", "201", "--span-length-m", "1"],
+            "spans_m (--spans/--span-length-m): 201 spans",
+        ),
+        (["--events", "5", "--baseline-events", "100001"], "baseline_events (--baseline-events)"),
+    ],
+)
+def test_simulate_refuses_what_a_scour_events_manifest_cannot_hold(
+    tmp_path: Path, extra: list[str], named: str
+) -> None:
+    """201 spans had been simulated into a dataset that the schema and the service's reader
+    accepted and whose registration the service then refused (422 naming spans_m)."""
+    result = _simulate(tmp_path / "d", tmp_path / "k", *extra)
+    _no_traceback(result)
+    assert named in result.output, result.output
+    assert not (tmp_path / "d").exists()
+
+
+def test_modes_still_takes_more_spans_than_a_dataset_holds() -> None:
+    result = runner.invoke(
+        app, ["modes", "--spans", "201", "--span-length-m", "1", "--n-modes", "1"]
+    )
+    assert result.exit_code == 0, result.output
