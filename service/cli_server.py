@@ -32,7 +32,7 @@ import httpx
 import typer
 from alembic.util.exc import CommandError
 from sqlalchemy import make_url
-from sqlalchemy.exc import DBAPIError, SQLAlchemyError
+from sqlalchemy.exc import DatabaseError, DBAPIError, OperationalError, SQLAlchemyError
 
 from service.auth import ROLES, new_token
 from service.cli_paths import creatable_file_problem
@@ -554,7 +554,29 @@ def _current_revision(url: str) -> str | None:
     try:
         return migrate.current_revision(url)
     except (DBAPIError, SQLAlchemyError) as exc:
-        _fail(f"could not reach the database {_redact(url)}: {_reason(exc)}")
+        _fail(f"could not reach the database {_redact(url)}: {_reason(exc)}{_sqlite_hint(url)}")
+
+
+def _sqlite_hint(url: str) -> str:
+    """Why SQLite may not open a file it can see: its directory or the file not writable
+    (WAL mode keeps ``-wal`` and ``-shm`` files beside the database, even for reading)."""
+    path = _sqlite_file(url)
+    problem = None if path is None else creatable_file_problem(path)
+    if problem is None:
+        return ""
+    return (
+        f" ({problem}: SQLite writes the -wal and -shm files beside the database, even to read it)"
+    )
+
+
+def _require_writable(url: str) -> None:
+    """Stop when the service could not write an existing SQLite database (the file, or its
+    directory for the -wal and -shm files): it would start, answer ready, and then refuse
+    every write with a 503 that clients retry for ever."""
+    path = _sqlite_file(url)
+    problem = None if path is None else creatable_file_problem(path)
+    if problem is not None:
+        _fail(f"cannot write the SQLite database {path}: {problem}; the service stores every event")
 
 
 def _require_current(url: str, *, auto_upgrade: bool = False) -> None:
@@ -690,6 +712,7 @@ def serve(
         _ensure_parent(url)
     else:
         _require_existing(url)
+        _require_writable(url)
     _require_current(url, auto_upgrade=auto_upgrade)
     database = open_database(url)
     try:
@@ -1051,7 +1074,7 @@ def db_upgrade(
     revision = _absolute_revision(url, revision)
     _refuse_an_upgrade_backwards(url, revision)
     _migrate(url, revision, direction="upgrade")
-    typer.echo(f"database {_redact(url)} at revision {_current_revision(url)}")
+    typer.echo(f"database {_redact(url)} at revision {_current_revision(url) or 'base (empty)'}")
 
 
 def _absolute_revision(url: str, revision: str) -> str:
@@ -1113,7 +1136,7 @@ def db_downgrade(
             f"`scourwatch db upgrade --revision {revision}` does)"
         )
     _migrate(url, revision, direction="downgrade", discard_data=discard_data)
-    typer.echo(f"database {_redact(url)} at revision {_current_revision(url)}")
+    typer.echo(f"database {_redact(url)} at revision {_current_revision(url) or 'base (empty)'}")
 
 
 @db_app.command("current")
@@ -1141,18 +1164,24 @@ def db_check(db: DbOption = None) -> None:
     """
     url = _db_url(db)
     _require_existing(url)
-    current = _current_revision(url)
     head = migrate.head_revision()
     database = open_database(url)
     ok = True
     try:
         if database.is_sqlite:
-            with _database_errors(url, doing="PRAGMA integrity_check"):
-                with database.write_engine.connect() as conn:
-                    result = conn.exec_driver_sql("PRAGMA integrity_check").scalar()
-                    conn.rollback()
+            # first, and on the read engine: a damaged file is a failed check (exit 1), not an
+            # unreachable database, and the check does not hold the writers' lock
+            result = _sqlite_integrity(database, url)
             typer.echo(f"integrity_check: {result}")
             ok = result == "ok"
+            if not ok:
+                typer.echo(
+                    "error: the database file is damaged: stop the service and restore it from "
+                    "a backup (docs/operations.md, Backup and restore)",
+                    err=True,
+                )
+                raise typer.Exit(1)
+        current = _current_revision(url)
         too_new = migrate.too_new_message(current)
         if too_new is not None:
             typer.echo(too_new, err=True)
@@ -1176,6 +1205,20 @@ def db_check(db: DbOption = None) -> None:
         database.dispose()
     if not ok:
         raise typer.Exit(1)
+
+
+def _sqlite_integrity(database: Any, url: str) -> str:
+    """``PRAGMA integrity_check``'s answer ("ok" or the problems found); a file SQLite cannot
+    read as a database at all answers with SQLite's reason."""
+    try:
+        with database.read_engine.connect() as conn:
+            result = conn.exec_driver_sql("PRAGMA integrity_check").scalar()
+            conn.rollback()
+    except OperationalError as exc:  # locked, unreadable: not a verdict on the file
+        _fail(f"PRAGMA integrity_check failed on the database {_redact(url)}: {_reason(exc)}")
+    except DatabaseError as exc:  # "database disk image is malformed", "file is not a database"
+        return f"failed: {_reason(exc)}"
+    return str(result)
 
 
 def register(app: typer.Typer) -> None:

@@ -73,6 +73,7 @@ from service.detection.pipeline import (
     validate_resources,
 )
 from service.process_identity import lease_owner, owner_is_gone
+from service.schemas import MAX_SEQUENCE
 from storage import repository
 from storage.db import Database
 from storage.models import Alarm, Baseline, Bridge, Event
@@ -508,7 +509,8 @@ class Processor:
                     session=session,
                     bridge_id=bridge_id,
                     first_sequence=start + 1,
-                    last_sequence=start + n,
+                    # a sequence is a 32-bit integer (PostgreSQL refuses a larger bound)
+                    last_sequence=min(start + n, MAX_SEQUENCE),
                 )
                 top = repository.max_sequence(session=session, bridge_id=bridge_id)
                 lost = self._lost_through(session, bridge_id, start)

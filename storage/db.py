@@ -8,6 +8,8 @@ beside a writer). PostgreSQL uses one engine for both.
 
 from __future__ import annotations
 
+import sqlite3
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -38,8 +40,8 @@ def check_database_url(url: str) -> None:
     Refused, besides other schemes and drivers: a URL SQLAlchemy cannot parse (e.g. a port that
     is not a number, an unclosed ``[`` of an IPv6 host), a port outside 1-65535, and in-memory
     SQLite (``sqlite://``, ``sqlite:///``, ``sqlite:///:memory:``, ``mode=memory``), which
-    would keep nothing once the command ends. The messages never repeat the URL, which may
-    hold a password.
+    would keep nothing once the command ends, and any other query argument of an SQLite URL.
+    The messages never repeat the URL, which may hold a password.
 
     Raises
     ------
@@ -75,11 +77,43 @@ def check_database_url(url: str) -> None:
             "an in-memory SQLite database keeps nothing once the command ends: give the "
             "database file's path, sqlite:///PATH (e.g. sqlite:///data/scourwatch.db)"
         )
+    if key[0] == "sqlite" and parsed.query:
+        # ?timeout=abc had stopped every command with a traceback from create_engine; and the
+        # connection settings (timeout, WAL, synchronous) are scourwatch's own, not the URL's
+        raise UnsupportedDatabaseError(
+            f"an SQLite URL takes no query arguments (here {', '.join(sorted(parsed.query))}): "
+            "scourwatch sets the connection's own; give sqlite:///PATH"
+        )
 
 
 def is_sqlite(url: str) -> bool:
     """Whether ``url`` names an SQLite database."""
     return make_url(url).get_backend_name() == "sqlite"
+
+
+#: how long a connection retries switching a new SQLite file to WAL [s]
+_WAL_SWITCH_TIMEOUT_S = 60.0
+
+
+def _use_wal(cursor: Any) -> None:
+    """Put the database in WAL mode (it stays so: the mode is kept in the file).
+
+    Switching needs the file to itself, and SQLite answers "database is locked" at once,
+    without its busy handler, while another connection on the new file is switching or
+    writing: several `db upgrade` runs at once on a new file had failed so. A file already in
+    WAL mode is left alone; otherwise the switch is retried for up to a minute, like the busy
+    timeout."""
+    deadline = time.monotonic() + _WAL_SWITCH_TIMEOUT_S
+    while True:
+        try:
+            (mode,) = cursor.execute("PRAGMA journal_mode").fetchone()
+            if str(mode).lower() != "wal":
+                cursor.execute("PRAGMA journal_mode=WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.01)
 
 
 def _sqlite_engine(url: str, *, begin: str) -> Engine:
@@ -90,7 +124,7 @@ def _sqlite_engine(url: str, *, begin: str) -> Engine:
         # let SQLAlchemy's "begin" event emit BEGIN itself
         dbapi_connection.isolation_level = None
         cursor = dbapi_connection.cursor()
-        cursor.execute("PRAGMA journal_mode=WAL")
+        _use_wal(cursor)
         cursor.execute("PRAGMA synchronous=FULL")
         cursor.execute("PRAGMA foreign_keys=ON")
         cursor.execute("PRAGMA busy_timeout=60000")

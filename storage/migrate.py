@@ -288,5 +288,5 @@ def ensure_current(url: str, *, auto_upgrade: bool) -> None:
     raise SchemaOutOfDateError(
         f"database schema is at revision {current or 'none (empty database)'}, "
         f"the service needs {head}: run `scourwatch db upgrade --db URL` "
-        "or start with SCOURWATCH_AUTO_UPGRADE=true"
+        "(or start the service with --upgrade or SCOURWATCH_AUTO_UPGRADE=true)"
     )

@@ -32,12 +32,19 @@ def run_migrations_online() -> None:
                 target_metadata=target_metadata,
                 render_as_batch=is_sqlite(url),
                 transaction_per_migration=False,
+                # SQLite's DDL is transactional too (the engine sends BEGIN itself): the whole
+                # run, its version read included, is one BEGIN IMMEDIATE transaction, so two
+                # runs at once serialise. Alembic's SQLite default (False) had committed each
+                # statement, and a second `db upgrade` on a new file had failed on creating
+                # the tables the first had just created.
+                transactional_ddl=True,
             )
             with context.begin_transaction():
                 if not is_sqlite(url):
                     # one migration run at a time: a second `db upgrade` (or `serve --upgrade`
                     # of another replica) waits here, then finds the schema migrated; two at
-                    # once had failed on creating the same tables. SQLite serialises writers.
+                    # once had failed on creating the same tables. On SQLite the
+                    # BEGIN IMMEDIATE of the transaction serialises them.
                     connection.execute(
                         text("SELECT pg_advisory_xact_lock(:key)"), {"key": MIGRATION_LOCK_KEY}
                     )

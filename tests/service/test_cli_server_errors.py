@@ -4,6 +4,7 @@ that can never work."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
@@ -367,6 +368,9 @@ def test_replay_refuses_a_negative_retry_time(tmp_path: Path, value: str) -> Non
         ("SCOURWATCH_MAX_SPEED_M_S", "inf", ("db", "upgrade")),
         ("SCOURWATCH_LOG_FORMAT", "xml", ("serve", "--port", "18999")),
         ("SCOURWATCH_AUTO_UPGRADE", "perhaps", ("serve", "--port", "18999")),
+        # accepted before, and then every processing pass failed with a bare OverflowError
+        ("SCOURWATCH_LEASE_S", "1e12", ("serve", "--port", "18999")),
+        ("SCOURWATCH_PROCESS_CHUNK_EVENTS", str(2**63), ("serve", "--port", "18999")),
     ],
 )
 def test_a_bad_environment_variable_is_named_not_a_traceback(
@@ -468,3 +472,102 @@ def test_https_to_a_plain_http_service_is_not_retried() -> None:
         server.server_close()
     assert "not retried" in str(err.value)
     assert stats.retries == 0 and time.monotonic() - started < 5.0
+
+
+def test_a_lowest_speed_above_the_highest_is_refused_at_start(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SCOURWATCH_MIN_SPEED_M_S=200 had been accepted: the service started and refused every
+    event (422 speed_m_s)."""
+    monkeypatch.setenv("SCOURWATCH_MIN_SPEED_M_S", "200")
+    stderr = _refused_in_process(
+        "serve", "--port", "18999", "--db", f"sqlite:///{tmp_path / 'x.db'}"
+    )
+    assert "SCOURWATCH_MAX_SPEED_M_S" in stderr and "SCOURWATCH_MIN_SPEED_M_S = 200 m/s" in stderr
+    assert not (tmp_path / "x.db").exists()
+
+
+def _damaged_copy(tmp_path: Path) -> Path:
+    """An upgraded SQLite database with its second page overwritten."""
+    target = tmp_path / "damaged.db"
+    migrate.upgrade(f"sqlite:///{target}")
+    with target.open("r+b") as f:
+        f.seek(4096 + 8)
+        f.write(b"\xff" * 64)
+    return target
+
+
+def test_db_check_reports_a_damaged_sqlite_file_as_a_failed_check(tmp_path: Path) -> None:
+    """It had said "could not reach the database … malformed" (exit 2), never running the
+    integrity check it exists for."""
+    target = _damaged_copy(tmp_path)
+    proc = _run("db", "check", "--db", f"sqlite:///{target}")
+    err = _refused(proc, code=1)
+    assert proc.stdout.startswith("integrity_check: "), proc.stdout
+    assert "integrity_check: ok" not in proc.stdout
+    assert "could not reach" not in err and "restore it from a backup" in err, err
+
+
+def test_db_check_does_not_wait_for_the_writers_lock(tmp_path: Path) -> None:
+    """`db check` ran the integrity check in a BEGIN IMMEDIATE transaction: it waited for any
+    writer (up to the 60 s busy timeout) and blocked ingest while it ran."""
+    import sqlite3
+
+    target = tmp_path / "busy.db"
+    migrate.upgrade(f"sqlite:///{target}")
+    writer = sqlite3.connect(target, isolation_level=None)
+    try:
+        writer.execute("BEGIN IMMEDIATE")  # a writer in the middle of its transaction
+        proc = _run("db", "check", "--db", f"sqlite:///{target}", timeout=20)
+    finally:
+        writer.rollback()
+        writer.close()
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "integrity_check: ok" in proc.stdout
+
+
+@contextlib.contextmanager
+def _read_only(path: Path) -> Iterator[None]:
+    """``path`` made unwritable for this process (root ignores modes: chattr +i then)."""
+    if os.geteuid() != 0:
+        mode = path.stat().st_mode
+        path.chmod(0o555 if path.is_dir() else 0o444)
+        try:
+            yield
+        finally:
+            path.chmod(mode)
+        return
+    if subprocess.run(["chattr", "+i", str(path)], capture_output=True).returncode != 0:
+        pytest.skip("chattr +i is not available here (root ignores file modes)")
+    try:
+        yield
+    finally:
+        subprocess.run(["chattr", "-i", str(path)], check=True)
+
+
+def test_serve_refuses_an_sqlite_file_it_cannot_write(tmp_path: Path) -> None:
+    """It had started and answered /readyz ok; every PUT and event was then a 503 that clients
+    retried for ever."""
+    target = tmp_path / "ro.db"
+    migrate.upgrade(f"sqlite:///{target}")
+    with _read_only(target):  # a process, so that a server started by mistake is stopped
+        stderr = _refused(
+            _run("serve", "--port", "18999", "--db", f"sqlite:///{target}", timeout=30)
+        )
+    assert f"cannot write the SQLite database {target}" in stderr, stderr
+    assert "not writable" in stderr
+
+
+def test_a_database_in_an_unwritable_directory_says_so(tmp_path: Path) -> None:
+    """`db current` had said only "could not reach the database … unable to open database
+    file"."""
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    target = folder / "x.db"
+    migrate.upgrade(f"sqlite:///{target}")
+    for extra in ("-wal", "-shm"):
+        Path(f"{target}{extra}").unlink(missing_ok=True)
+    with _read_only(folder):
+        stderr = _refused_in_process("db", "current", "--db", f"sqlite:///{target}")
+    assert f"the directory {folder} is not writable" in stderr, stderr
+    assert "-wal and -shm" in stderr

@@ -74,3 +74,12 @@ def test_in_memory_sqlite_is_refused_asking_for_a_file(url: str) -> None:
 def test_other_schemes_are_still_named() -> None:
     with pytest.raises(UnsupportedDatabaseError, match="scheme 'mysql' is not supported"):
         check_database_url("mysql://u@h/d")
+
+
+@pytest.mark.parametrize("query", ["timeout=abc", "detect_types=x", "check_same_thread=maybe"])
+def test_an_sqlite_url_with_query_arguments_is_refused_naming_them(query: str) -> None:
+    """`db current --db 'sqlite:///x.db?timeout=abc'` (and serve) ended in a traceback."""
+    with pytest.raises(UnsupportedDatabaseError) as caught:
+        check_database_url(f"sqlite:////tmp/x.db?{query}")
+    assert "takes no query arguments" in str(caught.value)
+    assert query.split("=")[0] in str(caught.value)
