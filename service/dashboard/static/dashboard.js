@@ -9,7 +9,8 @@
   const PAGE = body.dataset.page;
   const REFRESH_MS = 4000;
   const charts = {};          // name -> uPlot (exposed for tests)
-  window.scourwatch = { charts: charts, bridgeStateText: bridgeStateText, verdictOf: verdictOf };
+  window.scourwatch = { charts: charts, bridgeStateText: bridgeStateText, verdictOf: verdictOf,
+                        alarmWhere: (a, piers) => alarmWhere(a, piers), metres: v => metres(v) };
 
   // ------------------------------------------------------------------ helpers
   async function api(path, opts) {
@@ -36,7 +37,7 @@
     for (const [k, v] of Object.entries(attrs || {})) {
       if (k === "class") e.className = v;
       else if (k === "text") e.textContent = v;
-      else if (k.startsWith("data-")) e.setAttribute(k, v);
+      else if (k.startsWith("data-") || k.startsWith("aria-") || k === "role") e.setAttribute(k, v);
       else e[k] = v;
     }
     for (const c of children || []) e.append(c);
@@ -50,10 +51,28 @@
     return v.toFixed(digits === undefined ? 2 : digits);
   }
 
+  // a position [m] with at most 2 decimals, trailing zeros dropped: 40, 57.5, 33.33
+  function metres(v) {
+    if (v === null || v === undefined || !isFinite(v)) return "–";
+    return String(+(+v).toFixed(2) || 0);
+  }
+
   function pierName(piers, x) {
     if (x === null || x === undefined) return "–";
     const i = piers.findIndex(p => Math.abs(p - x) < 1e-6);
-    return i >= 0 ? "pier " + (i + 1) + " (" + fmt(x, 0) + " m)" : fmt(x, 0) + " m";
+    return i >= 0 ? "pier " + (i + 1) + " (" + metres(x) + " m)" : metres(x) + " m";
+  }
+
+  // where the banner says the scour is: near the nearest pier, or on a bridge without piers
+  // at the alarm's location from the bridge start
+  function suspectedWhere(a, piers) {
+    if (a.nearest_pier_m !== null && a.nearest_pier_m !== undefined) {
+      return "near " + pierName(piers, a.nearest_pier_m) + " ";
+    }
+    if (a.location_m !== null && a.location_m !== undefined) {
+      return "at " + fmt(a.location_m, 1) + " m from the bridge start ";
+    }
+    return "";
   }
 
   // The one-line state of a bridge from its status document: counts, where the bridge lies in
@@ -116,8 +135,8 @@
       const first = openAlarms.reduce(
         (x, y) => x.raised_at_sequence <= y.raised_at_sequence ? x : y);
       return { className: "verdict alarm",
-               text: "Scour suspected near " + pierName(piers, first.nearest_pier_m) +
-                 " since event " + first.raised_at_sequence + " (" + openAlarms.length +
+               text: "Scour suspected " + suspectedWhere(first, piers) + "since event " +
+                 first.raised_at_sequence + " (" + openAlarms.length +
                  " open alarm" + (openAlarms.length > 1 ? "s" : "") + ")" };
     }
     if (doc.last_error) {
@@ -156,23 +175,81 @@
   const alarms = new Map();   // id -> alarm document
   let piersOf = {};           // bridge id -> pier positions [m]
   const alarmListeners = [];
+  // every change the page makes to `alarms` (feed, buttons) counts up `version`; a re-read
+  // of the alarm documents leaves alone what changed after the re-read was sent
+  let version = 0;
+  const touched = new Map();  // id -> version of the page's newest change
+  const FLASH_MS = 2000;      // the new-alarm highlight (tr.flash, dashboard.css)
+  const flashUntil = new Map();
+  let alarmQuery = null;      // "?bridge_id=…" once the alarm list has started
+
+  // The rows of a table updated in place: a row whose content did not change stays the same
+  // element (the highlight goes on, focus stays), and a focused row that was rebuilt gets the
+  // focus back on the same button (or the next one of the row) or link.
+  function rowKey(tr) { return tr.dataset.alarmId || tr.dataset.bridgeId || "empty"; }
+
+  function sealRow(tr) { tr._sig = tr.className + "|" + tr.innerHTML; return tr; }
+
+  function syncRows(tbody, fresh) {
+    const active = document.activeElement;
+    let focus = null;
+    if (active && active !== tbody && tbody.contains(active)) {
+      focus = { key: rowKey(active.closest("tr")), action: active.dataset.action || null,
+                tag: active.tagName.toLowerCase() };
+    }
+    const old = new Map([...tbody.children].map(tr => [rowKey(tr), tr]));
+    const want = fresh.map(tr => {
+      const prev = old.get(rowKey(tr));
+      return prev && prev._sig !== undefined && prev._sig === tr._sig ? prev : tr;
+    });
+    const keep = new Set(want);
+    for (const tr of [...tbody.children]) if (!keep.has(tr)) tr.remove();
+    want.forEach((tr, i) => {
+      const at = tbody.children[i] || null;
+      if (at !== tr) tbody.insertBefore(tr, at);
+    });
+    if (focus && !tbody.contains(document.activeElement)) {
+      const tr = want.find(r => rowKey(r) === focus.key);
+      const target = tr && (focus.action
+        ? tr.querySelector("[data-action='" + focus.action + "']") || tr.querySelector("button")
+        : tr.querySelector(focus.tag));
+      if (target) target.focus({ preventScroll: true });
+    }
+  }
+
+  // Where an alarm places the change: the nearest pier and the location of the maximum, or on
+  // a bridge without piers the location from the bridge start; `advice` is the alarm's
+  // `inspect` annotation (the nearest pier, then its neighbours).
+  function alarmWhere(a, piers) {
+    const hasPier = a.nearest_pier_m !== null && a.nearest_pier_m !== undefined;
+    const text = hasPier ? pierName(piers, a.nearest_pier_m) + " · max at " +
+        fmt(a.location_m, 1) + " m"
+      : (a.location_m === null || a.location_m === undefined ? "–"
+        : "max at " + fmt(a.location_m, 1) + " m from the bridge start");
+    const inspect = a.annotations && a.annotations.inspect;
+    return { text: text, advice: inspect ? "Inspect " + inspect : "" };
+  }
 
   function alarmRow(a) {
     const tr = el("tr", { "data-alarm-id": String(a.id), "data-status": a.status });
     const bridge = a.labels.bridge;
-    const where = pierName(piersOf[bridge] || [], a.nearest_pier_m) +
-      " · max at " + fmt(a.location_m, 1) + " m";
+    const where = alarmWhere(a, piersOf[bridge] || []);
     // who acknowledged, or who resolved (also an alarm resolved without an acknowledgement)
     const who = a.status === "resolved" ? a.resolved_by
       : a.status === "acknowledged" ? a.acknowledged_by : null;
+    const whereTd = el("td", { class: "where" }, [el("span", { text: where.text })]);
+    if (where.advice) {
+      whereTd.title = where.advice;
+      whereTd.append(el("div", { class: "advice", text: where.advice }));
+    }
     tr.append(
       el("td", { class: "num", text: String(a.id) }),
-      el("td", {}, [el("a", { href: "/bridges/" + encodeURIComponent(bridge), text: bridge })]),
+      el("td", { class: "name" }, [el("a", { href: "/bridges/" + encodeURIComponent(bridge),
+                                             text: bridge })]),
       el("td", { class: "num", text: String(a.raised_at_sequence) }),
       el("td", { text: a.labels.indicator + " " + a.labels.chart + ", batches of " +
                        a.labels.batch_size }),
-      el("td", { text: where, title: a.annotations && a.annotations.inspect
-        ? "Inspect " + a.annotations.inspect : "" }),
+      whereTd,
       el("td", { class: "num", text: fmt(a.si) + " / " + fmt(a.limit) }),
       el("td", { class: "status status-" + a.status, text: a.status + (who ? " by " + who : "") }),
       el("td", { text: a.engine_state +
@@ -182,6 +259,16 @@
       if (a.status === "firing") td.append(actionButton(a, "ack", "Acknowledge"));
       if (a.status !== "resolved") td.append(actionButton(a, "resolve", "Resolve"));
       tr.append(td);
+    }
+    sealRow(tr);
+    // a row rebuilt while its highlight runs goes on with it where it was
+    const until = flashUntil.get(a.id) || 0, left = until - Date.now();
+    if (left > 0) {
+      tr.classList.add("flash");
+      tr.style.animationDelay = (left - FLASH_MS) + "ms";
+      tr.addEventListener("animationend", () => {
+        tr.classList.remove("flash"); tr.style.animationDelay = "";
+      }, { once: true });
     }
     return tr;
   }
@@ -200,41 +287,66 @@
     return b;
   }
 
-  function renderAlarms(flashId) {
+  function renderAlarms() {
     const tbody = document.querySelector("#alarms tbody");
     if (!tbody) return;
     const rows = [...alarms.values()].sort((x, y) => {
       const ox = x.status === "resolved" ? 1 : 0, oy = y.status === "resolved" ? 1 : 0;
       return ox - oy || y.id - x.id;
     });
-    tbody.replaceChildren();
-    for (const a of rows) {
-      const tr = alarmRow(a);
-      if (a.id === flashId) tr.classList.add("flash");
-      tbody.append(tr);
-    }
+    const fresh = rows.map(alarmRow);
     if (!rows.length) {
-      tbody.append(el("tr", { class: "empty" }, [el("td", { colSpan: 9,
-        text: "No alarms." })]));
+      fresh.push(sealRow(el("tr", { class: "empty" }, [el("td", { colSpan: 9,
+        text: "No alarms." })])));
     }
+    syncRows(tbody, fresh);
     const open = rows.filter(a => a.status !== "resolved").length;
     document.getElementById("alarm-count").textContent = "(" + open + " open, " +
       rows.length + " in all)";
   }
 
+  function notifyAlarms() { for (const f of alarmListeners) f(); }
+
+  // a new alarm is said in the page's polite live region (screen readers)
+  function announce(a) {
+    const news = document.getElementById("alarm-news");
+    if (!news) return;
+    const where = alarmWhere(a, piersOf[a.labels.bridge] || []).text;
+    news.textContent = "New alarm #" + a.id + " on " + a.labels.bridge + ": " +
+      a.labels.indicator + " " + a.labels.chart + " chart, batches of " + a.labels.batch_size +
+      ", raised at event " + a.raised_at_sequence + (where !== "–" ? ", " + where : "");
+  }
+
   function upsertAlarm(a, flash) {
     if (BRIDGE && a.labels.bridge !== BRIDGE) return;
     alarms.set(a.id, a);
-    renderAlarms(flash ? a.id : null);
-    for (const f of alarmListeners) f(a);
+    touched.set(a.id, ++version);
+    if (flash) { flashUntil.set(a.id, Date.now() + FLASH_MS); announce(a); }
+    renderAlarms();
+    notifyAlarms();
+  }
+
+  // Re-read the alarm documents: an open alarm's location follows its out-of-control batches
+  // as events are processed, and the feed only says so when it comes to name another pier.
+  async function reloadAlarms() {
+    const since = version;
+    const doc = await api("/v1/dashboard/alarms" + alarmQuery);
+    let changed = false;
+    for (const a of doc.alarms) {
+      if ((touched.get(a.id) || 0) > since) continue;  // the feed or a button was newer
+      const old = alarms.get(a.id);
+      if (old && JSON.stringify(old) === JSON.stringify(a)) continue;
+      alarms.set(a.id, a);
+      changed = true;
+    }
+    if (changed) { renderAlarms(); notifyAlarms(); }
+    return doc;
   }
 
   async function startAlarms() {
-    const q = BRIDGE ? "?bridge_id=" + encodeURIComponent(BRIDGE) : "";
-    const doc = await api("/v1/dashboard/alarms" + q);
-    for (const a of doc.alarms) alarms.set(a.id, a);
-    renderAlarms(null);
-    for (const f of alarmListeners) for (const a of alarms.values()) f(a);
+    alarmQuery = BRIDGE ? "?bridge_id=" + encodeURIComponent(BRIDGE) : "";
+    const doc = await reloadAlarms();
+    renderAlarms();
     const params = new URLSearchParams({ after: String(doc.cursor) });
     if (BRIDGE) params.set("bridge_id", BRIDGE);
     const live = document.getElementById("live");
@@ -253,7 +365,7 @@
   async function refreshBridges() {
     const doc = await api("/v1/dashboard/bridges");
     const tbody = document.querySelector("#bridges tbody");
-    tbody.replaceChildren();
+    const fresh = [];
     for (const b of doc.bridges) {
       piersOf[b.id] = b.pier_positions_m;
       const done = Math.min(b.events_processed, b.baseline_events);
@@ -266,24 +378,26 @@
       const latest = b.latest.filter(p => p.indicator === b.driving_indicator &&
         p.chart === "moving").map(p => "B" + p.batch_size + ": " + fmt(p.si) + " / " +
         fmt(p.limit)).join(" · ");
-      tbody.append(el("tr", { "data-bridge-id": b.id }, [
-        el("td", {}, [el("a", { href: "/bridges/" + encodeURIComponent(b.id),
-                               text: b.name + " (" + b.id + ")" })]),
+      // events processed, not the sequence processed through: lost sequences are no events
+      fresh.push(sealRow(el("tr", { "data-bridge-id": b.id }, [
+        el("td", { class: "name" }, [el("a", { href: "/bridges/" + encodeURIComponent(b.id),
+                                              text: b.name + " (" + b.id + ")" })]),
         el("td", {}, [baseline]),
         el("td", { class: "num", text: String(b.events_stored) }),
-        el("td", { class: "num", text: String(b.processed_through_sequence) +
+        el("td", { class: "num", text: String(b.events_processed) +
           (b.waiting_for_sequence ? " (waiting for " + b.waiting_for_sequence + ")" : "") }),
         el("td", {}, [el("span", { class: "badge" + (open ? " alarm" : ""),
                                    text: String(open) })]),
         el("td", { text: b.last_event ? b.last_event.recorded_at + " (#" +
                    b.last_event.sequence + ")" : "–" }),
-        el("td", { class: "num", text: latest || "–" })]));
+        el("td", { class: "num", text: latest || "–" })])));
     }
     if (!doc.bridges.length) {
-      tbody.append(el("tr", { class: "empty" }, [el("td", { colSpan: 7,
-        text: "No bridge registered yet." })]));
+      fresh.push(sealRow(el("tr", { class: "empty" }, [el("td", { colSpan: 7,
+        text: "No bridge registered yet." })])));
     }
-    renderAlarms(null);
+    syncRows(tbody, fresh);
+    renderAlarms();
   }
 
   // ------------------------------------------------------------------ canvas heat maps
@@ -449,19 +563,27 @@
         ctx.stroke();
         ctx.fillStyle = col; ctx.font = (11 * dpr) + "px system-ui"; ctx.textBaseline = "bottom";
         ctx.textAlign = "right";
-        ctx.fillText(label + " (" + v + " m)", u.bbox.left + u.bbox.width - 4 * dpr, y - 2 * dpr);
+        ctx.fillText(label + " (" + metres(v) + " m)", u.bbox.left + u.bbox.width - 4 * dpr,
+          y - 2 * dpr);
         ctx.restore();
       }
     };
   }
 
-  function chartWidth(container) { return Math.max(420, container.clientWidth - 8); }
+  // the width of a chart: its grid cell's (.chart has min-width 0, so that is the column's)
+  function chartWidth(container) { return Math.max(200, container.clientWidth - 8); }
+
+  function waitingText(doc) {
+    return "Waiting for the baseline (" + Math.min(doc.events_processed, doc.baseline_events) +
+      " of " + doc.baseline_events + " events)";
+  }
 
   async function startBridge() {
     const bridge = await api("/v1/bridges/" + encodeURIComponent(BRIDGE));
     piersOf[BRIDGE] = bridge.pier_positions_m;
-    renderAlarms(null);
+    renderAlarms();
     let lastDoc = bridge;
+    const established = () => lastDoc.baseline_state === "established";
     const cfg = bridge.engine_config || {};
     const sizes = (cfg.batch_sizes || [20, 50, 100, 200]).slice().sort((a, b) => b - a);
     const indicator = cfg.indicator || "improved";
@@ -474,14 +596,24 @@
     document.getElementById("bridge-title").textContent = bridge.name + " (" + bridge.id + ")";
     const siBox = document.getElementById("si-charts");
     const locBox = document.getElementById("loc-charts");
+    const divs = {};
+    // every chart's cell first, then the charts: a grid holding one cell gives it the whole
+    // row, which made the first chart of each figure twice too wide
     for (const b of sizes) {
       state.series[b] = { seq: [], si: [], limit: [], loc: [], ewma: new Map() };
-      const siDiv = el("div", { class: "chart", id: "si-" + b, "data-points": "0" },
+      const siDiv = el("div", { class: "chart", id: "si-" + b, "data-points": "0",
+                                role: "img" },
         [el("div", { class: "title", text: "Batches of " + b + " events (" + indicator +
-                     " S.I.)" })]);
-      const locDiv = el("div", { class: "chart", id: "loc-" + b, "data-points": "0" },
-        [el("div", { class: "title", text: "Batches of " + b + " events" })]);
+                     " S.I.)" }), el("p", { class: "note wait" })]);
+      const locDiv = el("div", { class: "chart", id: "loc-" + b, "data-points": "0",
+                                 role: "img" },
+        [el("div", { class: "title", text: "Batches of " + b + " events" }),
+         el("p", { class: "note wait" })]);
       siBox.append(siDiv); locBox.append(locDiv);
+      divs[b] = { si: siDiv, loc: locDiv };
+    }
+    for (const b of sizes) {
+      const siDiv = divs[b].si, locDiv = divs[b].loc;
       state.si[b] = new uPlot({
         width: chartWidth(siDiv), height: 220,
         scales: { x: { time: false }, y: { distr: 3 } },
@@ -493,10 +625,12 @@
           { label: "EWMA S.I.", stroke: "#ef6c00", width: 1.2, spanGaps: true,
             points: { show: true, size: 4, fill: "#ef6c00", stroke: "#ef6c00" } },
           { label: "EWMA limit", stroke: "#ef6c00", width: 1.2, dash: [2, 4], spanGaps: true },
-          { label: "alarm raised", stroke: "#c62828", paths: () => null,
-            points: { show: true, size: 11, fill: "#c62828", stroke: "#7f0000" } }],
+          { label: "alarm raised (moving)", stroke: "#c62828", paths: () => null,
+            points: { show: true, size: 11, fill: "#c62828", stroke: "#7f0000" } },
+          { label: "alarm raised (EWMA)", stroke: "#c62828", paths: () => null,
+            points: { show: true, size: 11, fill: "#c62828", stroke: "#ef6c00" } }],
         hooks: { draw: [alarmDrawHook(state, b)] },
-      }, [[], [], [], [], [], []], siDiv);
+      }, [[], [], [], [], [], [], []], siDiv);
       state.loc[b] = new uPlot({
         width: chartWidth(locDiv), height: 220,
         scales: { x: { time: false }, y: { range: [-5, bridge.length_m + 5] } },
@@ -516,26 +650,46 @@
 
     function redraw(b) {
       const s = state.series[b];
-      const marks = new Map(state.alarmsFor(b).map(a => [a.raised_at_sequence, a]));
-      const first = Math.min(...[...marks.keys()], Infinity);
+      const own = state.alarmsFor(b);
+      // each chart's alarms on its own series: the moving and the EWMA chart of one batch
+      // size may alarm at the same event
+      const moving = new Set(own.filter(a => a.labels.chart !== "ewma")
+        .map(a => a.raised_at_sequence));
+      const ewmaRaised = new Set(own.filter(a => a.labels.chart === "ewma")
+        .map(a => a.raised_at_sequence));
+      const first = Math.min(...own.map(a => a.raised_at_sequence), Infinity);
       // a log axis: a (numerically) zero S.I. -- the batch that is the baseline itself -- is
       // not drawn, it would stretch the axis over dozens of decades
       const top = s.si.reduce((m, v) => (v > m ? v : m), 0);
       const pos = v => (v !== null && v > top * 1e-9 ? v : null);
       const ew = s.seq.map(q => (s.ewma.has(q) ? s.ewma.get(q) : null));
       // the marker sits on the curve of the chart that raised the alarm
-      const alarmY = s.seq.map((q, i) => {
-        const a = marks.get(q);
-        if (!a) return null;
-        return a.labels.chart === "ewma" && ew[i] ? pos(ew[i].si) : pos(s.si[i]);
-      });
+      const movingY = s.seq.map((q, i) => (moving.has(q) ? pos(s.si[i]) : null));
+      const ewmaY = s.seq.map((q, i) => (ewmaRaised.has(q)
+        ? (ew[i] ? pos(ew[i].si) : pos(s.si[i])) : null));
       state.si[b].setData([s.seq, s.si.map(pos), s.limit.map(pos),
-        ew.map(e => (e ? pos(e.si) : null)), ew.map(e => (e ? pos(e.limit) : null)), alarmY]);
+        ew.map(e => (e ? pos(e.si) : null)), ew.map(e => (e ? pos(e.limit) : null)), movingY,
+        ewmaY]);
       state.loc[b].setData([s.seq, s.loc.map((v, i) => s.seq[i] < first ? v : null),
                             s.loc.map((v, i) => s.seq[i] >= first ? v : null)]);
-      document.getElementById("si-" + b).dataset.points = String(s.seq.length);
-      document.getElementById("loc-" + b).dataset.points = String(s.seq.length);
-      document.getElementById("si-" + b).dataset.alarms = String(marks.size);
+      const n = s.seq.length;
+      const wait = n ? "" : established() ? "No batch of " + b + " events processed yet"
+        : waitingText(lastDoc);
+      for (const kind of ["si", "loc"]) {
+        const div = divs[b][kind];
+        div.dataset.points = String(n);
+        const note = div.querySelector(".wait");
+        note.textContent = wait; note.hidden = !wait;
+        const span = n ? ": events " + s.seq[0] + " to " + s.seq[n - 1] : ": no points yet";
+        div.setAttribute("aria-label", (kind === "si"
+          ? "Scour indicator (" + indicator + " S.I.) against event number, batches of " + b +
+            " events, with its control limit" + span + ", " + own.length + " alarm" +
+            (own.length === 1 ? "" : "s")
+          : "Location of the maximum against event number, batches of " + b + " events" +
+            span + (own.length ? ", red since the first alarm at event " + first : "")) +
+          (wait ? ". " + wait : ""));
+      }
+      divs[b].si.dataset.alarms = String(own.length);
     }
 
     async function pull(b) {
@@ -558,44 +712,81 @@
       redraw(b);
     }
 
+    // the banner is a polite live region: only a changed sentence is written (and said)
+    function setText(id, text) {
+      const e = document.getElementById(id);
+      if (e.textContent !== text) e.textContent = text;
+    }
+
     function verdict(doc) {
       const v = document.getElementById("verdict");
       const open = [...alarms.values()].filter(a => a.status !== "resolved");
       const out = verdictOf(doc, open, state.piers);
       v.className = out.className;
-      v.textContent = out.text;
-      document.getElementById("bridge-state").textContent = bridgeStateText(doc);
+      setText("verdict", out.text);
+      setText("bridge-state", bridgeStateText(doc));
     }
 
-    let baselineDone = false;
+    const baselineCanvas = document.getElementById("baseline-heat");
+    const deltaCanvas = document.getElementById("delta-heat");
+    let baselineData = null;
+    function paintBaseline() {
+      const d = baselineData;
+      const ends = d.bridge_ends_method === "given" ? "given" : "estimated";
+      const vl = [
+        { x: d.bridge_start_m, label: "bridge start " + fmt(d.bridge_start_m, 1) + " m",
+          colour: "#ffffff", width: 2.5 },
+        { x: d.bridge_end_m, label: "bridge end " + fmt(d.bridge_end_m, 1) + " m",
+          colour: "#ffffff", width: 2.5, row: 1 }]
+        .concat(d.pier_positions_m.map(p => ({ x: d.bridge_start_m + p, colour:
+          "rgba(255,255,255,0.55)", width: 1, dash: [4, 4] })));
+      heatmap(baselineCanvas, {
+        x: d.positions_m, y: d.frequencies_hz, z: d.mean_moduli,
+        xLabel: "distance from the recording start [m]", yLabel: "frequency [Hz]",
+        zLabel: "mean |W|", vlines: vl });
+      baselineCanvas.setAttribute("aria-label", "Heat map of the baseline's mean CWT moduli " +
+        "over frequency and distance from the recording start; the " + ends + " bridge start " +
+        fmt(d.bridge_start_m, 1) + " m and end " + fmt(d.bridge_end_m, 1) + " m");
+      setText("baseline-ends", ends + " bridge ends");
+      setText("baseline-note", "Mean of the " + d.baseline_events +
+        " baseline events; dashed: the piers at the " + ends + " positions.");
+    }
+
     async function drawBaseline() {
-      if (baselineDone) return;
+      if (baselineData) return;
       try {
-        const d = await api("/v1/bridges/" + encodeURIComponent(BRIDGE) + "/baseline/moduli");
-        const vl = [
-          { x: d.bridge_start_m, label: "bridge start " + fmt(d.bridge_start_m, 1) + " m",
-            colour: "#ffffff", width: 2.5 },
-          { x: d.bridge_end_m, label: "bridge end " + fmt(d.bridge_end_m, 1) + " m",
-            colour: "#ffffff", width: 2.5, row: 1 }]
-          .concat(d.pier_positions_m.map(p => ({ x: d.bridge_start_m + p, colour:
-            "rgba(255,255,255,0.55)", width: 1, dash: [4, 4] })));
-        heatmap(document.getElementById("baseline-heat"), {
-          x: d.positions_m, y: d.frequencies_hz, z: d.mean_moduli,
-          xLabel: "distance from the recording start [m]", yLabel: "frequency [Hz]",
-          zLabel: "mean |W|", vlines: vl });
-        document.getElementById("baseline-note").textContent = "Mean of the " +
-          d.baseline_events + " baseline events; dashed: the piers at the " +
-          (d.bridge_ends_method === "given" ? "given" : "estimated") + " positions.";
-        baselineDone = true;
+        baselineData = await api("/v1/bridges/" + encodeURIComponent(BRIDGE) +
+          "/baseline/moduli");
+        paintBaseline();
       } catch (e) {
         if (e.status !== 409) throw e;
-        document.getElementById("baseline-note").textContent = e.message;
+        setText("baseline-note", e.message);
       }
     }
 
     const select = document.getElementById("delta-batch");
     for (const b of sizes) select.append(el("option", { value: String(b), text: String(b) }));
-    let deltaKey = null;
+    let deltaKey = null, deltaData = null;
+    function paintDelta() {
+      const d = deltaData;
+      const vl = [{ x: 0, colour: "#ffffff", width: 2 }, { x: d.length_m, colour: "#ffffff",
+        width: 2 }].concat(d.pier_positions_m.map((p, i) => ({ x: p, label: "P" + (i + 1),
+          colour: "#ffffff", width: 1.2, dash: [5, 4] })));
+      heatmap(deltaCanvas, {
+        x: d.positions_m, y: d.frequencies_hz, z: d.delta_moduli,
+        xLabel: "position on the bridge [m]", yLabel: "frequency [Hz]", zLabel: "|ΔM|",
+        vlines: vl, strip: { x: d.profile_positions_m, v: d.profile,
+                             label: "S = Σ_f |ΔM| (Eq. 11)" } });
+      let k = 0;
+      d.profile.forEach((v, i) => { if (v > d.profile[k]) k = i; });
+      deltaCanvas.setAttribute("aria-label", "Heat map of |ΔM| of the newest batch of " +
+        select.value + " events (events " + d.first_sequence + " to " + d.last_sequence +
+        ") over frequency and position on the bridge; S is largest at " +
+        metres(d.profile_positions_m[k]) + " m");
+      setText("delta-note", "Events " + d.first_sequence + "–" + d.last_sequence +
+        " against the baseline.");
+    }
+
     async function drawDelta(force) {
       const b = +select.value;
       try {
@@ -603,47 +794,54 @@
           "/delta-moduli?batch_size=" + b);
         const key = b + ":" + d.last_sequence;
         if (key === deltaKey && !force) return;
-        deltaKey = key;
-        const vl = [{ x: 0, colour: "#ffffff", width: 2 }, { x: d.length_m, colour: "#ffffff",
-          width: 2 }].concat(d.pier_positions_m.map((p, i) => ({ x: p, label: "P" + (i + 1),
-            colour: "#ffffff", width: 1.2, dash: [5, 4] })));
-        heatmap(document.getElementById("delta-heat"), {
-          x: d.positions_m, y: d.frequencies_hz, z: d.delta_moduli,
-          xLabel: "position on the bridge [m]", yLabel: "frequency [Hz]", zLabel: "|ΔM|",
-          vlines: vl, strip: { x: d.profile_positions_m, v: d.profile,
-                               label: "S = Σ_f |ΔM| (Eq. 11)" } });
-        document.getElementById("delta-note").textContent = "Events " + d.first_sequence +
-          "–" + d.last_sequence + " against the baseline.";
+        deltaKey = key; deltaData = d;
+        paintDelta();
       } catch (e) {
         if (e.status !== 409) throw e;
-        document.getElementById("delta-note").textContent = e.message;
+        setText("delta-note", e.message);
       }
     }
-    select.addEventListener("change", () => drawDelta(true));
+    select.addEventListener("change", () => {
+      if (established()) drawDelta(true).catch(e => console.error(e));
+    });
+
+    // before the baseline is established there is nothing to draw: say so, fetch nothing
+    function waitNotes() {
+      const text = waitingText(lastDoc);
+      setText("baseline-note", text + ": the mean moduli are drawn once it is established.");
+      setText("delta-note", text + ": |ΔM| needs the baseline.");
+    }
 
     alarmListeners.push(() => { for (const b of sizes) redraw(b); });
 
     async function refresh() {
       const doc = await api("/v1/bridges/" + encodeURIComponent(BRIDGE));
       lastDoc = doc;
+      await reloadAlarms();
       verdict(doc);
       for (const b of sizes) await pull(b);
-      if (doc.baseline_state === "established") {
+      if (established()) {
         await drawBaseline();
         await drawDelta(false);
+      } else {
+        waitNotes();
       }
     }
     alarmListeners.push(() => verdict(lastDoc));
     await refresh();
     setInterval(() => refresh().catch(e => console.error(e)), REFRESH_MS);
+    // a resize redraws what is drawn at the new size, from the data it already has
+    let resizing = null;
     window.addEventListener("resize", () => {
-      for (const b of sizes) {
-        const w = chartWidth(document.getElementById("si-" + b));
-        state.si[b].setSize({ width: w, height: 220 });
-        state.loc[b].setSize({ width: w, height: 220 });
-      }
-      baselineDone = false; deltaKey = null;
-      drawBaseline(); drawDelta(true);
+      clearTimeout(resizing);
+      resizing = setTimeout(() => {
+        for (const b of sizes) {
+          state.si[b].setSize({ width: chartWidth(divs[b].si), height: 220 });
+          state.loc[b].setSize({ width: chartWidth(divs[b].loc), height: 220 });
+        }
+        if (baselineData) paintBaseline();
+        if (deltaData) paintDelta();
+      }, 100);
     });
   }
 
@@ -651,8 +849,9 @@
   async function main() {
     if (PAGE === "index") {
       await refreshBridges();
-      setInterval(() => refreshBridges().catch(e => console.error(e)), REFRESH_MS);
       await startAlarms();
+      setInterval(() => refreshBridges().then(reloadAlarms).catch(e => console.error(e)),
+        REFRESH_MS);
     } else if (PAGE === "bridge") {
       await startAlarms();
       await startBridge();

@@ -111,10 +111,16 @@ class LiveService:
         """Post the events of ``part`` as a live feed would, a few at a time (bulk)."""
         with open(part / "events.jsonl", encoding="utf-8") as f:
             events = [json.loads(line) for line in f if line.strip()]
+        self.post_events(self.bridge_id, events, batch_events=batch_events)
+
+    def post_events(
+        self, bridge_id: str, events: list[dict[str, Any]], *, batch_events: int = 10
+    ) -> None:
+        """Post ``events`` to a bridge a few at a time (bulk), none refused."""
         with self.client("ingest") as c:
             for i in range(0, len(events), batch_events):
                 r = c.post(
-                    f"/v1/bridges/{self.bridge_id}/events:bulk", json=events[i : i + batch_events]
+                    f"/v1/bridges/{bridge_id}/events:bulk", json=events[i : i + batch_events]
                 )
                 assert r.status_code == 200, r.text
                 assert r.json()["rejected"] == 0, r.text
@@ -166,8 +172,10 @@ def _serve(app: Any) -> tuple[uvicorn.Server, threading.Thread, str]:
 
 
 @contextmanager
-def live_service(dashboard_dataset: Dataset, db_dir: Path) -> Iterator[LiveService]:
-    """uvicorn on 127.0.0.1 over SQLite with the bridge registered and the first part replayed."""
+def bare_service(
+    dashboard_dataset: Dataset, db_dir: Path, *, gap_timeout_s: float = 600.0
+) -> Iterator[LiveService]:
+    """uvicorn on 127.0.0.1 over SQLite with a token per role and no bridge registered."""
     db_path = db_dir / "scourwatch.db"
     url = f"sqlite:///{db_path}"
     migrate.ensure_current(url, auto_upgrade=True)
@@ -177,14 +185,33 @@ def live_service(dashboard_dataset: Dataset, db_dir: Path) -> Iterator[LiveServi
         for role, token in tokens.items():
             repository.add_token(session=session, token=token, role=role, name=f"test-{role}")
     db.dispose()
-    settings = Settings(database_url=url, sweep_interval_s=0.2, gap_timeout_s=600.0)
+    settings = Settings(database_url=url, sweep_interval_s=0.2, gap_timeout_s=gap_timeout_s)
     server, thread, base = _serve(create_app(settings))
     manifest = json.loads((dashboard_dataset.full / "manifest.json").read_text())
-    bridge = manifest["bridge"]
     service = LiveService(
-        url=base, tokens=tokens, bridge_id=str(bridge["id"]), dataset=dashboard_dataset
+        url=base, tokens=tokens, bridge_id=str(manifest["bridge"]["id"]), dataset=dashboard_dataset
     )
     try:
+        yield service
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30)
+
+
+def dataset_events(part: Path, bridge_id: str) -> list[dict[str, Any]]:
+    """The events of a dataset part with event ids of their own for another bridge."""
+    with open(part / "events.jsonl", encoding="utf-8") as f:
+        events = [json.loads(line) for line in f if line.strip()]
+    for e in events:
+        e["event_id"] = f"{bridge_id}-{e['sequence']:06d}"
+    return events
+
+
+@contextmanager
+def live_service(dashboard_dataset: Dataset, db_dir: Path) -> Iterator[LiveService]:
+    """uvicorn on 127.0.0.1 over SQLite with the bridge registered and the first part replayed."""
+    manifest = json.loads((dashboard_dataset.full / "manifest.json").read_text())
+    with bare_service(dashboard_dataset, db_dir) as service:
         with service.client("admin") as c:
             r = c.put(
                 f"/v1/bridges/{service.bridge_id}", json=registration(manifest, **BRIDGE_SETTINGS)
@@ -193,6 +220,3 @@ def live_service(dashboard_dataset: Dataset, db_dir: Path) -> Iterator[LiveServi
         service.replay(dashboard_dataset.part1)
         service.wait_processed(FIRST_PART)
         yield service
-    finally:
-        server.should_exit = True
-        thread.join(timeout=30)

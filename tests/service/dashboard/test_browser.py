@@ -8,8 +8,10 @@ acknowledging it from the page works. Screenshots go to ``test-artifacts/dashboa
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
+import re
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,9 +21,12 @@ import httpx
 import pytest
 from dashboard_live import (
     ARTIFACTS,
+    BRIDGE_SETTINGS,
     FIRST_PART,
     SCENARIO,
     LiveService,
+    bare_service,
+    dataset_events,
     live_service,
     make_dataset,
     registration,
@@ -353,3 +358,326 @@ def test_a_report_from_the_service_leaves_out_batch_sizes_without_points(
     service.wait_processed(FIRST_PART, timeout_s=180, bridge_id="dash-sizes")
     data = report_data_from_api(service.url, "dash-sizes", token=service.tokens["read"])
     assert sorted(data.series) == [10] and data.series[10].sequence
+
+
+# ---------------------------------------------------------------------- the page's details
+def _open(
+    browser: Any, service: LiveService, path: str, *, init_script: str = "", **context: Any
+) -> Any:
+    """A page at ``path`` with the admin cookie (no login form), recording errors, responses
+    of 400 and more (also a missing /favicon.ico) and console errors."""
+    ctx = browser.new_context(**{"viewport": {"width": 1400, "height": 900}, **context})
+    if init_script:
+        ctx.add_init_script(init_script)
+    host = service.url.split("//", 1)[1].split(":")[0]
+    ctx.add_cookies(
+        [
+            {
+                "name": "scourwatch_token",
+                "value": service.tokens["admin"],
+                "domain": host,
+                "path": "/",
+            }
+        ]
+    )
+    page = ctx.new_page()
+    page.problems = []  # type: ignore[attr-defined]
+    page.on("pageerror", lambda exc: page.problems.append(f"pageerror {exc}"))
+    page.on(
+        "console",
+        lambda m: m.type == "error" and page.problems.append(f"console {m.text}"),
+    )
+    page.on(
+        "response",
+        lambda r: r.status >= 400 and page.problems.append(f"HTTP {r.status} {r.url}"),
+    )
+    page.goto(service.url + path)
+    page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+    return page
+
+
+def _next_refresh(page: Any, route: str) -> None:
+    """Wait for the page's next periodic read of ``route`` (every 4 s) and its handling."""
+    with page.expect_response(lambda r: route in r.url, timeout=20_000):
+        pass
+    page.wait_for_timeout(500)
+
+
+def _alarms(service: LiveService, bid: str) -> list[dict[str, Any]]:
+    with service.client("read") as c:
+        return list(c.get("/v1/dashboard/alarms", params={"bridge_id": bid}).json()["alarms"])
+
+
+def _contrast(rgb: str, background: tuple[int, int, int] = (255, 255, 255)) -> float:
+    """WCAG contrast of a CSS ``rgb(r, g, b)`` colour against ``background``."""
+
+    def lum(c: tuple[int, ...]) -> float:
+        v = [x / 255 for x in c]
+        v = [x / 12.92 if x <= 0.03928 else ((x + 0.055) / 1.055) ** 2.4 for x in v]
+        return 0.2126 * v[0] + 0.7152 * v[1] + 0.0722 * v[2]
+
+    fg = tuple(int(x) for x in rgb[rgb.index("(") + 1 : rgb.index(")")].split(",")[:3])
+    hi, lo = sorted((lum(fg), lum(background)), reverse=True)
+    return (hi + 0.05) / (lo + 0.05)
+
+
+def test_bridge_page_charts_markers_labels_and_alarm_table(
+    browser: Any, service: LiveService
+) -> None:
+    """After the live alarms of the first test: the first chart of each figure was twice too
+    wide (sized while alone in its grid), two alarms of one batch size at one event drew one
+    marker, the canvases, charts and the batch-size select had no accessible name, the pier
+    advice was only a tooltip, Fig. 13's heading said "estimated" always, and the
+    acknowledged status (#ef6c00) was 3.1:1 on white."""
+    bid = service.bridge_id
+    alarms = _alarms(service, bid)
+    assert alarms, "the first test raises the alarms"
+    page = _open(browser, service, f"/bridges/{bid}")
+    page.wait_for_selector("#delta-heat[data-rendered='1']", timeout=60_000)
+    # every chart fits its cell of the grid
+    widths = page.evaluate(
+        """() => [...document.querySelectorAll('.chart')].map(c => [c.id, c.clientWidth,
+             c.querySelector('.uplot').offsetWidth])"""
+    )
+    for name, cell, plot in widths:
+        assert plot <= cell, (name, cell, plot)
+        assert plot >= cell - 40, (name, cell, plot)
+    # one marker per alarm, each on the chart that raised it
+    for b in (25, 10):
+        data = page.evaluate(f"() => window.scourwatch.charts['si-{b}'].data")
+        xs = set(data[0])
+        own = [
+            a
+            for a in alarms
+            if int(a["labels"]["batch_size"]) == b
+            and a["labels"]["indicator"] == "improved"
+            and a["raised_at_sequence"] in xs
+        ]
+        markers = sum(v is not None for series in data[5:] for v in series)
+        assert markers == len(own), (
+            b,
+            markers,
+            [(a["labels"], a["raised_at_sequence"]) for a in own],
+        )
+    # names for what is not text
+    for canvas in ("#baseline-heat", "#delta-heat"):
+        assert page.get_attribute(canvas, "role") == "img"
+        assert len(page.get_attribute(canvas, "aria-label") or "") > 20
+    for b in (25, 10):
+        label = page.get_attribute(f"#si-{b}", "aria-label") or ""
+        assert page.get_attribute(f"#si-{b}", "role") == "img" and f"batches of {b}" in label
+        assert f"batches of {b}" in (page.get_attribute(f"#loc-{b}", "aria-label") or "")
+    assert page.get_by_role("combobox", name="Batch size of the |ΔM| map").count() == 1
+    assert page.get_attribute("#verdict", "aria-live") == "polite"
+    assert page.get_attribute("#alarm-news", "aria-live") == "polite"
+    # the given/estimated bridge ends of Fig. 13
+    assert "estimated bridge ends" in page.inner_text("section.figure.two h2")
+    # the table is the API's: location, and the pier advice as text
+    _next_refresh(page, f"/v1/bridges/{bid}/indicator")
+    for a in alarms:
+        cell = page.inner_text(f"#alarms tr[data-alarm-id='{a['id']}'] td:nth-child(5)")
+        assert f"max at {a['location_m']:.1f} m" in cell, (cell, a["location_m"])
+        if a["annotations"].get("inspect"):
+            assert "Inspect " + a["annotations"]["inspect"] in cell
+    acked = page.locator("#alarms td.status-acknowledged")
+    assert acked.count() >= 1
+    colour = acked.first.evaluate("e => getComputedStyle(e).color")
+    assert _contrast(colour) >= 4.5, colour
+    assert page.problems == []  # type: ignore[attr-defined]
+    page.context.close()
+
+
+def test_index_keeps_focus_and_rows_over_refreshes(browser: Any, service: LiveService) -> None:
+    """The bridges and alarm tables were rebuilt every 4 s: the focused link or button lost
+    focus (keyboard users went back to the top) and a new alarm's highlight was cut short."""
+    page = _open(browser, service, "/")
+    page.wait_for_selector("#alarms tr[data-alarm-id]")
+    page.focus(f"#bridges tr[data-bridge-id='{service.bridge_id}'] a")
+    page.evaluate(
+        """() => { window.__focused = document.activeElement;
+                   window.__rows = [...document.querySelectorAll('#alarms tr, #bridges tr')]; }"""
+    )
+    _next_refresh(page, "/v1/dashboard/bridges")
+    _next_refresh(page, "/v1/dashboard/bridges")
+    assert page.evaluate("() => document.activeElement === window.__focused")
+    assert page.evaluate("() => window.__rows.every(r => r.isConnected)")
+    # a button of an alarm row keeps the focus too, and Tab goes on from it
+    button = page.locator("#alarms button[data-action='resolve']").first
+    button.focus()
+    page.evaluate("() => { window.__focused = document.activeElement; }")
+    _next_refresh(page, "/v1/dashboard/bridges")
+    assert page.evaluate("() => document.activeElement === window.__focused")
+    assert page.evaluate("() => document.activeElement.dataset.action") == "resolve"
+    assert page.problems == []  # type: ignore[attr-defined]
+    page.context.close()
+
+
+def test_phone_width_layout(browser: Any, service: LiveService) -> None:
+    """At 375 px the charts spilled out of their cards (a 560 px column, 420 px charts) and
+    the tables widened the page."""
+    phone: dict[str, Any] = {"viewport": {"width": 375, "height": 800}, "device_scale_factor": 2}
+    for path in ("/", f"/bridges/{service.bridge_id}"):
+        page = _open(browser, service, path, **phone)
+        if path != "/":
+            page.wait_for_selector("#delta-heat[data-rendered='1']", timeout=60_000)
+        assert page.evaluate("() => document.documentElement.scrollWidth") <= 375, path
+        spill = page.evaluate(
+            """() => [...document.querySelectorAll('.chart, canvas.heat')].filter(e => {
+                 const r = e.getBoundingClientRect(), s = e.closest('section')
+                   .getBoundingClientRect();
+                 const u = e.querySelector('.uplot'), w = u ? u.getBoundingClientRect() : r;
+                 return r.left < s.left || w.right > s.right + 0.5; }).map(e => e.id)"""
+        )
+        assert spill == [], (path, spill)
+        _shot(page, "06-phone" + ("-bridge" if path != "/" else "-index"))
+        page.context.close()
+
+
+# ---------------------------------------------------------------------- bridges of their own
+#: a short gap timeout: sequences 5 and 6 of the bridge "thirds" are declared lost after 2 s
+SPARE_GAP_S = 2.0
+FAST = {"calibration_stream_events": 600, "calibration_replicates": 1}
+
+
+def _body(name: str, spans: list[float], **settings: Any) -> dict[str, Any]:
+    piers = list(itertools.accumulate(spans))[:-1]
+    return {"name": name, "spans_m": spans, "pier_positions_m": piers, **settings}
+
+
+@pytest.fixture(scope="module")
+def spare(service: LiveService, tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveService]:
+    """A second service (gap timeout 2 s) with bridges of its own: "thirds" (piers at 33.33 m
+    and 66.67 m, sequences 5 and 6 lost, 30 events), "collecting" (30 of its 100 baseline
+    events) and "nopier" (one span, registered only: its test posts the events)."""
+    data = service.dataset
+    with bare_service(
+        data, tmp_path_factory.mktemp("dashboard-spare"), gap_timeout_s=SPARE_GAP_S
+    ) as svc:
+        answer = json.loads((data.answer / "answer.json").read_text())
+        bodies = {
+            "thirds": _body(
+                "Thirds",
+                [100 / 3] * 3 + [20.0],
+                baseline_events=20,
+                batch_sizes=[5],
+                engine_options=FAST,
+            ),
+            "collecting": _body(
+                "Collecting", [20.0] * 6, baseline_events=100, batch_sizes=[25, 10]
+            ),
+            "nopier": _body(
+                "Single span",
+                [120.0],
+                baseline_events=SCENARIO.baseline_events,
+                bridge_start_m=answer["bridge_start_m"],
+                **BRIDGE_SETTINGS,
+            ),
+        }
+        with svc.client("admin") as c:
+            for bid, body in bodies.items():
+                r = c.put(f"/v1/bridges/{bid}", json=body)
+                assert r.status_code == 201, r.text
+        thirds = [
+            e for e in dataset_events(data.part1, "thirds")[:30] if e["sequence"] not in (5, 6)
+        ]
+        svc.post_events("thirds", thirds)
+        svc.post_events("collecting", dataset_events(data.part1, "collecting")[:30])
+        svc.wait_processed(30, bridge_id="thirds")
+        yield svc
+
+
+def test_lost_sequences_pier_labels_and_page_furniture(browser: Any, spare: LiveService) -> None:
+    """The bridges list said 30 events processed where 28 were (sequences 5 and 6 lost), the
+    location chart labelled a pier "pier 1 (33.333333333333336 m)", the 404 page said
+    "connecting" forever, and every page's /favicon.ico was a 404."""
+    with spare.client("read") as c:
+        doc = c.get("/v1/bridges/thirds").json()
+    assert (doc["events_processed"], doc["processed_through_sequence"]) == (28, 30)
+    page = _open(browser, spare, "/")
+    cells = page.locator("#bridges tr[data-bridge-id='thirds'] td")
+    assert cells.nth(3).inner_text() == "28"
+    page.context.close()
+
+    page = _open(browser, spare, "/bridges/does-not-exist")
+    assert page.locator("#live").count() == 0
+    assert "unknown bridge" in page.inner_text("#verdict")
+    page.problems.clear()  # type: ignore[attr-defined]  # the 404 document itself
+    page.context.close()
+
+    ctx = browser.new_context()
+    login = ctx.new_page()
+    failed: list[str] = []
+    login.on("response", lambda r: failed.extend([r.url] if r.status >= 400 else []))
+    login.goto(spare.url + "/login")
+    login.wait_for_timeout(500)
+    assert failed == [], failed
+    ctx.close()
+
+    # every text drawn on the canvases, recorded from the page's start
+    record = """(() => { const texts = window.__texts = [];
+        const fill = CanvasRenderingContext2D.prototype.fillText;
+        CanvasRenderingContext2D.prototype.fillText = function (t, ...rest) {
+          texts.push(String(t)); return fill.call(this, t, ...rest); }; })()"""
+    page = _open(browser, spare, "/bridges/thirds", init_script=record)
+    page.wait_for_selector("#baseline-heat[data-rendered='1']", timeout=60_000)
+    page.wait_for_selector("#loc-5:not([data-points='0'])")
+    texts = page.evaluate("() => window.__texts")
+    assert "pier 1 (33.33 m)" in texts and "pier 2 (66.67 m)" in texts, texts
+    assert not [t for t in texts if re.search(r"\d\.\d{3}", t)], texts
+    assert page.evaluate("() => document.querySelectorAll('link[rel=icon]').length") == 1
+    assert page.problems == []  # type: ignore[attr-defined]
+    page.context.close()
+
+
+def test_a_bridge_collecting_its_baseline(browser: Any, spare: LiveService) -> None:
+    """Its panels were blank without a word, and a resize fetched the baseline and |ΔM| maps
+    that do not exist yet (409s in the console)."""
+    spare.wait_processed(30, bridge_id="collecting")
+    page = _open(browser, spare, "/bridges/collecting")
+    waiting = "Waiting for the baseline (30 of 100 events)"
+    for selector in ("#si-25 .wait", "#loc-10 .wait", "#baseline-note", "#delta-note"):
+        assert waiting in page.inner_text(selector), selector
+    page.set_viewport_size({"width": 900, "height": 900})
+    page.wait_for_timeout(800)
+    page.set_viewport_size({"width": 1300, "height": 900})
+    _next_refresh(page, "/v1/bridges/collecting")
+    assert waiting in page.inner_text("#baseline-note")
+    assert page.problems == []  # type: ignore[attr-defined]
+    page.context.close()
+
+
+def test_a_bridge_without_piers_and_moving_locations(browser: Any, spare: LiveService) -> None:
+    """Without piers the banner said "Scour suspected near – since event N" and the Where cell
+    "–"; and the table kept the location an alarm was raised with, the feed saying nothing
+    when the location moves without naming another pier (never, without piers)."""
+    page = _open(browser, spare, "/bridges/nopier")
+    with spare.client("read") as c:
+        doc = c.get("/v1/bridges/nopier").json()
+    assert doc["bridge_ends_method"] == "given"
+    data = spare.dataset
+    events = dataset_events(data.part1, "nopier") + dataset_events(data.part2, "nopier")
+    spare.post_events("nopier", events, batch_events=20)
+    spare.wait_processed(SCENARIO.n_events, timeout_s=240, bridge_id="nopier")
+    page.wait_for_selector("#alarms tr[data-alarm-id]", timeout=30_000)
+    _next_refresh(page, "/v1/bridges/nopier/indicator")
+    _next_refresh(page, "/v1/bridges/nopier/indicator")
+    alarms = _alarms(spare, "nopier")
+    assert alarms and all(a["nearest_pier_m"] is None for a in alarms)
+    for a in alarms:
+        cell = page.inner_text(f"#alarms tr[data-alarm-id='{a['id']}'] td:nth-child(5)")
+        # the API's location now, not the one the alarm was raised with
+        assert f"max at {a['location_m']:.1f} m" in cell, (cell, a)
+        assert cell == f"max at {a['location_m']:.1f} m from the bridge start", (cell, a)
+    raised = min(a["raised_at_sequence"] for a in alarms)
+    verdict = page.inner_text("#verdict")
+    assert any(
+        verdict.startswith(
+            f"Scour suspected at {a['location_m']:.1f} m from the bridge start since event "
+            f"{raised} "
+        )
+        for a in alarms
+        if a["raised_at_sequence"] == raised
+    ), (verdict, alarms)
+    assert "given bridge ends" in page.inner_text("section.figure.two h2")
+    assert page.problems == []  # type: ignore[attr-defined]
+    page.context.close()
