@@ -253,6 +253,10 @@ def report_data_from_api(
             for a in alarm_doc["alarms"]
         ]
         baseline = _get(client, f"/v1/bridges/{bridge_id}/baseline/moduli")
+        ends = bridge.get("bridge_ends") or {}
+        if isinstance(baseline, dict) and ends.get("estimator") is not None:
+            # which estimator found the ends, as a report from the dataset names it
+            baseline.setdefault("bridge_ends_estimator", ends["estimator"])
         delta = _get(client, f"/v1/bridges/{bridge_id}/delta-moduli", batch_size=max(sizes))
     finally:
         if own:
@@ -460,7 +464,9 @@ def figure_si(data: ReportData) -> Figure:
         if s.ewma_sequence:
             ax.plot(s.ewma_sequence, s.ewma_si, ".-", color="#ef6c00", lw=1, ms=3, label="EWMA")
             elim = [np.nan if v is None else v for v in s.ewma_limit]
-            ax.plot(s.ewma_sequence, elim, ":", color="#ef6c00", lw=1.2, label="EWMA limit")
+            # one EWMA batch is a point, which a dotted line without a marker does not draw
+            edot = {"marker": "_", "ms": 10} if len(s.ewma_sequence) == 1 else {}
+            ax.plot(s.ewma_sequence, elim, ":", color="#ef6c00", lw=1.2, label="EWMA limit", **edot)
         si_at = dict(zip(s.sequence, s.si, strict=True))
         ewma_at = dict(zip(s.ewma_sequence, s.ewma_si, strict=True))
         raised = [a["raised_at_sequence"] for a in _alarms_of(data, b)]
@@ -483,9 +489,18 @@ def figure_si(data: ReportData) -> Figure:
     return fig
 
 
+def _location_title(data: ReportData) -> str:
+    """Fig. 15's title: what the plotted location is for the report's indicator (the paper's:
+    the maximum of S; the improved one's: the median of the short rows' peaks, §6)."""
+    if data.indicator == "paper":
+        return "Location of the maximum of S on the bridge (cf. Fig. 15)"
+    return "Location of the change on the bridge: median of the short rows' z² peaks (cf. Fig. 15)"
+
+
 def figure_location(data: ReportData) -> Figure:
     """Fig. 15: location of the maximum against event number, piers drawn, red after alarms."""
-    empty = _no_batch_figure("Location of the maximum of S on the bridge (cf. Fig. 15)", data)
+    title = _location_title(data)
+    empty = _no_batch_figure(title, data)
     if empty is not None:
         return empty
     plt = _pyplot()
@@ -523,7 +538,7 @@ def figure_location(data: ReportData) -> Figure:
         ax.set_title(f"Batches of {b} events", fontsize=10)
     axes[0].legend(loc="upper left", fontsize=8)
     axes[-1].set_xlabel("event number")
-    fig.suptitle("Location of the maximum of S on the bridge (cf. Fig. 15)", fontsize=12)
+    fig.suptitle(title, fontsize=12)
     fig.tight_layout()
     return fig
 

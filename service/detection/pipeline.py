@@ -585,6 +585,15 @@ class _Alarm:
     locations: list[float] = field(default_factory=list)
 
 
+def _distinguishing_decimals(a: float, b: float, *, least: int = 2, most: int = 12) -> int:
+    """The fewest decimals (at least ``least``) that write ``a`` and ``b`` differently, so that
+    a message never says 32.37 is faster than a range up to 32.37."""
+    for digits in range(least, most + 1):
+        if f"{a:.{digits}f}" != f"{b:.{digits}f}":
+            return digits
+    return most
+
+
 class Engine:
     """Incremental scour detection for one bridge (see the module notes)."""
 
@@ -685,10 +694,11 @@ class Engine:
         if lo <= speed_m_s <= hi:
             return None
         side = "slower" if speed_m_s < lo else "faster"
+        digits = _distinguishing_decimals(speed_m_s, lo if speed_m_s < lo else hi)
         return (
-            f"speed_m_s {speed_m_s:.2f} is {side} than every baseline train "
-            f"({lo:.2f} to {hi:.2f} m/s): the speed compensation would be extrapolated, so "
-            "the event enters no batch (out_of_range_speeds: exclude)"
+            f"speed_m_s {speed_m_s:.{digits}f} is {side} than every baseline train "
+            f"({lo:.{digits}f} to {hi:.{digits}f} m/s): the speed compensation would be "
+            "extrapolated, so the event enters no batch (out_of_range_speeds: exclude)"
         )
 
     @property
@@ -1009,7 +1019,9 @@ class Engine:
         prov["calibration"] = self._calibration.details
         prov["calibrated_at_sequence"] = seq
         if self._speed_range_m_s is not None:
-            prov["baseline_speed_range_m_s"] = [round(v, 4) for v in self._speed_range_m_s]
+            # unrounded: the range the engine excludes by (rounded, a train at 32.37388 m/s was
+            # excluded although the status said the range went up to 32.3739)
+            prov["baseline_speed_range_m_s"] = [float(v) for v in self._speed_range_m_s]
         return BaselineResult(
             bridge_start_m=self._bridge_start_m,
             bridge_end_m=self._bridge_end_m,

@@ -413,3 +413,30 @@ def test_a_failure_while_drawing_leaves_the_earlier_report_whole(
     monkeypatch.undo()
     assert write_report(report_data, out) == suffix[1:]
     assert out.read_bytes()[:5].lower() in (b"%pdf-", b"<!doc")
+
+
+def test_a_single_ewma_batch_draws_its_limit() -> None:
+    """One EWMA point (batches of 100 after 200 events) drew the point but not its limit: a
+    dotted line of one point without a marker draws nothing."""
+    from service.report import figure_si
+
+    data = _verdict_data([0.83, 0.9], [10.8, 10.8], [])
+    s = data.series[5]
+    s.ewma_sequence, s.ewma_si, s.ewma_limit = [11], [0.5], [4.1]
+    [ax] = figure_si(data).axes
+    [limit] = [line for line in ax.get_lines() if line.get_label() == "EWMA limit"]
+    assert limit.get_marker() not in ("None", None, "")
+
+
+@pytest.mark.parametrize(
+    ("indicator", "named"), [("paper", "maximum of S"), ("improved", "short rows' z² peaks")]
+)
+def test_the_location_figure_names_what_its_indicator_plots(indicator: str, named: str) -> None:
+    """The improved indicator's location (the median of the short rows' peaks) had been
+    titled "Location of the maximum of S"."""
+    from service.report import figure_location
+
+    data = _verdict_data([0.83, 0.9], [10.8, 10.8], [])
+    data.indicator = indicator
+    fig = figure_location(data)
+    assert named in fig.get_suptitle()

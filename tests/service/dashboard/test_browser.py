@@ -259,6 +259,14 @@ def test_report_from_the_service(service: LiveService, tmp_path: Path) -> None:
     assert len(data.alarms) == len(alarms)
     assert data.baseline is not None and data.delta is not None
     assert data.delta["batch_size"] == 25
+    # Fig. 13 names the estimator as a report from the dataset does (it had said only
+    # "estimated" from the service, "estimated (sleeper-passing line)" from the dataset)
+    from service.report import figure_baseline
+
+    estimator = (bridge["bridge_ends"] or {}).get("estimator")
+    named = {"track-line": "sleeper-passing line", "moduli-box": "box fit"}[estimator]
+    fig = figure_baseline(data)
+    assert fig is not None and named in fig.axes[0].get_title()
     out = tmp_path / "service.html"
     assert write_report(data, out) == "html"
     assert out.read_text().count("data:image/png") == 4

@@ -109,7 +109,14 @@ def test_an_excluded_train_that_closes_the_calibration_window_still_sets_the_lim
     assert after.points and all(p.limit is not None for p in after.points)
     assert closing.baseline.provenance["calibration"]["in_range_streams"] is True  # type: ignore[index]
     lo, hi = closing.baseline.provenance["baseline_speed_range_m_s"]  # type: ignore[misc]
-    assert (lo, hi) == pytest.approx(eng.speed_range_m_s, abs=1e-4)
+    # exactly the range the engine excludes by: rounded to 4 decimals, a train 2e-5 m/s above
+    # it was excluded although the status showed a range reaching past its speed
+    assert (lo, hi) == eng.speed_range_m_s
+    just_above = hi + 2e-5
+    reason = eng.excluded_reason(just_above)
+    assert reason is not None
+    shown_speed, shown_hi = reason.split()[1], reason.split(" to ")[1].split()[0]
+    assert float(shown_speed) > float(shown_hi), reason  # the message reads as it means
 
 
 def test_snapshots_keep_the_speed_range_and_the_count(
