@@ -706,6 +706,9 @@ def serve(
         _fail(f"--log-format must be one of {', '.join(LOG_FORMATS)}, not {fmt!r}")
     if log_level.lower() not in ("critical", "error", "warning", "info", "debug", "trace"):
         _fail(f"--log-level must be debug, info, warning or error, not {log_level!r}")
+    if not host.strip():
+        # '' had bound every interface (and was printed as http://:PORT)
+        _fail("--host is empty: give an address (127.0.0.1, or 0.0.0.0 for every interface)")
     url = _db_url(db)
     auto_upgrade = _settings().auto_upgrade if upgrade is None else upgrade
     if auto_upgrade:

@@ -91,6 +91,9 @@ def is_sqlite(url: str) -> bool:
     return make_url(url).get_backend_name() == "sqlite"
 
 
+#: how long a PostgreSQL connection attempt may take, unless the URL sets connect_timeout [s]
+CONNECT_TIMEOUT_S = 10
+
 #: how long a connection retries switching a new SQLite file to WAL [s]
 _WAL_SWITCH_TIMEOUT_S = 60.0
 
@@ -149,7 +152,14 @@ def make_engine(url: str, *, write: bool = True) -> Engine:
     """
     if is_sqlite(url):
         return _sqlite_engine(url, begin="BEGIN IMMEDIATE" if write else "BEGIN")
-    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+    # a server that accepts the connection and never answers had held every command for 133 s
+    # (libpq's default is to wait for ever); the URL's own ?connect_timeout= wins
+    connect_args = (
+        {} if "connect_timeout" in make_url(url).query else {"connect_timeout": CONNECT_TIMEOUT_S}
+    )
+    return create_engine(
+        url, pool_pre_ping=True, pool_size=10, max_overflow=20, connect_args=connect_args
+    )
 
 
 @dataclass

@@ -571,3 +571,28 @@ def test_a_database_in_an_unwritable_directory_says_so(tmp_path: Path) -> None:
         stderr = _refused_in_process("db", "current", "--db", f"sqlite:///{target}")
     assert f"the directory {folder} is not writable" in stderr, stderr
     assert "-wal and -shm" in stderr
+
+
+def test_a_postgresql_server_that_never_answers_fails_within_the_connect_timeout() -> None:
+    """A server that accepts connections and never answers had held `db current` for 133 s
+    before its "connection timeout expired"."""
+    from storage.db import CONNECT_TIMEOUT_S
+
+    with socket.socket() as listener:
+        listener.bind(("127.0.0.1", 0))
+        listener.listen(8)
+        port = listener.getsockname()[1]
+        started = time.monotonic()
+        proc = _run(
+            "db", "current", "--db", f"postgresql+psycopg://u@127.0.0.1:{port}/x", timeout=60
+        )
+        took_s = time.monotonic() - started
+    err = _refused(proc)
+    assert "could not reach the database" in err and "timeout" in err, err
+    assert took_s < CONNECT_TIMEOUT_S * 2 + 10, took_s
+
+
+def test_serve_refuses_an_empty_host() -> None:
+    """--host '' had listened on every interface, printed as http://:PORT."""
+    stderr = _refused_in_process("serve", "--host", "", "--port", "18999")
+    assert "--host is empty" in stderr
