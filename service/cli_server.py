@@ -557,25 +557,31 @@ def _current_revision(url: str) -> str | None:
         _fail(f"could not reach the database {_redact(url)}: {_reason(exc)}{_sqlite_hint(url)}")
 
 
-def _sqlite_hint(url: str) -> str:
-    """Why SQLite may not open a file it can see: its directory or the file not writable
-    (WAL mode keeps ``-wal`` and ``-shm`` files beside the database, even for reading)."""
+def _sqlite_write_problem(url: str) -> tuple[Path, str] | None:
+    """An SQLite database's file and what prevents writing it or its directory (WAL mode
+    keeps ``-wal`` and ``-shm`` files beside the database, even for reading); None when
+    nothing does, or for other databases."""
     path = _sqlite_file(url)
     problem = None if path is None else creatable_file_problem(path)
-    if problem is None:
+    return None if path is None or problem is None else (path, problem)
+
+
+def _sqlite_hint(url: str) -> str:
+    """Why SQLite may not open a file it can see, for an error message ("" if no reason)."""
+    found = _sqlite_write_problem(url)
+    if found is None:
         return ""
     return (
-        f" ({problem}: SQLite writes the -wal and -shm files beside the database, even to read it)"
+        f" ({found[1]}: SQLite writes the -wal and -shm files beside the database, even to read it)"
     )
 
 
 def _require_writable(url: str) -> None:
-    """Stop when the service could not write an existing SQLite database (the file, or its
-    directory for the -wal and -shm files): it would start, answer ready, and then refuse
-    every write with a 503 that clients retry for ever."""
-    path = _sqlite_file(url)
-    problem = None if path is None else creatable_file_problem(path)
-    if problem is not None:
+    """Stop when the service could not write an existing SQLite database: it would start,
+    answer ready, and then refuse every write with a 503 that clients retry for ever."""
+    found = _sqlite_write_problem(url)
+    if found is not None:
+        path, problem = found
         _fail(f"cannot write the SQLite database {path}: {problem}; the service stores every event")
 
 

@@ -20,6 +20,7 @@ from service.config import Settings
 from service.detection.limits import MAX_ABS_ACCEL_M_S2
 from service.schemas import (
     MAX_BASELINE_EVENTS,
+    MAX_NAME_CHARS,
     MAX_SPANS,
     geometry_problems,
     recorded_at_datetime,
@@ -94,10 +95,6 @@ def _is_number(value: object) -> bool:
             return False
         return True
     return False
-
-
-#: the longest bridge name the service registers (``name`` in ``PUT /v1/bridges/{id}``)
-MAX_NAME_CHARS = 200
 
 
 def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:

@@ -61,6 +61,8 @@ MAX_SEQUENCE = 2_147_483_647
 #: the wire format's most spans of one bridge (docs/wire-format.md), and most baseline events
 MAX_SPANS = 200
 MAX_BASELINE_EVENTS = 100_000
+#: the longest bridge name [characters]
+MAX_NAME_CHARS = 200
 Role = Literal["ingest", "read", "admin"]
 
 
@@ -271,7 +273,7 @@ class BridgeIn(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
-    name: Text = Field(min_length=1, max_length=200, description="Human-readable name.")
+    name: Text = Field(min_length=1, max_length=MAX_NAME_CHARS, description="Human-readable name.")
     length_m: PositiveLength | None = Field(
         default=None, description="Total bridge length, the sum of spans_m (its default). [m]"
     )

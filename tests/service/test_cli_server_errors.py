@@ -17,6 +17,7 @@ from pathlib import Path
 import httpx
 import pytest
 from click.testing import Result
+from http_support import serve_handler
 from typer.testing import CliRunner
 
 from service.cli import app as cli_app
@@ -302,14 +303,8 @@ def html_server() -> Iterator[str]:
         def log_message(self, *args: object) -> None:
             pass
 
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield f"http://127.0.0.1:{server.server_address[1]}"
-    finally:
-        server.shutdown()
-        server.server_close()
+    with serve_handler(Handler) as url:
+        yield url
 
 
 def test_replay_and_report_say_when_the_answer_is_not_json(
@@ -450,26 +445,20 @@ def test_serve_warns_when_every_token_is_revoked(tmp_path: Path) -> None:
 
 def test_https_to_a_plain_http_service_is_not_retried() -> None:
     """replay --url https://… of a plain-HTTP service had been retried for --retry-for."""
-    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+    from http.server import BaseHTTPRequestHandler
 
-    server = ThreadingHTTPServer(("127.0.0.1", 0), BaseHTTPRequestHandler)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
     stats = ReplayStats()
     started = time.monotonic()
-    try:
+    with serve_handler(BaseHTTPRequestHandler) as url:
         with httpx.Client() as client, pytest.raises(ReplayError, match="TLS failed") as err:
             _request(
                 client,
                 "GET",
-                f"https://127.0.0.1:{server.server_address[1]}/healthz",
+                url.replace("http://", "https://") + "/healthz",
                 retry_for_s=30.0,
                 stats=stats,
                 lock=threading.Lock(),
             )
-    finally:
-        server.shutdown()
-        server.server_close()
     assert "not retried" in str(err.value)
     assert stats.retries == 0 and time.monotonic() - started < 5.0
 

@@ -6,10 +6,11 @@ import json
 import threading
 import time
 from collections.abc import Iterator
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from typing import Any
 
 import pytest
+from http_support import serve_handler
 
 from simulator.errors import DeliveryError
 from simulator.player import play, post_events
@@ -78,19 +79,6 @@ class FlakyStore:
         handler.wfile.write(payload)
 
 
-def _http_server(handler: type[BaseHTTPRequestHandler]) -> Iterator[str]:
-    """Serve ``handler`` on a free port of 127.0.0.1; yields the base URL."""
-    server = ThreadingHTTPServer(("127.0.0.1", 0), handler)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield f"http://127.0.0.1:{server.server_address[1]}"
-    finally:
-        server.shutdown()
-        server.server_close()
-        thread.join(timeout=5)
-
-
 def _serve(store: FlakyStore) -> Iterator[str]:
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"
@@ -101,7 +89,8 @@ def _serve(store: FlakyStore) -> Iterator[str]:
         def log_message(self, format: str, *args: Any) -> None:
             return
 
-    yield from _http_server(Handler)
+    with serve_handler(Handler) as url:
+        yield url
 
 
 @pytest.fixture
@@ -284,7 +273,8 @@ def _serve_registry(registry: Registry) -> Iterator[str]:
         def log_message(self, format: str, *args: Any) -> None:
             return
 
-    yield from _http_server(Handler)
+    with serve_handler(Handler) as url:
+        yield url
 
 
 def _play_cli(url: str, *flags: str) -> Any:

@@ -4,8 +4,14 @@ it by a unique name."""
 
 from __future__ import annotations
 
+import os
+import socket
+import subprocess
+import sys
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import IO, Any
 
 import httpx
 import numpy as np
@@ -138,3 +144,42 @@ def wait_ready(url: str, *, timeout_s: float = 30.0) -> None:
             pass
         assert time.monotonic() < deadline, f"{url} was not ready within {timeout_s:g} s"
         time.sleep(0.1)
+
+
+#: the ``scourwatch`` command of this interpreter's environment
+EXE = str(Path(sys.executable).parent / "scourwatch")
+
+
+def start_serve(
+    db: str,
+    *,
+    settings: Mapping[str, str] | None = None,
+    inherit_settings: bool = False,
+    log: IO[bytes] | None = None,
+) -> tuple[subprocess.Popen[bytes], str]:
+    """Start ``scourwatch serve --db DB`` on a free port of 127.0.0.1 in a session of its own
+    (so that a test can signal its process group) and wait until it is ready; its process and
+    base URL. The ``SCOURWATCH_*`` environment of the tests is dropped unless
+    ``inherit_settings``; ``settings`` adds variables; ``log`` takes stdout and stderr (else
+    discarded). The caller stops the process."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ)
+    if not inherit_settings:
+        env = {k: v for k, v in env.items() if not k.startswith("SCOURWATCH_")}
+    proc = subprocess.Popen(
+        [EXE, "serve", "--db", db, "--port", str(port)],
+        stdout=subprocess.DEVNULL if log is None else log,
+        stderr=subprocess.DEVNULL if log is None else subprocess.STDOUT,
+        env={**env, **(settings or {})},
+        start_new_session=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_ready(url)
+    except BaseException:
+        proc.kill()
+        proc.wait(timeout=30)
+        raise
+    return proc, url

@@ -11,9 +11,7 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -23,9 +21,8 @@ from typing import Any
 
 import httpx
 import pytest
-from api_support import wait_ready
+from api_support import EXE, start_serve
 
-EXE = str(Path(sys.executable).parent / "scourwatch")
 N_EVENTS = 5
 BASELINE_EVENTS = 12  # more than the dataset holds: the baseline stays collecting (cheap)
 #: cheap calibration, for a bridge that could complete its baseline
@@ -103,20 +100,8 @@ def _served(path: Path, settings: dict[str, str]) -> Iterator[tuple[str, str, st
     assert _run("db", "upgrade", "--db", db).returncode == 0
     admin = _run("token", "create", "--role", "admin", "--db", db).stdout.strip()
     ingest = _run("token", "create", "--role", "ingest", "--db", db).stdout.strip()
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SCOURWATCH_")}
-    proc = subprocess.Popen(
-        [EXE, "serve", "--db", db, "--port", str(port)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        env={**env, **settings},
-        start_new_session=True,
-    )
-    url = f"http://127.0.0.1:{port}"
+    proc, url = start_serve(db, settings=settings)
     try:
-        wait_ready(url)
         yield url, admin, ingest
     finally:
         os.killpg(proc.pid, signal.SIGINT)

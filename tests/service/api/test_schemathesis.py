@@ -7,19 +7,15 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
 import schemathesis
-from api_support import wait_ready
+from api_support import EXE, start_serve
 from hypothesis import HealthCheck, given, settings
-
-EXE = str(Path(sys.executable).parent / "scourwatch")
 
 
 def _cli(*args: str) -> str:
@@ -30,22 +26,12 @@ def _cli(*args: str) -> str:
 
 @pytest.fixture
 def live(database_url: str, tmp_path: Path) -> Iterator[tuple[str, str]]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
     _cli("db", "upgrade", "--db", database_url)
     token = _cli("token", "create", "--role", "admin", "--db", database_url)
-    env = {**os.environ, "SCOURWATCH_LONG_POLL_MAX_S": "0.2", "SCOURWATCH_MAX_BULK_EVENTS": "20"}
-    proc = subprocess.Popen(
-        [EXE, "serve", "--db", database_url, "--port", str(port)],
-        stdout=(tmp_path / "server.log").open("wb"),
-        stderr=subprocess.STDOUT,
-        env=env,
-        start_new_session=True,
-    )
-    url = f"http://127.0.0.1:{port}"
+    settings = {"SCOURWATCH_LONG_POLL_MAX_S": "0.2", "SCOURWATCH_MAX_BULK_EVENTS": "20"}
+    with (tmp_path / "server.log").open("wb") as log:
+        proc, url = start_serve(database_url, settings=settings, inherit_settings=True, log=log)
     try:
-        wait_ready(url)
         httpx.put(
             url + "/v1/bridges/b1",
             json={"name": "B", "spans_m": [20.0] * 3, "pier_positions_m": [20.0, 40.0],

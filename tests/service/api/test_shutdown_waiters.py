@@ -10,7 +10,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -19,9 +18,7 @@ from typing import Any
 
 import httpx
 import pytest
-from api_support import wait_ready
-
-EXE = str(Path(sys.executable).parent / "scourwatch")
+from api_support import EXE, start_serve
 
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
@@ -35,20 +32,8 @@ def server(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[bytes], str, str]]
     read = _run("token", "create", "--role", "read", "--db", db).stdout.strip()
     ingest = _run("token", "create", "--role", "ingest", "--db", db).stdout.strip()
     (tmp_path / "ingest").write_text(ingest)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SCOURWATCH_")}
-    proc = subprocess.Popen(
-        [EXE, "serve", "--db", db, "--port", str(port)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        env=env,
-        start_new_session=True,
-    )
-    url = f"http://127.0.0.1:{port}"
+    proc, url = start_serve(db)
     try:
-        wait_ready(url)
         yield proc, url, read
     finally:
         if proc.poll() is None:
