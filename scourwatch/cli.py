@@ -8,8 +8,21 @@ Each side owns a ``typer.Typer`` named ``app`` in its ``cli`` module (``simulato
 from __future__ import annotations
 
 import importlib
+import os
 
-import typer
+# One BLAS thread per process unless the user chose otherwise, set before either side imports
+# numpy (uvicorn's worker processes inherit it). The engine's linear algebra (the control-limit
+# calibration solves some 2000 systems of 151 unknowns) is too small for a second OpenBLAS
+# thread to pay, and on a busy host the spinning threads starve the rest: measured on a 2-core
+# host at a load of about 10, the event
+# completing a baseline took 111.6 s with the default threads against 22.6 s with one, while
+# the longest wait for the GIL fell from 4.97 s to 0.13 s (so a `serve --workers 2` worker no
+# longer misses uvicorn's health check and gets killed). The results are the same bytes.
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+for _var in BLAS_THREAD_VARIABLES:
+    os.environ.setdefault(_var, "1")
+
+import typer  # noqa: E402  (after the BLAS settings, as numpy may come with it)
 
 _SIDES = ("simulator.cli", "service.cli")
 

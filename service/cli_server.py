@@ -476,7 +476,33 @@ def _register(
                 "the registration with the manifest's)"
             )
         return
-    r = _request(client, "PUT", url, json=body, retry_for_s=retry_for_s, stats=stats, lock=lock)
+    # without --replace-registration the PUT only creates (If-None-Match: *): a bridge another
+    # client registered since the GET above is kept, not overwritten (and not called replaced)
+    headers = None if replace else {"If-None-Match": "*"}
+    r = _request(
+        client,
+        "PUT",
+        url,
+        json=body,
+        headers=headers,
+        retry_for_s=retry_for_s,
+        stats=stats,
+        lock=lock,
+    )
+    if r.status_code == 412 and not replace:
+        _register(
+            client,
+            url,
+            bid,
+            body,
+            replace=False,
+            retry_for_s=retry_for_s,
+            stats=stats,
+            lock=lock,
+            contact=contact,
+            warn=warn,
+        )
+        return
     if r.status_code == 409:
         raise ReplayError(
             f"PUT /v1/bridges/{bid}: HTTP 409: {_detail(r)} (nothing was replaced and no event "
@@ -512,6 +538,10 @@ def _detail(response: httpx.Response) -> str:
 # --- the commands -------------------------------------------------------------------------
 
 _LOOPBACK = {"127.0.0.1", "::1", "localhost"}
+
+#: how long uvicorn's supervisor waits for a worker's answer to its health ping before it
+#: kills the worker (uvicorn's default is 5) [s]
+WORKER_HEALTHCHECK_S = 30
 
 
 def _settings() -> Settings:
@@ -766,6 +796,9 @@ def serve(
         log_config=logging_config(fmt, log_level.lower()),
         access_log=False,
         timeout_graceful_shutdown=10,
+        # a worker answers the supervisor's ping from a thread, which needs the GIL while the
+        # engine computes a baseline: uvicorn's 5 s had killed busy workers on a loaded host
+        timeout_worker_healthcheck=WORKER_HEALTHCHECK_S,
     )
 
 

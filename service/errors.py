@@ -80,6 +80,13 @@ class ConflictError(ServiceError):
     status, title, slug = 409, "Conflict", "conflict"
 
 
+class PreconditionFailedError(ServiceError):
+    """A conditional request's precondition does not hold (``If-None-Match: *`` on a resource
+    that exists)."""
+
+    status, title, slug = 412, "Precondition Failed", "precondition-failed"
+
+
 class PayloadTooLargeError(ServiceError):
     """Body over the configured size limit."""
 
@@ -202,6 +209,7 @@ _STATUS_SLUGS = {
     405: ("Method Not Allowed", "method-not-allowed"),
     406: ("Not Acceptable", "not-acceptable"),
     409: ("Conflict", "conflict"),
+    412: ("Precondition Failed", "precondition-failed"),
     413: ("Content Too Large", "too-large"),
     415: ("Unsupported Media Type", "media-type"),
     422: ("Unprocessable Content", "invalid"),

@@ -38,6 +38,7 @@ EVENT_REJECTION_REASONS = (
     "sequence_taken",  # 409: the sequence holds another event
     "sequence_lost",  # 409: arrived after its sequence was declared lost (too late)
     "unknown_bridge",  # 404
+    "unavailable",  # 503: the database could not be used; not stored, the client retries it
     "other",  # anything else (not expected)
 )
 #: ``field`` of ``scourwatch_events_rejected_total`` (the first offending field of "invalid")

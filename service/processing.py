@@ -11,7 +11,8 @@ Processing runs per bridge in ``sequence`` order, each event exactly once:
   takes the same row lock, ``FOR KEY SHARE``, before it checks for lost sequences). A worker
   that lost the race discards its work.
 * A lease on the processing row keeps other workers/hosts from doing the same work twice; it is
-  an optimisation only (it expires, and nothing depends on it for correctness). A worker on
+  an optimisation only (it expires, and nothing depends on it for correctness). A pass renews
+  it while it computes (:class:`_LeaseKeeper`), not only when it commits. A worker on
   the same host takes the lease of a process that no longer runs at once
   (:mod:`service.process_identity`), so a restart after a crash does not wait for the expiry.
 * The in-memory :class:`Engine` is a cache, valid only while its ``next_sequence`` is
@@ -49,6 +50,7 @@ import hashlib
 import json
 import logging
 import threading
+import time
 import uuid
 from bisect import bisect_right
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -272,6 +274,72 @@ class EngineFailedError(Exception):
         self.reason = reason
 
 
+#: a pass that has committed nothing for this many leases stops renewing its lease, so a hung
+#: pass in a live process cannot hold its bridge for ever (with 30 s leases: 10 minutes)
+MAX_LEASE_HOLD_PERIODS = 20
+
+
+class _LeaseKeeper:
+    """Renews a worker's lease on a bridge while its pass computes, in a thread of its own.
+
+    A pass renews its lease when it commits, but the event completing a baseline can take
+    longer than a lease to compute (minutes on a busy host): without the keeper another worker
+    took the expired lease and computed the same chunk again, only for the commit-time check to
+    discard one of the two. The keeper stops when the pass ends, when the lease is someone
+    else's, or after ``max_hold_s`` without a commit (:meth:`committed`). A failed renewal (the
+    database away) is only logged: the lease is an optimisation, never the guarantee.
+    """
+
+    def __init__(
+        self, db: Database, bridge_id: str, *, owner: str, lease_s: float, max_hold_s: float
+    ) -> None:
+        self.db, self.bridge_id, self.owner = db, bridge_id, owner
+        self.lease_s, self.max_hold_s = lease_s, max_hold_s
+        self.renewals = 0
+        self._last_commit = time.monotonic()
+        self._done = threading.Event()
+        self._thread = threading.Thread(
+            target=self._run, name=f"scourwatch-lease-{bridge_id}", daemon=True
+        )
+
+    def __enter__(self) -> _LeaseKeeper:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._done.set()
+        self._thread.join()
+
+    def committed(self) -> None:
+        """The pass committed (which renewed the lease): the hold time starts again."""
+        self._last_commit = time.monotonic()
+
+    def _run(self) -> None:
+        while not self._done.wait(self.lease_s / 3.0):
+            if time.monotonic() - self._last_commit > self.max_hold_s:
+                _log.warning(
+                    "processing pass on %s has committed nothing for %.0f s: its lease is no "
+                    "longer renewed",
+                    self.bridge_id,
+                    self.max_hold_s,
+                )
+                return
+            try:
+                with self.db.write() as session:
+                    mine = repository.renew_lease(
+                        session=session,
+                        bridge_id=self.bridge_id,
+                        owner=self.owner,
+                        seconds=self.lease_s,
+                    )
+            except Exception as exc:  # the database away: the next commit or the expiry decides
+                _log.debug("lease renewal on %s failed: %r", self.bridge_id, exc)
+                continue
+            if not mine:
+                return
+            self.renewals += 1
+
+
 @contextlib.contextmanager
 def _engine_step(sequence: int, *, building: bool) -> Iterator[None]:
     """Turn what the engine raises into :class:`EngineFailedError` (``building``: every error,
@@ -326,7 +394,8 @@ class Processor:
         event's arrival or from this processor's start, whichever is later: time the service
         was down, when nothing could be delivered, does not count.
     lease_s : float
-        Processing lease duration. [s]
+        Processing lease duration [s]: renewed every third of it while a pass computes, for at
+        most ``MAX_LEASE_HOLD_PERIODS`` leases without a commit.
     on_processed : callable, optional
         Called with a :class:`ChunkReport` after each commit.
     on_rebuild : callable, optional
@@ -352,6 +421,7 @@ class Processor:
         # the events in flight get the whole timeout to deliver them
         self.started_at = repository.utcnow()
         self.lease_s = lease_s
+        self.max_lease_hold_s = MAX_LEASE_HOLD_PERIODS * lease_s
         self.owner = lease_owner(uuid.uuid4().hex[:12])
         self._on_processed = on_processed
         self._on_rebuild = on_rebuild
@@ -481,15 +551,25 @@ class Processor:
                     from_owner=holder if owner_is_gone(holder) else None,
                 ):
                     return PassResult(0, 0, 0, -1)
+            keeper = _LeaseKeeper(
+                self.db,
+                bridge_id,
+                owner=self.owner,
+                lease_s=self.lease_s,
+                max_hold_s=self.max_lease_hold_s,
+            )
             try:
-                return self._drain(bridge_id, max_events=max_events)
+                with keeper:
+                    return self._drain(bridge_id, max_events=max_events, on_commit=keeper.committed)
             finally:
                 with self.db.write() as session:
                     repository.release_lease(session=session, bridge_id=bridge_id, owner=self.owner)
         finally:
             lock.release()
 
-    def _drain(self, bridge_id: str, *, max_events: int | None) -> PassResult:
+    def _drain(
+        self, bridge_id: str, *, max_events: int | None, on_commit: Callable[[], None]
+    ) -> PassResult:
         processed = lost_total = changes_total = 0
         backlog = 0
         halted: str | None = None
@@ -609,6 +689,7 @@ class Processor:
                 self._cache.pop(bridge_id, None)
                 halted = None  # another worker got there first: it decides
                 break
+            on_commit()
             committed_at = repository.utcnow()
             n_proc = sum(1 for o in outcomes if o.result is not None)
             n_lost = len(outcomes) - n_proc

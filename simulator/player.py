@@ -355,11 +355,25 @@ def register_bridge(
                 f"looking up bridge {sc.bridge_id}: HTTP {found.status_code}: {found.text[:500]}",
                 status_code=found.status_code,
             )
+        # without replace the PUT only creates (If-None-Match: *): a bridge registered by
+        # someone else since the GET above is kept, not overwritten
+        put = retry if replace else {**retry, "headers": {**headers, "If-None-Match": "*"}}
         resp = _request_with_retry(
-            client, "PUT", path, what=f"registering bridge {sc.bridge_id} {at}", body=body, **retry
+            client, "PUT", path, what=f"registering bridge {sc.bridge_id} {at}", body=body, **put
         )
     except ValueError as exc:  # a 200 that is not JSON: not the service
         raise DeliveryError(f"looking up bridge {sc.bridge_id}: not JSON ({exc})") from None
+    if resp.status_code == 412 and not replace:
+        return register_bridge(
+            client,
+            sc,
+            admin_token=admin_token,
+            warn=warn,
+            backoff_s=backoff_s,
+            max_backoff_s=max_backoff_s,
+            max_attempts=max_attempts,
+            sleep=sleep,
+        )
     if resp.status_code >= 400:
         hint = (
             " (nothing was replaced; play without --replace-registration to keep the registration)"

@@ -206,6 +206,18 @@ def try_take_lease(
     return bool(result.rowcount)  # type: ignore[attr-defined]
 
 
+def renew_lease(*, session: Session, bridge_id: str, owner: str, seconds: float) -> bool:
+    """Extend ``owner``'s lease to ``seconds`` from now; False if the lease is not ``owner``'s
+    (anymore)."""
+    result = session.execute(
+        update(BridgeProcessing)
+        .where(BridgeProcessing.bridge_id == bridge_id, BridgeProcessing.lease_owner == owner)
+        .values(lease_until=utcnow() + dt.timedelta(seconds=seconds))
+        .execution_options(synchronize_session=False)
+    )
+    return bool(result.rowcount)  # type: ignore[attr-defined]
+
+
 def release_lease(*, session: Session, bridge_id: str, owner: str) -> None:
     """Give a lease back."""
     session.execute(

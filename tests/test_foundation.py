@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -12,7 +13,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from scourwatch.cli import build_app
+from scourwatch.cli import BLAS_THREAD_VARIABLES, build_app
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -87,3 +88,41 @@ def test_the_tests_import_this_checkouts_packages() -> None:
             name,
             module.__file__,
         )
+
+
+_OPENBLAS_THREADS = """
+import ctypes, glob, os, sys
+import scourwatch.cli  # noqa: F401  (what the console script imports first)
+import numpy
+
+here = os.path.dirname(numpy.__file__)
+libs = glob.glob(os.path.join(here, os.pardir, "numpy.libs", "*openblas*"))
+get = None
+for path in libs:
+    lib = ctypes.CDLL(path)
+    for name in ("scipy_openblas_get_num_threads64_", "openblas_get_num_threads64_",
+                 "openblas_get_num_threads"):
+        get = getattr(lib, name, None) or get
+print(os.environ["OPENBLAS_NUM_THREADS"], get() if get is not None else "unknown")
+"""
+
+
+@pytest.mark.parametrize(("given", "expected"), [(None, "1"), ("2", "2")])
+def test_the_console_script_runs_one_blas_thread_unless_told_otherwise(
+    given: str | None, expected: str
+) -> None:
+    """``serve`` workers starved on a busy host with OpenBLAS's default threads (one per core):
+    the console script sets one, before numpy is imported, and keeps a user's own choice."""
+    env = {k: v for k, v in os.environ.items() if k not in BLAS_THREAD_VARIABLES}
+    if given is not None:
+        env["OPENBLAS_NUM_THREADS"] = given
+    out = subprocess.run(
+        [sys.executable, "-c", _OPENBLAS_THREADS], env=env, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    variable, threads = out.stdout.split()
+    assert variable == expected
+    if threads == "unknown":
+        pytest.skip("this numpy's OpenBLAS does not export its thread count")
+    # OpenBLAS never runs more threads than cores: on one core "2" also reads back as 1
+    assert threads == expected or (expected != "1" and int(threads) == (os.cpu_count() or 1))

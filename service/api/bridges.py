@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 from typing import Annotated, Any, Literal
 
@@ -31,7 +32,9 @@ from service.errors import (
     ConflictError,
     InvalidContentError,
     NotFoundError,
+    PreconditionFailedError,
     ServiceError,
+    database_unavailable,
 )
 from service.metrics import Metrics
 from service.processing import alarm_document, engine_config_kwargs
@@ -348,7 +351,7 @@ def _sample_rate_problem(body: BridgeIn, config: dict[str, Any], settings: Setti
 
 
 def _put_bridge(
-    db: Database, bridge_id: str, body: BridgeIn, settings: Settings
+    db: Database, bridge_id: str, body: BridgeIn, settings: Settings, *, create_only: bool = False
 ) -> tuple[BridgeOut, bool]:
     values: dict[str, Any] = {"baseline_events": body.baseline_events}
     for name in _ENGINE_FIELDS:
@@ -380,10 +383,11 @@ def _put_bridge(
         ) from None
     _sample_rate_problem(body, config, settings)
     try:
-        return _register(db, bridge_id, body, config)
+        return _register(db, bridge_id, body, config, create_only=create_only)
     except IntegrityError:
-        # a concurrent registration created the bridge first: this one is an update now
-        return _register(db, bridge_id, body, config)
+        # a concurrent registration created the bridge first: this one is an update now (or,
+        # create-only, a 412)
+        return _register(db, bridge_id, body, config, create_only=create_only)
 
 
 #: the engine setting a re-registration that leaves it out keeps as stored
@@ -408,15 +412,22 @@ def _same_engine(stored: dict[str, Any], given: dict[str, Any]) -> bool:
 
 
 def _register(
-    db: Database, bridge_id: str, body: BridgeIn, config: dict[str, Any]
+    db: Database, bridge_id: str, body: BridgeIn, config: dict[str, Any], *, create_only: bool
 ) -> tuple[BridgeOut, bool]:
     """Store a validated registration in one transaction (the checks against what is stored
-    and processed included)."""
+    and processed included); ``create_only``: refuse (412) if the bridge exists."""
     with db.write() as session:
         # locked first (PostgreSQL; SQLite serialises writers anyway): no processing commit
         # may land between the checks below and this registration's commit
         proc = repository.get_processing(session=session, bridge_id=bridge_id, for_update=True)
         existing = repository.get_bridge(session=session, bridge_id=bridge_id)
+        if create_only and existing is not None:
+            raise PreconditionFailedError(
+                f"bridge '{bridge_id}' is already registered and If-None-Match: * asks to "
+                "create it only: nothing was changed (send the PUT without If-None-Match to "
+                "update it)",
+                errors=[{"field": "If-None-Match", "message": "the bridge exists"}],
+            )
         changed = start_changed = False
         if existing is not None:
             # a new bridge_start_m (only while collecting) replays the processed events too
@@ -473,7 +484,14 @@ def _register(
     "/{bridge_id}",
     response_model=BridgeOut,
     status_code=200,
-    responses={201: {"model": BridgeOut, "description": "Created"}, **_ERROR_RESPONSES},
+    responses={
+        201: {"model": BridgeOut, "description": "Created"},
+        **_ERROR_RESPONSES,
+        412: {
+            "description": "If-None-Match: * and the bridge exists (nothing changed)",
+            "content": {"application/problem+json": {}},
+        },
+    },
     summary="Create or update a bridge (admin)",
 )
 async def put_bridge(
@@ -485,9 +503,19 @@ async def put_bridge(
     _json: Annotated[None, Depends(json_body)],
 ) -> BridgeOut:
     """Register a bridge or update it (geometry and engine settings are fixed once processing
-    has started)."""
+    has started); with ``If-None-Match: *`` only create it (412 if it exists)."""
+    create_only = any(
+        tag.strip() == "*" for tag in request.headers.get("if-none-match", "").split(",")
+    )
     doc, created = await anyio.to_thread.run_sync(
-        _put_bridge, _db(request), bridge_id, body, request.app.state.settings
+        functools.partial(
+            _put_bridge,
+            _db(request),
+            bridge_id,
+            body,
+            request.app.state.settings,
+            create_only=create_only,
+        )
     )
     response.status_code = 201 if created else 200
     request.app.state.scheduler.kick(bridge_id)
@@ -589,9 +617,19 @@ def _count_failure(metrics: Metrics, exc: Exception, *, n: int) -> None:
     """``n`` events refused by an exception raised while parsing or storing them."""
     if isinstance(exc, ServiceError):
         reason, field = ingest.rejection_reason(exc)
+    elif database_unavailable(exc):
+        # answered 503, retried by the client: not an event the service refused
+        reason, field = "unavailable", None
     else:
         reason, field = "other", None
     metrics.event_rejected(reason=reason, field_path=field, n=n)
+
+
+def _failure_status(exc: Exception) -> int:
+    """The HTTP status an exception raised while ingesting is answered with (for the log)."""
+    if isinstance(exc, ServiceError):
+        return exc.status
+    return 503 if database_unavailable(exc) else 500
 
 
 @router.post(
@@ -635,7 +673,7 @@ async def post_event(
                 bridge_id,
                 sequence=item.sequence if item is not None else None,
                 event_id=item.event_id if item is not None else None,
-                status=getattr(exc, "status", 500),
+                status=_failure_status(exc),
                 reason=ingest.rejection_reason(exc)[0] if isinstance(exc, ServiceError) else "",
             ),
         )
@@ -758,7 +796,7 @@ async def post_events_bulk(
             extra={
                 "bridge_id": bridge_id,
                 "events": len(items),
-                "status": getattr(exc, "status", 500),
+                "status": _failure_status(exc),
             },
         )
         raise

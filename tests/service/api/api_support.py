@@ -16,6 +16,7 @@ from typing import IO, Any
 import httpx
 import numpy as np
 from fastapi import FastAPI
+from prometheus_client.parser import text_string_to_metric_families
 from sqlalchemy import text
 
 from storage.db import Database
@@ -183,3 +184,28 @@ def start_serve(
         proc.wait(timeout=30)
         raise
     return proc, url
+
+
+#: ``/metrics`` samples: (name, sorted labels) -> value
+Samples = dict[tuple[str, tuple[tuple[str, str], ...]], float]
+
+
+async def scrape(api: Api) -> Samples:
+    """Every sample ``GET /metrics`` answers."""
+    r = await api.client.get("/metrics", headers=api.auth("read"))
+    assert r.status_code == 200, r.text
+    out: Samples = {}
+    for family in text_string_to_metric_families(r.text):
+        for s in family.samples:
+            out[(s.name, tuple(sorted(s.labels.items())))] = s.value
+    return out
+
+
+def value(samples: Samples, name: str, **labels: str) -> float:
+    """One sample; a missing counter child counts as 0."""
+    return samples.get((name, tuple(sorted(labels.items()))), 0.0)
+
+
+def total(samples: Samples, name: str) -> float:
+    """The sum of a metric's samples over its labels."""
+    return sum(v for (n, _), v in samples.items() if n == name)

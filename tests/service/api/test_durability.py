@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import threading
 from collections.abc import Callable
 from typing import Any
 
 import pytest
-from api_support import BRIDGE, Api, make_event
+from api_support import BRIDGE, Api, make_event, scrape, value
 from sqlalchemy import select
 
 from service.api import ingest
@@ -177,7 +178,7 @@ async def test_a_re_registration_beside_a_processing_commit_cannot_change_settin
     "reason", ["database or disk is full", "attempt to write a readonly database"]
 )
 async def test_an_unusable_database_is_a_503_to_retry_and_keeps_what_is_stored(
-    api: Api, monkeypatch: pytest.MonkeyPatch, reason: str
+    api: Api, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, reason: str
 ) -> None:
     """A database that cannot be used (full disk, read-only file, unreachable server: the
     driver's OperationalError) was an 'unexpected server error' 500; it is a 503 problem
@@ -201,8 +202,18 @@ async def test_an_unusable_database_is_a_503_to_retry_and_keeps_what_is_stored(
     assert r.headers["retry-after"] == "5"
     assert r.json()["type"].endswith("/database-unavailable")
     assert "retry" in r.json()["detail"]
-    r = await api.client.post("/v1/bridges/b1/events:bulk", json=[make_event(3)], headers=headers)
+    with caplog.at_level(logging.INFO, logger="scourwatch.ingest"):
+        r = await api.client.post(
+            "/v1/bridges/b1/events:bulk", json=[make_event(3), make_event(4)], headers=headers
+        )
     assert r.status_code == 503, r.text
+    # the events were not refused but not stored: counted apart from refusals (an alert on
+    # refusals had fired on a database blip), and the log says the status answered
+    samples = await scrape(api)
+    assert value(samples, "scourwatch_events_rejected_total", reason="unavailable", field="") == 3
+    assert value(samples, "scourwatch_events_rejected_total", reason="other", field="") == 0
+    logged = [r for r in caplog.records if r.getMessage() in ("event refused", "bulk refused")]
+    assert [getattr(r, "status", None) for r in logged] == [503]
     monkeypatch.setattr(repository, "add_event", add_event)
     r = await api.client.post("/v1/bridges/b1/events", json=make_event(3), headers=headers)
     assert r.status_code == 201, r.text

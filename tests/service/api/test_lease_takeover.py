@@ -9,6 +9,8 @@ import os
 import socket
 import subprocess
 import sys
+import threading
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -17,6 +19,7 @@ from api_support import Api
 from sqlalchemy import update
 
 from service.process_identity import lease_owner, owner_is_gone, process_start_ticks
+from service.processing import Processor, _LeaseKeeper
 from storage import repository
 from storage.models import BridgeProcessing
 
@@ -140,3 +143,71 @@ async def test_an_expired_lease_is_taken_whoever_held_it(api: Api) -> None:
             )
         )
     assert api.process().processed == 5
+
+
+def _take(api: Api, owner: str, seconds: float) -> bool:
+    with api.db.write() as session:
+        return repository.try_take_lease(
+            session=session, bridge_id="b1", owner=owner, seconds=seconds
+        )
+
+
+async def test_a_computing_pass_keeps_its_lease_past_the_lease_time(api: Api) -> None:
+    """The event completing a baseline can compute longer than a lease (minutes on a busy
+    host): the keeper renews the lease meanwhile, so no other worker takes it and computes the
+    same chunk again (a soak had seen every such chunk computed twice)."""
+    assert _take(api, "worker A", 0.3)
+    with _LeaseKeeper(api.db, "b1", owner="worker A", lease_s=0.3, max_hold_s=60.0) as keeper:
+        time.sleep(1.2)  # four leases long
+        assert not _take(api, "worker B", 0.3)
+    assert keeper.renewals >= 2
+    time.sleep(0.4)  # no longer renewed: it expires
+    assert _take(api, "worker B", 0.3)
+
+
+async def test_a_pass_that_commits_nothing_stops_renewing(api: Api) -> None:
+    """A hung pass in a live process must not hold its bridge for ever."""
+    assert _take(api, "worker A", 0.3)
+    with _LeaseKeeper(api.db, "b1", owner="worker A", lease_s=0.3, max_hold_s=0.5):
+        time.sleep(1.5)
+        assert _take(api, "worker B", 0.3)
+
+
+async def test_a_lease_someone_else_took_is_not_renewed(api: Api) -> None:
+    assert _take(api, "worker A", 0.1)
+    time.sleep(0.2)
+    assert _take(api, "worker B", 60.0)  # A's had expired
+    with _LeaseKeeper(api.db, "b1", owner="worker A", lease_s=0.3, max_hold_s=60.0) as keeper:
+        time.sleep(0.5)
+    assert keeper.renewals == 0
+    with api.db.read() as session:
+        proc = repository.get_processing(session=session, bridge_id="b1")
+        assert proc is not None and proc.lease_owner == "worker B"
+
+
+async def test_a_second_processor_waits_while_a_slow_pass_holds_the_bridge(api: Api) -> None:
+    """Two processors, as two workers: while A's pass is busy after its first commit (here: a
+    slow chunk report), longer than the lease, B finds the bridge taken instead of processing
+    the rest of it itself."""
+    await api.post_events("b1", range(1, 11))
+    busy, release = threading.Event(), threading.Event()
+
+    def slow_report(report: Any) -> None:
+        busy.set()
+        release.wait(timeout=30)
+
+    a = Processor(api.db, chunk_events=5, lease_s=0.3, on_processed=slow_report)
+    b = Processor(api.db, chunk_events=5, lease_s=0.3)
+    results: list[Any] = []
+    worker = threading.Thread(target=lambda: results.append(a.process_bridge("b1")))
+    worker.start()
+    try:
+        assert busy.wait(timeout=60)
+        time.sleep(1.0)  # A's lease, renewed at its commit, would have expired three times
+        taken = b.process_bridge("b1")
+    finally:
+        release.set()
+        worker.join(timeout=60)
+    assert taken.processed == 0 and taken.backlog == -1  # the bridge is another's
+    assert results and results[0].processed == 10
+    assert (await api.status("b1"))["processed_through_sequence"] == 10

@@ -10,35 +10,13 @@ from typing import Any
 
 import anyio.to_thread
 import pytest
-from api_support import BRIDGE, Api, make_event
-from prometheus_client.parser import text_string_to_metric_families
+from api_support import BRIDGE, Api, make_event, scrape, total, value
 from sqlalchemy import select
 
 from storage import repository
 from storage.models import Event
 
 pytestmark = pytest.mark.anyio
-
-Samples = dict[tuple[str, tuple[tuple[str, str], ...]], float]
-
-
-async def scrape(api: Api) -> Samples:
-    r = await api.client.get("/metrics", headers=api.auth("read"))
-    assert r.status_code == 200, r.text
-    out: Samples = {}
-    for family in text_string_to_metric_families(r.text):
-        for s in family.samples:
-            out[(s.name, tuple(sorted(s.labels.items())))] = s.value
-    return out
-
-
-def value(samples: Samples, name: str, **labels: str) -> float:
-    """One sample; a missing counter child counts as 0."""
-    return samples.get((name, tuple(sorted(labels.items()))), 0.0)
-
-
-def total(samples: Samples, name: str) -> float:
-    return sum(v for (n, _), v in samples.items() if n == name)
 
 
 async def _process(api: Api) -> Any:

@@ -246,3 +246,92 @@ def test_a_request_over_the_services_own_limits_is_split(tmp_path: Path, live: L
             headers={"Authorization": f"Bearer {admin}"},
         ).json()
         assert status["events_stored"] == N_EVENTS and status["lost_sequences"] == []
+
+
+def _registering_after_the_first_lookup(live: Live, bridge_id: str) -> httpx.Client:
+    """A client whose first ``GET`` of the bridge is answered 404 and is followed, before the
+    caller's ``PUT``, by an operator registering the bridge: the race of two replays (or a
+    replay and an operator) starting on a new bridge at once."""
+    seen: list[int] = []
+
+    def hook(response: httpx.Response) -> None:
+        if response.request.method == "GET" and not seen:
+            seen.append(response.status_code)
+            assert response.status_code == 404
+            live.put(bridge_id, batch_sizes=[5, 10], baseline_events=BASELINE_EVENTS - 1)
+
+    return httpx.Client(
+        base_url=live.url, headers=live.auth(), event_hooks={"response": [hook]}, timeout=30
+    )
+
+
+def test_a_bridge_registered_during_the_replays_lookup_is_kept(live: Live) -> None:
+    """A probe saw two replays start on a new bridge at once: both read 404, and the second's
+    PUT overwrote the first's registration and reported 'replaced' without
+    --replace-registration. The PUT is now create-only (If-None-Match: *): the registration
+    made in between is kept, and said to be."""
+    import threading
+
+    from service.cli_server import ReplayStats, _register
+
+    body = {**live.manifest["bridge"], "baseline_events": BASELINE_EVENTS}
+    body.pop("id")
+    stats = ReplayStats(bridge_id="raced")
+    warnings: list[str] = []
+    with _registering_after_the_first_lookup(live, "raced") as client:
+        _register(
+            client,
+            f"{live.url}/v1/bridges/raced",
+            "raced",
+            body,
+            replace=False,
+            warn=warnings.append,
+            retry_for_s=10.0,
+            stats=stats,
+            lock=threading.Lock(),
+        )
+    assert stats.registration == "kept"
+    doc = live.get("raced").json()
+    assert doc["name"] == "registered by the operator"
+    assert doc["engine_config"]["batch_sizes"] == [5, 10]
+    assert len(warnings) == 1 and "baseline_events 11 registered" in warnings[0], warnings
+
+
+def test_the_player_keeps_a_bridge_registered_during_its_lookup(live: Live) -> None:
+    """The simulator's ``play`` registers the same way (its own code: the two sides share
+    only the wire format)."""
+    from simulator.player import register_bridge
+    from simulator.scenario import Scenario
+
+    sc = Scenario(
+        model="quarter-car",
+        n_events=BASELINE_EVENTS,
+        seed=2,
+        baseline_events=BASELINE_EVENTS,
+        bridge_id="raced-play",
+    )
+    warnings: list[str] = []
+    with _registering_after_the_first_lookup(live, "raced-play") as client:
+        status = register_bridge(client, sc, admin_token=live.admin, warn=warnings.append)
+    assert status == 200  # found registered
+    doc = live.get("raced-play").json()
+    assert doc["name"] == "registered by the operator"
+    assert doc["engine_config"]["batch_sizes"] == [5, 10]
+    assert len(warnings) == 1 and "baseline_events 11 registered" in warnings[0], warnings
+
+
+def test_a_create_only_put_of_a_registered_bridge_is_a_412_that_changes_nothing(
+    live: Live,
+) -> None:
+    live.put("create-only", batch_sizes=[5, 10])
+    before = live.get("create-only").json()
+    body = {**live.manifest["bridge"], "baseline_events": BASELINE_EVENTS}
+    body.pop("id")
+    url = f"{live.url}/v1/bridges/create-only"
+    r = httpx.put(url, json=body, headers={**live.auth(), "If-None-Match": "*"})
+    assert r.status_code == 412, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    assert r.json()["errors"][0]["field"] == "If-None-Match"
+    assert live.get("create-only").json() == before
+    r = httpx.put(f"{url}-new", json=body, headers={**live.auth(), "If-None-Match": "*"})
+    assert r.status_code == 201, r.text  # a new one is created
