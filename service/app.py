@@ -162,13 +162,18 @@ class Scheduler:
         return out
 
     async def _sweep(self) -> None:
+        failures = 0  # in a row: backed off like a failing bridge (it had logged every second)
         while True:
+            delay_s = self.sweep_interval_s
             try:
                 for bridge_id in await anyio.to_thread.run_sync(self._bridges_with_work):
                     self.kick(bridge_id)
+                failures = 0
             except Exception as exc:
-                logger.error("sweep failed: %s", type(exc).__name__)
-            await asyncio.sleep(self.sweep_interval_s)
+                failures += 1
+                delay_s = self.retry_delay_s(failures)
+                logger.error("sweep failed: %s (retry in %.3g s)", type(exc).__name__, delay_s)
+            await asyncio.sleep(delay_s)
 
     def start(self) -> None:
         """Start the sweeper (on the running loop)."""

@@ -133,6 +133,36 @@ async def test_failing_passes_back_off() -> None:
     await scheduler.stop()
 
 
+class _Unreachable:
+    """A database that cannot be reached: every session fails."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def read(self) -> Any:
+        self.calls += 1
+        raise ConnectionError("database unreachable")
+
+
+async def test_a_failing_sweep_backs_off() -> None:
+    """During a database outage the sweep logged a failure every sweep interval (21 lines in
+    a 25 s outage of a soak): it backs off like a failing bridge's passes."""
+    processor = _Failing()
+    db = _Unreachable()
+    processor.db = db  # type: ignore[attr-defined]
+    scheduler = Scheduler(
+        processor,  # type: ignore[arg-type]
+        notifier=None,  # type: ignore[arg-type]
+        metrics=None,  # type: ignore[arg-type]
+        sweep_interval_s=0.01,
+        enabled=True,
+    )
+    scheduler.start()
+    await asyncio.sleep(0.6)  # some 60 sweeps without the back-off
+    await scheduler.stop()
+    assert 3 <= db.calls <= 8, db.calls
+
+
 async def test_stop_ends_a_back_off_wait_at_once() -> None:
     """Shutdown does not sit out a failing bridge's retry delay (up to a minute)."""
     processor = _Failing()
