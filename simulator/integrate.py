@@ -52,6 +52,7 @@ from numpy.typing import NDArray
 from simulator.errors import GeometryError, ScenarioError
 from simulator.interaction import Structure
 from simulator.profile import Profile
+from simulator.scenario import MAX_HHT_ALPHA
 from simulator.vehicle import VehicleModel
 
 FloatArray = NDArray[np.float64]
@@ -652,8 +653,12 @@ def prepare(
     """
     if not dt_s > 0:
         raise ScenarioError("dt_s", "must be > 0")
-    if not -1.0 / 3.0 <= alpha <= 0.0:
-        raise ScenarioError("alpha", "HHT alpha must be in [-1/3, 0]")
+    if not -1.0 / 3.0 <= alpha <= MAX_HHT_ALPHA:
+        raise ScenarioError(
+            "alpha",
+            f"HHT alpha must be in [-1/3, {MAX_HHT_ALPHA:g}]: closer to 0 (0 is Newmark's average "
+            "acceleration) the coupled vehicle-track-bridge run diverges",
+        )
     for name, val in (
         ("window_margin_m", window_margin_m),
         ("bridge_margin_m", bridge_margin_m),

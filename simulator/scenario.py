@@ -30,6 +30,13 @@ _ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # the whole id (fullmatch)
 #: (3.3 km at 48 km/h, 250 s) is 5 million steps, about 0.6 GB per worker; 1e9 Hz asked for
 #: 74.5 GiB and raised MemoryError
 MAX_STEP_RATE_HZ = 20_000.0
+#: the least numerical damping a coupled crossing may be run with (the default): the wheels are
+#: held on the rail at displacement level, which lets a period-2 (step-to-step) error grow
+#: unless the scheme damps it. Measured (2 and 6 spans, no noise): -0.005 diverged for the
+#: quarter car at 400 and 2000 Hz, -0.02 for the carriage on track at 1000-4000 Hz, -0.03 for
+#: it at 2000 and 2500 Hz (bounded at 500-1500, 3000-8000); -0.04 and -0.05 stayed bounded in
+#: every case tried (both models, 400-8000 Hz, a 100 Hz sweep over 1600-3000 Hz)
+MAX_HHT_ALPHA = -0.05
 #: largest noise level E_p (Eq. 7): noise ten times the signal's RMS. 1e308 overflowed the
 #: samples to infinity, which cannot be written
 MAX_NOISE_LEVEL = 10.0
@@ -61,7 +68,8 @@ class Scenario:
     with_track : model the track of Table 4; None: True for the carriage, False for the quarter
         car (the models of §5 and §2)
     substeps : integration steps per output sample (dt = 1 / (substeps sample_rate_hz))
-    hht_alpha : HHT-alpha parameter of the integrator (0 = Newmark average acceleration)
+    hht_alpha : HHT-alpha parameter of the integrator, in [-1/3, -0.05] (0, Newmark's average
+        acceleration, diverges: ``MAX_HHT_ALPHA``)
     condense_idle_track : let the bridge's track follow the deck rigidly away from the vehicle
         (about 1.7x faster, bogie response within 0.2 % RMS; see docs/simulator.md)
     """
@@ -199,8 +207,12 @@ class Scenario:
                 f"the limit {MAX_STEP_RATE_HZ:g} (every step of a crossing is held in memory)",
             )
         self._check_integration_step()
-        if not -1.0 / 3.0 <= self.hht_alpha <= 0.0:
-            raise ScenarioError("hht_alpha", "must be in [-1/3, 0]")
+        if not -1.0 / 3.0 <= self.hht_alpha <= MAX_HHT_ALPHA:
+            raise ScenarioError(
+                "hht_alpha",
+                f"must be in [-1/3, {MAX_HHT_ALPHA:g}]: closer to 0 (0 is Newmark's average "
+                "acceleration) the coupled run diverges (MAX_HHT_ALPHA)",
+            )
         if not self.event_interval_s > 0:
             raise ScenarioError("event_interval_s", "must be > 0 s")
         try:

@@ -298,3 +298,56 @@ def test_a_noise_level_up_to_10_is_accepted() -> None:
     with pytest.raises(ScenarioError) as err:
         Scenario(noise_level=10.5)
     assert err.value.field == "noise_level"
+
+
+@pytest.mark.parametrize("alpha", [0.0, -0.001, -0.03])
+def test_an_hht_alpha_too_close_to_0_is_refused(alpha: float) -> None:
+    """0 (Newmark's average acceleration) and values near it were accepted and the coupled run
+    diverged: 4.7e5 m/s² RMS for the quarter car at α = 0, 1.6e21 m/s² for the carriage at
+    -0.03 and 2000 Hz, written into the dataset as if they were accelerations."""
+    with pytest.raises(ScenarioError) as err:
+        Scenario(hht_alpha=alpha)
+    assert err.value.field == "hht_alpha" and "diverges" in str(err.value)
+
+
+def test_prepare_refuses_an_hht_alpha_too_close_to_0() -> None:
+    from simulator.bridge import foundation_stiffnesses
+    from simulator.integrate import prepare
+    from simulator.interaction import build_structure
+
+    bridge = BridgeParams(spans_m=(20.0, 20.0))
+    structure = build_structure(
+        bridge=bridge, foundation_stiffness_n_m=foundation_stiffnesses(bridge)
+    )
+    assert prepare(structure, dt_s=1 / 400, alpha=-0.05) is not None
+    with pytest.raises(ScenarioError) as err:
+        prepare(structure, dt_s=1 / 400, alpha=0.0)
+    assert err.value.field == "alpha"
+
+
+@pytest.mark.parametrize("rate_hz", [2000.0, 2500.0])
+@pytest.mark.parametrize("model", ["quarter-car", "carriage"])
+def test_the_least_damping_allowed_stays_bounded(model: str, rate_hz: float) -> None:
+    """At the limit (the default, -0.05) the crossings where -0.03 diverged (carriage on
+    track, 2000 and 2500 Hz) stay bounded: the bogie RMS of twice the damping, within 0.5 %."""
+    import numpy as np
+
+    from simulator.dataset import EventSimulator
+    from simulator.scenario import MAX_HHT_ALPHA
+
+    def rms(alpha: float) -> float:
+        sc = Scenario(
+            model=model,
+            n_events=1,
+            baseline_events=1,
+            spans_m=(20.0, 20.0),
+            sample_rate_hz=rate_hz,
+            hht_alpha=alpha,
+            noise_level=0.0,
+            approach_m=60.0,
+            exit_m=40.0,
+        )
+        a = np.asarray(EventSimulator(sc).simulate(1)[0]["accel_m_s2"])
+        return float(np.sqrt(np.mean(a**2)))
+
+    assert rms(MAX_HHT_ALPHA) == pytest.approx(rms(2 * MAX_HHT_ALPHA), rel=5e-3)
