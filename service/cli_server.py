@@ -539,6 +539,9 @@ def _detail(response: httpx.Response) -> str:
 
 _LOOPBACK = {"127.0.0.1", "::1", "localhost"}
 
+#: most ``serve --workers`` per CPU core
+MAX_WORKERS_PER_CORE = 4
+
 #: how long uvicorn's supervisor waits for a worker's answer to its health ping before it
 #: kills the worker (uvicorn's default is 5) [s]
 WORKER_HEALTHCHECK_S = 30
@@ -705,7 +708,9 @@ def serve(
     db: DbOption = None,
     host: Annotated[str, typer.Option(help="Bind address.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(min=1, max=65535, help="TCP port (1-65535).")] = 8000,
-    workers: Annotated[int, typer.Option(min=1, help="uvicorn worker processes.")] = 1,
+    workers: Annotated[
+        int, typer.Option(min=1, help="uvicorn worker processes (at most 4 per CPU core).")
+    ] = 1,
     upgrade: Annotated[
         bool | None,
         typer.Option(
@@ -742,6 +747,15 @@ def serve(
         _fail(f"--log-format must be one of {', '.join(LOG_FORMATS)}, not {fmt!r}")
     if log_level.lower() not in ("critical", "error", "warning", "info", "debug", "trace"):
         _fail(f"--log-level must be debug, info, warning or error, not {log_level!r}")
+    cores = os.cpu_count() or 1
+    if workers > MAX_WORKERS_PER_CORE * cores:
+        # uvicorn spawns them all, with no bound of its own: 100000 had loaded a 2-core host to
+        # 320 and could only be stopped with SIGKILL
+        _fail(
+            f"--workers {workers} on {cores} cores: at most {MAX_WORKERS_PER_CORE * cores} "
+            f"({MAX_WORKERS_PER_CORE} per core; each worker holds its own engines, and the "
+            "database serialises what they write)"
+        )
     if not host.strip():
         # '' had bound every interface (and was printed as http://:PORT)
         _fail("--host is empty: give an address (127.0.0.1, or 0.0.0.0 for every interface)")

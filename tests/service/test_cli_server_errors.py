@@ -585,3 +585,13 @@ def test_serve_refuses_an_empty_host() -> None:
     """--host '' had listened on every interface, printed as http://:PORT."""
     stderr = _refused_in_process("serve", "--host", "", "--port", "18999")
     assert "--host is empty" in stderr
+
+
+def test_serve_refuses_more_workers_than_the_host_can_run() -> None:
+    """--workers had no upper bound: 100000 spawned processes until the host was at a load of
+    320, and SIGTERM could not stop it."""
+    from service.cli_server import MAX_WORKERS_PER_CORE
+
+    too_many = MAX_WORKERS_PER_CORE * (os.cpu_count() or 1) + 1
+    stderr = _refused_in_process("serve", "--workers", str(too_many), "--port", "18999")
+    assert f"--workers {too_many}" in stderr and "at most" in stderr, stderr
