@@ -463,6 +463,19 @@ def validate_resources(geometry: BridgeGeometry, config: EngineConfig) -> None:
     length = geometry.total_length_m
     if not (math.isfinite(length) and length > 0):
         raise DetectionInputError("bridge length must be positive", field="length_m")
+    if geometry.bridge_start_m is not None:
+        # every record must reach the bridge end, and no record the engine takes is longer:
+        # such a start would refuse every event (1e308 had overflowed into a 500 on each)
+        most_m = maximum_record_length_m(config)
+        end_m = geometry.bridge_start_m + length
+        if not end_m <= most_m:
+            raise DetectionInputError(
+                f"bridge_start_m {geometry.bridge_start_m:g} m puts the bridge end "
+                f"{end_m:g} m from the recording start, beyond the {most_m:.7g} m of the longest "
+                f"record the engine takes ({MAX_RECORD_POINTS} points of record_step_m "
+                f"{config.record_step_m:g} m): no event could reach it",
+                field="bridge_start_m",
+            )
     n_positions = n_positions_of(geometry, config)
     if n_positions > MAX_BRIDGE_POSITIONS:
         raise DetectionInputError(

@@ -114,6 +114,10 @@ async def test_round_trip_given_and_estimated(api_factory: Any) -> None:
         ("NaN", "not a number"),
         ("Infinity", "infinite"),
         ("1e999", "overflows to infinity"),
+        # finite but beyond the longest record the engine takes (65 535.75 m): had been
+        # registered, then every event POST was a 500 (an OverflowError) or a 422
+        ("1e308", "the largest double"),
+        ("65500.0", "the bridge end beyond the longest record"),
     ],
 )
 async def test_bad_bridge_start_is_422_naming_the_field(api: Api, raw: str, why: str) -> None:
@@ -203,3 +207,12 @@ async def test_start_beyond_the_records_halts_then_resumes(api_factory: Any) -> 
     api.process("ref")
     resumed, reference = _results(api, "h"), _results(api, "ref")
     assert resumed[0] and resumed == reference
+
+
+async def test_a_start_whose_bridge_ends_within_the_longest_record_is_registered(
+    api: Api,
+) -> None:
+    r = await api.client.put(
+        "/v1/bridges/far", json={**BRIDGE, "bridge_start_m": 65000.0}, headers=api.auth()
+    )
+    assert r.status_code == 201, r.text
