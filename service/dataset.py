@@ -18,6 +18,7 @@ from typing import IO, Any
 
 from service.config import Settings
 from service.detection.limits import MAX_ABS_ACCEL_M_S2
+from service.jsonkeys import duplicate_key
 from service.schemas import (
     MAX_BASELINE_EVENTS,
     MAX_NAME_CHARS,
@@ -97,6 +98,20 @@ def _is_number(value: object) -> bool:
     return False
 
 
+def _refuse_repeated_key(text: bytes, *, file: str, line: int | None = None) -> None:
+    """The service's rule for every JSON body (400): an object holding a key twice is refused,
+    as which value counts would be a guess (``json`` keeps the last; a replay had stored it)."""
+    path = duplicate_key(text)
+    if path is not None:
+        raise DatasetError(
+            f"the key '{path}' appears twice in one object (which value counts would be a "
+            "guess: the service refuses such an event)",
+            file=file,
+            line=line,
+            field=path,
+        )
+
+
 def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
     """The manifest as a dict, checked against the ``scour-events/1`` rules.
 
@@ -128,6 +143,7 @@ def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
         manifest = json.loads(text.decode("utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DatasetError(f"not valid JSON ({exc})", file=name) from exc
+    _refuse_repeated_key(text, file=name)
     if not isinstance(manifest, dict):
         raise DatasetError("the manifest must be a JSON object", file=name)
     if manifest.get("format") != FORMAT:
@@ -408,6 +424,7 @@ def iter_events(dataset_dir: str | Path) -> Iterator[dict[str, Any]]:
                 obj = json.loads(text)
             except json.JSONDecodeError as exc:
                 raise DatasetError(f"not valid JSON ({exc.msg})", file=name, line=lineno) from exc
+            _refuse_repeated_key(text.encode("utf-8"), file=name, line=lineno)
             ev = check_event(obj, file=name, line=lineno, expected_sequence=expected)
             first = seen_ids.setdefault(ev["event_id"], lineno)
             if first != lineno:

@@ -17,7 +17,6 @@ from service.api.body import (
     JSON_TYPES,
     NDJSON_TYPES,
     AuthFirstRoute,
-    duplicate_key,
     duplicate_key_error,
     json_body,
     read_limited,
@@ -36,6 +35,7 @@ from service.errors import (
     ServiceError,
     database_unavailable,
 )
+from service.jsonkeys import duplicate_key
 from service.metrics import Metrics
 from service.processing import alarm_document, engine_config_kwargs
 from service.schemas import (

@@ -101,3 +101,16 @@ def test_a_final_newline_is_refused_as_the_service_refuses_it(field: str, value:
     with pytest.raises(ValidationError):
         WireEvent.model_validate(event)
     WireEvent.model_validate(_event(1, "2026-01-01T06:00:00Z"))  # without it: valid
+
+
+def test_a_repeated_key_in_an_event_line_is_refused(tmp_path: Path) -> None:
+    """A line holding ``speed_m_s`` twice was read with the last value, and ``replay`` stored
+    it, where the service refuses the same event posted directly (400: which value counts
+    would be a guess)."""
+    lines = [json.dumps(_event(i, f"2026-01-01T06:00:0{i}Z")) for i in (1, 2, 3)]
+    lines[1] = lines[1].replace('"speed_m_s": 30.0', '"speed_m_s": 30.0, "speed_m_s": 31.0')
+    (tmp_path / "events.jsonl").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DatasetError) as info:
+        list(iter_events(tmp_path))
+    assert (info.value.field, info.value.line) == ("speed_m_s", 2)
+    assert "appears twice" in str(info.value)

@@ -183,3 +183,23 @@ def test_the_largest_manifest_the_format_allows_is_read_and_registrable(tmp_path
     read = read_manifest(tmp_path)
     bridge = {k: v for k, v in read["bridge"].items() if k != "id"}
     BridgeIn.model_validate({**bridge, "baseline_events": read["baseline_events"]})
+
+
+@pytest.mark.parametrize(
+    ("once", "twice", "path"),
+    [
+        ('"baseline_events": 20', '"baseline_events": 9, "baseline_events": 20', "baseline_events"),
+        ('"id": "b1"', '"id": "b1", "id": "b2"', "bridge.id"),
+    ],
+)
+def test_a_repeated_key_in_the_manifest_is_refused(
+    tmp_path: Path, once: str, twice: str, path: str
+) -> None:
+    """``baseline_events`` twice (9, then 10) was taken as 10 by analyze and replay."""
+    doc = json.dumps(MANIFEST)
+    assert once in doc
+    doc = doc.replace(once, twice)
+    (tmp_path / "manifest.json").write_text(doc)
+    with pytest.raises(DatasetError) as info:
+        read_manifest(tmp_path)
+    assert info.value.field == path and "appears twice" in str(info.value)

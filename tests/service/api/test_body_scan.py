@@ -1,4 +1,4 @@
-"""``service.api.body.duplicate_key``: the scan that finds a key held twice by one object."""
+"""``service.jsonkeys.duplicate_key``: the scan that finds a key held twice by one object."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from service.api import body
+from service import jsonkeys
 
 
 @pytest.mark.parametrize(
@@ -26,13 +26,13 @@ from service.api import body
     ],
 )
 def test_duplicate_key(text: bytes, path: str | None) -> None:
-    assert body.duplicate_key(text) == path
+    assert jsonkeys.duplicate_key(text) == path
 
 
 def test_a_body_of_many_tokens_is_checked_by_the_parser() -> None:
-    keys = [f'"k{i}": 1' for i in range(body._SCAN_TOKENS + 10)]
+    keys = [f'"k{i}": 1' for i in range(jsonkeys._SCAN_TOKENS + 10)]
     text = ("{" + ", ".join(keys) + "}").encode()
-    assert body._scan(text) is None and body.duplicate_key(text) is None
+    assert jsonkeys._scan(text) is None and jsonkeys.duplicate_key(text) is None
     text = ("{" + ", ".join([*keys, '"k7": 2']) + "}").encode()
-    assert body.duplicate_key(text) == "k7"
-    assert body.duplicate_key(json.dumps([{"a": i} for i in range(30_000)]).encode()) is None
+    assert jsonkeys.duplicate_key(text) == "k7"
+    assert jsonkeys.duplicate_key(json.dumps([{"a": i} for i in range(30_000)]).encode()) is None
