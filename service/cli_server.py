@@ -539,6 +539,9 @@ def _detail(response: httpx.Response) -> str:
 
 _LOOPBACK = {"127.0.0.1", "::1", "localhost"}
 
+#: the smallest SQLite database file: one page of the smallest page size [bytes]
+SQLITE_MIN_FILE_BYTES = 512
+
 #: most ``serve --workers`` per CPU core
 MAX_WORKERS_PER_CORE = 4
 
@@ -687,6 +690,20 @@ def _require_existing(url: str) -> None:
             f"no SQLite database at {path}; check the path, or create it with "
             f"`scourwatch db upgrade --db {url}`"
         )
+    if path is not None and path.is_file():
+        # SQLite takes a file shorter than its header for an empty database and writes one
+        # over it on connecting: `token list` had turned a 1-byte file into a 4 KiB database
+        size = path.stat().st_size
+        if size == 0:
+            _fail(
+                f"{path} is an empty file, not a scourwatch database: check the path, or "
+                f"create the schema in it with `scourwatch db upgrade --db {url}`"
+            )
+        if size < SQLITE_MIN_FILE_BYTES:
+            _fail(
+                f"{path} is not an SQLite database ({size} bytes, shorter than one database "
+                f"page): check the path (nothing was changed)"
+            )
 
 
 def _fail(message: str) -> NoReturn:

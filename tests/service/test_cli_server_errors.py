@@ -121,6 +121,30 @@ def test_a_missing_sqlite_file_is_named_and_not_created(
     assert not missing.exists() and not missing.parent.exists()
 
 
+@pytest.mark.parametrize("content", [b"", b"Q", b"not a database " * 20])
+@pytest.mark.parametrize(
+    "command",
+    [
+        ("serve",),
+        ("db", "current"),
+        ("db", "check"),
+        ("token", "list"),
+        ("token", "create", "--role", "read"),
+    ],
+)
+def test_a_file_too_short_for_a_database_is_named_and_left_as_it_is(
+    tmp_path: Path, command: tuple[str, ...], content: bytes
+) -> None:
+    """SQLite takes a file shorter than its header for an empty database and writes one over
+    it: `token list`, `db current` and `db check` had turned a 1-byte file into 4 KiB."""
+    path = tmp_path / "scourwatch.db"
+    path.write_bytes(content)
+    err = _refused_in_process(*command, "--db", f"sqlite:///{path}")
+    assert str(path) in err and ("empty file" in err if not content else "bytes" in err), err
+    assert path.read_bytes() == content
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scourwatch.db"]  # no -wal, -shm
+
+
 def test_serve_follows_scourwatch_auto_upgrade(tmp_path: Path) -> None:
     """SCOURWATCH_AUTO_UPGRADE=true (documented for serve) creates and migrates the database;
     with no token, a non-loopback address is then refused, before anything listens."""
