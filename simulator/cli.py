@@ -542,6 +542,14 @@ def play(
     from simulator.player import play as run_play
 
     options = _scenario_options(locals())
+    for flag, value in (("--token", token), ("--admin-token", admin_token)):
+        # an empty or blank token had been simulated for, then failed as "LocalProtocolError:
+        # Illegal header value" on the first post
+        if value is not None and (not value.strip() or value != value.strip()):
+            raise _fail(
+                f"{flag} is empty or has blanks around it: give the token "
+                "`scourwatch token create` printed"
+            )
     if replace_registration and not admin_token:
         raise _fail("--replace-registration needs --admin-token (registering needs an admin)")
 

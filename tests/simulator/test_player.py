@@ -211,6 +211,30 @@ def test_a_url_that_can_never_work_is_refused_at_once(url: str, reason: str) -> 
     assert result.exit_code == 2 and reason in result.output
 
 
+@pytest.mark.parametrize(
+    ("flag", "value"), [("--token", ""), ("--token", " t "), ("--admin-token", "")]
+)
+def test_an_empty_token_is_refused_before_anything_is_simulated(flag: str, value: str) -> None:
+    """``--token ""`` had simulated, then failed on the first post as "LocalProtocolError:
+    Illegal header value b'Bearer '"."""
+    from typer.testing import CliRunner
+
+    from simulator.cli import app
+
+    tokens = {"--token": "t", flag: value}
+    result = CliRunner().invoke(
+        app,
+        [
+            *("play", "--url", "http://127.0.0.1:9", "--model", "quarter-car", "--spans", "2"),
+            *[part for pair in tokens.items() for part in pair],
+            *("--events", "2", "--baseline-events", "1", "--workers", "1", "--quiet"),
+        ],
+    )
+    assert result.exit_code == 2, result.output
+    assert f"{flag} is empty or has blanks around it" in result.output
+    assert "LocalProtocolError" not in result.output
+
+
 def test_an_unsupported_protocol_is_not_retried() -> None:
     import httpx
 
