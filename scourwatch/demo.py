@@ -10,12 +10,15 @@ The composition root runs both sides as separate programs, exactly as a user wou
    scenario), and the score of the service's alarms (``POST /v1/bridges/{id}/score``, the
    ``scourwatch analyze --answer-dir`` semantics).
 
-Only the CLI and the HTTP API are used here; nothing of the service or the simulator is
-imported.
+The run uses only the CLI and the HTTP API. Before anything is wiped or started, the options
+are checked with both sides' own rules (the simulator's ``Scenario`` the player will build, the
+service's registration rules for the bridge it will register) and the port is probed, so a bad
+option is refused with exit status 2 and the data directory is left as it is.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -32,6 +35,18 @@ import httpx
 import typer
 
 BRIDGE_ID = "ntnu-blind"
+PRESET = "paper-blind-test"
+HOST = "127.0.0.1"
+
+#: the demo's option of each simulator ``Scenario`` field it sets, named in error messages
+OPTION_OF_FIELD = {
+    "n_events": "--events",
+    "baseline_events": "--baseline",
+    "onset_sequence": "--onset",
+    "severity": "--severity",
+    "scour_pier_m": "--pier-m",
+    "seed": "--seed",
+}
 
 
 def _exe() -> str:
@@ -116,6 +131,104 @@ def _on_sigterm(signum: int, frame: Any) -> None:
     raise _TerminatedError
 
 
+def _check_options(
+    *, events: int, baseline: int, onset: int, severity: float, pier_m: float, seed: int
+) -> None:
+    """Refuse (exit 2, naming the option) what the simulator or the service would refuse later:
+    the ``Scenario`` the player and the answer key's writer build from these options, then the
+    registration of its bridge (``PUT /v1/bridges/{id}``, what the player sends)."""
+    from simulator.cli import build_scenario
+    from simulator.dataset import check_setup, manifest
+    from simulator.errors import ScenarioError
+
+    given = {
+        "--events": events,
+        "--baseline": baseline,
+        "--onset": onset,
+        "--severity": severity,
+        "--pier-m": pier_m,
+        "--seed": seed,
+    }
+    try:
+        sc = build_scenario(
+            preset=PRESET,
+            events=events,
+            seed=seed,
+            onset=onset,
+            pier_m=pier_m,
+            severity=severity,
+            baseline_events=baseline,
+            bridge_id=BRIDGE_ID,
+        )
+        check_setup(sc, workers=1)
+    except ScenarioError as exc:
+        raise _refuse(_named(exc.field, exc.message, "the simulator", given)) from None
+    body = {**manifest(sc)["bridge"], "baseline_events": sc.baseline_events}
+    body.pop("id")
+    field, message = _registration_problem(body)
+    if field is not None:
+        raise _refuse(_named(field, message, "the service", given))
+
+
+def _registration_problem(body: dict[str, Any]) -> tuple[str | None, str]:
+    """The field and message of the 422 the service would answer ``PUT /v1/bridges/{id}`` with
+    ``body`` (the wire schema, then the engine's settings rules), or ``(None, "")``."""
+    from pydantic import ValidationError
+
+    from service.detection.pipeline import BridgeGeometry
+    from service.processing import engine_config_kwargs
+    from service.schemas import BridgeIn
+
+    try:
+        bridge = BridgeIn.model_validate_json(json.dumps(body))
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        return ".".join(str(part) for part in first["loc"]) or "body", str(first["msg"])
+    geometry = BridgeGeometry(
+        spans_m=tuple(bridge.spans_m),
+        pier_positions_m=tuple(bridge.pier_positions_m),
+        length_m=bridge.bridge_length_m(),
+        bridge_start_m=bridge.bridge_start_m,
+    )
+    try:
+        engine_config_kwargs({"baseline_events": bridge.baseline_events}, geometry=geometry)
+    except (TypeError, ValueError) as exc:
+        return getattr(exc, "field", None) or "engine settings", str(exc)
+    return None, ""
+
+
+def _named(field: str, message: str, side: str, given: dict[str, float]) -> str:
+    """An error message naming the demo's option for ``field`` and its value (or the field, if
+    no option of the demo sets it)."""
+    option = OPTION_OF_FIELD.get(field)
+    if option is None:
+        return f"{side} refuses the demo's scenario: {field}: {message}"
+    value = given[option]
+    shown = f"{value:g}" if isinstance(value, float) else str(value)
+    return f"{option} {shown}: {message} ({side} refuses it as {field})"
+
+
+def _check_port(port: int) -> None:
+    """Refuse (exit 2) a ``--port`` the service could not listen on at 127.0.0.1, probed the
+    way ``scourwatch serve`` binds it (``SO_REUSEADDR``) and released at once."""
+    where = f"{HOST}:{port}"
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((HOST, port))
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                why = "is already in use (another service listens there)"
+            elif exc.errno == errno.EACCES:
+                why = "cannot be listened on: permission denied (ports below 1024 need root)"
+            else:
+                why = f"cannot be listened on: {exc.strerror or exc}"
+            raise _refuse(
+                f"--port {port}: {where} {why}; stop what listens there, or give another "
+                "--port (0: a free one)"
+            ) from None
+
+
 def _fresh_data_dir(data_dir: Path) -> None:
     """Wipe and recreate ``data_dir`` (with ``answer/``), or exit 2 saying why it cannot be."""
     try:
@@ -162,12 +275,22 @@ def demo(
             f"--baseline {baseline} must be below --events {events}: the baseline is the "
             "healthy start of the crossings, and the rest are monitored"
         )
+    _check_options(
+        events=events,
+        baseline=baseline,
+        onset=onset,
+        severity=severity,
+        pier_m=pier_m,
+        seed=seed,
+    )
+    if port:
+        _check_port(port)
     data_dir = data_dir.resolve()
     _fresh_data_dir(data_dir)
     signal.signal(signal.SIGTERM, _on_sigterm)
     db_url = f"sqlite:///{data_dir / 'scourwatch.db'}"
     port = port or _free_port()
-    url = f"http://127.0.0.1:{port}"
+    url = f"http://{HOST}:{port}"
     _say(f"data directory {data_dir} (SQLite database scourwatch.db)")
     _cli("db", "upgrade", "--db", db_url)
     admin = _cli("token", "create", "--role", "admin", "--name", "demo-admin", "--db", db_url)
@@ -184,7 +307,7 @@ def demo(
     poller: _Poller | None = None
     children: list[subprocess.Popen[bytes]] = []  # the simulator's two programs
     try:
-        _wait_ready(url, server)
+        _wait_ready(url, server, reader, data_dir / "service.log")
         _say(f"service up at {url}  (API docs {url}/docs, OpenAPI {url}/openapi.json)")
         poller = _Poller(url, reader)
         poller.start()
@@ -294,18 +417,56 @@ def _stderr(proc: subprocess.Popen[bytes]) -> str:
     return (proc.stderr.read().decode(errors="replace") if proc.stderr else "")[-2000:]
 
 
-def _wait_ready(url: str, server: subprocess.Popen[bytes]) -> None:
+def _wait_ready(url: str, server: subprocess.Popen[bytes], token: str, log_path: Path) -> None:
+    """Wait until the service started as ``server`` answers at ``url``.
+
+    Only an answer from this service counts: it is ready when ``/readyz`` answers 200 and the
+    demo's own token (in its fresh database, known to no other service) is accepted, with
+    ``server`` still running. Another process answering at ``url`` is never taken for it; when
+    ``server`` exits, the demo stops with the error line of its log (exit status 2 when the
+    service refused to start, as ``serve`` does, else 1)."""
     deadline = time.monotonic() + 60
+    other: str | None = None  # what answered that is not this service
     while time.monotonic() < deadline:
         if server.poll() is not None:
-            raise typer.Exit(_fail("the service did not start; see service.log"))
+            raise _service_exited(server, log_path)
         try:
             if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                return
+                mine = httpx.get(
+                    f"{url}/v1/bridges", headers={"Authorization": f"Bearer {token}"}, timeout=5
+                )
+                if mine.status_code == 200 and server.poll() is None:
+                    return
+                other = f"HTTP {mine.status_code} to the demo's token"
         except httpx.TransportError:
             pass
         time.sleep(0.2)
-    raise typer.Exit(_fail("the service did not become ready within 60 s"))
+    if other is not None:
+        raise typer.Exit(
+            _fail(
+                f"another service answers at {url} ({other}), not the one the demo started; "
+                f"see {log_path}"
+            )
+        )
+    raise typer.Exit(_fail(f"the service did not become ready within 60 s; see {log_path}"))
+
+
+def _service_exited(server: subprocess.Popen[bytes], log_path: Path) -> typer.Exit:
+    """The demo's stop when its service exited early: the log's error line (its last line
+    beginning with ``error:``, else its last line), exit 2 if the service refused to start."""
+    try:
+        lines = [ln.strip() for ln in log_path.read_text(errors="replace").splitlines()]
+    except OSError:
+        lines = []
+    lines = [ln for ln in lines if ln]
+    errors = [ln for ln in lines if ln.startswith("error:")]
+    why = errors[-1] if errors else (lines[-1] if lines else "no output")
+    typer.echo(
+        f"demo: the service did not start (exit status {server.returncode}): {why} "
+        f"(log: {log_path})",
+        err=True,
+    )
+    return typer.Exit(2 if server.returncode == 2 else 1)
 
 
 def _status(url: str, token: str) -> dict[str, Any] | None:

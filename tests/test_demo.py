@@ -81,3 +81,120 @@ def test_bad_demo_options_are_refused_before_anything_starts(
     assert message in result.output, result.output
     assert "Traceback" not in result.output
     assert (keep / "note.txt").read_text() == "mine"  # nothing wiped
+
+
+def _no_wipe_no_start(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make wiping the data directory or starting any program fail the test at once."""
+    from scourwatch import demo
+
+    def started(*args: object, **kwargs: object) -> None:
+        raise AssertionError(f"the demo went on to wipe or start something: {args!r}")
+
+    monkeypatch.setattr(demo, "_fresh_data_dir", started)
+    monkeypatch.setattr(demo, "_cli", started)
+    monkeypatch.setattr(demo.subprocess, "Popen", started)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("--events", "12", "--baseline", "9", "--onset", "10", "--pier-m", "30"),
+         "--pier-m 30: 30 m is not an internal pier"),
+        (("--events", "12", "--baseline", "9", "--onset", "10", "--pier-m", "nan"),
+         "--pier-m nan: must be a finite number"),
+        (("--events", "12", "--baseline", "9", "--onset", "1"), "--onset 1: must be >"),
+        (("--events", "3", "--baseline", "2", "--onset", "3"), "--baseline 2: "),
+        (("--events", "12", "--baseline", "5", "--onset", "10"), "--baseline 5: "),
+        (("--events", "8001", "--baseline", "8000", "--onset", "8001"), "--baseline 8000: "),
+    ],
+)  # fmt: skip
+def test_options_the_simulator_or_the_service_would_refuse_are_refused_before_the_wipe(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, args: tuple[str, ...], message: str
+) -> None:
+    """A pier that is not an internal one, NaN, an onset inside the baseline (the simulator's
+    Scenario), or a baseline the service's registration refuses (fewer than 3 events, fewer
+    than 8 for the improved indicator, more than its memory bound) had wiped --data-dir and
+    started the service and the simulator, to fail with exit status 1 (the player's error)."""
+    from typer.testing import CliRunner
+
+    from scourwatch.cli import build_app
+
+    _no_wipe_no_start(monkeypatch)
+    keep = tmp_path / "demo1"
+    keep.mkdir()
+    (keep / "precious.txt").write_text("mine")
+    result = CliRunner().invoke(build_app(), ["demo", *args, "--data-dir", str(keep)])
+    assert result.exit_code == 2, result.output
+    assert f"error: {message}" in result.output, result.output
+    assert "Traceback" not in result.output
+    assert sorted(p.name for p in keep.iterdir()) == ["precious.txt"]  # nothing wiped or made
+    assert (keep / "precious.txt").read_text() == "mine"
+
+
+def test_a_port_in_use_is_refused_before_the_wipe(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """--port P with another service listening on P had wiped --data-dir, printed "service up"
+    and talked to the other service (a 401 from it), exit status 1."""
+    import socket
+
+    from typer.testing import CliRunner
+
+    from scourwatch.cli import build_app
+
+    _no_wipe_no_start(monkeypatch)
+    keep = tmp_path / "demo1"
+    keep.mkdir()
+    (keep / "precious.txt").write_text("mine")
+    with socket.socket() as other:
+        other.bind(("127.0.0.1", 0))
+        other.listen()
+        port = other.getsockname()[1]
+        result = CliRunner().invoke(
+            build_app(), ["demo", "--port", str(port), "--data-dir", str(keep)]
+        )
+    assert result.exit_code == 2, result.output
+    assert f"error: --port {port}: 127.0.0.1:{port} is already in use" in result.output
+    assert "service up" not in result.output and "Traceback" not in result.output
+    assert sorted(p.name for p in keep.iterdir()) == ["precious.txt"]
+
+
+def test_another_process_answering_is_not_taken_for_the_demos_service(tmp_path: Path) -> None:
+    """Waiting for its service, the demo took any 200 from /readyz for it, also from another
+    service on the port while its own exited with `already in use`: now it checks that its own
+    token is accepted and its own service still runs, and stops with the service's error."""
+    import http.server
+    import threading
+
+    import typer
+
+    from scourwatch.demo import _wait_ready
+
+    class Other(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            self.send_response(200 if self.path == "/readyz" else 401)
+            self.send_header("Content-Length", "0")
+            self.end_headers()
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    other = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Other)
+    threading.Thread(target=other.serve_forever, daemon=True).start()
+    log_path = tmp_path / "service.log"
+    line = f"error: 127.0.0.1:{other.server_port} is already in use"
+    try:
+        with log_path.open("ab") as log:
+            server = subprocess.Popen(
+                [sys.executable, "-c",
+                 f"import sys, time; time.sleep(1.5); print({line!r}); sys.exit(2)"],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )  # fmt: skip
+            with pytest.raises(typer.Exit) as stopped:
+                _wait_ready(f"http://127.0.0.1:{other.server_port}", server, "tok", log_path)
+            server.wait(timeout=10)
+    finally:
+        other.shutdown()
+        other.server_close()
+    assert stopped.value.exit_code == 2
