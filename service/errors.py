@@ -20,6 +20,7 @@ from fastapi.exceptions import RequestValidationError
 from sqlalchemy.exc import DBAPIError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import JSONResponse
+from starlette.routing import Match
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 PROBLEM_BASE = "https://scourwatch.example/problems/"
@@ -127,6 +128,23 @@ def database_unavailable(exc: BaseException) -> bool:
     if isinstance(exc, DBAPIError):
         return getattr(exc.orig, "sqlstate", None) == _READ_ONLY_SQLSTATE
     return False
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route of the app answers on the request's path, HEAD wherever GET is
+    (RFC 9110 §9.3.2; the app answers HEAD as GET), in a fixed order."""
+    order = ("GET", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+    allowed = [
+        method
+        for method in order
+        if any(
+            route.matches({**request.scope, "method": method})[0] == Match.FULL
+            for route in request.app.router.routes
+        )
+    ]
+    if "GET" in allowed:
+        allowed.insert(1, "HEAD")
+    return allowed
 
 
 def field_path(loc: Iterable[Any]) -> str:
@@ -295,13 +313,18 @@ def install_handlers(app: FastAPI) -> None:
                 slug="bad-request",
                 errors=[{"field": "body", "message": "malformed JSON"}],
             )
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            # Starlette names the methods of the first route that matched the path only
+            # (DELETE /v1/bridges/b1 had answered "Allow: PUT", not GET, HEAD and PUT)
+            headers["Allow"] = ", ".join(allowed_methods(request))
         return problem(
             status=exc.status_code,
             title=title,
             detail=str(exc.detail),
             instance=request.url.path,
             slug=slug,
-            headers=dict(exc.headers or {}),
+            headers=headers,
         )
 
     app.add_exception_handler(Exception, unexpected_error)

@@ -296,3 +296,22 @@ async def test_an_app_without_auto_upgrade_creates_no_sqlite_file_or_directory(
     async with made.router.lifespan_context(made):
         pass
     assert missing.is_file()
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "allow"),
+    [
+        ("DELETE", "/v1/bridges/b1", "GET, HEAD, PUT"),
+        ("PATCH", "/v1/bridges", "GET, HEAD"),
+        ("GET", "/v1/bridges/b1/events:bulk", "POST"),
+    ],
+)
+async def test_a_405_names_every_method_of_the_path(
+    api: Api, method: str, path: str, allow: str
+) -> None:
+    """Starlette's 405 named the methods of the first route matching the path only: DELETE of
+    a bridge answered "Allow: PUT", although GET and HEAD work there too."""
+    r = await api.client.request(method, path, headers=api.auth())
+    assert r.status_code == 405, r.text
+    assert r.headers["allow"] == allow
+    assert r.headers["content-type"].startswith("application/problem+json")
