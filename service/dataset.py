@@ -23,6 +23,7 @@ from service.schemas import (
     MAX_BASELINE_EVENTS,
     MAX_NAME_CHARS,
     MAX_SPANS,
+    check_name,
     geometry_problems,
     recorded_at_datetime,
 )
@@ -170,6 +171,12 @@ def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
             file=name,
             field="bridge.name",
         )
+    try:
+        check_name(bname)
+    except ValueError as exc:
+        raise DatasetError(
+            f"{exc} (the service refuses it)", file=name, field="bridge.name"
+        ) from None
     spans = bridge.get("spans_m")
     if not isinstance(spans, list) or not spans or not all(_is_number(s) and s > 0 for s in spans):
         raise DatasetError(

@@ -47,6 +47,19 @@ def _no_nul(value: Any) -> Any:
 #: a string that can be stored (no NUL)
 Text = Annotated[str, AfterValidator(_no_nul)]
 
+
+def check_name(value: str) -> str:
+    """A bridge name people can tell it by: not blank, no control characters (ValueError)."""
+    if not value.strip():
+        raise ValueError("must not be blank (a name to tell the bridge by)")
+    if any(ord(c) < 32 or 127 <= ord(c) < 160 for c in value):
+        raise ValueError("must not contain control characters")
+    return value
+
+
+#: a name shown to people: not blank, no control characters
+Name = Annotated[str, AfterValidator(_no_nul), AfterValidator(check_name)]
+
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 PositiveLength = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 BRIDGE_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"
@@ -273,7 +286,7 @@ class BridgeIn(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
-    name: Text = Field(min_length=1, max_length=MAX_NAME_CHARS, description="Human-readable name.")
+    name: Name = Field(min_length=1, max_length=MAX_NAME_CHARS, description="Human-readable name.")
     length_m: PositiveLength | None = Field(
         default=None, description="Total bridge length, the sum of spans_m (its default). [m]"
     )

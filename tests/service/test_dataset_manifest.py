@@ -203,3 +203,24 @@ def test_a_repeated_key_in_the_manifest_is_refused(
     with pytest.raises(DatasetError) as info:
         read_manifest(tmp_path)
     assert info.value.field == path and "appears twice" in str(info.value)
+
+
+@pytest.mark.parametrize("bad_name", ["   ", "a\x01b", "tab\there"])
+def test_a_blank_or_control_character_name_is_refused_by_schema_and_reader(
+    tmp_path: Path, bad_name: str
+) -> None:
+    """The service refuses such a name (422 naming it): the reader and the schema do too."""
+    doc = {**MANIFEST, "bridge": {**MANIFEST["bridge"], "name": bad_name}}
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(doc, SCHEMA)
+    (tmp_path / "manifest.json").write_text(json.dumps(doc))
+    with pytest.raises(DatasetError) as info:
+        read_manifest(tmp_path)
+    assert info.value.field == "bridge.name"
+
+
+def test_an_ordinary_name_passes_schema_and_reader(tmp_path: Path) -> None:
+    doc = {**MANIFEST, "bridge": {**MANIFEST["bridge"], "name": "  Nidelva bru, spor 1 "}}
+    jsonschema.validate(doc, SCHEMA)
+    (tmp_path / "manifest.json").write_text(json.dumps(doc))
+    assert read_manifest(tmp_path)["bridge"]["name"] == "  Nidelva bru, spor 1 "

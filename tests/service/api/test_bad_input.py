@@ -403,6 +403,9 @@ BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
     ({"engine_options": {"seed": 1}}, "engine_options.seed"),
     # PostgreSQL cannot store U+0000 in text or JSON (a 500 there before it was refused)
     ({"name": "Six-span\x00viaduct"}, "name"),
+    # a name nobody could tell the bridge by (a blank one had been registered)
+    ({"name": "   "}, "name"),
+    ({"name": "a\x01b"}, "name"),
     ({"wavelet": "cmor1.0-1.5\x00"}, "wavelet"),
     ({"engine_options": {"calibration_replicates": 1, "note": ["\x00"]}}, "engine_options"),
     # engine settings the engine cannot run with: refused here, not accepted and then the
