@@ -1052,6 +1052,8 @@ def token_create(
         _fail(f"--role must be one of {', '.join(ROLES)}, not {role!r}")
     if not _is_text(name):
         _fail("--name is not valid UTF-8 text")
+    if any(ord(c) < 32 or 127 <= ord(c) < 160 for c in name):
+        _fail("--name holds a control character: give a plain name (it is listed by token list)")
     if len(name) > TOKEN_NAME_CHARS:
         _fail(f"--name has {len(name)} characters; at most {TOKEN_NAME_CHARS} are stored")
     token = new_token() if from_env is None else _supplied_token(from_env)

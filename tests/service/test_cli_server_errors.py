@@ -619,3 +619,12 @@ def test_serve_refuses_more_workers_than_the_host_can_run() -> None:
     too_many = MAX_WORKERS_PER_CORE * (os.cpu_count() or 1) + 1
     stderr = _refused_in_process("serve", "--workers", str(too_many), "--port", "18999")
     assert f"--workers {too_many}" in stderr and "at most" in stderr, stderr
+
+
+def test_token_create_refuses_a_name_with_control_characters(tmp_path: Path) -> None:
+    db = f"sqlite:///{tmp_path / 'scourwatch.db'}"
+    assert subprocess.run([EXE, "db", "upgrade", "--db", db], capture_output=True).returncode == 0
+    stderr = _refused_in_process(
+        "token", "create", "--role", "read", "--name", "a\x01b", "--db", db
+    )
+    assert "--name holds a control character" in stderr, stderr
