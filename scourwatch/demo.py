@@ -175,7 +175,6 @@ def _registration_problem(body: dict[str, Any]) -> tuple[str | None, str]:
     ``body`` (the wire schema, then the engine's settings rules), or ``(None, "")``."""
     from pydantic import ValidationError
 
-    from service.detection.pipeline import BridgeGeometry
     from service.processing import engine_config_kwargs
     from service.schemas import BridgeIn
 
@@ -184,14 +183,10 @@ def _registration_problem(body: dict[str, Any]) -> tuple[str | None, str]:
     except ValidationError as exc:
         first = exc.errors()[0]
         return ".".join(str(part) for part in first["loc"]) or "body", str(first["msg"])
-    geometry = BridgeGeometry(
-        spans_m=tuple(bridge.spans_m),
-        pier_positions_m=tuple(bridge.pier_positions_m),
-        length_m=bridge.bridge_length_m(),
-        bridge_start_m=bridge.bridge_start_m,
-    )
     try:
-        engine_config_kwargs({"baseline_events": bridge.baseline_events}, geometry=geometry)
+        engine_config_kwargs(
+            {"baseline_events": bridge.baseline_events}, geometry=bridge.geometry()
+        )
     except (TypeError, ValueError) as exc:
         return getattr(exc, "field", None) or "engine settings", str(exc)
     return None, ""

@@ -37,7 +37,7 @@ from sqlalchemy.exc import DatabaseError, DBAPIError, OperationalError, SQLAlche
 from service.auth import ROLES, new_token
 from service.cli_paths import creatable_file_problem
 from service.config import Settings, SettingsError, settings_from_environment
-from service.schemas import BRIDGE_ID_PATTERN
+from service.schemas import BRIDGE_ID_PATTERN, has_control_character
 from storage import migrate, repository
 from storage.db import UnsupportedDatabaseError, check_database_url, open_database
 from storage.models import TOKEN_NAME_CHARS
@@ -1052,7 +1052,7 @@ def token_create(
         _fail(f"--role must be one of {', '.join(ROLES)}, not {role!r}")
     if not _is_text(name):
         _fail("--name is not valid UTF-8 text")
-    if any(ord(c) < 32 or 127 <= ord(c) < 160 for c in name):
+    if has_control_character(name):
         _fail("--name holds a control character: give a plain name (it is listed by token list)")
     if len(name) > TOKEN_NAME_CHARS:
         _fail(f"--name has {len(name)} characters; at most {TOKEN_NAME_CHARS} are stored")

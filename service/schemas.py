@@ -25,7 +25,7 @@ from pydantic import (
 )
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
-from service.detection.pipeline import EngineConfig
+from service.detection.pipeline import BridgeGeometry, EngineConfig
 
 
 def _no_nul(value: Any) -> Any:
@@ -48,11 +48,17 @@ def _no_nul(value: Any) -> Any:
 Text = Annotated[str, AfterValidator(_no_nul)]
 
 
+def has_control_character(value: str) -> bool:
+    """Whether ``value`` holds a C0 or C1 control character or DEL (U+0000-U+001F,
+    U+007F-U+009F), which a name shown in a list or a log must not."""
+    return any(ord(c) < 32 or 127 <= ord(c) < 160 for c in value)
+
+
 def check_name(value: str) -> str:
     """A bridge name people can tell it by: not blank, no control characters (ValueError)."""
     if not value.strip():
         raise ValueError("must not be blank (a name to tell the bridge by)")
-    if any(ord(c) < 32 or 127 <= ord(c) < 160 for c in value):
+    if has_control_character(value):
         raise ValueError("must not contain control characters")
     return value
 
@@ -367,6 +373,15 @@ class BridgeIn(BaseModel):
     def bridge_length_m(self) -> float:
         """``length_m`` or the sum of the spans. [m]"""
         return float(self.length_m) if self.length_m is not None else float(sum(self.spans_m))
+
+    def geometry(self) -> BridgeGeometry:
+        """The bridge as the detection engine takes it (spans, piers, length, known start)."""
+        return BridgeGeometry(
+            spans_m=tuple(self.spans_m),
+            pier_positions_m=tuple(self.pier_positions_m),
+            length_m=self.bridge_length_m(),
+            bridge_start_m=self.bridge_start_m,
+        )
 
 
 class BridgeEnds(BaseModel):

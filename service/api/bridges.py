@@ -25,7 +25,7 @@ from service.api.body import (
 from service.api.queries import Chart, Digits, computed_batch_size
 from service.auth import Principal, require_admin, require_ingest, require_read
 from service.config import Settings
-from service.detection.pipeline import BridgeGeometry, EngineConfig, minimum_sample_rate_hz
+from service.detection.pipeline import EngineConfig, minimum_sample_rate_hz
 from service.detection.track_line import CONFIDENT_FIT_R2, UNCERTAIN_START_HALF_WIDTH_M
 from service.errors import (
     ConflictError,
@@ -360,14 +360,8 @@ def _put_bridge(
             values[name] = value
     # BridgeIn refuses an engine_options entry that has a top-level field of its own
     values.update(body.engine_options)
-    geometry = BridgeGeometry(
-        spans_m=tuple(body.spans_m),
-        pier_positions_m=tuple(body.pier_positions_m),
-        length_m=body.bridge_length_m(),
-        bridge_start_m=body.bridge_start_m,
-    )
     try:
-        config = engine_config_kwargs(values, geometry=geometry)
+        config = engine_config_kwargs(values, geometry=body.geometry())
     except KeyError as exc:
         field = f"engine_options.{exc.args[0]}"
         raise InvalidContentError(
