@@ -57,6 +57,28 @@ def refuse_duplicate_keys(body: bytes) -> None:
         raise duplicate_key_error(path)
 
 
+def repeated_query_parameter_error(name: str, count: int) -> BadRequestError:
+    """The 400 of a query parameter given more than once (which value counts would be a guess:
+    ``?limit=5&limit=500`` had been answered with the last)."""
+    return BadRequestError(
+        f"the query parameter '{name}' is given {count} times; give it once",
+        errors=[{"field": name, "message": "given more than once"}],
+    )
+
+
+def repeated_query_parameter(request: Request, declared: frozenset[str]) -> tuple[str, int] | None:
+    """The first of the ``declared`` query parameters that ``request`` gives more than once,
+    and how often, or None (parameters the route does not declare are not looked at)."""
+    counts: dict[str, int] = {}
+    for name, _ in request.query_params.multi_items():
+        if name in declared:
+            counts[name] = counts.get(name, 0) + 1
+    for name, count in counts.items():
+        if count > 1:
+            return name, count
+    return None
+
+
 def _unparsed_body(exc: Exception) -> bool:
     """Whether FastAPI refused the body while parsing it as JSON, before any dependency ran:
     a syntax error (``json_invalid``), or nesting or an integer too large to parse (its 400)."""
@@ -66,7 +88,8 @@ def _unparsed_body(exc: Exception) -> bool:
 
 
 class AuthFirstRoute(APIRoute):
-    """A route whose 401/403 come before anything about its body.
+    """A route whose 401/403 come before anything about its body or query, and which refuses a
+    query parameter it declares given twice (400, :func:`repeated_query_parameter_error`).
 
     FastAPI parses a JSON body before it runs the route's dependencies, so a body that is not
     JSON was answered 400 before the caller was authenticated; routes with a model body
@@ -77,16 +100,25 @@ class AuthFirstRoute(APIRoute):
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
         authorizers: list[Authorizer] = []
-        stack = list(self.dependant.dependencies)
-        while stack:  # the route's dependencies and theirs
+        # every query parameter the route or its dependencies declare takes one value
+        names: set[str] = set()
+        stack = [self.dependant]
+        while stack:  # the route, its dependencies and theirs
             dep = stack.pop()
             if isinstance(dep.call, Authorizer):
                 authorizers.append(dep.call)
+            names.update(param.alias for param in dep.query_params)
             stack.extend(dep.dependencies)
-        if not authorizers:
+        declared = frozenset(names)
+        if not authorizers and not declared:
             return handler
 
         async def authenticated_first(request: Request) -> Response:
+            repeated = repeated_query_parameter(request, declared)
+            if repeated is not None:
+                for authorize in authorizers:
+                    await anyio.to_thread.run_sync(authorize, request)
+                raise repeated_query_parameter_error(*repeated)
             try:
                 return await handler(request)
             except (RequestValidationError, HTTPException) as exc:

@@ -101,3 +101,45 @@ async def test_dashboard_page_of_an_unknown_bridge_is_404(api: Api) -> None:
     assert r.status_code == 404 and r.headers["content-type"].startswith(PROBLEM)
     r = await api.client.get("/bridges/b1", headers=html)
     assert r.status_code == 200 and 'data-bridge-id="b1"' in r.text
+
+
+def _query_routes(api: Api) -> list[tuple[str, str, list[str]]]:
+    """(method, path with b1 and alarm 1 filled in, query parameter names) of every operation
+    of the OpenAPI document that declares query parameters."""
+    out = []
+    for path, operations in api.app.openapi()["paths"].items():
+        for method, operation in operations.items():
+            names = [p["name"] for p in operation.get("parameters", []) if p["in"] == "query"]
+            if names:
+                filled = path.replace("{bridge_id}", "b1").replace("{alarm_id}", "1")
+                out.append((method.upper(), filled, names))
+    return out
+
+
+async def test_a_repeated_query_parameter_is_refused_on_every_route(api: Api) -> None:
+    """``?limit=5&limit=500`` had been answered with the last value (which one counts would be
+    a guess): a 400 naming the parameter, on every route that declares one, after 401/403."""
+    routes = _query_routes(api)
+    assert len(routes) >= 4, routes  # the indicator, delta moduli, alarms, the alarm stream…
+    before = api.stored_state()
+    for method, path, names in routes:
+        for name in names:
+            query = f"?{name}=1&{name}=2"
+            r = await api.client.request(method, path + query, headers=api.auth())
+            assert r.status_code == 400, (method, path, name, r.text)
+            assert r.headers["content-type"].startswith(PROBLEM)
+            assert r.json()["errors"] == [{"field": name, "message": "given more than once"}]
+            assert "2 times" in r.json()["detail"]
+            # an unauthenticated caller learns nothing about the query
+            r = await api.client.request(method, path + query)
+            assert r.status_code == 401, (method, path, name, r.text)
+    assert api.stored_state() == before
+
+
+async def test_once_each_and_undeclared_repeats_are_answered(api: Api) -> None:
+    r = await api.client.get(
+        "/v1/bridges/b1/indicator?batch_size=5&limit=10&_=1&_=2", headers=api.auth("read")
+    )
+    assert r.status_code == 200, r.text
+    r = await api.client.get("/v1/alarms?limit=5&limit=5", headers=api.auth("read"))
+    assert r.status_code == 400 and r.json()["errors"][0]["field"] == "limit", r.text
