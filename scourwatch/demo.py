@@ -224,14 +224,62 @@ def _check_port(port: int) -> None:
             ) from None
 
 
+#: the file that marks a directory as the demo's own (made by it, so wiped by the next demo)
+DEMO_MARKER = ".scourwatch-demo"
+
+#: what a demo writes into --data-dir: a directory holding only these (and at least the
+#: database and tokens.txt) is one an earlier demo, from before the marker, made
+DEMO_ENTRIES = frozenset(
+    {
+        DEMO_MARKER,
+        "answer",
+        "external-party-copy",
+        "scourwatch.db",
+        "scourwatch.db-journal",
+        "scourwatch.db-shm",
+        "scourwatch.db-wal",
+        "service.log",
+        "tokens.txt",
+        ".write-test",
+    }
+)
+
+
+def _made_by_a_demo(data_dir: Path) -> bool:
+    """Whether ``data_dir`` is empty, or holds what a demo made and nothing else."""
+    entries = {p.name for p in data_dir.iterdir()}
+    if not entries or (DEMO_MARKER in entries and (data_dir / DEMO_MARKER).is_file()):
+        return True
+    return entries <= DEMO_ENTRIES and {"scourwatch.db", "tokens.txt"} <= entries
+
+
 def _fresh_data_dir(data_dir: Path) -> None:
-    """Wipe and recreate ``data_dir`` (with ``answer/``), or exit 2 saying why it cannot be."""
+    """Empty ``data_dir`` (an earlier demo's, or an empty directory) or create it, with
+    ``answer/`` and the demo's marker, or exit 2 saying why it cannot be.
+
+    A directory that holds anything a demo did not make is refused and left as it is:
+    ``--data-dir .`` (or ``""``, or a home directory) had been deleted with all it held."""
     try:
         if data_dir.exists():
             if not data_dir.is_dir():
                 raise _refuse(f"--data-dir {data_dir} is a file, not a directory")
-            shutil.rmtree(data_dir)
+            if not _made_by_a_demo(data_dir):
+                shown = sorted(p.name for p in data_dir.iterdir() if p.name not in DEMO_ENTRIES)
+                listed = ", ".join(shown[:4]) + (", …" if len(shown) > 4 else "")
+                raise _refuse(
+                    f"--data-dir {data_dir} holds files no demo made ({listed}); the demo "
+                    "wipes its --data-dir, so it takes only a new or empty directory or one "
+                    "an earlier demo made: give another --data-dir"
+                )
+            for entry in data_dir.iterdir():  # the directory itself stays (it may be the cwd)
+                if entry.is_dir() and not entry.is_symlink():
+                    shutil.rmtree(entry)
+                else:
+                    entry.unlink()
         (data_dir / "answer").mkdir(parents=True)
+        (data_dir / DEMO_MARKER).write_text(
+            "made by `scourwatch demo`: the next demo with this --data-dir wipes it\n"
+        )
         probe = data_dir / ".write-test"
         probe.write_bytes(b"")
         probe.unlink()
@@ -256,7 +304,11 @@ def demo(
     pier_m: Annotated[float, typer.Option(help="Scoured pier from the bridge start. [m]")] = 40.0,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the blind test.")] = 2019,
     data_dir: Annotated[
-        Path, typer.Option(help="Where the database and the answer key go (wiped first).")
+        Path,
+        typer.Option(
+            help="Where the database and the answer key go: a new or empty directory, or one "
+            "an earlier demo made (wiped first)."
+        ),
     ] = Path("data/demo"),
     port: Annotated[int, typer.Option(min=0, max=65535, help="Service port (0: a free one).")] = 0,
 ) -> None:

@@ -198,3 +198,76 @@ def test_another_process_answering_is_not_taken_for_the_demos_service(tmp_path: 
         other.shutdown()
         other.server_close()
     assert stopped.value.exit_code == 2
+
+
+def _refuse_starting(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make starting any program fail the test at once (the data directory check still runs)."""
+    from scourwatch import demo
+
+    def started(*args: object, **kwargs: object) -> None:
+        raise AssertionError(f"the demo went on to start something: {args!r}")
+
+    monkeypatch.setattr(demo, "_cli", started)
+    monkeypatch.setattr(demo.subprocess, "Popen", started)
+
+
+@pytest.mark.parametrize("given", [".", "", "mine"])
+def test_a_data_dir_holding_files_no_demo_made_is_refused_and_kept(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, given: str
+) -> None:
+    """``--data-dir .`` (or ``""``, which is the same path) had deleted the current directory
+    with everything in it: a directory holding anything a demo did not make is refused."""
+    from typer.testing import CliRunner
+
+    from scourwatch.cli import build_app
+
+    _refuse_starting(monkeypatch)
+    mine = tmp_path / "mine"
+    (mine / "answer").mkdir(parents=True)
+    (mine / "answer" / "answer.json").write_text("{}")  # a blind test's sealed answer key
+    (mine / "thesis.tex").write_text("mine")
+    monkeypatch.chdir(mine if given != "mine" else tmp_path)
+    result = CliRunner().invoke(build_app(), ["demo", "--data-dir", given])
+    assert result.exit_code == 2, result.output
+    assert "holds files no demo made (thesis.tex)" in result.output, result.output
+    assert "give another --data-dir" in result.output
+    assert sorted(p.name for p in mine.iterdir()) == ["answer", "thesis.tex"]
+    assert (mine / "thesis.tex").read_text() == "mine"
+    assert (mine / "answer" / "answer.json").read_text() == "{}"
+
+
+def test_an_answer_directory_alone_is_not_taken_for_a_demo(tmp_path: Path) -> None:
+    from scourwatch.demo import _made_by_a_demo
+
+    (tmp_path / "answer").mkdir()
+    assert not _made_by_a_demo(tmp_path)
+    (tmp_path / "tokens.txt").write_text("")
+    assert not _made_by_a_demo(tmp_path)  # no database: not a demo's either
+    (tmp_path / "scourwatch.db").write_bytes(b"")
+    assert _made_by_a_demo(tmp_path)  # what a demo from before the marker left
+
+
+def test_the_data_dir_of_an_earlier_demo_is_emptied_and_marked(tmp_path: Path) -> None:
+    from scourwatch.demo import DEMO_MARKER, _fresh_data_dir
+
+    data = tmp_path / "demo"
+    _fresh_data_dir(data)  # new
+    assert sorted(p.name for p in data.iterdir()) == [DEMO_MARKER, "answer"]
+    (data / "scourwatch.db").write_bytes(b"old")
+    (data / "answer" / "answer.json").write_text("{}")
+    (data / "external-party-copy").mkdir()
+    (data / "external-party-copy" / "manifest.json").write_text("{}")
+    (data / "left-by-hand.txt").write_text("")  # the marker makes it the demo's directory
+    _fresh_data_dir(data)
+    assert sorted(p.name for p in data.iterdir()) == [DEMO_MARKER, "answer"]
+    assert list((data / "answer").iterdir()) == []
+    old = tmp_path / "old"  # an earlier demo's, from before the marker
+    (old / "answer").mkdir(parents=True)
+    for name in ("scourwatch.db", "scourwatch.db-wal", "tokens.txt", "service.log"):
+        (old / name).write_bytes(b"")
+    _fresh_data_dir(old)
+    assert sorted(p.name for p in old.iterdir()) == [DEMO_MARKER, "answer"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    _fresh_data_dir(empty)
+    assert sorted(p.name for p in empty.iterdir()) == [DEMO_MARKER, "answer"]
