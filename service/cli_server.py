@@ -1144,6 +1144,8 @@ def db_upgrade(
     if not migrate.is_known_revision(revision):
         # before connecting: SQLite would create an empty file for a migration never applied
         known = ", ".join(migrate.known_revisions())
+        if not revision.strip():
+            _fail(f"--revision is empty; give one of {known}, head or base (the default: head)")
         _fail(f"unknown revision {revision!r}; the known revisions are {known} (or head, base)")
     _ensure_parent(url)
     revision = _absolute_revision(url, revision)

@@ -58,7 +58,12 @@ def _step(revision: str) -> tuple[str, int]:
 def is_known_revision(revision: str) -> bool:
     """Whether ``revision`` names a revision of these migrations (``head``, ``base``, an id or
     a unique prefix of one, or a relative step such as ``+1`` or ``head-1``), checked without
-    any database (whether a step stays within the line is :func:`absolute_revision`'s)."""
+    any database (whether a step stays within the line is :func:`absolute_revision`'s).
+
+    An empty or blank ``revision`` names none: ``--revision ""`` (an unset variable) had been
+    taken for the database's own revision, and the command did nothing with exit 0."""
+    if not revision.strip():
+        return False
     anchor, _ = _step(revision)
     if anchor in ("", "head", "heads", "base"):
         return True
@@ -78,9 +83,15 @@ def absolute_revision(revision: str, current: str | None) -> str:
     Raises
     ------
     ValueError
-        With a message, for an unknown revision or a step beyond ``base`` or the newest.
+        With a message, for an unknown, empty or blank revision or a step beyond ``base`` or
+        the newest.
     """
     known = known_revisions()  # oldest first
+    if not revision.strip():
+        raise ValueError(
+            f"the revision is empty; give one of {', '.join(known)}, head or base (or a step "
+            "such as head-1)"
+        )
 
     def index(name: str) -> int:  # base is -1
         if name in ("head", "heads"):

@@ -628,3 +628,21 @@ def test_token_create_refuses_a_name_with_control_characters(tmp_path: Path) -> 
         "token", "create", "--role", "read", "--name", "a\x01b", "--db", db
     )
     assert "--name holds a control character" in stderr, stderr
+
+
+@pytest.mark.parametrize("given", ["", " "])
+def test_an_empty_revision_is_refused_not_taken_for_the_current_one(
+    tmp_path: Path, given: str
+) -> None:
+    """``db upgrade --revision ""`` (an unset variable) and ``db downgrade ""`` had been taken
+    for the database's own revision: nothing done, exit 0, as if it had been upgraded."""
+    url = f"sqlite:///{tmp_path / 'old.db'}"
+    migrate.upgrade(url, "0001")
+    err = _refused_in_process("db", "upgrade", "--revision", given, "--db", url)
+    assert "--revision is empty; give one of 0001, 0002" in err, err
+    err = _refused_in_process("db", "downgrade", given, "--db", url)
+    assert "the revision is empty; give one of 0001, 0002" in err, err
+    assert migrate.current_revision(url) == "0001"  # nothing changed
+    with pytest.raises(ValueError, match="the revision is empty"):
+        migrate.absolute_revision(given, "0001")
+    assert not migrate.is_known_revision(given)
