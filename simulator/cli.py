@@ -23,6 +23,18 @@ from simulator.errors import DeliveryError, ScenarioError
 
 app = typer.Typer(help="The external party of a blind test: simulated train crossings.")
 
+
+def directory(value: str | Path) -> Path:
+    """Parser of a directory argument or option: refuses an empty or blank value, which the
+    shell gives for an unset variable (``--answer-dir "$ANSWERS"``) and which ``Path`` takes
+    for the current directory (the answer key had been written there)."""
+    if isinstance(value, Path):
+        return value
+    if not value.strip():
+        raise typer.BadParameter("is empty: give a directory (new or empty)")
+    return Path(value)
+
+
 Model = Annotated[
     str | None, typer.Option("--model", help="carriage (10-DOF, Table 3) or quarter-car (Table 1).")
 ]
@@ -106,6 +118,8 @@ OPTION_OF_FIELD = {
     "baseline_events": "--baseline-events",
     "trigger_jitter_s": "--jitter-s",
     "bridge_id": "--bridge-id",
+    "with_track": "--track/--no-track",
+    "condense_idle_track": "--condense-idle-track",
     "workers": "--workers",
     "n_modes": "--n-modes",
     "rate_events_per_s": "--rate",
@@ -383,8 +397,15 @@ def _remove_empty(directories: list[Path]) -> None:
 
 @app.command()
 def simulate(
-    out_dir: Annotated[Path, typer.Argument(help="Dataset directory (manifest + events).")],
-    answer_dir: Annotated[Path, typer.Option("--answer-dir", help="Where answer.json goes.")],
+    out_dir: Annotated[
+        Path,
+        typer.Argument(
+            help="Dataset directory (manifest + events).", metavar="OUT_DIR", parser=directory
+        ),
+    ],
+    answer_dir: Annotated[
+        Path, typer.Option("--answer-dir", help="Where answer.json goes.", parser=directory)
+    ],
     preset: Preset = None,
     model: Model = None,
     events: Events = None,

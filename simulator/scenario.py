@@ -125,6 +125,12 @@ class Scenario:
             raise ScenarioError("n_events", "must be >= 1")
         if self.seed < 0:
             raise ScenarioError("seed", "must be >= 0")
+        if self.condense_idle_track and not self.track:
+            raise ScenarioError(
+                "condense_idle_track",
+                "condenses the modelled track, and this scenario has none (with_track false, or "
+                "the quarter car's default): drop it, or model the track",
+            )
         object.__setattr__(self, "spans_m", tuple(float(s) for s in self.spans_m))
         if not self.spans_m or any(not s > 0 for s in self.spans_m):
             raise ScenarioError("spans_m", "needs at least one span, every span > 0 m")

@@ -101,6 +101,22 @@ def test_a_dataset_and_an_answer_directory_mixed_up_are_refused(
     assert not new.exists()
 
 
+@pytest.mark.parametrize(("out", "answer", "named"), [("data", "", "--answer-dir"),
+                                                     ("", "answer", "OUT_DIR"),
+                                                     ("data", "  ", "--answer-dir")])  # fmt: skip
+def test_an_empty_directory_name_is_refused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, out: str, answer: str, named: str
+) -> None:
+    """``--answer-dir "$ANSWERS"`` with the variable unset is ``--answer-dir ""``, which Path
+    takes for the current directory: the answer key had been written there, beside whatever
+    the analyst works on. Refused, and nothing is made."""
+    monkeypatch.chdir(tmp_path)
+    result = runner.invoke(app, ["simulate", out, "--answer-dir", answer, *TINY])
+    message = _refused(result)
+    assert f"Invalid value for '{named}': is empty: give a directory" in message, message
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_write_dataset_refuses_mixed_up_directories(tmp_path: Path) -> None:
     from simulator.dataset import write_dataset
 
@@ -351,3 +367,20 @@ def test_the_least_damping_allowed_stays_bounded(model: str, rate_hz: float) -> 
         return float(np.sqrt(np.mean(a**2)))
 
     assert rms(MAX_HHT_ALPHA) == pytest.approx(rms(2 * MAX_HHT_ALPHA), rel=5e-3)
+
+
+@pytest.mark.parametrize("model", [["--no-track"], ["--model", "quarter-car"]])
+def test_condensing_a_track_that_is_not_modelled_is_refused(
+    tmp_path: Path, model: list[str]
+) -> None:
+    """``--no-track --condense-idle-track`` had run, the option silently doing nothing (and
+    recorded in the manifest as if it had)."""
+    args = ["simulate", str(tmp_path / "d"), "--answer-dir", str(tmp_path / "k"), "--events", "2"]
+    result = runner.invoke(app, [*args, "--baseline-events", "1", *model, "--condense-idle-track"])
+    message = _refused(result)
+    assert "condense_idle_track (--condense-idle-track): condenses the modelled track" in message
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(ScenarioError) as err:
+        Scenario(model="carriage", with_track=False, condense_idle_track=True)
+    assert err.value.field == "condense_idle_track"
+    Scenario(model="quarter-car", with_track=True, condense_idle_track=True)  # a track: fine
