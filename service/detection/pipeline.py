@@ -476,6 +476,16 @@ def validate_resources(geometry: BridgeGeometry, config: EngineConfig) -> None:
                 f"{config.record_step_m:g} m): no event could reach it",
                 field="bridge_start_m",
             )
+    shortest = min(geometry.spans_m, default=length)
+    if not shortest >= config.position_step_m:
+        # a span without a grid point cannot be told from its neighbours (2 spans of 1e-300 m
+        # had been registered and monitored on a grid of one point)
+        raise DetectionInputError(
+            f"a span of {shortest:g} m is shorter than position_step_m "
+            f"{config.position_step_m:g} m, the monitoring grid's step: every span must hold "
+            "a grid point (check the span lengths, or give a finer position_step_m)",
+            field="spans_m",
+        )
     n_positions = n_positions_of(geometry, config)
     if n_positions > MAX_BRIDGE_POSITIONS:
         raise DetectionInputError(

@@ -369,6 +369,9 @@ BAD_BRIDGES: list[tuple[dict[str, Any], str]] = [
     ({"pier_positions_m": [20.0, 40.0, 60.0, 80.0, 120.0]}, "pier_positions_m"),
     ({"pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.00001]}, "pier_positions_m"),
     ({"spans_m": [1e308, 1e308], "pier_positions_m": [1e308]}, "spans_m"),  # sum overflows
+    # a span shorter than the 1 m grid step holds no grid point (1e-300 m had been registered)
+    ({"spans_m": [1e-300, 1e-300], "pier_positions_m": [1e-300]}, "spans_m"),
+    ({"spans_m": [20.0, 0.5, 20.0], "pier_positions_m": [20.0, 20.5]}, "spans_m"),
     ({"length_m": 130.0}, "length_m"),
     ({"length_m": 110.0}, "length_m"),
     ({"f_min_hz": 5.0, "f_max_hz": 4.0}, "f_min_hz"),
@@ -478,8 +481,11 @@ async def test_bad_bridges_are_refused(api: Api) -> None:
         {"spans_m": [20.0] * 6, "pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.0]},
         {"spans_m": [20.0] * 6, "pier_positions_m": [20.0, 40.0, 60.0, 80.0, 100.0000001],
          "length_m": 120.0000001},
-        {"spans_m": [0.1] * 3, "pier_positions_m": [0.1, 0.2]},  # 0.1 + 0.1 + 0.1 != 0.3
+        {"spans_m": [1.1] * 3, "pier_positions_m": [1.1, 2.2]},  # 1.1 + 1.1 + 1.1 != 3.3
         {"spans_m": [35.5], "pier_positions_m": [], "length_m": 35.5},
+        # a short span with a grid fine enough to hold a point in it
+        {"spans_m": [20.0, 0.5, 20.0], "pier_positions_m": [20.0, 20.5],
+         "engine_options": {"position_step_m": 0.5}},
     ],
 )  # fmt: skip
 async def test_consistent_geometry_is_accepted(api: Api, geometry: dict[str, Any]) -> None:
