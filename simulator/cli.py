@@ -19,7 +19,7 @@ from typing import Annotated, Any
 
 import typer
 
-from simulator.errors import DeliveryError, ScenarioError
+from simulator.errors import DeliveryError, ScenarioError, WorkerDiedError
 
 app = typer.Typer(help="The external party of a blind test: simulated train crossings.")
 
@@ -461,6 +461,10 @@ def simulate(
         _remove_empty(created)  # a failed run leaves no new, empty directory either
         if isinstance(exc, ScenarioError | OutputDirError):
             raise _fail(exc) from exc
+        if isinstance(exc, WorkerDiedError):
+            raise _fail(
+                f"{exc}: no dataset written; run again, with fewer --workers if memory is short"
+            ) from None
         if isinstance(exc, OSError):
             raise _fail(f"cannot write the dataset: {exc}") from exc
         if isinstance(exc, MemoryError):
@@ -608,6 +612,11 @@ def play(
         raise _fail(exc) from exc
     except MemoryError:
         raise _fail(f"{_OUT_OF_MEMORY} ({_posted(report, n_events)})") from None
+    except WorkerDiedError as exc:
+        raise _fail(
+            f"{exc} ({_posted(report, n_events)}); the same command again resumes, with fewer "
+            "--workers if memory is short"
+        ) from None
     except DeliveryError as exc:
         if report.sent:
             raise _fail(f"{exc} ({_posted(report, n_events)})") from exc

@@ -22,6 +22,8 @@ import os
 import signal
 from collections import deque
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from simulator.bridge import foundation_stiffnesses
-from simulator.errors import ScenarioError
+from simulator.errors import ScenarioError, WorkerDiedError
 from simulator.integrate import Integrator, prepare, simulate_crossing
 from simulator.interaction import build_structure
 from simulator.noise import add_noise
@@ -262,8 +264,9 @@ _WORKER: dict[str, EventSimulator] = {}
 
 def _init_worker(sc: Scenario, line: LineSetup) -> None:
     # the parent alone handles Ctrl-C and SIGTERM (a signal to the process group reaches the
-    # workers too): it stops the pool, whose terminate() then ends each worker with SIGTERM's
-    # default action; a forked copy of the parent's handlers had printed a traceback per worker
+    # workers too): Ctrl-C is ignored here (the parent stops the pool), SIGTERM ends a worker
+    # with its default action; a forked copy of the parent's handlers had printed a traceback
+    # per worker
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     _WORKER["sim"] = EventSimulator(sc, line)
@@ -320,20 +323,39 @@ def _simulate_events(
         for s in sequences:
             yield sim.simulate(s)
         return
-    ctx = multiprocessing.get_context("fork")
-    with ctx.Pool(n_workers, initializer=_init_worker, initargs=(sc, line)) as pool:
-        # at most LOOKAHEAD_PER_WORKER events per worker ahead of the consumer (imap runs
+    # concurrent.futures, not multiprocessing.Pool: Pool.terminate() after a worker's error
+    # could deadlock (1 in 67 runs of the error test hung for ever, its task handler waiting
+    # on the queue's lock), and a worker killed mid-event (the kernel's OOM killer) left its
+    # result pending for ever; here that is a BrokenProcessPool, said as WorkerDiedError
+    pool = ProcessPoolExecutor(
+        n_workers,
+        mp_context=multiprocessing.get_context("fork"),
+        initializer=_init_worker,
+        initargs=(sc, line),
+    )
+    try:
+        # at most LOOKAHEAD_PER_WORKER events per worker ahead of the consumer (map runs
         # ahead without bound: a slow consumer, like play --rate, would hold every event)
         todo = iter(sequences)
-        pending = deque(
-            pool.apply_async(_work, (s,))
-            for s in itertools.islice(todo, LOOKAHEAD_PER_WORKER * n_workers)
+        pending: deque[Future[tuple[dict[str, Any], dict[str, Any]]]] = deque(
+            pool.submit(_work, s) for s in itertools.islice(todo, LOOKAHEAD_PER_WORKER * n_workers)
         )
         while pending:
-            result = pending.popleft().get()
+            try:
+                result = pending.popleft().result()
+            except BrokenProcessPool:
+                raise WorkerDiedError(
+                    f"a worker process simulating the events ended abruptly (killed by a "
+                    f"signal, e.g. when memory ran out) with {n_workers} workers"
+                ) from None
             for s in itertools.islice(todo, 1):
-                pending.append(pool.apply_async(_work, (s,)))
+                pending.append(pool.submit(_work, s))
             yield result
+    finally:
+        # an error, Ctrl-C, SIGTERM or a consumer that stopped: drop what has not started,
+        # wait for what runs (at most one event per worker); workers a signal to the process
+        # group ended are noticed by the executor, which then stops waiting for them
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def manifest(sc: Scenario) -> dict[str, Any]:

@@ -23,6 +23,11 @@ class ScenarioError(SimulatorError, ValueError):
         return (type(self), (self.field, self.message))
 
 
+class WorkerDiedError(SimulatorError):
+    """A worker process simulating events ended abruptly (killed by a signal, e.g. by the
+    kernel when memory ran out); the events it held are lost, so nothing is written."""
+
+
 class GeometryError(SimulatorError, ValueError):
     """A vehicle position falls outside the modelled track or structure."""
 

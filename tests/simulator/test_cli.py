@@ -549,3 +549,46 @@ def test_modes_still_takes_more_spans_than_a_dataset_holds() -> None:
         app, ["modes", "--spans", "201", "--span-length-m", "1", "--n-modes", "1"]
     )
     assert result.exit_code == 0, result.output
+
+
+def test_a_worker_killed_mid_event_stops_simulate(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A worker ended by a signal (the kernel's OOM killer sends SIGKILL) had left its event
+    pending for ever: multiprocessing.Pool starts a new worker but never the lost task, so the
+    command hung. Now it stops with a message and leaves nothing behind."""
+    import os
+    import signal
+
+    from simulator import dataset
+
+    simulate = dataset.EventSimulator.simulate
+
+    def killed_at_two(self: dataset.EventSimulator, sequence: int) -> object:
+        if sequence == 2:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return simulate(self, sequence)
+
+    monkeypatch.setattr(dataset.EventSimulator, "simulate", killed_at_two)
+    result = _simulate(tmp_path / "d", tmp_path / "k", "--workers", "2", "--events", "6")
+    _no_traceback(result)
+    assert "a worker process simulating the events ended abruptly" in result.output
+    assert "no dataset written" in result.output
+    assert not (tmp_path / "d").exists() and not (tmp_path / "k").exists()
+
+
+def test_many_worker_errors_in_a_row_never_hang(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Pool.terminate() after a worker's error deadlocked about once in 70 runs (its task
+    handler waiting for the queue's lock for ever); 40 runs in a row must all end."""
+    from simulator import dataset
+    from simulator.errors import ScenarioError
+
+    def refused(self: object, sequence: int) -> object:
+        raise ScenarioError("n_samples", "must be >= 1")
+
+    monkeypatch.setattr(dataset.EventSimulator, "simulate", refused)
+    for i in range(40):
+        result = _simulate(tmp_path / f"d{i}", tmp_path / f"k{i}", "--workers", "2")
+        assert "n_samples: must be >= 1" in result.output, (i, result.output)
