@@ -83,16 +83,21 @@ def test_bad_demo_options_are_refused_before_anything_starts(
     assert (keep / "note.txt").read_text() == "mine"  # nothing wiped
 
 
-def _no_wipe_no_start(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Make wiping the data directory or starting any program fail the test at once."""
+def _fail_on(monkeypatch: pytest.MonkeyPatch, *names: str) -> None:
+    """Make each of the demo's ``names`` (and starting any program) fail the test at once."""
     from scourwatch import demo
 
     def started(*args: object, **kwargs: object) -> None:
         raise AssertionError(f"the demo went on to wipe or start something: {args!r}")
 
-    monkeypatch.setattr(demo, "_fresh_data_dir", started)
-    monkeypatch.setattr(demo, "_cli", started)
+    for name in (*names, "_cli"):
+        monkeypatch.setattr(demo, name, started)
     monkeypatch.setattr(demo.subprocess, "Popen", started)
+
+
+def _no_wipe_no_start(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make wiping the data directory or starting any program fail the test at once."""
+    _fail_on(monkeypatch, "_fresh_data_dir")
 
 
 @pytest.mark.parametrize(
@@ -200,17 +205,6 @@ def test_another_process_answering_is_not_taken_for_the_demos_service(tmp_path: 
     assert stopped.value.exit_code == 2
 
 
-def _refuse_starting(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Make starting any program fail the test at once (the data directory check still runs)."""
-    from scourwatch import demo
-
-    def started(*args: object, **kwargs: object) -> None:
-        raise AssertionError(f"the demo went on to start something: {args!r}")
-
-    monkeypatch.setattr(demo, "_cli", started)
-    monkeypatch.setattr(demo.subprocess, "Popen", started)
-
-
 @pytest.mark.parametrize("given", [".", "", "mine"])
 def test_a_data_dir_holding_files_no_demo_made_is_refused_and_kept(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, given: str
@@ -221,7 +215,7 @@ def test_a_data_dir_holding_files_no_demo_made_is_refused_and_kept(
 
     from scourwatch.cli import build_app
 
-    _refuse_starting(monkeypatch)
+    _fail_on(monkeypatch)  # the data directory check still runs
     mine = tmp_path / "mine"
     (mine / "answer").mkdir(parents=True)
     (mine / "answer" / "answer.json").write_text("{}")  # a blind test's sealed answer key

@@ -113,15 +113,20 @@ class _Failing:
         """What ``Scheduler.stop`` asks of a processor (nothing runs here between passes)."""
 
 
-async def test_failing_passes_back_off() -> None:
-    processor = _Failing()
-    scheduler = Scheduler(
-        processor,  # type: ignore[arg-type]
+def _scheduler(processor: Any, *, sweep_interval_s: float) -> Scheduler:
+    """A scheduler of ``processor`` alone (no notifier, no metrics), enabled."""
+    return Scheduler(
+        processor,
         notifier=None,  # type: ignore[arg-type]
         metrics=None,  # type: ignore[arg-type]
-        sweep_interval_s=0.01,
+        sweep_interval_s=sweep_interval_s,
         enabled=True,
     )
+
+
+async def test_failing_passes_back_off() -> None:
+    processor = _Failing()
+    scheduler = _scheduler(processor, sweep_interval_s=0.01)
     assert [scheduler.retry_delay_s(n) for n in (1, 2, 3)] == [0.01, 0.02, 0.04]
     assert scheduler.retry_delay_s(100) == MAX_RETRY_DELAY_S
     # a sweep kicking every 10 ms for 0.6 s: without the back-off that is some 60 passes
@@ -150,13 +155,7 @@ async def test_a_failing_sweep_backs_off() -> None:
     processor = _Failing()
     db = _Unreachable()
     processor.db = db  # type: ignore[attr-defined]
-    scheduler = Scheduler(
-        processor,  # type: ignore[arg-type]
-        notifier=None,  # type: ignore[arg-type]
-        metrics=None,  # type: ignore[arg-type]
-        sweep_interval_s=0.01,
-        enabled=True,
-    )
+    scheduler = _scheduler(processor, sweep_interval_s=0.01)
     scheduler.start()
     await asyncio.sleep(0.6)  # some 60 sweeps without the back-off
     await scheduler.stop()
@@ -166,13 +165,7 @@ async def test_a_failing_sweep_backs_off() -> None:
 async def test_stop_ends_a_back_off_wait_at_once() -> None:
     """Shutdown does not sit out a failing bridge's retry delay (up to a minute)."""
     processor = _Failing()
-    scheduler = Scheduler(
-        processor,  # type: ignore[arg-type]
-        notifier=None,  # type: ignore[arg-type]
-        metrics=None,  # type: ignore[arg-type]
-        sweep_interval_s=30.0,
-        enabled=True,
-    )
+    scheduler = _scheduler(processor, sweep_interval_s=30.0)
     scheduler.kick("b1")
     while processor.calls == 0:
         await asyncio.sleep(0.01)
